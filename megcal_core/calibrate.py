@@ -1,0 +1,363 @@
+"""calibrate(): from coil-by-coil recordings to a calibrated geometry document.
+
+Stages, reported through ``progress(stage, fraction)``:
+
+1. ``lock-in``: each coil's recording is demodulated (:mod:`.lockin`);
+   channels that are flat, jump or are far noisier than their neighbours are
+   flagged and left out.
+2. ``init``: each coil's dipole is fitted on a grid, the calibrator pose
+   follows by Kabsch, dead coils are flagged and left out, the sign of an
+   estimated drive phase is resolved (:mod:`.initial`).
+3. ``solve``: ``method="lm"`` (default) fits every sensor and the coil
+   intensities jointly by weighted least squares (:mod:`.solvers.lm`);
+   ``method="simplex"`` runs the seed paper's algorithm
+   (:mod:`.solvers.simplex`).
+4. ``gates``: result flags and quality gates (:mod:`.quality`).
+
+The output frame is the helmet frame realised by the nominal geometry: the
+rigid motion that best maps the calibrated positions of the unflagged sensors
+onto their nominal positions is the identity. Gains are relative to the
+calibrator's nominal coil moments: the geometric mean of the fitted coil
+intensities is 1. Both choices are needed because no data can see a rigid
+motion of everything, or a trade of every gain against every coil moment.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from datetime import datetime, timezone
+
+import numpy as np
+
+from .contract import (
+    CalibratorPose,
+    ChannelGeometry,
+    CoilGeometry,
+    Calibrator,
+    Device,
+    FitSummary,
+    GeometryDocument,
+    Session,
+)
+from .frames import kabsch
+from .initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
+from .io import SessionError
+from .lockin import LockIn, lock_in
+from .model import CalibratorModel, Geometry, Pose, predict
+from .quality import QualityLimits, channel_flags, coil_flags, gates
+from .sensors import SensorArray
+from .solvers.lm import solve_lm, standard_deviations
+
+FRAME = (
+    "Helmet frame of the device, in metres: the rigid motion that best maps the calibrated "
+    "positions of the unflagged sensors onto their nominal positions is the identity. Gains are "
+    "relative to the calibrator's nominal coil moments: the geometric mean of the fitted coil "
+    "intensities is 1. Normals point out of the helmet and gains are positive."
+)
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Everything :func:`calibrate` found.
+
+    Attributes
+    ----------
+    document : GeometryDocument
+        The contract output.
+    geometry : Geometry
+        The calibrated geometry in the output frame; flagged channels keep
+        their nominal values.
+    fitted : Geometry
+        The solver's geometry in its own gauge (calibrator pose held fixed).
+    amplitudes, sigma : ndarray, shape (n_channels, n_coils)
+        Lock-in amplitudes and their standard errors (T), signs resolved.
+    channel_mask, coil_mask : ndarray of bool
+        What took part in the fit.
+    lockins : list of LockIn
+        Empty when the calibration started from amplitudes.
+    solver : object
+        The solver's own result (LMResult or SimplexResult).
+    """
+
+    document: GeometryDocument
+    geometry: Geometry
+    fitted: Geometry
+    amplitudes: np.ndarray
+    sigma: np.ndarray
+    channel_mask: np.ndarray
+    coil_mask: np.ndarray
+    lockins: list
+    solver: object
+
+
+def _ignore(stage: str, fraction: float) -> None:
+    pass
+
+
+def calibrate(
+    device: Device,
+    calibrator: Calibrator,
+    session: Session,
+    recordings: Sequence,
+    *,
+    method: str = "lm",
+    session_id: str = "",
+    mains: float | None = 50.0,
+    n_harmonics: int = 3,
+    loss: str = "huber",
+    limits: QualityLimits | None = None,
+    progress: Progress | None = None,
+) -> CalibrationResult:
+    """Calibrate a device from one session's coil-by-coil recordings.
+
+    Parameters
+    ----------
+    device, calibrator, session : contract models
+    recordings : sequence of array-like, shape (n_channels, n_times)
+        One per calibrator coil, in tesla, float32 or float64 (memory maps
+        are read in chunks).
+    method : {"lm", "simplex"}
+    session_id : str
+        Recorded in the document.
+    mains : float | None
+        Mains frequency (Hz) projected out of the lock-in; None for none.
+    n_harmonics : int
+        Mains harmonics projected out.
+    loss : {"huber", "linear", "cauchy"}
+        Robust loss of the ``lm`` fit on whitened residuals.
+    limits : QualityLimits | None
+        Flag and gate thresholds.
+    progress : callable(stage, fraction) | None
+
+    Returns
+    -------
+    result : CalibrationResult
+    """
+    report = progress or _ignore
+    n_ch, n_coils = len(device.channels), len(calibrator.coils)
+    limits = limits or QualityLimits()
+    if len(recordings) != n_coils:
+        raise SessionError(f"{len(recordings)} recordings for a calibrator of {n_coils} coils")
+    lockins: list[LockIn] = []
+    report("lock-in", 0.0)
+    for k, data in enumerate(recordings):
+        if data.ndim != 2 or data.shape[0] != n_ch:
+            raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_ch}, n_times)")
+        try:
+            lockins.append(
+                lock_in(data, session.sfreq, session.drive_frequency, session.drive_phase, mains=mains, n_harmonics=n_harmonics)
+            )
+        except ValueError as exc:
+            raise SessionError(f"coil {k}: {exc}") from None
+        report("lock-in", (k + 1) / n_coils)
+    amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
+    sigma = np.stack([li.sigma for li in lockins], axis=1)
+    flags = channel_flags(lockins, [c.position for c in device.channels], limits)
+    return calibrate_amplitudes(
+        device, calibrator, amplitudes, sigma,
+        phase_known=session.drive_phase is not None, channel_flags=flags, method=method,
+        session_id=session_id, loss=loss, limits=limits, progress=report, lockins=lockins,
+    )
+
+
+def calibrate_amplitudes(
+    device: Device,
+    calibrator: Calibrator,
+    amplitudes,
+    sigma,
+    *,
+    phase_known: bool = True,
+    channel_flags: list[list[str]] | None = None,
+    method: str = "lm",
+    session_id: str = "",
+    loss: str = "huber",
+    limits: QualityLimits | None = None,
+    progress: Progress | None = None,
+    lockins: list | None = None,
+) -> CalibrationResult:
+    """Calibrate from lock-in amplitudes: the stages after the lock-in.
+
+    Parameters
+    ----------
+    device, calibrator : contract models
+    amplitudes, sigma : ndarray, shape (n_channels, n_coils)
+        Lock-in amplitudes and their standard errors (T).
+    phase_known : bool
+        False when the amplitudes come from an estimated drive phase, whose
+        sign is then resolved per coil.
+    channel_flags : list of list of str | None
+        Flags found in the recordings; flagged channels are left out.
+    method, session_id, loss, limits, progress
+        As in :func:`calibrate`.
+    lockins : list of LockIn | None
+        Kept in the result.
+
+    Returns
+    -------
+    result : CalibrationResult
+    """
+    if method not in ("lm", "simplex"):
+        raise ValueError(f"method must be 'lm' or 'simplex'; got {method!r}")
+    start = time.perf_counter()
+    report = progress or _ignore
+    limits = limits or QualityLimits()
+    M = np.array(amplitudes, float)
+    S = np.asarray(sigma, float)
+    n_ch, n_coils = len(device.channels), len(calibrator.coils)
+    if M.shape != (n_ch, n_coils) or S.shape != M.shape:
+        raise ValueError(f"amplitudes and sigma must be ({n_ch}, {n_coils}); got {M.shape} and {S.shape}")
+    ch_flags = [list(f) for f in channel_flags] if channel_flags is not None else [[] for _ in range(n_ch)]
+    channel_mask = np.array([not f for f in ch_flags])
+    if channel_mask.sum() < 10:
+        raise SessionError(f"only {int(channel_mask.sum())} usable channels; at least 10 are needed")
+
+    report("init", 0.0)
+    nominal = SensorArray.from_device(device)
+    cal = CalibratorModel.from_contract(calibrator)
+    dipoles = fit_dipoles(nominal, M, channel_mask)
+    c_flags = coil_flags(M, S, dipoles.relative_residual, channel_mask, limits)
+    coil_mask = np.array([not f for f in c_flags])
+    if coil_mask.sum() < 3:
+        raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
+    pose = calibrator_pose(cal, dipoles, coil_mask)
+    start_geometry = Geometry(nominal, pose, np.ones(n_coils))
+    if not phase_known:
+        signs = coil_signs(nominal, M, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal))
+        M = M * signs[None, :]
+    report("init", 1.0)
+
+    report("solve", 0.0)
+    if method == "lm":
+        starts = sensor_starts(
+            nominal, M, S, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal), coil_mask=coil_mask
+        )
+        starts = _keep_nominal(starts, nominal, channel_mask)
+        solver = solve_lm(
+            M, S, cal, replace(start_geometry, sensors=starts),
+            sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss,
+        )
+        fitted = solver.geometry
+        n_rot = len(nominal.shape.rotations)
+        pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, n_rot, fitted.sensors.gains)
+        fitted_centers = fitted.coil_centers(cal)
+        fitted_normals = fitted.pose.rotate(cal.normals)
+        iterations = solver.nit
+    else:
+        from .solvers.simplex import solve_simplex
+
+        solver = solve_simplex(M, S, cal, start_geometry, sensor_mask=channel_mask, coil_mask=coil_mask)
+        fitted = solver.geometry
+        pos_sd = nrm_sd = gain_sd = np.full(n_ch, np.nan)
+        fitted_centers, fitted_normals = solver.coil_centers, solver.coil_normals
+        iterations = solver.nit
+    report("solve", 1.0)
+
+    report("gates", 0.0)
+    # the gain-intensity gauge: geometric mean of fitted intensities is 1
+    scale = float(np.exp(np.mean(np.log(fitted.intensities[coil_mask]))))
+    fitted = replace(
+        fitted,
+        sensors=fitted.sensors.replace(gains=fitted.sensors.gains * scale),
+        intensities=fitted.intensities / scale,
+    )
+    gain_sd = gain_sd * scale
+
+    reversed_ = channel_mask & (np.sum(fitted.sensors.normals * nominal.normals, axis=1) < 0)
+    uncertain = channel_mask & ~(pos_sd <= limits.position_sd) & (method == "lm")
+    for i in np.flatnonzero(reversed_):
+        ch_flags[i].append("reversed: the fitted normal points into the helmet")
+    for i in np.flatnonzero(uncertain & ~reversed_):
+        ch_flags[i].append(f"uncertain: position sd {pos_sd[i] * 1e3:.2f} mm above {limits.position_sd * 1e3:.2f} mm")
+    trusted = channel_mask & ~reversed_ & ~uncertain
+    if trusted.sum() < 3:
+        trusted = channel_mask
+    R, t = kabsch(fitted.sensors.positions[trusted], nominal.positions[trusted])
+    motion = Pose(R, t)
+    out = fitted.transformed(motion)
+    out = replace(out, sensors=_keep_nominal(out.sensors, nominal, channel_mask))
+    centers = motion.apply(fitted_centers)
+    coil_normals = motion.rotate(fitted_normals)
+
+    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, channel_mask, coil_mask, n_params=6 * int(channel_mask.sum()) + int(coil_mask.sum()) - 1)
+    displacement = np.linalg.norm(out.sensors.positions - nominal.positions, axis=1)
+    helmet_center, _ = fit_sphere(nominal.positions)
+    cal_center = out.pose.apply(cal.positions.mean(axis=0))
+    dipole_gap = np.linalg.norm(motion.apply(dipoles.positions) - out.coil_centers(cal), axis=1)[coil_mask]
+    flagged = np.array([bool(f) for f in ch_flags])
+    doc_gates = gates(
+        flagged_fraction=float(flagged.mean()),
+        chi2_per_dof=chi2_per_dof,
+        max_displacement=float(np.max(displacement[channel_mask], initial=0.0)),
+        pose_offset=float(np.linalg.norm(cal_center - helmet_center)),
+        pose_residual=float(np.sqrt(np.mean(dipole_gap**2))),
+        limits=limits,
+    )
+    report("gates", 1.0)
+
+    fit_mask = channel_mask[:, None] & coil_mask[None, :]
+    document = GeometryDocument(
+        device=device.id,
+        session=session_id,
+        method=method,
+        created_at=datetime.now(timezone.utc),
+        frame=FRAME,
+        channels=[
+            ChannelGeometry(
+                name=name,
+                position=tuple(out.sensors.positions[i]),
+                normal=tuple(out.sensors.normals[i]),
+                gain=float(out.sensors.gains[i]),
+                position_sd=_finite_or_none(pos_sd[i]) if channel_mask[i] else None,
+                normal_sd=_finite_or_none(nrm_sd[i]) if channel_mask[i] else None,
+                gain_sd=_finite_or_none(gain_sd[i]) if channel_mask[i] else None,
+                flags=ch_flags[i],
+            )
+            for i, name in enumerate(nominal.names)
+        ],
+        coils=[
+            CoilGeometry(
+                index=k,
+                position=tuple(centers[k]),
+                normal=tuple(coil_normals[k]),
+                intensity=float(out.intensities[k]),
+                flags=c_flags[k],
+            )
+            for k in range(n_coils)
+        ],
+        calibrator_pose=CalibratorPose(
+            rotation=tuple(tuple(row) for row in out.pose.rotation),
+            translation=tuple(out.pose.translation),
+        ),
+        fit=FitSummary(
+            residual_rms=float(np.sqrt(np.mean(((M - predict(fitted, cal).value)[fit_mask]) ** 2))),
+            chi2_per_dof=chi2_per_dof,
+            seconds=time.perf_counter() - start,
+            iterations=iterations,
+        ),
+        gates=doc_gates,
+    )
+    return CalibrationResult(document, out, fitted, M, S, channel_mask, coil_mask, list(lockins or []), solver)
+
+
+def _keep_nominal(sensors: SensorArray, nominal: SensorArray, mask) -> SensorArray:
+    """Sensors outside ``mask`` take their nominal geometry and gain."""
+    m = np.asarray(mask, bool)
+    return sensors.replace(
+        positions=np.where(m[:, None], sensors.positions, nominal.positions),
+        rotations=np.where(m[:, None, None], sensors.rotations, nominal.rotations),
+        gains=np.where(m, sensors.gains, nominal.gains),
+    )
+
+
+def _chi2_per_dof(M, S, geometry, cal, channel_mask, coil_mask, n_params) -> float:
+    fit_mask = channel_mask[:, None] & coil_mask[None, :]
+    e = ((M - predict(geometry, cal).value) / S)[fit_mask]
+    return float(np.sum(e**2) / max(e.size - n_params, 1))
+
+
+def _finite_or_none(x) -> float | None:
+    return float(x) if np.isfinite(x) else None

@@ -1,0 +1,139 @@
+"""The field of every calibrator coil along every sensor, with its derivatives.
+
+Each coil is a magnetic dipole of moment ``q`` (A m^2) at ``c`` (m); its
+field at ``x`` is
+
+    B(x) = mu0 / (4 pi) * (3 d (q . d) / |d|^5 - q / |d|^3),   d = x - c.
+
+:func:`coil_fields` evaluates the reading of every sensor (see
+:mod:`megcal_core.sensors`) for every coil at once, and optionally its exact
+derivatives with respect to the sensor position, a rotation of the sensor
+about its own local axes, the coil centre and the coil moment. Derivatives
+with respect to log-gain and log-intensity are the reading itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .sensors import SensorArray
+
+MU0_OVER_4PI = 1e-7  # T m / A
+
+
+@dataclass(frozen=True)
+class CoilFields:
+    """Sensor readings and their derivatives, one row per sensor, one column per coil.
+
+    Attributes
+    ----------
+    value : ndarray, shape (n_sensors, n_coils)
+        Readings (T).
+    d_position : ndarray, shape (n_sensors, n_coils, 3) | None
+        Derivative with respect to the sensor position (T/m).
+    d_rotation : ndarray, shape (n_sensors, n_coils, 3) | None
+        Derivative with respect to a small rotation ``R -> R exp([delta]_x)``
+        of the sensor about its local axes (T/rad).
+    d_moment : ndarray, shape (n_sensors, n_coils, 3) | None
+        Derivative with respect to the coil moment (T / A m^2): the lead field
+        of a dipole at the coil centre. The derivative with respect to the
+        coil centre is ``-d_position``.
+    """
+
+    value: np.ndarray
+    d_position: np.ndarray | None = None
+    d_rotation: np.ndarray | None = None
+    d_moment: np.ndarray | None = None
+
+
+def _geometry(sensors: SensorArray, centers):
+    x, u = sensors.integration_points()
+    d = x[:, :, None, :] - np.asarray(centers, float)[None, None, :, :]  # (N, P, K, 3)
+    r2 = np.einsum("npkc,npkc->npk", d, d)
+    inv_r3 = r2**-1.5
+    inv_r5 = inv_r3 / r2
+    ud = np.einsum("npc,npkc->npk", u, d)
+    return d, u, inv_r3, inv_r5, ud, r2
+
+
+def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = False) -> CoilFields:
+    """Readings of every sensor for every coil dipole.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+        Sensor geometry and gains in the helmet frame.
+    centers : ndarray, shape (n_coils, 3)
+        Coil centres in the helmet frame (m).
+    moments : ndarray, shape (n_coils, 3)
+        Coil dipole moments in the helmet frame (A m^2).
+    jacobian : bool
+        Also return the derivatives.
+
+    Returns
+    -------
+    fields : CoilFields
+    """
+    q = np.asarray(moments, float)
+    d, u, inv_r3, inv_r5, ud, r2 = _geometry(sensors, centers)
+    w = sensors.shape.weights[None, :, None] * sensors.gains[:, None, None]  # (N, P, 1)
+    qd = np.einsum("kc,npkc->npk", q, d)
+    uq = np.einsum("npc,kc->npk", u, q)
+    along = 3 * ud * qd * inv_r5 - uq * inv_r3  # u . B / (mu0/4pi)
+    value = MU0_OVER_4PI * np.einsum("npk,npk->nk", w, along)
+    if not jacobian:
+        return CoilFields(value)
+
+    inv_r7 = inv_r5 / r2
+    # gradient of u . B with respect to the point position
+    grad = (
+        3 * inv_r5[..., None] * (qd[..., None] * u[:, :, None, :] + ud[..., None] * q + uq[..., None] * d)
+        - 15 * (ud * qd * inv_r7)[..., None] * d
+    )
+    d_position = MU0_OVER_4PI * np.einsum("npk,npkc->nkc", w, grad)
+    lead = 3 * (ud * inv_r5)[..., None] * d - inv_r3[..., None] * u[:, :, None, :]
+    d_moment = MU0_OVER_4PI * np.einsum("npk,npkc->nkc", w, lead)
+
+    # a local rotation delta moves point j to r + R exp(delta) p_j and turns its direction
+    # to R exp(delta) v_j: the reading changes by v_j x (R^T B) + p_j x (R^T grad)
+    B = 3 * (qd * inv_r5)[..., None] * d - inv_r3[..., None] * q
+    R = sensors.rotations
+    B_local = np.einsum("nab,npka->npkb", R, B)
+    g_local = np.einsum("nab,npka->npkb", R, grad)
+    v = sensors.shape.directions[None, :, None, :]
+    p = sensors.shape.points[None, :, None, :]
+    turn = np.cross(v, B_local) + np.cross(p, g_local)
+    d_rotation = MU0_OVER_4PI * np.einsum("npk,npkc->nkc", w, turn)
+    return CoilFields(value, d_position, d_rotation, d_moment)
+
+
+def dipole_field(points, centers, moments) -> np.ndarray:
+    """Field vectors (T) at ``points`` (..., 3) of every dipole: shape (..., n_coils, 3)."""
+    d = np.asarray(points, float)[..., None, :] - np.asarray(centers, float)
+    q = np.asarray(moments, float)
+    r2 = d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2
+    inv_r3 = 1.0 / (r2 * np.sqrt(r2))
+    qd = d[..., 0] * q[:, 0] + d[..., 1] * q[:, 1] + d[..., 2] * q[:, 2]
+    return MU0_OVER_4PI * (3 * (qd * inv_r3 / r2)[..., None] * d - inv_r3[..., None] * q)
+
+
+def dipole_leadfield(sensors: SensorArray, centers) -> np.ndarray:
+    """Readings of every sensor for unit dipoles along x, y and z.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+    centers : ndarray, shape (n_points, 3)
+        Dipole positions in the helmet frame (m).
+
+    Returns
+    -------
+    leadfield : ndarray, shape (n_points, n_sensors, 3)
+        T per A m^2.
+    """
+    d, u, inv_r3, inv_r5, ud, _ = _geometry(sensors, centers)
+    w = sensors.shape.weights[None, :, None] * sensors.gains[:, None, None]
+    lead = 3 * (ud * inv_r5)[..., None] * d - inv_r3[..., None] * u[:, :, None, :]
+    return MU0_OVER_4PI * np.einsum("npk,npkc->knc", w, lead)

@@ -1,0 +1,191 @@
+"""Starting values: dipole fit of each coil, the calibrator pose, each sensor alone.
+
+The paper's initialisation (Sec. 3): a grid scan of each coil's field for the
+best-fitting dipole (its eq. 6), then the Kabsch rotation and translation that
+brings the calibrator's own coil positions onto the fitted ones. Every grid
+point is evaluated at once; each coil's best point is then refined on ever
+finer local grids, again for all coils at once.
+
+For the joint fit each sensor also needs a start inside the basin of its true
+geometry. :func:`sensor_starts` scans a box of candidate positions around the
+nominal one; at each candidate the reading is linear in the vector
+``gain * normal``, so its best value is a 3x3 weighted least-squares solve
+and no start can have a flipped normal or a negative gain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .forward import coil_fields, dipole_field, dipole_leadfield
+from .frames import frame_from_normal, kabsch
+from .model import CalibratorModel, Pose
+from .sensors import SensorArray
+
+GRID_SPACING = 0.015  # m
+
+
+@dataclass(frozen=True)
+class DipoleFit:
+    """Each coil's best-fitting free dipole, in the helmet frame.
+
+    ``relative_residual`` is ``|M - model| / |M|`` over the sensors used.
+    """
+
+    positions: np.ndarray  # (n_coils, 3)
+    moments: np.ndarray  # (n_coils, 3)
+    relative_residual: np.ndarray  # (n_coils,)
+
+
+def fit_sphere(points) -> tuple[np.ndarray, float]:
+    """Least-squares sphere through ``points``: centre (m) and radius (m)."""
+    P = np.asarray(points, float)
+    A = np.column_stack([2 * P, np.ones(len(P))])
+    sol, *_ = np.linalg.lstsq(A, np.sum(P**2, axis=1), rcond=None)
+    center = sol[:3]
+    return center, float(np.sqrt(sol[3] + center @ center))
+
+
+def helmet_grid(sensors: SensorArray, spacing: float = GRID_SPACING, fill: float = 0.8) -> np.ndarray:
+    """Grid points (m) filling the inside of the helmet, where the calibrator sits."""
+    center, radius = fit_sphere(sensors.positions)
+    r = fill * radius
+    axis = np.arange(-r, r + spacing / 2, spacing)
+    g = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    return center + g[np.linalg.norm(g, axis=1) <= r]
+
+
+def _dipole_residual(leadfield, data):
+    """Best moment and residual norm^2 at each grid point, for each coil."""
+    GtG = np.einsum("jnc,jnd->jcd", leadfield, leadfield)
+    GtM = np.einsum("jnc,nk->jck", leadfield, data)
+    Q = np.linalg.solve(GtG + 1e-30 * np.eye(3), GtM)  # (J, 3, K)
+    explained = np.einsum("jck,jck->jk", GtM, Q)
+    return Q, np.sum(data**2, axis=0)[None, :] - explained
+
+
+def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -> DipoleFit:
+    """Grid scan, then continuous refinement, of a free dipole for every coil.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+        The nominal sensors.
+    amplitudes : ndarray, shape (n_sensors, n_coils)
+        Lock-in amplitudes (T).
+    sensor_mask : ndarray of bool | None
+        Sensors to use.
+    grid : ndarray, shape (n_points, 3) | None
+        Candidate positions (m); by default :func:`helmet_grid`.
+
+    Returns
+    -------
+    fit : DipoleFit
+    """
+    M = np.asarray(amplitudes, float)
+    if sensor_mask is not None:
+        keep = np.asarray(sensor_mask, bool)
+        sensors = sensors.replace(
+            names=tuple(n for n, k in zip(sensors.names, keep) if k),
+            positions=sensors.positions[keep],
+            rotations=sensors.rotations[keep],
+            gains=sensors.gains[keep],
+        )
+        M = M[keep]
+    grid = helmet_grid(sensors) if grid is None else grid
+    Q, resid = _dipole_residual(dipole_leadfield(sensors, grid), M)
+    best = np.argmin(resid, axis=0)
+    positions = grid[best]
+    moments = Q[best, :, np.arange(M.shape[1])]
+    best_resid = resid[best, np.arange(M.shape[1])]
+    # refine every coil at once on ever finer local grids, down to about a millimetre: enough
+    # for the pose, which the joint fit only uses to fix the gauge
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    step = GRID_SPACING / 2
+    while step > 1e-3:
+        candidates = positions[:, None, :] + step * offsets[None]  # (K, C, 3)
+        L = dipole_leadfield(sensors, candidates.reshape(-1, 3)).reshape(len(positions), len(offsets), -1, 3)
+        GtG = np.einsum("kjnc,kjnd->kjcd", L, L)
+        GtM = np.einsum("kjnc,nk->kjc", L, M)
+        q = np.linalg.solve(GtG + 1e-30 * np.eye(3), GtM[..., None])[..., 0]
+        r = np.sum(M**2, axis=0)[:, None] - np.einsum("kjc,kjc->kj", GtM, q)
+        j = np.argmin(r, axis=1)
+        k = np.arange(len(positions))
+        positions, moments, best_resid = candidates[k, j], q[k, j], r[k, j]
+        step /= 2
+    norm2 = np.maximum(np.sum(M**2, axis=0), 1e-300)
+    return DipoleFit(positions, moments, np.sqrt(np.maximum(best_resid, 0) / norm2))
+
+
+def calibrator_pose(calibrator: CalibratorModel, dipoles: DipoleFit, coil_mask=None) -> Pose:
+    """Kabsch fit of the calibrator's coil positions onto the fitted dipoles."""
+    mask = np.ones(len(calibrator), bool) if coil_mask is None else np.asarray(coil_mask, bool)
+    R, t = kabsch(calibrator.positions[mask], dipoles.positions[mask])
+    return Pose(R, t)
+
+
+def coil_signs(sensors: SensorArray, amplitudes, centers, moments) -> np.ndarray:
+    """+1 or -1 per coil: the sign that makes its amplitudes agree with the model.
+
+    An estimated drive phase is known only up to pi; the model at the nominal
+    geometry fixes which of the two it is.
+    """
+    model = coil_fields(sensors, centers, moments).value
+    agreement = np.sum(model * np.asarray(amplitudes), axis=0)
+    return np.where(agreement >= 0, 1.0, -1.0)
+
+
+def sensor_starts(
+    sensors: SensorArray,
+    amplitudes,
+    sigma,
+    centers,
+    moments,
+    *,
+    coil_mask=None,
+    span: float = 0.012,
+    n_per_axis: int = 4,
+) -> SensorArray:
+    """Start each sensor at the best candidate position in a box around its nominal one.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+        Nominal sensors; the box is centred on each nominal position.
+    amplitudes, sigma : ndarray, shape (n_sensors, n_coils)
+    centers, moments : ndarray, shape (n_coils, 3)
+        Coil dipoles in the helmet frame (m, A m^2).
+    coil_mask : ndarray of bool | None
+    span : float
+        Half-width of the box (m).
+    n_per_axis : int
+        Candidates along each axis.
+
+    Returns
+    -------
+    starts : SensorArray
+        Positions, normals and gains of the best candidate of each sensor;
+        a sensor whose best normal points into the helmet keeps it (and the
+        quality checks flag it).
+    """
+    M = np.asarray(amplitudes, float)
+    w = 1.0 / np.asarray(sigma, float) ** 2
+    if coil_mask is not None:
+        w = w * np.asarray(coil_mask, bool)[None, :]
+    axis = np.linspace(-span, span, n_per_axis)
+    offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    # field vector of every coil at every candidate point of every sensor: (N, C, K, 3)
+    x = sensors.positions[:, None, :] + offsets[None, :, :]
+    B = dipole_field(x, centers, moments)
+    A = np.einsum("nbkc,nk,nbkd->nbcd", B, w, B)
+    b = np.einsum("nbkc,nk,nk->nbc", B, w, M)
+    m = np.linalg.solve(A + 1e-300 * np.eye(3), b[..., None])[..., 0]
+    cost = np.sum(w * M**2, axis=1)[:, None] - np.einsum("nbc,nbc->nb", b, m)
+    best = np.argmin(cost, axis=1)
+    idx = np.arange(len(sensors))
+    m_best = m[idx, best]
+    gain = np.linalg.norm(m_best, axis=1)
+    normal = m_best / np.maximum(gain, 1e-300)[:, None]
+    return sensors.replace(positions=x[idx, best], rotations=frame_from_normal(normal), gains=gain)

@@ -1,0 +1,211 @@
+"""Streamed quadrature lock-in of one coil's recording (the paper's eq. 2, generalised).
+
+Every channel is regressed on the drive reference in quadrature,
+``sin(2 pi f t + phi0)`` and ``cos(2 pi f t + phi0)``, together with a DC
+offset, a linear drift and the mains frequency with its harmonics. Only the
+normal equations are accumulated, chunk by chunk, so a recording is never in
+memory whole and need not hold a whole number of drive cycles. When the drive
+phase is unknown, one common phase is estimated from all channels; the
+amplitude of each channel is its component along that phase.
+
+The residual gives each channel's white-noise level, hence the standard error
+of its amplitude, which weights the fit and sets the reported uncertainties.
+A second pass over the residual measures what a single noise figure cannot
+show: the largest sample-to-sample step (flux jumps) and a robust noise level.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg
+
+CHUNK_SAMPLES = 16384
+_MAD_TO_SD = 1.4826
+
+
+@dataclass(frozen=True)
+class LockIn:
+    """Lock-in result of one coil's recording.
+
+    Attributes
+    ----------
+    amplitude : ndarray, shape (n_channels,)
+        Component along ``sin(2 pi f t + phase)`` (T).
+    sigma : ndarray, shape (n_channels,)
+        Standard error of ``amplitude`` (T).
+    quadrature : ndarray, shape (n_channels,)
+        Component at 90 degrees to the drive (T); pure noise for a dipole.
+    noise : ndarray, shape (n_channels,)
+        White-noise level per sample from the residual (T).
+    robust_noise : ndarray, shape (n_channels,)
+        Noise per sample from the median absolute residual step (T), blind to
+        rare jumps.
+    max_step : ndarray, shape (n_channels,)
+        Largest absolute step between consecutive residual samples (T).
+    peak_to_peak : ndarray, shape (n_channels,)
+        Range of the raw samples (T); zero for a flat channel.
+    phase : float
+        The drive phase used (rad), given or estimated.
+    phase_estimated : bool
+    n_times : int
+    """
+
+    amplitude: np.ndarray
+    sigma: np.ndarray
+    quadrature: np.ndarray
+    noise: np.ndarray
+    robust_noise: np.ndarray
+    max_step: np.ndarray
+    peak_to_peak: np.ndarray
+    phase: float
+    phase_estimated: bool
+    n_times: int
+
+    def flipped(self) -> LockIn:
+        """The same result referred to the drive phase plus pi."""
+        return replace(
+            self, amplitude=-self.amplitude, quadrature=-self.quadrature, phase=float(np.mod(self.phase + np.pi, 2 * np.pi))
+        )
+
+
+def _mains_frequencies(sfreq, frequency, duration, mains, n_harmonics):
+    if mains is None:
+        return []
+    resolution = 2.0 / duration
+    freqs = [h * mains for h in range(1, n_harmonics + 1)]
+    return [f for f in freqs if f < sfreq / 2 - resolution and abs(f - frequency) > resolution]
+
+
+def _design(start, stop, n_times, sfreq, frequency, phase0, mains_freqs):
+    t = np.arange(start, stop) / sfreq
+    half = (n_times - 1) / 2
+    arg = 2 * np.pi * frequency * t + phase0
+    cols = [np.sin(arg), np.cos(arg), np.ones_like(t), (np.arange(start, stop) - half) / max(half, 1)]
+    for f in mains_freqs:
+        cols += [np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t)]
+    return np.stack(cols, axis=1)
+
+
+def lock_in(
+    data,
+    sfreq: float,
+    frequency: float,
+    phase: float | None = None,
+    *,
+    mains: float | None = 50.0,
+    n_harmonics: int = 3,
+    chunk_samples: int = CHUNK_SAMPLES,
+) -> LockIn:
+    """Demodulate one coil's recording.
+
+    Parameters
+    ----------
+    data : array-like, shape (n_channels, n_times)
+        Samples in tesla, float32 or float64; a memory map is read in chunks.
+    sfreq : float
+        Sampling frequency (Hz).
+    frequency : float
+        Drive frequency (Hz), below ``sfreq / 2``.
+    phase : float | None
+        Drive phase (rad) of the reference ``sin(2 pi f t + phase)``; estimated
+        when None, up to a sign that :func:`megcal_core.initial` resolves.
+    mains : float | None
+        Mains frequency (Hz) whose harmonics are projected out; None for none.
+    n_harmonics : int
+        How many mains harmonics (1 = the fundamental only).
+    chunk_samples : int
+        Samples per chunk.
+
+    Returns
+    -------
+    result : LockIn
+    """
+    if data.ndim != 2:
+        raise ValueError(f"a recording must be (n_channels, n_times); got shape {data.shape}")
+    if not 0 < frequency < sfreq / 2:
+        raise ValueError(f"drive frequency {frequency} Hz must lie in (0, {sfreq / 2}) Hz")
+    n_ch, n_times = data.shape
+    mains_freqs = _mains_frequencies(sfreq, frequency, n_times / sfreq, mains, n_harmonics)
+    phase0 = 0.0 if phase is None else float(phase)
+    n_reg = 4 + 2 * len(mains_freqs)
+    if n_times < 2 * n_reg:
+        raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * n_reg}")
+
+    def chunks():
+        for start in range(0, n_times, chunk_samples):
+            stop = min(start + chunk_samples, n_times)
+            y = np.asarray(data[:, start:stop], dtype=np.float64)
+            if not np.all(np.isfinite(y)):
+                bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
+                raise ValueError(f"non-finite samples in channel(s) {bad[:10].tolist()} near sample {start}")
+            yield start, stop, y, _design(start, stop, n_times, sfreq, frequency, phase0, mains_freqs)
+
+    # first pass: normal equations, with each channel shifted by its first sample so that
+    # nanotesla offsets do not cancel catastrophically against femtotesla signals
+    shift = np.asarray(data[:, 0], dtype=np.float64)
+    XtX = np.zeros((n_reg, n_reg))
+    XtY = np.zeros((n_reg, n_ch))
+    YtY = np.zeros(n_ch)
+    lo = np.full(n_ch, np.inf)
+    hi = np.full(n_ch, -np.inf)
+    for _, _, y, X in chunks():
+        y -= shift[:, None]
+        XtX += X.T @ X
+        XtY += X.T @ y.T
+        YtY += np.einsum("ct,ct->c", y, y)
+        lo = np.minimum(lo, y.min(axis=1))
+        hi = np.maximum(hi, y.max(axis=1))
+    cho = scipy.linalg.cho_factor(XtX)
+    beta = scipy.linalg.cho_solve(cho, XtY)
+    rss = np.maximum(YtY - np.einsum("rc,rc->c", beta, XtY), 0.0)
+    noise = np.sqrt(rss / (n_times - n_reg))
+
+    # second pass: residual steps, for jumps and a robust noise level
+    max_step = np.zeros(n_ch)
+    step_medians = []
+    previous = None
+    for _, _, y, X in chunks():
+        resid = (y - shift[:, None]) - (X @ beta).T
+        if previous is not None:
+            resid_steps = np.diff(np.concatenate([previous, resid], axis=1), axis=1)
+        else:
+            resid_steps = np.diff(resid, axis=1)
+        if resid_steps.shape[1]:
+            max_step = np.maximum(max_step, np.abs(resid_steps).max(axis=1))
+            step_medians.append(np.median(np.abs(resid_steps), axis=1))
+        previous = resid[:, -1:]
+    robust_noise = _MAD_TO_SD * np.median(np.array(step_medians), axis=0) / np.sqrt(2)
+
+    C = scipy.linalg.cho_solve(cho, np.eye(n_reg))[:2, :2]  # covariance of (sin, cos) per unit noise^2
+    ab = beta[:2].T  # (n_ch, 2)
+    if phase is None:
+        Cinv = np.linalg.inv(C)
+        w = 1.0 / np.maximum(noise, max(noise.max() * 1e-6, 1e-300)) ** 2
+        Z = ab @ Cinv
+        A = (Z * w[:, None]).T @ Z
+        _, vecs = scipy.linalg.eigh(A, Cinv)
+        u = vecs[:, -1] / np.linalg.norm(vecs[:, -1])
+        delta = float(np.arctan2(u[1], u[0]))
+    else:
+        delta = 0.0
+    u = np.array([np.cos(delta), np.sin(delta)])
+    u_perp = np.array([-u[1], u[0]])
+    Cinv = np.linalg.inv(C)
+    info = u @ Cinv @ u
+    amplitude = (ab @ Cinv @ u) / info
+    # quadrature: the component orthogonal to u, in the same metric
+    quadrature = ab @ u_perp
+    return LockIn(
+        amplitude=amplitude,
+        sigma=noise / np.sqrt(info),
+        quadrature=quadrature,
+        noise=noise,
+        robust_noise=robust_noise,
+        max_step=max_step,
+        peak_to_peak=hi - lo,
+        phase=float(np.mod(phase0 + delta, 2 * np.pi)),
+        phase_estimated=phase is None,
+        n_times=n_times,
+    )

@@ -1,0 +1,143 @@
+"""Flags on channels and coils, and the gates a calibration must pass to become active.
+
+Data checks run before the fit and keep bad data out of it: a flat channel,
+a channel with flux jumps, a channel far noisier than its neighbours, a coil
+whose amplitudes are indistinguishable from noise or fit no dipole. Result
+checks run after it: a sensor the data cannot pin down (its own reported
+position uncertainty above a limit), a sensor whose normal came out pointing
+into the helmet. Gates then judge the whole version.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .contract import Gate
+from .lockin import LockIn
+
+
+class QualityLimits(BaseModel):
+    """Thresholds for flags and gates, with defaults for a SQUID helmet.
+
+    Attributes
+    ----------
+    noisy_factor : float
+        A channel is noisy when its noise exceeds this multiple of the median
+        noise of its ``neighbours`` nearest channels.
+    jump_factor : float
+        A residual step larger than this multiple of the robust noise is a
+        flux jump; white noise stays below about 7x over 10^6 samples.
+    flat_factor : float
+        A channel is flat when its noise is below this fraction of the median.
+    dead_coil_snr : float
+        A coil is dead when the RMS over channels of amplitude / sigma is below this.
+    dipole_residual : float
+        A coil whose best free dipole leaves more than this fraction of its
+        field unexplained is not trusted.
+    position_sd : float
+        A sensor whose position sd (m) exceeds this is flagged ``uncertain``.
+    max_flagged_fraction, max_chi2_per_dof, max_displacement : float
+        Gates: fraction of channels flagged, goodness of fit, largest
+        distance (m) of a calibrated sensor from its nominal position.
+    max_pose_offset : float
+        Gate: distance (m) of the calibrator centre from the helmet centre.
+    max_pose_residual : float
+        Gate: RMS distance (m) between the fitted free dipoles and the coils
+        of the posed calibrator.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    noisy_factor: float = Field(10.0, gt=1)
+    neighbours: int = Field(8, ge=2)
+    jump_factor: float = Field(12.0, gt=1)
+    flat_factor: float = Field(1e-3, gt=0, lt=1)
+    dead_coil_snr: float = Field(5.0, gt=0)
+    dipole_residual: float = Field(0.5, gt=0)
+    position_sd: float = Field(5e-4, gt=0)
+    max_flagged_fraction: float = Field(0.05, ge=0, le=1)
+    max_chi2_per_dof: float = Field(3.0, gt=0)
+    max_displacement: float = Field(0.025, gt=0)
+    max_pose_offset: float = Field(0.04, gt=0)
+    max_pose_residual: float = Field(0.01, gt=0)
+
+
+def channel_flags(lockins: list[LockIn], nominal_positions, limits: QualityLimits) -> list[list[str]]:
+    """Flags from the recordings alone, one list per channel.
+
+    Parameters
+    ----------
+    lockins : list of LockIn
+        One per coil.
+    nominal_positions : ndarray, shape (n_channels, 3)
+        Used to find each channel's neighbours.
+    limits : QualityLimits
+
+    Returns
+    -------
+    flags : list of list of str
+    """
+    noise = np.median([li.robust_noise for li in lockins], axis=0)
+    ptp = np.min([li.peak_to_peak for li in lockins], axis=0)
+    jump_ratio = np.max([li.max_step / np.maximum(li.robust_noise, 1e-300) for li in lockins], axis=0)
+    reference = np.median(noise[noise > 0]) if np.any(noise > 0) else 0.0
+    flat = (ptp == 0) | (noise <= limits.flat_factor * reference)
+
+    P = np.asarray(nominal_positions, float)
+    dist = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    dist[:, flat] = np.inf  # a flat neighbour says nothing about the noise floor
+    k = min(limits.neighbours, max(int((~flat).sum()) - 1, 1))
+    near = np.argsort(dist, axis=1)[:, :k]
+    neighbour_noise = np.median(noise[near], axis=1)
+
+    flags: list[list[str]] = [[] for _ in range(len(noise))]
+    for i in range(len(noise)):
+        if flat[i]:
+            flags[i].append("flat: the channel records a constant")
+            continue
+        if jump_ratio[i] > limits.jump_factor:
+            flags[i].append(f"flux_jump: a step of {jump_ratio[i]:.0f}x the noise")
+        if noise[i] > limits.noisy_factor * neighbour_noise[i]:
+            flags[i].append(f"noisy: {noise[i] / neighbour_noise[i]:.0f}x the noise of its neighbours")
+    return flags
+
+
+def coil_flags(amplitudes, sigma, dipole_residual, channel_mask, limits: QualityLimits) -> list[list[str]]:
+    """Flags on each coil from its amplitudes over the good channels."""
+    M = np.asarray(amplitudes)[channel_mask]
+    S = np.asarray(sigma)[channel_mask]
+    snr = np.sqrt(np.mean((M / S) ** 2, axis=0))
+    flags: list[list[str]] = [[] for _ in range(M.shape[1])]
+    for k in range(M.shape[1]):
+        if snr[k] < limits.dead_coil_snr:
+            flags[k].append(f"dead: RMS signal-to-noise {snr[k]:.1f}, indistinguishable from noise")
+        elif dipole_residual[k] > limits.dipole_residual:
+            flags[k].append(f"poor_dipole_fit: {100 * dipole_residual[k]:.0f}% of the field unexplained")
+    return flags
+
+
+def _gate(name, value, limit, unit, what):
+    passed = bool(value <= limit)
+    verdict = "within" if passed else "exceeds"
+    return Gate(name=name, value=float(value), limit=float(limit), passed=passed, message=f"{what} {value:.4g}{unit} {verdict} the limit {limit:.4g}{unit}")
+
+
+def gates(
+    *,
+    flagged_fraction: float,
+    chi2_per_dof: float,
+    max_displacement: float,
+    pose_offset: float,
+    pose_residual: float,
+    limits: QualityLimits,
+) -> list[Gate]:
+    """The quality gates of one calibration version."""
+    return [
+        _gate("flagged_fraction", flagged_fraction, limits.max_flagged_fraction, "", "fraction of channels flagged"),
+        _gate("chi2_per_dof", chi2_per_dof, limits.max_chi2_per_dof, "", "chi2 per degree of freedom"),
+        _gate("max_displacement", max_displacement, limits.max_displacement, " m", "largest displacement from nominal"),
+        _gate("calibrator_offset", pose_offset, limits.max_pose_offset, " m", "calibrator centre's distance from the helmet centre"),
+        _gate("calibrator_fit", pose_residual, limits.max_pose_residual, " m", "RMS distance of fitted coil dipoles from the posed calibrator"),
+    ]

@@ -1,0 +1,260 @@
+"""Synthetic calibration sessions after the seed paper's section 4.1.
+
+A helmet of point magnetometers on a spherical cap, a calibrator of 31 coils
+on the vertices of a dodecahedron and its dual icosahedron, and a "cryogenic"
+truth: each sensor displaced uniformly within a cube of side ``displacement``,
+its normal's spherical angles moved uniformly within an interval of length
+``angle_spread``, its gain ``1 + U(-gain_spread, gain_spread)``. Recordings
+are the drive sinusoid times the true amplitudes plus white noise, with the
+faults of real SQUID data available on request (offsets, drift, mains, a dead
+coil, flat, noisy or jumping channels).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .contract import Calibrator, Channel, Coil, Device, Session
+from .frames import euler_to_matrix, frame_from_normal, spherical_to_unit, unit_to_spherical
+from .io import write_session_dir
+from .model import CalibratorModel, Geometry, Pose, predict
+from .sensors import SensorArray
+
+
+def helmet_positions(n_sensors: int, radius: float = 0.11, max_polar: float = np.deg2rad(105)) -> np.ndarray:
+    """``n_sensors`` points spread evenly (Fibonacci lattice) over a spherical cap (m)."""
+    cos_max = np.cos(max_polar)
+    i = np.arange(n_sensors) + 0.5
+    z = 1 - (1 - cos_max) * i / n_sensors
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    rho = np.sqrt(1 - z**2)
+    return radius * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+
+
+def calibrator_positions(radius: float = 0.055, n_coils: int = 31) -> np.ndarray:
+    """Dodecahedron and icosahedron vertices on a sphere, the lowest dropped for the stand (m)."""
+    g = (1 + np.sqrt(5)) / 2
+    ico = [(0, s1, s2 * g) for s1 in (-1, 1) for s2 in (-1, 1)]
+    ico = [p for c in ico for p in (c, (c[1], c[2], c[0]), (c[2], c[0], c[1]))]
+    dod = [(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]
+    dod += [p for s1 in (-1, 1) for s2 in (-1, 1) for p in ((0, s1 / g, s2 * g), (s1 / g, s2 * g, 0), (s2 * g, 0, s1 / g))]
+    pts = np.array(ico + dod, float)
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    order = np.argsort(-pts[:, 2], kind="stable")
+    return radius * pts[order][:n_coils]
+
+
+@dataclass(frozen=True)
+class Faults:
+    """What real recordings carry and clean simulations leave out.
+
+    ``offset`` (T) is the scale of per-channel DC offsets, ``drift`` (T) the
+    scale of a linear drift over the record, ``mains`` (T) the amplitude at
+    ``mains_frequency`` (Hz). ``dead_coils`` produce no field; ``flat_channels``
+    read zero; ``noisy_channels`` maps a channel to a noise factor;
+    ``jump_channels`` get a flux jump of ``jump`` (T) mid-record.
+    """
+
+    offset: float = 0.0
+    drift: float = 0.0
+    mains: float = 0.0
+    mains_frequency: float = 50.0
+    dead_coils: tuple[int, ...] = ()
+    flat_channels: tuple[int, ...] = ()
+    noisy_channels: dict = field(default_factory=dict)
+    jump_channels: tuple[int, ...] = ()
+    jump: float = 1e-10
+
+
+@dataclass(frozen=True)
+class SimulatedSession:
+    """A synthetic session: the contract models, the truth and the recordings' recipe."""
+
+    device: Device
+    calibrator: Calibrator
+    session: Session
+    truth: Geometry
+    amplitudes: np.ndarray  # (n_sensors, n_coils) noiseless lock-in amplitudes (T)
+    noise: float  # white noise per sample (T)
+    duration: float  # s
+    true_phase: float
+    faults: Faults
+    seed: int
+
+    @property
+    def n_times(self) -> int:
+        return int(round(self.duration * self.session.sfreq))
+
+    def amplitude_sigma(self) -> float:
+        """Standard error of a lock-in amplitude for white noise of ``noise`` per sample (T)."""
+        return self.noise * np.sqrt(2.0 / self.n_times)
+
+    def noisy_amplitudes(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes with the Gaussian error a lock-in of white noise leaves, and their sigma."""
+        sd = self.amplitude_sigma()
+        rng = np.random.default_rng(seed)
+        sigma = np.full(self.amplitudes.shape, sd)
+        return self.amplitudes + sd * rng.standard_normal(self.amplitudes.shape), sigma
+
+    def recording(self, k: int, dtype=np.float64) -> np.ndarray:
+        """The samples (T) of every channel while coil ``k`` is driven, shape (n_channels, n_times)."""
+        f = self.faults
+        rng = np.random.default_rng([self.seed, k])
+        n_ch, n = len(self.device.channels), self.n_times
+        t = np.arange(n) / self.session.sfreq
+        ref = np.sin(2 * np.pi * self.session.drive_frequency * t + self.true_phase)
+        amp = np.zeros(n_ch) if k in f.dead_coils else self.amplitudes[:, k]
+        scale = np.full(n_ch, self.noise)
+        for ch, factor in f.noisy_channels.items():
+            scale[ch] *= factor
+        data = amp[:, None] * ref + scale[:, None] * rng.standard_normal((n_ch, n))
+        if f.offset:
+            data += f.offset * rng.uniform(-1, 1, n_ch)[:, None]
+        if f.drift:
+            data += f.drift * rng.uniform(-1, 1, n_ch)[:, None] * (t / t[-1])
+        if f.mains:
+            phases = rng.uniform(0, 2 * np.pi, n_ch)[:, None]
+            data += f.mains * np.sin(2 * np.pi * f.mains_frequency * t + phases)
+        for ch in f.jump_channels:
+            data[ch, n // 2 :] += f.jump
+        data[list(f.flat_channels)] = 0.0
+        return data.astype(dtype)
+
+    def truth_document(self) -> dict:
+        """The true geometry as plain JSON (helmet frame, SI units)."""
+        s = self.truth.sensors
+        return {
+            "channels": [
+                {"name": n, "position": p.tolist(), "normal": r[:, 2].tolist(), "gain": float(g)}
+                for n, p, r, g in zip(s.names, s.positions, s.rotations, s.gains)
+            ],
+            "calibrator_pose": {
+                "rotation": self.truth.pose.rotation.tolist(),
+                "translation": self.truth.pose.translation.tolist(),
+            },
+            "intensities": self.truth.intensities.tolist(),
+            "noise": self.noise,
+            "drive_phase": self.true_phase,
+        }
+
+
+def simulate_session(
+    n_sensors: int = 306,
+    *,
+    noise: float = 1.1e-13,
+    seed: int = 0,
+    duration: float = 10.0,
+    sfreq: float = 1000.0,
+    drive_frequency: float = 12.5,
+    drive_phase: float = 0.0,
+    phase_known: bool = True,
+    moment: float = 1e-7,
+    helmet_radius: float = 0.11,
+    calibrator_radius: float = 0.055,
+    n_coils: int = 31,
+    displacement: float = 0.02,
+    angle_spread: float = np.pi / 8,
+    gain_spread: float = 0.05,
+    intensity_spread: float = 0.0,
+    pose_offset: float = 0.005,
+    pose_angle: float = 0.1,
+    faults: Faults | None = None,
+) -> SimulatedSession:
+    """Simulate one calibration session.
+
+    Parameters
+    ----------
+    n_sensors : int
+        Point magnetometers on the helmet.
+    noise : float
+        White noise per sample (T); 1.1e-13 is 5 fT/sqrt(Hz) at 1 kHz.
+    seed : int
+    duration : float
+        Seconds of drive per coil.
+    sfreq, drive_frequency : float
+        Hz.
+    drive_phase : float
+        True phase (rad) of the drive reference.
+    phase_known : bool
+        Whether ``session.json`` states the drive phase.
+    moment : float
+        Coil moment (A m^2 per unit drive).
+    helmet_radius, calibrator_radius : float
+        m.
+    displacement : float
+        Side (m) of the cube each sensor moves within.
+    angle_spread : float
+        Length (rad) of the interval each spherical angle of a normal moves within.
+    gain_spread : float
+        Half-width of the uniform gain change.
+    intensity_spread : float
+        Half-width of a uniform change of each coil's intensity (0 in the paper).
+    pose_offset, pose_angle : float
+        Half-widths of the calibrator's position (m) and Euler angles (rad).
+    faults : Faults | None
+
+    Returns
+    -------
+    sim : SimulatedSession
+    """
+    rng = np.random.default_rng(seed)
+    faults = faults or Faults()
+    nominal_pos = helmet_positions(n_sensors, helmet_radius)
+    nominal_nrm = nominal_pos / np.linalg.norm(nominal_pos, axis=1, keepdims=True)
+    names = tuple(f"MEG{i + 1:04d}" for i in range(n_sensors))
+    device = Device(
+        id=f"sim-{n_sensors}",
+        name=f"simulated {n_sensors}-channel helmet",
+        channels=[Channel(name=n, position=tuple(p), normal=tuple(v)) for n, p, v in zip(names, nominal_pos, nominal_nrm)],
+    )
+    coil_pos = calibrator_positions(calibrator_radius, n_coils)
+    coil_nrm = coil_pos / np.linalg.norm(coil_pos, axis=1, keepdims=True)
+    calibrator = Calibrator(
+        id=f"cal{n_coils}",
+        coils=[Coil(position=tuple(p), normal=tuple(n), moment=moment) for p, n in zip(coil_pos, coil_nrm)],
+    )
+    session = Session(
+        device=device.id,
+        calibrator=calibrator.id,
+        sfreq=sfreq,
+        drive_frequency=drive_frequency,
+        drive_phase=drive_phase if phase_known else None,
+        label=f"simulated cooldown, seed {seed}",
+    )
+
+    true_pos = nominal_pos + rng.uniform(-displacement / 2, displacement / 2, (n_sensors, 3))
+    theta, phi = unit_to_spherical(nominal_nrm)
+    theta = theta + rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors)
+    phi = phi + rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors)
+    true_nrm = spherical_to_unit(theta, phi)
+    sensors = SensorArray.from_device(device).replace(
+        positions=true_pos,
+        rotations=frame_from_normal(true_nrm),
+        gains=1 + rng.uniform(-gain_spread, gain_spread, n_sensors),
+    )
+    pose = Pose(
+        euler_to_matrix(*rng.uniform(-pose_angle, pose_angle, 3)),
+        rng.uniform(-pose_offset, pose_offset, 3),
+    )
+    intensities = 1 + rng.uniform(-intensity_spread, intensity_spread, n_coils)
+    truth = Geometry(sensors, pose, intensities)
+    amplitudes = predict(truth, CalibratorModel.from_contract(calibrator)).value
+    return SimulatedSession(device, calibrator, session, truth, amplitudes, noise, duration, drive_phase, faults, seed)
+
+
+def write_simulated(path, sim: SimulatedSession, dtype=np.float64) -> Path:
+    """Write a simulated session directory plus ``truth.json``.
+
+    Recordings are generated and written one coil at a time.
+    """
+    path = Path(path)
+    n_coils = len(sim.calibrator.coils)
+    write_session_dir(path, sim.device, sim.calibrator, sim.session, ())
+    for k in range(n_coils):
+        np.save(path / f"coil_{k}.npy", sim.recording(k, dtype), allow_pickle=False)
+    (path / "truth.json").write_text(json.dumps(sim.truth_document(), indent=2) + "\n")
+    return path

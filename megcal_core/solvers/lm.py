@@ -1,0 +1,383 @@
+"""Joint weighted least squares over all sensors and coil intensities (Levenberg-Marquardt).
+
+Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the six
+parameters of sensor ``i`` (position, two rotations of the normal, log-gain)
+and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
+shaped: one small block per sensor and one dense block for the intensities.
+Each step eliminates the sensor blocks (Schur complement) and solves only the
+intensity system, so a step costs O(n_sensors) rather than O(n_sensors^3).
+
+Gauge. Readings are unchanged by a rigid motion of sensors and calibrator
+together, and by scaling every gain by ``s`` and every intensity by ``1/s``.
+The solver removes both: the calibrator pose is held at the reference it is
+given, and the log-intensities of the fitted coils keep their mean (the
+calibrator's moments are trusted on average). :func:`megcal_core.calibrate`
+then moves the result into the helmet frame.
+
+Orientation and gain are updated on the manifold (``R <- R exp([delta]_x)``,
+``gain <- gain exp(delta)``), so gains stay positive and no spherical-angle
+singularity exists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..frames import rotvec_to_matrix
+from ..model import CalibratorModel, Geometry, predict
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """Outcome of :func:`solve_lm`.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        The solution, in the gauge of the initial calibrator pose.
+    sensor_covariance : ndarray, shape (n_sensors, n_params, n_params)
+        Covariance of each sensor's tangent parameters ``(dr_x, dr_y, dr_z,
+        rotations..., d log gain)``; NaN for sensors left out of the fit.
+    log_intensity_covariance : ndarray, shape (n_coils, n_coils)
+    residual : ndarray, shape (n_sensors, n_coils)
+        Whitened residuals ``(M - model) / sigma``; zero where masked.
+    chi2 : float
+        Sum of squared whitened residuals over the fitted data.
+    dof : int
+        Fitted residuals minus free parameters.
+    nit : int
+        Accepted steps.
+    nfev : int
+        Model evaluations.
+    status : int
+        1: converged on the step size, 2: converged on the cost, 0: iteration
+        limit reached.
+    message : str
+    """
+
+    geometry: Geometry
+    sensor_covariance: np.ndarray
+    log_intensity_covariance: np.ndarray
+    residual: np.ndarray
+    chi2: float
+    dof: int
+    nit: int
+    nfev: int
+    status: int
+    message: str
+
+    @property
+    def chi2_per_dof(self) -> float:
+        return self.chi2 / max(self.dof, 1)
+
+
+def _intensity_basis(coil_mask, fit_intensities):
+    """Columns span log-intensity changes of fitted coils with zero sum."""
+    active = np.flatnonzero(coil_mask)
+    K = len(coil_mask)
+    if not fit_intensities or len(active) < 2:
+        return np.zeros((K, 0))
+    # orthonormal basis of the zero-sum subspace of the active coils
+    Q, _ = np.linalg.qr(np.eye(len(active)) - 1.0 / len(active))
+    basis = np.zeros((K, len(active) - 1))
+    basis[active] = Q[:, : len(active) - 1]
+    return basis
+
+
+def _robust_weights(e, loss, f_scale):
+    if loss == "linear":
+        return np.ones_like(e)
+    a = np.abs(e) / f_scale
+    if loss == "huber":
+        return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-300))
+    return 1.0 / (1.0 + a**2)  # cauchy
+
+
+def _robust_cost(e, loss, f_scale):
+    if loss == "linear":
+        return float(np.sum(e**2))
+    a2 = (e / f_scale) ** 2
+    if loss == "huber":
+        a = np.sqrt(a2)
+        return float(f_scale**2 * np.sum(np.where(a <= 1, a2, 2 * a - 1)))
+    return float(f_scale**2 * np.sum(np.log1p(a2)))
+
+
+def _jacobian_columns(fields, rotations):
+    """Per sensor and coil, the derivative with respect to the tangent parameters."""
+    return np.concatenate(
+        [fields.d_position, fields.d_rotation[..., list(rotations)], fields.value[..., None]], axis=-1
+    )
+
+
+def _normal_blocks(J, y, r, sw, basis):
+    U = np.einsum("nkp,nk,nkq->npq", J, sw, J)
+    W = np.einsum("nkp,nk,kz->npz", J, sw * y, basis)
+    V = basis.T @ (np.sum(sw * y * y, axis=0)[:, None] * basis)
+    g_s = np.einsum("nkp,nk->np", J, sw * r)
+    g_z = basis.T @ np.sum(sw * y * r, axis=0)
+    return U, W, V, g_s, g_z
+
+
+def _regularise(U, sensor_mask):
+    """Keep sensor blocks invertible: identity for sensors out of the fit, a tiny ridge otherwise."""
+    p = U.shape[-1]
+    scale = np.trace(U, axis1=1, axis2=2) / p
+    ridge = 1e-12 * np.where(scale > 0, scale, 1.0)
+    U = U + ridge[:, None, None] * np.eye(p)
+    U[~sensor_mask] = np.eye(p)
+    return U
+
+
+def _schur_solve(U, W, V, g_s, g_z):
+    Uinv_g = np.linalg.solve(U, g_s[..., None])[..., 0]
+    Uinv_W = np.linalg.solve(U, W)
+    S = V - np.einsum("npz,npy->zy", W, Uinv_W)
+    rhs = g_z - np.einsum("npz,np->z", W, Uinv_g)
+    dz = np.linalg.solve(S, rhs) if S.size else np.zeros(0)
+    ds = Uinv_g - np.einsum("npz,z->np", Uinv_W, dz)
+    return ds, dz
+
+
+def schur_covariance(U, W, V):
+    """Diagonal sensor blocks and intensity block of the inverse of the block-arrow matrix.
+
+    Parameters
+    ----------
+    U : ndarray, shape (n_sensors, p, p)
+    W : ndarray, shape (n_sensors, p, m)
+    V : ndarray, shape (m, m)
+
+    Returns
+    -------
+    sensor_blocks : ndarray, shape (n_sensors, p, p)
+    global_block : ndarray, shape (m, m)
+    """
+    Uinv = np.linalg.inv(U)
+    Uinv_W = Uinv @ W
+    S = V - np.einsum("npz,npy->zy", W, Uinv_W)
+    Sinv = np.linalg.inv(S) if S.size else S
+    blocks = Uinv + np.einsum("npz,zy,nqy->npq", Uinv_W, Sinv, Uinv_W)
+    return blocks, Sinv
+
+
+def _apply_step(geometry, rotations, ds, dz, basis, sensor_mask):
+    sensors = geometry.sensors
+    n_rot = len(rotations)
+    ds = np.where(sensor_mask[:, None], ds, 0.0)
+    w = np.zeros((len(sensors), 3))
+    w[:, list(rotations)] = ds[:, 3 : 3 + n_rot]
+    sensors = sensors.replace(
+        positions=sensors.positions + ds[:, :3],
+        rotations=sensors.rotations @ rotvec_to_matrix(w),
+        gains=sensors.gains * np.exp(ds[:, 3 + n_rot]),
+    )
+    intensities = geometry.intensities * np.exp(basis @ dz)
+    return replace(geometry, sensors=sensors, intensities=intensities)
+
+
+def _limit_step(ds, n_rot, max_translation, max_rotation):
+    """Shrink each sensor's step to at most the given translation (m) and rotation (rad)."""
+    dr = np.linalg.norm(ds[:, :3], axis=1)
+    dw = np.linalg.norm(ds[:, 3 : 3 + n_rot], axis=1)
+    scale = np.minimum(1.0, np.minimum(max_translation / np.maximum(dr, 1e-300), max_rotation / np.maximum(dw, 1e-300)))
+    return ds * scale[:, None]
+
+
+def solve_lm(
+    amplitudes,
+    sigma,
+    calibrator: CalibratorModel,
+    init: Geometry,
+    *,
+    sensor_mask=None,
+    coil_mask=None,
+    fit_intensities: bool = True,
+    loss: str = "linear",
+    f_scale: float = 3.0,
+    max_iterations: int = 100,
+    xtol: float = 1e-10,
+    ftol: float = 1e-12,
+    max_translation: float = 5e-3,
+    max_rotation: float = 0.1,
+) -> LMResult:
+    """Fit every sensor's geometry and gain, and the coil intensities, jointly.
+
+    Parameters
+    ----------
+    amplitudes : ndarray, shape (n_sensors, n_coils)
+        Lock-in amplitudes (T).
+    sigma : ndarray, shape (n_sensors, n_coils)
+        Their standard errors (T).
+    calibrator : CalibratorModel
+    init : Geometry
+        Starting point; its calibrator pose fixes the gauge and is not changed.
+    sensor_mask, coil_mask : ndarray of bool | None
+        Which sensors and coils take part; the others keep their initial values.
+    fit_intensities : bool
+        Fit the coil intensities (with their mean log held fixed).
+    loss : {"linear", "huber", "cauchy"}
+        Applied to whitened residuals by iterative reweighting; ``f_scale`` is
+        the whitened residual where it departs from least squares.
+    max_iterations : int
+    xtol : float
+        Stop when no sensor moves more than this (m) in a step.
+    ftol : float
+        Stop when the relative cost decrease falls below this.
+    max_translation, max_rotation : float
+        Largest position (m) and rotation (rad) change of one sensor in one
+        step; bounds the step where the model is far from linear.
+
+    Returns
+    -------
+    result : LMResult
+    """
+    if loss not in ("linear", "huber", "cauchy"):
+        raise ValueError(f"loss must be 'linear', 'huber' or 'cauchy'; got {loss!r}")
+    M = np.asarray(amplitudes, float)
+    N, K = M.shape
+    sensor_mask = np.ones(N, bool) if sensor_mask is None else np.asarray(sensor_mask, bool)
+    coil_mask = np.ones(K, bool) if coil_mask is None else np.asarray(coil_mask, bool)
+    data_mask = sensor_mask[:, None] & coil_mask[None, :]
+    inv_sigma = np.where(data_mask, 1.0 / np.where(data_mask, sigma, 1.0), 0.0)
+    rotations = init.sensors.shape.rotations
+    n_rot = len(rotations)
+    basis = _intensity_basis(coil_mask, fit_intensities)
+
+    def evaluate(geometry, jacobian):
+        fields = predict(geometry, calibrator, jacobian=jacobian)
+        e = (M - fields.value) * inv_sigma
+        return fields, e
+
+    geometry = init
+    fields, e = evaluate(geometry, True)
+    nfev = 1
+    lam = 1e-3
+    nit = 0
+    status, message = 0, "iteration limit reached"
+    for _ in range(max_iterations):
+        rw = _robust_weights(e, loss, f_scale)
+        cost = _robust_cost(e, loss, f_scale)
+        sw = rw * inv_sigma**2
+        J = _jacobian_columns(fields, rotations)
+        U, W, V, g_s, g_z = _normal_blocks(J, fields.value, M - fields.value, sw, basis)
+        U = _regularise(U, sensor_mask)
+        diagU = np.einsum("npp->np", U)
+        diagV = np.diag(V)
+        while True:
+            Ul = U + lam * diagU[..., None] * np.eye(U.shape[-1])
+            Vl = V + lam * np.diag(diagV)
+            ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
+            ds = _limit_step(ds, n_rot, max_translation, max_rotation)
+            trial = _apply_step(geometry, rotations, ds, dz, basis, sensor_mask)
+            trial_fields, trial_e = evaluate(trial, True)
+            nfev += 1
+            trial_cost = _robust_cost(trial_e, loss, f_scale)
+            if trial_cost <= cost or lam > 1e12:
+                break
+            lam *= 4.0
+        if trial_cost > cost:
+            status, message = 2, "no step decreases the cost"
+            break
+        geometry, fields, e = trial, trial_fields, trial_e
+        nit += 1
+        lam = max(lam / 3.0, 1e-12)
+        step = float(np.max(np.linalg.norm(ds[:, :3], axis=1), initial=0.0))
+        if step < xtol:
+            status, message = 1, "converged: sensor steps below xtol"
+            break
+        if cost - trial_cost <= ftol * cost:
+            status, message = 2, "converged: relative cost decrease below ftol"
+            break
+
+    weights = _robust_weights(e, loss, f_scale)
+    blocks, log_intensity_cov = covariance(
+        geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask,
+        fit_intensities=fit_intensities, weights=weights, fields=fields,
+    )
+    chi2 = float(np.sum((e * data_mask) ** 2))
+    n_params = int(sensor_mask.sum()) * (4 + n_rot) + basis.shape[1]
+    dof = int(data_mask.sum()) - n_params
+    # never report less uncertainty than the noise implies; inflate when the model fits worse
+    blocks = blocks * max(1.0, chi2 / max(dof, 1))
+    return LMResult(
+        geometry=geometry,
+        sensor_covariance=blocks,
+        log_intensity_covariance=log_intensity_cov,
+        residual=e * data_mask,
+        chi2=chi2,
+        dof=dof,
+        nit=nit,
+        nfev=nfev,
+        status=status,
+        message=message,
+    )
+
+
+def covariance(
+    geometry: Geometry,
+    calibrator: CalibratorModel,
+    sigma,
+    *,
+    sensor_mask=None,
+    coil_mask=None,
+    fit_intensities: bool = True,
+    weights=None,
+    fields=None,
+):
+    """Covariance of the sensor parameters and log-intensities in the solver's gauge.
+
+    The inverse of the Fisher information ``J^T W J`` at ``geometry``: at the
+    solution, the estimate's covariance; at the truth, the Cramer-Rao bound.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    calibrator : CalibratorModel
+    sigma : ndarray, shape (n_sensors, n_coils)
+        Standard errors of the amplitudes (T).
+    sensor_mask, coil_mask : ndarray of bool | None
+    fit_intensities : bool
+    weights : ndarray, shape (n_sensors, n_coils) | None
+        Extra per-residual weights (robust reweighting).
+    fields : CoilFields | None
+        The model at ``geometry`` with its Jacobian, if already computed.
+
+    Returns
+    -------
+    sensor_blocks : ndarray, shape (n_sensors, n_params, n_params)
+        NaN for sensors out of the fit.
+    log_intensity_covariance : ndarray, shape (n_coils, n_coils)
+    """
+    N, K = np.shape(sigma)
+    sensor_mask = np.ones(N, bool) if sensor_mask is None else np.asarray(sensor_mask, bool)
+    coil_mask = np.ones(K, bool) if coil_mask is None else np.asarray(coil_mask, bool)
+    data_mask = sensor_mask[:, None] & coil_mask[None, :]
+    sw = np.where(data_mask, 1.0 / np.where(data_mask, np.asarray(sigma, float), 1.0) ** 2, 0.0)
+    if weights is not None:
+        sw = sw * weights
+    if fields is None:
+        fields = predict(geometry, calibrator, jacobian=True)
+    basis = _intensity_basis(coil_mask, fit_intensities)
+    J = _jacobian_columns(fields, geometry.sensors.shape.rotations)
+    U, W, V, _, _ = _normal_blocks(J, fields.value, np.zeros_like(fields.value), sw, basis)
+    blocks, Sinv = schur_covariance(_regularise(U, sensor_mask), W, V)
+    blocks[~sensor_mask] = np.nan
+    return blocks, basis @ Sinv @ basis.T
+
+
+def standard_deviations(sensor_blocks, n_rotations: int, gains):
+    """Per-sensor position sd (m), normal sd (rad) and gain sd from covariance blocks.
+
+    The position sd is the root of the trace of the 3x3 position block, the
+    RMS length of the position error; likewise the normal sd is the RMS angle
+    between true and estimated normal.
+    """
+    C = np.asarray(sensor_blocks)
+    rot = slice(3, 3 + n_rotations)
+    position = np.sqrt(np.trace(C[:, :3, :3], axis1=1, axis2=2))
+    normal = np.sqrt(np.trace(C[:, rot, rot], axis1=1, axis2=2))
+    gain = np.asarray(gains) * np.sqrt(C[:, -1, -1])
+    return position, normal, gain
