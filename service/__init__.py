@@ -1,0 +1,1 @@
+"""The megcal calibration service: uploads, a job queue, versioned geometry."""

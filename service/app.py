@@ -1,0 +1,62 @@
+"""The FastAPI app: routers under /v1, error handlers, lifespan."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, Depends, FastAPI
+
+from . import __doc__ as description
+from .audit.router import router as audit_router
+from .auth.dependencies import authorize
+from .auth.permissions import V1, check_route_table
+from .calibrations.router import router as calibrations_router
+from .calibrators.router import router as calibrators_router
+from .db import Database
+from .dependencies import ReadDB
+from .devices.router import router as devices_router
+from .errors import install_error_handlers
+from .jobs.router import router as jobs_router
+from .sessions.router import router as sessions_router
+from .settings import Settings
+from .storage import BlobStore
+
+health_router = APIRouter(prefix=V1, tags=["health"])
+
+
+@health_router.get("/health")
+def health(db: ReadDB) -> dict[str, str]:
+    """Answers without a token once the database answers."""
+    db.connection().exec_driver_sql("SELECT 1")
+    return {"status": "ok"}
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app; the database must have been migrated (``megcal serve`` does it)."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        app.state.db.dispose()
+
+    app = FastAPI(title="megcal", version="0.1.0", description=description, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.db = Database(settings.sqlalchemy_url)
+    app.state.store = BlobStore(settings.data_dir)
+
+    # Every route is authorised against the route table, health included (as public).
+    for router in (
+        health_router,
+        calibrators_router,
+        devices_router,
+        sessions_router,
+        jobs_router,
+        calibrations_router,
+        audit_router,
+    ):
+        app.include_router(router, dependencies=[Depends(authorize)])
+    install_error_handlers(app)
+    check_route_table(app)
+    return app

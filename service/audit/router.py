@@ -1,0 +1,26 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from ..auth.permissions import V1
+from ..dependencies import AppSettings, ReadDB
+from ..devices.service import get_row as get_device_row
+from . import service
+from .schemas import AuditPage
+
+router = APIRouter(prefix=V1, tags=["audit"])
+
+
+@router.get("/devices/{device_id}/audit")
+def device_audit(
+    device_id: str,
+    db: ReadDB,
+    settings: AppSettings,
+    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
+    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+) -> AuditPage:
+    """Who did what to this device, when and why, newest first."""
+    get_device_row(db, device_id)
+    return service.device_trail(db, device_id, cursor=cursor, limit=limit or settings.page_size)

@@ -1,0 +1,79 @@
+"""Roles, and the one table that says which role each route needs.
+
+Every route of the app must appear here: :func:`check_route_table` refuses to
+build an app with a route missing from the table (or a table entry with no
+route), and the tests walk the table to check every role against every route.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+from fastapi import FastAPI
+
+V1 = "/v1"
+
+
+class Role(StrEnum):
+    """What a key may do; each role may do everything the ones before it may."""
+
+    pipeline = "pipeline"  # reads
+    technician = "technician"  # reads, registers, uploads, calibrates
+    admin = "admin"  # all of that, and activates
+
+    def allows(self, needed: Role) -> bool:
+        order = list(Role)
+        return order.index(self) >= order.index(needed)
+
+
+@dataclass(frozen=True)
+class Permission:
+    """The role a route needs (None: no token at all).
+
+    ``refusal_action``, when set, is the audit action under which a 403 on
+    this route is recorded: refused activations belong in the trail.
+    """
+
+    role: Role | None
+    refusal_action: str | None = None
+
+
+PUBLIC = Permission(None)
+READ = Permission(Role.pipeline)
+WRITE = Permission(Role.technician)
+
+ROUTE_ROLES: dict[tuple[str, str], Permission] = {
+    ("GET", "/v1/health"): PUBLIC,
+    ("POST", "/v1/calibrators"): WRITE,
+    ("GET", "/v1/calibrators/{calibrator_id}"): READ,
+    ("POST", "/v1/devices"): WRITE,
+    ("GET", "/v1/devices"): READ,
+    ("GET", "/v1/devices/{device_id}"): READ,
+    ("POST", "/v1/devices/{device_id}/sessions"): WRITE,
+    ("GET", "/v1/sessions/{session_id}"): READ,
+    ("PUT", "/v1/sessions/{session_id}/recordings/{coil}"): WRITE,
+    ("POST", "/v1/sessions/{session_id}/calibrate"): WRITE,
+    ("GET", "/v1/jobs/{job_id}"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/active"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}"): READ,
+    ("POST", "/v1/devices/{device_id}/calibrations/{version}/activate"): Permission(
+        Role.admin, refusal_action="calibration.activation_refused"
+    ),
+    ("GET", "/v1/devices/{device_id}/audit"): READ,
+}
+
+
+def app_routes(app: FastAPI) -> set[tuple[str, str]]:
+    """Every (method, path template) of the app's API, as its OpenAPI schema lists them."""
+    return {(method.upper(), path) for path, item in app.openapi()["paths"].items() for method in item}
+
+
+def check_route_table(app: FastAPI) -> None:
+    """Fail loudly if a route has no entry in :data:`ROUTE_ROLES`, or the reverse."""
+    routes = app_routes(app)
+    unlisted = sorted(routes - ROUTE_ROLES.keys())
+    stale = sorted(ROUTE_ROLES.keys() - routes)
+    if unlisted or stale:
+        raise RuntimeError(f"route table out of date: routes without a role {unlisted}; entries without a route {stale}")

@@ -1,0 +1,88 @@
+"""Creating, listing, revoking and checking API keys."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import secrets
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ..db import utcnow
+from ..errors import Conflict, NotFound, Unauthorized, Unprocessable
+from .models import ApiKey
+from .permissions import Role
+
+TOKEN_PREFIX = "mgc_"
+KEY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._@-]{0,63}$")
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the key's name (what the audit trail records) and its role."""
+
+    name: str
+    role: Role
+
+
+@dataclass(frozen=True)
+class KeyInfo:
+    name: str
+    role: Role
+    created_at: datetime
+    revoked_at: datetime | None
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def create_key(db: Session, *, name: str, role: Role) -> str:
+    """Create a key and return its token; the token cannot be recovered later."""
+    if not KEY_NAME.match(name):
+        raise Unprocessable(f"key name {name!r} must be 1-64 letters, digits or . _ @ -, starting with a letter or digit")
+    if db.scalar(select(ApiKey.id).where(ApiKey.name == name)) is not None:
+        raise Conflict(f"a key named {name!r} exists already (names stay taken after revocation); choose another name")
+    token = TOKEN_PREFIX + secrets.token_urlsafe(32)
+    db.add(ApiKey(name=name, role=role.value, token_sha256=hash_token(token)))
+    db.commit()
+    return token
+
+
+def list_keys(db: Session) -> list[KeyInfo]:
+    keys = db.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id))
+    return [KeyInfo(k.name, Role(k.role), k.created_at, k.revoked_at) for k in keys]
+
+
+def revoke_key(db: Session, name: str) -> None:
+    key = db.scalar(select(ApiKey).where(ApiKey.name == name))
+    if key is None:
+        raise NotFound(f"no key named {name!r}")
+    if key.revoked_at is None:
+        key.revoked_at = utcnow()
+        db.commit()
+
+
+def authenticate(db: Session, authorization: str | None) -> Principal:
+    """Check an ``Authorization`` header and return its key's principal."""
+    if not authorization:
+        raise Unauthorized("this route needs an API key: send 'Authorization: Bearer <token>'")
+    scheme, _, token = authorization.partition(" ")
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
+        raise Unauthorized("the Authorization header must be 'Bearer <token>'")
+    digest = hash_token(token)
+    row = db.execute(
+        select(ApiKey.name, ApiKey.role, ApiKey.token_sha256).where(
+            ApiKey.token_sha256 == digest, ApiKey.revoked_at.is_(None)
+        )
+    ).first()
+    # The lookup is by hash already; the constant-time compare keeps it that way
+    # should the query ever change to a prefix or name lookup.
+    if row is None or not hmac.compare_digest(row.token_sha256, digest):
+        raise Unauthorized("the API key is unknown or has been revoked")
+    return Principal(row.name, Role(row.role))

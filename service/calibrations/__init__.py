@@ -1,0 +1,1 @@
+"""Calibration versions: immutable geometry documents, and activating them."""

@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response
+
+from ..auth.dependencies import Caller
+from ..auth.permissions import V1
+from ..dependencies import AppSettings, ReadDB, WriteDB
+from . import service
+from .schemas import Activation, ActivateBody, CalibrationPage
+
+router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
+
+# Caches may keep a copy but must revalidate it (If-None-Match) before use:
+# the active pointer can move at any time.
+CACHE_CONTROL = "no-cache"
+
+
+def _conditional(request: Request, rep: service.Representation) -> Response:
+    headers = {"ETag": rep.etag, "Cache-Control": CACHE_CONTROL}
+    if_none_match = request.headers.get("if-none-match")
+    if if_none_match is not None:
+        # Weak comparison (RFC 9110, 13.1.2): W/ is ignored for If-None-Match.
+        tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
+        if "*" in tags or rep.etag in tags:
+            return Response(status_code=304, headers=headers)
+    return Response(rep.body, media_type="application/json", headers=headers)
+
+
+@router.get("")
+def list_calibrations(
+    device_id: str,
+    db: ReadDB,
+    settings: AppSettings,
+    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
+    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+) -> CalibrationPage:
+    return service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
+
+
+@router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
+def get_active_calibration(device_id: str, request: Request, db: ReadDB) -> Response:
+    """What pipelines poll: send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    return _conditional(request, service.active(db, device_id))
+
+
+@router.get("/{version}", responses={200: {"description": "The geometry document with version and status"}})
+def get_calibration(device_id: str, version: int, request: Request, db: ReadDB) -> Response:
+    return _conditional(request, service.one_version(db, device_id, version))
+
+
+@router.post("/{version}/activate")
+def activate_calibration(
+    device_id: str,
+    version: int,
+    body: ActivateBody,
+    db: WriteDB,
+    caller: Caller,
+    response: Response,
+    if_match: Annotated[str | None, Header(description="The ETag of the active calibration you decided against.")] = None,
+) -> Activation:
+    """Move the active pointer to this version (rolling back is activating an older one)."""
+    activation, etag = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
+    response.headers["ETag"] = etag
+    return activation

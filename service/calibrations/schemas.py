@@ -1,0 +1,39 @@
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+Status = Literal["active", "candidate", "needs_review"]
+
+
+class CalibrationItem(BaseModel):
+    version: int
+    session: str
+    job: str
+    status: Status
+    active: bool
+    passed: bool = Field(description="Whether every quality gate passed.")
+    reasons: list[str] = Field(description="Why the version was not activated automatically; empty if it was.")
+    created_at: datetime
+
+
+class CalibrationPage(BaseModel):
+    items: list[CalibrationItem]
+    next: str | None = Field(description="Pass as ?cursor= for the next, older page; null on the last page.")
+
+
+class ActivateBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    reason: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=2000)] = Field(
+        description="Why this version becomes active; kept in the audit trail."
+    )
+
+
+class Activation(BaseModel):
+    device: str
+    version: int
+    previous: int | None = Field(description="The version that was active before, if any.")
+    status: Status

@@ -1,0 +1,226 @@
+"""Calibration versions: creating them, serving them, moving the active pointer.
+
+A version is served as its geometry document with ``version`` and ``status``
+in front. The document's bytes are stored once, when the version is made, so
+a read is one indexed query and a byte concatenation. The body is a pure
+function of (document bytes, status), so an ETag made of the document's
+sha256 and the status is a strong validator of the exact bytes served.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+from sqlalchemy import and_, func, select
+from sqlalchemy.orm import Session
+
+from megcal_core.contract import GeometryDocument
+
+from ..audit import service as audit
+from ..devices.models import DeviceRow
+from ..devices.service import get_row as get_device_row
+from ..errors import Conflict, NotFound, PreconditionFailed, Problem
+from ..pagination import decode_cursor, encode_cursor
+from .models import CalibrationVersion
+from .schemas import Activation, CalibrationItem, CalibrationPage, Status
+
+NOT_AUTO_ACTIVATED = "the session was registered with activate=false"
+
+
+@dataclass(frozen=True)
+class Representation:
+    body: bytes
+    etag: str
+
+
+def status_of(*, active: bool, passed: bool) -> Status:
+    if active:
+        return "active"
+    return "candidate" if passed else "needs_review"
+
+
+def _etag(document_sha256: str, status: Status) -> str:
+    return f'"{document_sha256[:40]}.{status}"'
+
+
+def _representation(version: int, status: Status, document: bytes, document_sha256: str) -> Representation:
+    body = b'{"version":%d,"status":"%s",%s' % (version, status.encode(), document[1:])
+    return Representation(body, _etag(document_sha256, status))
+
+
+def create_version(
+    db: Session, *, device_id: str, session_id: str, job_id: str, activate: bool, document: GeometryDocument
+) -> tuple[int, bool]:
+    """Store a job's result as the device's next version, activating it if it qualifies.
+
+    Idempotent per session: if the session already has a version (a job that
+    ran twice), that one is returned. Returns (version, created). The caller
+    commits.
+    """
+    device = get_device_row(db, device_id, for_update=True)
+    existing = db.scalar(
+        select(CalibrationVersion.version).where(
+            CalibrationVersion.device_id == device_id, CalibrationVersion.session_id == session_id
+        )
+    )
+    if existing is not None:
+        return existing, False
+    passed = document.passed
+    reasons = [g.message for g in document.gates if not g.passed]
+    if not activate:
+        reasons.append(NOT_AUTO_ACTIVATED)
+    body = document.model_dump_json().encode()
+    version = (db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id)) or 0) + 1
+    db.add(
+        CalibrationVersion(
+            device_id=device_id,
+            version=version,
+            session_id=session_id,
+            job_id=job_id,
+            passed=passed,
+            reasons=reasons,
+            document=body,
+            document_sha256=hashlib.sha256(body).hexdigest(),
+        )
+    )
+    actor = f"job:{job_id}"
+    audit.record(
+        db, actor=actor, action="calibration.created", device=device_id, subject=str(version),
+        details={"session": session_id, "job": job_id, "passed": passed, "reasons": reasons},
+    )
+    if activate and passed:
+        previous, device.active_version = device.active_version, version
+        audit.record(
+            db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
+            reason="automatic: every quality gate passed and the session asked for activation",
+            details={"previous": previous},
+        )
+    return version, True
+
+
+def active(db: Session, device_id: str) -> Representation:
+    """The active version's representation: the pipelines' hot path, one indexed query."""
+    row = db.execute(
+        select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
+        .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
+        .where(DeviceRow.id == device_id)
+    ).first()
+    if row is None:
+        get_device_row(db, device_id)
+        raise NotFound(f"device {device_id!r} has no active calibration yet")
+    return _representation(row.version, "active", row.document, row.document_sha256)
+
+
+def one_version(db: Session, device_id: str, version: int) -> Representation:
+    row = db.execute(
+        select(
+            CalibrationVersion.document,
+            CalibrationVersion.document_sha256,
+            CalibrationVersion.passed,
+            DeviceRow.active_version,
+        )
+        .join(DeviceRow, DeviceRow.id == CalibrationVersion.device_id)
+        .where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
+    ).first()
+    if row is None:
+        raise _no_version(db, device_id, version)
+    status = status_of(active=row.active_version == version, passed=row.passed)
+    return _representation(version, status, row.document, row.document_sha256)
+
+
+def _no_version(db: Session, device_id: str, version: int) -> NotFound:
+    get_device_row(db, device_id)
+    newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+    have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
+    return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
+
+
+def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> CalibrationPage:
+    """Versions newest first, ``limit`` per page."""
+    device = get_device_row(db, device_id)
+    before = decode_cursor(cursor)
+    query = select(
+        CalibrationVersion.version,
+        CalibrationVersion.session_id,
+        CalibrationVersion.job_id,
+        CalibrationVersion.passed,
+        CalibrationVersion.reasons,
+        CalibrationVersion.created_at,
+    ).where(CalibrationVersion.device_id == device_id)
+    if before is not None:
+        query = query.where(CalibrationVersion.version < before)
+    rows = db.execute(query.order_by(CalibrationVersion.version.desc()).limit(limit + 1)).all()
+    items = [
+        CalibrationItem(
+            version=r.version,
+            session=r.session_id,
+            job=r.job_id,
+            status=status_of(active=r.version == device.active_version, passed=r.passed),
+            active=r.version == device.active_version,
+            passed=r.passed,
+            reasons=r.reasons,
+            created_at=r.created_at,
+        )
+        for r in rows[:limit]
+    ]
+    return CalibrationPage(items=items, next=encode_cursor(items[-1].version) if len(rows) > limit else None)
+
+
+def _if_match(header: str, current_etag: str | None) -> bool:
+    """RFC 9110 If-Match: strong comparison against the active representation's ETag."""
+    tags = [t.strip() for t in header.split(",")]
+    if "*" in tags:
+        return current_etag is not None
+    return current_etag is not None and current_etag in tags
+
+
+def activate(
+    db: Session, device_id: str, version: int, *, reason: str, if_match: str | None, actor: str
+) -> tuple[Activation, str]:
+    """Make ``version`` the device's active version; returns the activation and the new ETag.
+
+    A refused attempt (no such version, a stale If-Match, already active) is
+    recorded in the audit trail before it is refused.
+    """
+    device = get_device_row(db, device_id, for_update=True)
+
+    def refuse(problem: Problem) -> Problem:
+        audit.record(
+            db, actor=actor, action="calibration.activation_refused", device=device_id, subject=str(version),
+            reason=reason, details={"refused": problem.detail, "status": problem.status},
+        )
+        db.commit()
+        return problem
+
+    target = db.scalar(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
+    )
+    if target is None:
+        raise refuse(_no_version(db, device_id, version))
+    current_etag = None
+    if device.active_version is not None:
+        current_sha = db.scalar(
+            select(CalibrationVersion.document_sha256).where(
+                CalibrationVersion.device_id == device_id, CalibrationVersion.version == device.active_version
+            )
+        )
+        current_etag = _etag(current_sha, "active")
+    if if_match is not None and not _if_match(if_match, current_etag):
+        now = f"version {device.active_version} is active, ETag {current_etag}" if current_etag else "no version is active"
+        raise refuse(
+            PreconditionFailed(
+                f"If-Match {if_match} does not match the active calibration: {now}; "
+                "fetch the active calibration again and decide anew"
+            )
+        )
+    if device.active_version == version:
+        raise refuse(Conflict(f"version {version} of device {device_id!r} is active already"))
+    previous, device.active_version = device.active_version, version
+    audit.record(
+        db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
+        reason=reason, details={"previous": previous},
+    )
+    db.commit()
+    activation = Activation(device=device_id, version=version, previous=previous, status="active")
+    return activation, _etag(target.document_sha256, "active")

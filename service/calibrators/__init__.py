@@ -1,0 +1,1 @@
+"""Calibration devices: rigid sets of coils, registered once."""

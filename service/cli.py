@@ -1,0 +1,217 @@
+"""The ``megcal`` command line.
+
+Each subcommand is one ``_add_<name>`` function that registers its parser
+and points it at its handler; :func:`build_parser` lists them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+
+from megcal_core.io import SessionError
+
+from .errors import Problem
+from .settings import Settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except (Problem, SessionError) as exc:
+        print(f"megcal: {exc}", file=sys.stderr)
+        return 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="megcal", description="Calibrate MEG helmets: the service and its tools.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # Service commands.
+    _add_serve(commands)
+    _add_worker(commands)
+    _add_keys(commands)
+    _add_upload(commands)
+    # Engine commands (`megcal simulate`, `megcal calibrate`) go here, one _add_* function each.
+    return parser
+
+
+# ---------------------------------------------------------------- serve
+
+
+def _add_serve(commands) -> None:
+    p = commands.add_parser("serve", help="migrate, start MEGCAL_WORKERS workers, serve the API")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--print-admin-token", action="store_true", help="create a new admin key and print its token")
+    p.set_defaults(func=_serve)
+
+
+def _serve(args) -> int:
+    import uvicorn
+
+    from .app import create_app
+    from .auth.permissions import Role
+    from .auth.service import create_key
+    from .db import Database, run_migrations
+
+    settings = Settings()
+    _log_to_stderr()
+    run_migrations(settings.sqlalchemy_url)
+    if args.print_admin_token:
+        db = Database(settings.sqlalchemy_url)
+        name = f"admin-{datetime.now(UTC):%Y%m%dT%H%M%S}"
+        with db.write() as session:
+            token = create_key(session, name=name, role=Role.admin)
+        db.dispose()
+        print(f"admin key {name!r}; its token (shown once):\n{token}", flush=True)
+    workers = [
+        subprocess.Popen([sys.executable, "-m", "service.cli", "worker"]) for _ in range(settings.workers)
+    ]
+    try:
+        uvicorn.run(
+            create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"
+        )
+    finally:
+        for worker in workers:
+            worker.terminate()
+        for worker in workers:
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+    return 0
+
+
+# --------------------------------------------------------------- worker
+
+
+def _add_worker(commands) -> None:
+    p = commands.add_parser("worker", help="run one worker: claim and run calibration jobs")
+    p.set_defaults(func=_worker)
+
+
+def _worker(args) -> int:
+    from .worker import Worker
+
+    _log_to_stderr()
+    # The schema is `megcal serve`'s to migrate; a worker only uses it.
+    Worker(Settings()).run_forever()
+    return 0
+
+
+# ----------------------------------------------------------------- keys
+
+
+def _add_keys(commands) -> None:
+    p = commands.add_parser("keys", help="create, list and revoke API keys")
+    keys = p.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    create = keys.add_parser("create", help="create a key; its token is printed once, on the last line")
+    create.add_argument("--role", required=True, choices=["pipeline", "technician", "admin"])
+    create.add_argument("--name", required=True)
+    create.set_defaults(func=_keys_create)
+    keys.add_parser("list", help="list keys (never their tokens)").set_defaults(func=_keys_list)
+    revoke = keys.add_parser("revoke", help="revoke a key; it is refused from the next request on")
+    revoke.add_argument("name")
+    revoke.set_defaults(func=_keys_revoke)
+
+
+def _key_db():
+    from .db import Database, run_migrations
+
+    settings = Settings()
+    run_migrations(settings.sqlalchemy_url)
+    return Database(settings.sqlalchemy_url)
+
+
+def _keys_create(args) -> int:
+    from .auth.permissions import Role
+    from .auth.service import create_key
+
+    db = _key_db()
+    with db.write() as session:
+        token = create_key(session, name=args.name, role=Role(args.role))
+    db.dispose()
+    print(f"created key {args.name!r} with role {args.role}; its token is shown once, below")
+    print(token)
+    return 0
+
+
+def _keys_list(args) -> int:
+    from .auth.service import list_keys
+
+    db = _key_db()
+    with db.read() as session:
+        keys = list_keys(session)
+    db.dispose()
+    print(f"{'NAME':<32} {'ROLE':<11} {'CREATED':<20} REVOKED")
+    for key in keys:
+        revoked = f"{key.revoked_at:%Y-%m-%d %H:%M:%S}" if key.revoked_at else "-"
+        print(f"{key.name:<32} {key.role:<11} {key.created_at:%Y-%m-%d %H:%M:%S}  {revoked}")
+    return 0
+
+
+def _keys_revoke(args) -> int:
+    from .auth.service import revoke_key
+
+    db = _key_db()
+    with db.write() as session:
+        revoke_key(session, args.name)
+    db.dispose()
+    print(f"revoked key {args.name!r}")
+    return 0
+
+
+# --------------------------------------------------------------- upload
+
+
+def _add_upload(commands) -> None:
+    p = commands.add_parser("upload", help="send a session directory to a server")
+    p.add_argument("directory", type=Path)
+    p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8000")
+    p.add_argument("--token", required=True)
+    p.add_argument("--no-activate", action="store_true", help="keep the result a candidate even if it passes")
+    p.add_argument("--calibrate", action="store_true", help="start the calibration once every coil is up")
+    p.add_argument("--wait", action="store_true", help="with --calibrate: follow the job to its end")
+    p.set_defaults(func=_upload)
+
+
+def _upload(args) -> int:
+    import httpx
+
+    from .client import ApiError, Client
+
+    try:
+        with Client(args.server, args.token) as client:
+            session_id = client.upload_session(args.directory, activate=not args.no_activate)
+            print(f"session {session_id}: every coil uploaded")
+            if not args.calibrate:
+                return 0
+            job_id = client.calibrate(session_id)
+            print(f"job {job_id} queued")
+            if not args.wait:
+                return 0
+            job = client.wait(job_id)
+            if job["status"] != "succeeded":
+                print(f"megcal: job {job_id} {job['status']}: {job['error']}", file=sys.stderr)
+                return 1
+            ref = job["calibration"]
+            version = client.request("GET", f"/v1/devices/{ref['device']}/calibrations/{ref['version']}").json()
+            print(f"device {ref['device']} version {ref['version']}: {version['status']}")
+    except (ApiError, httpx.HTTPError) as exc:
+        print(f"megcal: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _log_to_stderr() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""MEG helmets: their channels, and which calibration version is active."""

@@ -1,0 +1,48 @@
+"""Registering and reading devices."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from megcal_core.contract import Device
+
+from ..audit import service as audit
+from ..errors import Conflict, NotFound
+from .models import DeviceRow
+from .schemas import DeviceList, DeviceSummary
+
+
+def register(db: Session, device: Device, *, actor: str) -> bool:
+    """Register a device; True if new, False if the same one was registered before."""
+    document = device.model_dump_json()
+    existing = db.get(DeviceRow, device.id)
+    if existing is not None:
+        if existing.document != document:
+            raise Conflict(
+                f"device {device.id!r} is registered already with different channels; "
+                "a device is immutable: register the changed one under a new id"
+            )
+        return False
+    db.add(
+        DeviceRow(
+            id=device.id, name=device.name, n_channels=len(device.channels), document=document, created_by=actor
+        )
+    )
+    audit.record(db, actor=actor, action="device.registered", device=device.id, subject=device.id)
+    db.commit()
+    return True
+
+
+def get_row(db: Session, device_id: str, *, for_update: bool = False) -> DeviceRow:
+    """The device's row; ``for_update`` locks it on PostgreSQL (SQLite's write lock is already held)."""
+    query = select(DeviceRow).where(DeviceRow.id == device_id)
+    row = db.scalar(query.with_for_update() if for_update else query)
+    if row is None:
+        raise NotFound(f"no device {device_id!r} is registered")
+    return row
+
+
+def list_devices(db: Session) -> DeviceList:
+    rows = db.scalars(select(DeviceRow).order_by(DeviceRow.id))
+    return DeviceList(items=[DeviceSummary.model_validate(r, from_attributes=True) for r in rows])

@@ -1,0 +1,147 @@
+"""Every error as ``application/problem+json`` (RFC 9457).
+
+Services raise a :class:`Problem` subclass with a ``detail`` that names what
+was wrong and what was expected; the handlers here render it, and render
+FastAPI's own errors (validation, unknown route, wrong method) the same way.
+An unexpected exception becomes a 500 whose body says nothing of the code.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("megcal.errors")
+
+PROBLEM_JSON = "application/problem+json"
+
+
+class Problem(Exception):
+    """An error the client can act on: an HTTP status and a plain detail."""
+
+    status: int = 400
+
+    def __init__(self, detail: str, *, headers: dict[str, str] | None = None, **extra: Any) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.headers = headers
+        self.extra = extra
+
+
+class BadRequest(Problem):
+    status = 400
+
+
+class Unauthorized(Problem):
+    status = 401
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, headers={"WWW-Authenticate": "Bearer"})
+
+
+class Forbidden(Problem):
+    status = 403
+
+
+class NotFound(Problem):
+    status = 404
+
+
+class Conflict(Problem):
+    status = 409
+
+
+class PreconditionFailed(Problem):
+    status = 412
+
+
+class ContentTooLarge(Problem):
+    status = 413
+
+
+class Unprocessable(Problem):
+    status = 422
+
+
+def problem_response(
+    status: int, detail: str, *, instance: str | None = None, headers: dict[str, str] | None = None, **extra: Any
+) -> JSONResponse:
+    body = {"type": "about:blank", "title": HTTPStatus(status).phrase, "status": status, "detail": detail}
+    if instance:
+        body["instance"] = instance
+    body.update(extra)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_JSON)
+
+
+def _field(loc: tuple) -> str:
+    # ("body", "channels", 3, "normal") -> "channels[3].normal"; the body prefix says nothing.
+    parts = list(loc[1:] if loc and loc[0] == "body" and len(loc) > 1 else loc)
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "body"
+
+
+def _plain(error: dict) -> str:
+    kind, msg = error.get("type", ""), error.get("msg", "")
+    if kind == "missing":
+        return "is required but missing"
+    if kind == "extra_forbidden":
+        return "is not a field of this resource; unknown fields are rejected, check the spelling"
+    if kind == "json_invalid":
+        return f"the body is not valid JSON ({error.get('ctx', {}).get('error', msg)})"
+    got = error.get("input")
+    shown = repr(got) if isinstance(got, (int, float, str, bool)) and len(repr(got)) <= 60 else None
+    msg = msg.removeprefix("Value error, ")
+    return f"{msg[:1].lower()}{msg[1:]}" + (f" (got {shown})" if shown is not None else "")
+
+
+def validation_errors(errors: list[dict]) -> list[dict[str, str]]:
+    return [{"field": _field(tuple(e.get("loc", ()))), "message": _plain(e)} for e in errors]
+
+
+def invalid_body(errors: list[dict]) -> Unprocessable:
+    """A 422 for pydantic errors found after FastAPI's own validation (locations relative to the body)."""
+    return _unprocessable([{**e, "loc": ("body", *e.get("loc", ()))} for e in errors])
+
+
+def _unprocessable(errors: list[dict]) -> Unprocessable:
+    plain = validation_errors(errors)
+    return Unprocessable("; ".join(f"{e['field']}: {e['message']}" for e in plain), errors=plain)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem) -> JSONResponse:
+        return problem_response(exc.status, exc.detail, instance=request.url.path, headers=exc.headers, **exc.extra)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problem = _unprocessable(list(exc.errors()))
+        return problem_response(422, problem.detail, instance=request.url.path, **problem.extra)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 404:
+            detail = f"no route {request.url.path}; the API lives under /v1 (see /docs)"
+        elif exc.status_code == 405:
+            allowed = exc.headers.get("Allow", "") if exc.headers else ""
+            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {allowed or 'none'}"
+        else:
+            detail = str(exc.detail)
+        return problem_response(exc.status_code, detail, instance=request.url.path, headers=exc.headers)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        reference = uuid.uuid4().hex[:12]
+        log.error("unhandled error %s on %s %s", reference, request.method, request.url.path, exc_info=exc)
+        return problem_response(
+            500, f"the server failed unexpectedly; quote reference {reference} to the operator", instance=request.url.path
+        )

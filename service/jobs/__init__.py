@@ -1,0 +1,1 @@
+"""The job queue: a table of calibration jobs that workers claim."""

@@ -1,0 +1,63 @@
+"""Queueing calibrations and reporting on them. Claiming and running them is worker.py's."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ..audit import service as audit
+from ..calibrations.models import CalibrationVersion
+from ..calibrators.service import get_row as get_calibrator_row
+from ..errors import Conflict, NotFound
+from ..ids import new_id
+from ..sessions import service as sessions
+from .models import JobRow, JobStatus
+from .schemas import CalibrationRef, JobOut
+
+
+def enqueue(db: Session, session_id: str, *, actor: str) -> str:
+    """Queue the calibration of a session whose every coil has arrived; returns the job id."""
+    session = sessions.get_row(db, session_id)
+    n_coils = get_calibrator_row(db, session.calibrator_id).n_coils
+    missing = sorted(set(range(n_coils)) - sessions.recordings(db, session_id).keys())
+    if missing:
+        raise Conflict(
+            f"session {session_id!r} lacks the recordings of coil(s) {', '.join(map(str, missing))} "
+            f"of {n_coils}; upload each with PUT /v1/sessions/{session_id}/recordings/<coil> first",
+            missing=missing,
+        )
+    for job in db.scalars(select(JobRow).where(JobRow.session_id == session_id)):
+        if job.status in (JobStatus.queued, JobStatus.running):
+            raise Conflict(f"session {session_id!r} is being calibrated already by job {job.id} ({job.status})", job=job.id)
+        if job.status == JobStatus.succeeded:
+            raise Conflict(f"session {session_id!r} has been calibrated already, by job {job.id}", job=job.id)
+    job = JobRow(id=new_id("job"), session_id=session_id, created_by=actor)
+    db.add(job)
+    audit.record(db, actor=actor, action="job.queued", device=session.device_id, subject=job.id, details={"session": session_id})
+    db.commit()
+    return job.id
+
+
+def describe(db: Session, job_id: str) -> JobOut:
+    row = db.execute(
+        select(JobRow, CalibrationVersion.device_id, CalibrationVersion.version)
+        .outerjoin(CalibrationVersion, CalibrationVersion.session_id == JobRow.session_id)
+        .where(JobRow.id == job_id)
+    ).first()
+    if row is None:
+        raise NotFound(f"no job {job_id!r}")
+    job, device, version = row
+    succeeded = job.status == JobStatus.succeeded
+    return JobOut(
+        id=job.id,
+        session=job.session_id,
+        status=job.status,
+        progress=job.progress,
+        stage=job.stage,
+        error=job.error,
+        attempts=job.attempts,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        calibration=CalibrationRef(device=device, version=version) if succeeded and version is not None else None,
+    )

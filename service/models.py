@@ -1,0 +1,17 @@
+"""Every table, imported in one place so that ``Base.metadata`` is complete (migrations, tests)."""
+
+from .audit.models import AuditRecord
+from .auth.models import ApiKey
+from .calibrations.models import CalibrationVersion
+from .calibrators.models import CalibratorRow
+from .db import Base
+from .devices.models import DeviceRow
+from .jobs.models import JobRow
+from .sessions.models import RecordingRow, SessionRow
+
+metadata = Base.metadata
+
+__all__ = [
+    "ApiKey", "AuditRecord", "CalibrationVersion", "CalibratorRow", "DeviceRow", "JobRow", "RecordingRow",
+    "SessionRow", "metadata",
+]

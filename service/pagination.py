@@ -1,0 +1,25 @@
+"""Opaque cursors for keyset pagination, newest first."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+from .errors import BadRequest
+
+
+def encode_cursor(before: int) -> str:
+    return base64.urlsafe_b64encode(json.dumps({"before": before}).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str | None) -> int | None:
+    """The key the next page starts below, or None for the first page."""
+    if cursor is None:
+        return None
+    try:
+        value = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))["before"]
+    except (ValueError, KeyError, TypeError):
+        value = None
+    if not isinstance(value, int):
+        raise BadRequest("cursor is not one this API issued; pass the 'next' value of the previous page unchanged")
+    return value

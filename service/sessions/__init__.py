@@ -1,0 +1,1 @@
+"""Recording sessions, one per cooldown, and the coil-by-coil recordings uploaded into them."""

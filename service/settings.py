@@ -1,0 +1,37 @@
+"""Service settings, read from the environment with the prefix ``MEGCAL_``."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the API and the workers are configured by.
+
+    Durations are in seconds, sizes in bytes.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="MEGCAL_", frozen=True)
+
+    data_dir: Path = Path("./megcal-data")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; SQLite in the data directory when unset."
+    )
+    workers: int = Field(default=1, ge=0, description="Local worker processes `megcal serve` starts.")
+    max_upload_bytes: int = Field(default=4 * 2**30, gt=0)
+    lease_seconds: float = Field(default=60.0, gt=0, description="How long a claimed job stays claimed without a heartbeat.")
+    heartbeat_seconds: float = Field(default=10.0, gt=0)
+    max_attempts: int = Field(default=3, ge=1, description="Claims of one job before it is failed for good.")
+    poll_seconds: float = Field(default=0.5, gt=0, description="How often an idle worker looks for a job.")
+    page_size: int = Field(default=50, ge=1, le=1000)
+    access_log: bool = False
+
+    @cached_property
+    def sqlalchemy_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'megcal.db').resolve()}"

@@ -1,0 +1,342 @@
+"""Workers: claim a job, run the engine in a child process, record the result.
+
+A worker claims the oldest queued job (or a running one whose lease has run
+out: its worker died) in one write transaction: ``BEGIN IMMEDIATE`` on
+SQLite, ``FOR UPDATE SKIP LOCKED`` on PostgreSQL. While the job runs, a
+heartbeat thread renews the lease; should the lease be lost (another worker
+reclaimed the job) the run is abandoned. The numerical work happens in a
+child process started with the ``spawn`` method, so that a crash or an
+out-of-memory kill of the solve ends the child only. Parent and child speak
+JSON over a pipe: nothing is unpickled from the engine's side.
+
+Finishing is idempotent: a session yields at most one calibration version
+(a unique constraint), so a job that was run twice stores one version.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from datetime import timedelta
+
+from sqlalchemy import and_, or_, select, update
+from sqlalchemy.orm import Session
+
+from megcal_core.contract import GeometryDocument
+from megcal_core.io import SessionError
+
+from .audit import service as audit
+from .calibrations import service as calibrations
+from .calibrators.models import CalibratorRow
+from .db import Database, utcnow
+from .devices.models import DeviceRow
+from .jobs.models import JobRow, JobStatus
+from .sessions import service as sessions
+from .sessions.models import SessionRow
+from .settings import Settings
+from .storage import BlobStore
+
+log = logging.getLogger("megcal.worker")
+
+METHOD = "lm"
+
+# Each stage's share of the job's progress; the engine reports 0..1 within a stage.
+STAGES = {"lock-in": (0.0, 0.45), "init": (0.45, 0.55), "solve": (0.55, 0.95), "gates": (0.95, 1.0)}
+
+# Progress is written to the job row at most this often (s), and at each new stage.
+PROGRESS_INTERVAL = 0.25
+
+
+@dataclass(frozen=True)
+class Claim:
+    job_id: str
+    session_id: str
+    device_id: str
+    attempt: int
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How a run ended: a document, or an error and whether to try again."""
+
+    document: GeometryDocument | None = None
+    error: str | None = None
+    retry: bool = False
+    abandoned: bool = False  # the lease was lost or the worker is stopping: leave the row as it is
+
+
+class Worker:
+    """Runs jobs one at a time until :meth:`stop` (or SIGTERM/SIGINT)."""
+
+    def __init__(self, settings: Settings, *, name: str | None = None) -> None:
+        self.settings = settings
+        self.db = Database(settings.sqlalchemy_url)
+        self.store = BlobStore(settings.data_dir)
+        self.name = name or f"{socket.gethostname()}:{os.getpid()}"
+        self._stop = threading.Event()
+
+    def stop(self, *_signal) -> None:
+        self._stop.set()
+
+    def run_forever(self) -> None:
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+        log.info("worker %s polling for jobs", self.name)
+        try:
+            while not self._stop.is_set():
+                claim = self.claim()
+                if claim is None:
+                    self._stop.wait(self.settings.poll_seconds)
+                else:
+                    self.run(claim)
+        finally:
+            self.db.dispose()
+
+    # ---------------------------------------------------------------- claim
+
+    def claim(self) -> Claim | None:
+        """Claim the oldest claimable job, or return None if there is none."""
+        while True:
+            with self.db.write() as db:
+                now = utcnow()
+                query = (
+                    select(JobRow, SessionRow.device_id)
+                    .join(SessionRow, SessionRow.id == JobRow.session_id)
+                    .where(
+                        or_(
+                            JobRow.status == JobStatus.queued,
+                            and_(JobRow.status == JobStatus.running, JobRow.lease_expires_at < now),
+                        )
+                    )
+                    .order_by(JobRow.created_at)
+                    .limit(1)
+                )
+                if self.db.dialect == "postgresql":
+                    query = query.with_for_update(of=JobRow, skip_locked=True)
+                row = db.execute(query).first()
+                if row is None:
+                    return None
+                job, device_id = row
+                if job.attempts >= self.settings.max_attempts:
+                    # Only a job whose worker vanished gets here; give up on it and look again.
+                    self._fail(
+                        db, job, device_id,
+                        f"gave up after {job.attempts} attempts: each time the worker running it stopped "
+                        "before it finished (lease expired)",
+                    )
+                    db.commit()
+                    continue
+                job.status = JobStatus.running
+                job.attempts += 1
+                job.worker = self.name
+                job.lease_expires_at = now + timedelta(seconds=self.settings.lease_seconds)
+                job.started_at = job.started_at or now
+                job.progress, job.stage = 0.0, None
+                audit.record(
+                    db, actor=f"worker:{self.name}", action="job.started", device=device_id, subject=job.id,
+                    details={"attempt": job.attempts},
+                )
+                db.commit()
+                return Claim(job.id, job.session_id, device_id, job.attempts)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, claim: Claim) -> None:
+        """Run one claimed job to its end and record how it ended."""
+        log.info("job %s: attempt %d", claim.job_id, claim.attempt)
+        started = time.monotonic()
+        try:
+            spec = self._spec(claim)
+        except SessionError as exc:
+            outcome = Outcome(error=str(exc))
+        else:
+            outcome = self._solve(claim, spec)
+        self._finish(claim, outcome)
+        log.info("job %s: %s after %.1f s", claim.job_id, outcome.error or "done", time.monotonic() - started)
+
+    def _spec(self, claim: Claim) -> str:
+        """What the child needs, as JSON: the contract documents and the recording paths."""
+        with self.db.read() as db:
+            session = sessions.get_row(db, claim.session_id)
+            device = db.get(DeviceRow, session.device_id)
+            calibrator = db.get(CalibratorRow, session.calibrator_id)
+            received = sessions.recordings(db, claim.session_id)
+        missing = sorted(set(range(calibrator.n_coils)) - received.keys())
+        if missing:
+            raise SessionError(f"the recordings of coil(s) {missing} are missing")
+        return json.dumps(
+            {
+                "session_id": claim.session_id,
+                "device": device.document,
+                "calibrator": calibrator.document,
+                "session": session.document,
+                "recordings": [str(self.store.path(received[k].blob)) for k in range(calibrator.n_coils)],
+                "method": METHOD,
+            }
+        )
+
+    def _solve(self, claim: Claim, spec: str) -> Outcome:
+        context = multiprocessing.get_context("spawn")
+        receiver, sender = context.Pipe(duplex=False)
+        child = context.Process(target=solve_in_child, args=(spec, sender), name=f"megcal-solve-{claim.job_id}")
+        child.start()
+        sender.close()  # the child holds the only writing end now: EOF means it has gone
+        heartbeat = _Heartbeat(self, claim)
+        heartbeat.start()
+        try:
+            return self._follow(claim, receiver, child, heartbeat)
+        finally:
+            heartbeat.stop()
+            child.join(2)  # a child that has sent its result is exiting anyway
+            if child.is_alive():
+                child.kill()
+                child.join()
+            receiver.close()
+
+    def _follow(self, claim: Claim, receiver, child, heartbeat: _Heartbeat) -> Outcome:
+        """Relay the child's progress to the job row until it sends its result or dies."""
+        stage, last_write = None, 0.0
+        while True:
+            if self._stop.is_set() or heartbeat.lost.is_set():
+                return Outcome(abandoned=True)
+            if not receiver.poll(0.2):
+                continue
+            try:
+                message = json.loads(receiver.recv_bytes())
+            except EOFError:
+                child.join(5)
+                code = child.exitcode
+                how = f"was killed by signal {-code}" if code is not None and code < 0 else f"exited with code {code}"
+                return Outcome(error=f"the solver process {how} before it sent a result (out of memory?)", retry=True)
+            if "progress" in message:
+                new_stage, fraction = message["progress"]
+                if new_stage != stage or time.monotonic() - last_write >= PROGRESS_INTERVAL:
+                    self._progress(claim, new_stage, fraction)
+                    stage, last_write = new_stage, time.monotonic()
+            elif "document" in message:
+                return Outcome(document=GeometryDocument.model_validate_json(message["document"]))
+            else:
+                return Outcome(error=message["error"])
+
+    def _progress(self, claim: Claim, stage: str, fraction: float) -> None:
+        start, end = STAGES.get(stage, (0.0, 0.0))
+        value = start + (end - start) * min(max(fraction, 0.0), 1.0)
+        with self.db.write() as db:
+            db.execute(
+                update(JobRow)
+                .where(JobRow.id == claim.job_id, JobRow.worker == self.name, JobRow.attempts == claim.attempt)
+                .values(stage=stage, progress=value)
+            )
+            db.commit()
+
+    # --------------------------------------------------------------- finish
+
+    def _finish(self, claim: Claim, outcome: Outcome) -> None:
+        with self.db.write() as db:
+            job = db.get(JobRow, claim.job_id)
+            owned = job.status == JobStatus.running and job.worker == self.name and job.attempts == claim.attempt
+            if not owned:
+                return  # reclaimed or cancelled meanwhile: whoever holds it now finishes it
+            if outcome.abandoned:
+                # Stopping: hand the job back rather than wait for the lease to run out.
+                job.status, job.worker, job.lease_expires_at = JobStatus.queued, None, None
+            elif outcome.document is not None:
+                session = sessions.get_row(db, claim.session_id)
+                version, _ = calibrations.create_version(
+                    db, device_id=claim.device_id, session_id=claim.session_id, job_id=claim.job_id,
+                    activate=session.activate, document=outcome.document,
+                )
+                job.status, job.progress, job.finished_at, job.lease_expires_at = JobStatus.succeeded, 1.0, utcnow(), None
+                audit.record(
+                    db, actor=f"worker:{self.name}", action="job.succeeded", device=claim.device_id, subject=job.id,
+                    details={"version": version, "passed": outcome.document.passed},
+                )
+            elif outcome.retry and claim.attempt < self.settings.max_attempts:
+                job.status, job.worker, job.lease_expires_at, job.error = JobStatus.queued, None, None, outcome.error
+            else:
+                self._fail(db, job, claim.device_id, outcome.error or "failed")
+            db.commit()
+
+    def _fail(self, db: Session, job: JobRow, device_id: str, error: str) -> None:
+        job.status, job.error, job.finished_at, job.lease_expires_at = JobStatus.failed, error, utcnow(), None
+        audit.record(
+            db, actor=f"worker:{self.name}", action="job.failed", device=device_id, subject=job.id, reason=error
+        )
+
+
+class _Heartbeat(threading.Thread):
+    """Renews a claim's lease; sets ``lost`` if the job is no longer this worker's."""
+
+    def __init__(self, worker: Worker, claim: Claim) -> None:
+        super().__init__(name=f"heartbeat-{claim.job_id}", daemon=True)
+        self._worker, self._claim = worker, claim
+        self._done = threading.Event()
+        self.lost = threading.Event()
+
+    def run(self) -> None:
+        settings, claim = self._worker.settings, self._claim
+        while not self._done.wait(settings.heartbeat_seconds):
+            with self._worker.db.write() as db:
+                renewed = db.execute(
+                    update(JobRow)
+                    .where(
+                        JobRow.id == claim.job_id,
+                        JobRow.status == JobStatus.running,
+                        JobRow.worker == self._worker.name,
+                        JobRow.attempts == claim.attempt,
+                    )
+                    .values(lease_expires_at=utcnow() + timedelta(seconds=settings.lease_seconds))
+                ).rowcount
+                db.commit()
+            if not renewed:
+                self.lost.set()
+                return
+
+    def stop(self) -> None:
+        self._done.set()
+        self.join()
+
+
+def solve_in_child(spec_json: str, sender) -> None:
+    """The child process: open the recordings, calibrate, send the document back."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker decides when the child stops
+
+    def send(message: dict) -> None:
+        sender.send_bytes(json.dumps(message).encode())
+
+    try:
+        from megcal_core.calibrate import calibrate
+        from megcal_core.contract import Calibrator, Device
+        from megcal_core.contract import Session as ContractSession
+        from megcal_core.io import open_recording
+
+        spec = json.loads(spec_json)
+        device = Device.model_validate_json(spec["device"])
+        recordings = [
+            open_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
+        ]
+        result = calibrate(
+            device,
+            Calibrator.model_validate_json(spec["calibrator"]),
+            ContractSession.model_validate_json(spec["session"]),
+            recordings,
+            method=spec["method"],
+            session_id=spec["session_id"],
+            progress=lambda stage, fraction: send({"progress": [stage, float(fraction)]}),
+        )
+        send({"document": result.document.model_dump_json()})
+    except SessionError as exc:
+        send({"error": str(exc)})
+    except Exception as exc:  # the job's error says what; the worker's log has the traceback
+        traceback.print_exc()
+        send({"error": f"the calibration failed unexpectedly: {type(exc).__name__}: {exc}"})
+    finally:
+        sender.close()
