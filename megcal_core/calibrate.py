@@ -212,6 +212,7 @@ def calibrate_amplitudes(
         raise ValueError(f"amplitudes and sigma must be ({n_ch}, {n_coils}); got {M.shape} and {S.shape}")
     ch_flags = [list(f) for f in channel_flags] if channel_flags is not None else [[] for _ in range(n_ch)]
     channel_mask = np.array([not f for f in ch_flags])
+    S = np.where(channel_mask[:, None], S, np.inf)  # a flagged channel carries no weight anywhere
     if channel_mask.sum() < 10:
         raise SessionError(f"only {int(channel_mask.sum())} usable channels; at least 10 are needed")
 
@@ -228,6 +229,7 @@ def calibrate_amplitudes(
     if not phase_known:
         signs = coil_signs(nominal, M, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal))
         M = M * signs[None, :]
+        lockins = [li.flipped() if sign < 0 else li for li, sign in zip(lockins or [], signs)]
     report("init", 1.0)
 
     report("solve", 0.0)

@@ -170,8 +170,8 @@ def sensor_starts(
         a sensor whose best normal points into the helmet keeps it (and the
         quality checks flag it).
     """
-    M = np.asarray(amplitudes, float)
     w = 1.0 / np.asarray(sigma, float) ** 2
+    M = np.where(w > 0, np.asarray(amplitudes, float), 0.0)
     if coil_mask is not None:
         w = w * np.asarray(coil_mask, bool)[None, :]
     axis = np.linspace(-span, span, n_per_axis)
@@ -187,5 +187,10 @@ def sensor_starts(
     idx = np.arange(len(sensors))
     m_best = m[idx, best]
     gain = np.linalg.norm(m_best, axis=1)
-    normal = m_best / np.maximum(gain, 1e-300)[:, None]
-    return sensors.replace(positions=x[idx, best], rotations=frame_from_normal(normal), gains=gain)
+    seen = gain > 0  # a sensor with no usable data keeps its nominal geometry
+    normal = np.where(seen[:, None], m_best / np.where(seen, gain, 1.0)[:, None], sensors.normals)
+    return sensors.replace(
+        positions=np.where(seen[:, None], x[idx, best], sensors.positions),
+        rotations=frame_from_normal(normal),
+        gains=np.where(seen, gain, sensors.gains),
+    )

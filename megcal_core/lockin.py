@@ -136,7 +136,7 @@ def lock_in(
     def chunks():
         for start in range(0, n_times, chunk_samples):
             stop = min(start + chunk_samples, n_times)
-            y = np.asarray(data[:, start:stop], dtype=np.float64)
+            y = np.array(data[:, start:stop], dtype=np.float64)  # a writable copy of one chunk
             if not np.all(np.isfinite(y)):
                 bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
                 raise ValueError(f"non-finite samples in channel(s) {bad[:10].tolist()} near sample {start}")

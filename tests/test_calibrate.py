@@ -1,0 +1,114 @@
+"""The joint fit: exact on noiseless data, at the Cramer-Rao bound on noisy data, honest, robust."""
+
+import numpy as np
+import pytest
+
+from megcal_core.calibrate import calibrate_amplitudes
+from megcal_core.frames import rotvec_to_matrix
+from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.model import CalibratorModel, Pose, predict
+from megcal_core.simulate import simulate_session
+
+REALISTIC = 1.1e-13  # T per sample: 5 fT/sqrt(Hz) at 1 kHz
+
+
+def _fit(sim, amplitudes, sigma, **kwargs):
+    return calibrate_amplitudes(sim.device, sim.calibrator, amplitudes, sigma, **kwargs)
+
+
+def _sd(result):
+    return np.array([c.position_sd if c.position_sd is not None else np.nan for c in result.document.channels])
+
+
+def test_noiseless_recovery_is_exact(session_306):
+    sim = session_306
+    # a tiny sigma only sets the weights; the data are exact
+    result = _fit(sim, sim.amplitudes, np.full(sim.amplitudes.shape, 1e-18))
+    err = sensor_errors(result.fitted, sim.truth)
+    assert err.position.max() < 1e-6  # 1 micrometre, the issue's bound
+    assert np.rad2deg(err.normal.max()) < 1e-3
+    assert err.gain.max() < 1e-4
+    assert not any(c.flags for c in result.document.channels)
+    assert result.document.passed
+
+
+@pytest.mark.parametrize("noise_factor", [1, 100])
+def test_noisy_fit_reaches_the_cramer_rao_bound_and_reports_honest_sds(session_306, noise_factor):
+    sim = session_306
+    cal = CalibratorModel.from_contract(sim.calibrator)
+    ratios, honesty = [], []
+    for seed in range(3):
+        M, S = sim.noisy_amplitudes(seed)
+        dM = (M - sim.amplitudes) * noise_factor
+        S = S * noise_factor
+        result = _fit(sim, sim.amplitudes + dM, S)
+        err = sensor_errors(result.fitted, sim.truth)
+        crb = cramer_rao(sim.truth, cal, S)
+        ratios.append(np.sqrt(np.mean(err.position**2)) / crb.rms_position())
+        honesty.append(np.sqrt(np.mean((err.position / _sd(result)) ** 2)))
+    # the RMS over 306 sensors of a 3-D error scatters by ~2.3% around its expectation;
+    # 1.2 leaves room for that and nothing else
+    assert max(ratios) < 1.2, ratios
+    assert all(0.7 <= h <= 1.4 for h in honesty), honesty
+
+
+def test_robust_over_seeds_and_noise_levels():
+    # the failure modes of a plain Gauss-Newton: flipped normals, runaway gains, bad minima.
+    # Every sensor must land within 6 of its own reported sds (a 3-D Gaussian error exceeds
+    # 6 sd with probability ~1e-7 per sensor) and every gain must stay near 1.
+    for seed in range(6):
+        for factor in (1, 30, 300):
+            sim = simulate_session(160, seed=100 + seed, noise=REALISTIC * factor)
+            M, S = sim.noisy_amplitudes(seed)
+            result = _fit(sim, M, S)
+            err = sensor_errors(result.fitted, sim.truth)
+            sd = np.array([c.position_sd for c in result.document.channels])
+            assert np.all(err.position < 6 * sd + 1e-9), (seed, factor, np.max(err.position / sd))
+            assert np.all(np.sum(result.geometry.sensors.normals * sim.truth.sensors.normals, axis=1) > 0.5)
+            assert np.all(np.abs(result.geometry.sensors.gains - 1) < 0.5)
+
+
+def test_invariant_to_a_rigid_motion_of_the_whole_truth():
+    """Moving the helmet, its nominal geometry and the truth together moves the result with them."""
+    base = simulate_session(120, seed=7)
+    motion = Pose(rotvec_to_matrix(np.array([0.3, -0.2, 0.5])), np.array([0.04, -0.03, 0.02]))
+    channels = [
+        c.model_copy(update={"position": tuple(motion.apply(c.position)), "normal": tuple(motion.rotate(c.normal))})
+        for c in base.device.channels
+    ]
+    moved_device = base.device.model_copy(update={"channels": channels})
+    moved_truth = base.truth.transformed(motion)
+    cal = CalibratorModel.from_contract(base.calibrator)
+    M, S = base.noisy_amplitudes(1)
+    moved_M = M + (predict(moved_truth, cal).value - base.amplitudes)  # the same noise on the moved data
+    a = _fit(base, M, S).document
+    b = calibrate_amplitudes(moved_device, base.calibrator, moved_M, S).document
+    pa = motion.apply(np.array([c.position for c in a.channels]))
+    pb = np.array([c.position for c in b.channels])
+    # both fits converge to the same optimum to their step tolerance (1e-10 m); the starting
+    # grids differ (they are axis-aligned), so agreement to 1e-8 m shows equivariance, not luck
+    np.testing.assert_allclose(pb, pa, atol=1e-8)
+    na = motion.rotate(np.array([c.normal for c in a.channels]))
+    np.testing.assert_allclose(np.array([c.normal for c in b.channels]), na, atol=1e-7)
+
+
+def test_output_frame_is_fixed_to_the_nominal_helmet(session_306):
+    sim = session_306
+    M, S = sim.noisy_amplitudes(0)
+    result = _fit(sim, M, S)
+    nominal = np.array([c.position for c in sim.device.channels])
+    fitted = np.array([c.position for c in result.document.channels])
+    # the best rigid motion from the output onto nominal is the identity, so the mean
+    # displacement vanishes to rounding
+    assert np.linalg.norm(np.mean(fitted - nominal, axis=0)) < 1e-12
+    gmean = np.exp(np.mean(np.log([c.intensity for c in result.document.coils])))
+    assert abs(gmean - 1) < 1e-12
+
+
+def test_lm_is_never_worse_than_simplex():
+    sim = simulate_session(60, seed=11, noise=REALISTIC * 100)
+    M, S = sim.noisy_amplitudes(2)
+    lm = sensor_errors(_fit(sim, M, S).fitted, sim.truth)
+    simplex = sensor_errors(_fit(sim, M, S, method="simplex").fitted, sim.truth)
+    rms = lambda e: np.sqrt(np.mean(e.position**2))  # noqa: E731
+    assert rms(lm) <= 1.05 * rms(simplex)

@@ -1,0 +1,81 @@
+"""Recordings as they really come: every fault of issue 4 planted in one realistic session."""
+
+import numpy as np
+import pytest
+
+from megcal_core.calibrate import calibrate
+from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.model import CalibratorModel
+from megcal_core.simulate import Faults, simulate_session
+
+N_SENSORS = 306
+DEAD_COIL, FLAT, NOISY = 7, 10, 20
+
+
+@pytest.fixture(scope="module")
+def hostile():
+    faults = Faults(
+        offset=2e-9, drift=5e-11, mains=5e-12, mains_frequency=50.0,
+        dead_coils=(DEAD_COIL,), flat_channels=(FLAT,), noisy_channels={NOISY: 100.0},
+    )
+    sim = simulate_session(
+        N_SENSORS, noise=1.1e-13, seed=3, duration=10.03, drive_frequency=12.5,
+        drive_phase=0.9, phase_known=False, faults=faults,
+    )
+    result = calibrate(sim.device, sim.calibrator, sim.session, [sim.recording(k, np.float32) for k in range(31)])
+    return sim, result
+
+
+def test_exactly_the_planted_faults_are_flagged(hostile):
+    _, result = hostile
+    doc = result.document
+    flagged_coils = [c.index for c in doc.coils if c.flags]
+    assert flagged_coils == [DEAD_COIL]
+    assert doc.coils[DEAD_COIL].flags[0].startswith("dead")
+    flagged = {i: c.flags for i, c in enumerate(doc.channels) if c.flags}
+    assert flagged[FLAT][0].startswith("flat")
+    assert flagged[NOISY][0].startswith("noisy")
+    good_flagged = set(flagged) - {FLAT, NOISY}
+    assert len(good_flagged) <= 0.02 * (N_SENSORS - 2), good_flagged
+    assert doc.passed, [g.message for g in doc.gates if not g.passed]
+
+
+def test_estimated_phase_is_the_true_one(hostile):
+    _, result = hostile
+    phases = np.array([li.phase for li in result.lockins])[result.coil_mask]
+    # after the sign is resolved each coil's phase is the drive's; with an SNR of ~1e3-1e4
+    # per channel over 305 channels the common phase is pinned to well below 1e-3 rad
+    np.testing.assert_allclose(np.angle(np.exp(1j * (phases - 0.9))), 0, atol=1e-3)
+
+
+def test_flagged_channels_keep_their_nominal_geometry(hostile):
+    sim, result = hostile
+    for i in (FLAT, NOISY):
+        ch, nominal = result.document.channels[i], sim.device.channels[i]
+        assert ch.position == nominal.position
+        assert ch.normal == pytest.approx(nominal.normal)
+        assert ch.position_sd is None
+
+
+def test_good_channels_come_out_within_1_5x_the_cramer_rao_bound(hostile):
+    sim, result = hostile
+    good = result.channel_mask
+    err = sensor_errors(result.fitted, sim.truth)
+    sigma = np.full(result.sigma.shape, sim.amplitude_sigma())
+    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), sigma, sensor_mask=good, coil_mask=result.coil_mask)
+    ratio = np.sqrt(np.mean(err.position[good] ** 2)) / crb.rms_position(good)
+    assert ratio < 1.5, ratio
+
+
+def test_a_session_with_30_percent_bad_channels_needs_review():
+    rng = np.random.default_rng(0)
+    n = 120
+    bad = rng.choice(n, size=int(0.3 * n), replace=False)
+    faults = Faults(flat_channels=tuple(int(i) for i in bad[:18]), noisy_channels={int(i): 50.0 for i in bad[18:]})
+    sim = simulate_session(n, noise=1.1e-13, seed=4, duration=2.0, faults=faults)
+    doc = calibrate(sim.device, sim.calibrator, sim.session, [sim.recording(k) for k in range(31)]).document
+    assert not doc.passed
+    failed = {g.name: g for g in doc.gates if not g.passed}
+    assert "flagged_fraction" in failed
+    assert "0.3" in failed["flagged_fraction"].message and "exceeds the limit 0.05" in failed["flagged_fraction"].message
+    assert sum(bool(c.flags) for c in doc.channels) >= len(bad)
