@@ -3,8 +3,8 @@
 The paper's initialisation (Sec. 3): a grid scan of each coil's field for the
 best-fitting dipole (its eq. 6), then the Kabsch rotation and translation that
 brings the calibrator's own coil positions onto the fitted ones. Every grid
-point is evaluated at once; each coil's best point is then refined on ever
-finer local grids, again for all coils at once.
+point is evaluated at once; each coil's best point is then refined by
+Levenberg-Marquardt, again for all coils at once.
 
 For the joint fit each sensor also needs a start inside the basin of its true
 geometry. :func:`sensor_starts` scans a box of candidate positions around the
@@ -59,11 +59,10 @@ def helmet_grid(sensors: SensorArray, spacing: float = GRID_SPACING, fill: float
 
 def _dipole_residual(leadfield, data):
     """Best moment and residual norm^2 at each grid point, for each coil."""
-    GtG = np.einsum("jnc,jnd->jcd", leadfield, leadfield)
-    GtM = np.einsum("jnc,nk->jck", leadfield, data)
-    Q = np.linalg.solve(GtG + 1e-30 * np.eye(3), GtM)  # (J, 3, K)
-    explained = np.einsum("jck,jck->jk", GtM, Q)
-    return Q, np.sum(data**2, axis=0)[None, :] - explained
+    Lt = leadfield.transpose(0, 2, 1)  # (J, 3, N)
+    GtM = Lt @ data  # (J, 3, K)
+    Q = np.linalg.solve(Lt @ leadfield + 1e-30 * np.eye(3), GtM)
+    return Q, np.sum(data**2, axis=0)[None, :] - np.sum(GtM * Q, axis=1)
 
 
 def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -> DipoleFit:
@@ -100,23 +99,35 @@ def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -
     positions = grid[best]
     moments = Q[best, :, np.arange(M.shape[1])]
     best_resid = resid[best, np.arange(M.shape[1])]
-    # refine every coil at once on ever finer local grids, down to about a millimetre: enough
-    # for the pose, which the joint fit only uses to fix the gauge
-    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    step = GRID_SPACING / 2
-    while step > 1e-3:
-        candidates = positions[:, None, :] + step * offsets[None]  # (K, C, 3)
-        L = dipole_leadfield(sensors, candidates.reshape(-1, 3)).reshape(len(positions), len(offsets), -1, 3)
-        GtG = np.einsum("kjnc,kjnd->kjcd", L, L)
-        GtM = np.einsum("kjnc,nk->kjc", L, M)
-        q = np.linalg.solve(GtG + 1e-30 * np.eye(3), GtM[..., None])[..., 0]
-        r = np.sum(M**2, axis=0)[:, None] - np.einsum("kjc,kjc->kj", GtM, q)
-        j = np.argmin(r, axis=1)
-        k = np.arange(len(positions))
-        positions, moments, best_resid = candidates[k, j], q[k, j], r[k, j]
-        step /= 2
+    positions, moments, best_resid = _refine_dipoles(sensors, M, positions, moments, best_resid)
     norm2 = np.maximum(np.sum(M**2, axis=0), 1e-300)
     return DipoleFit(positions, moments, np.sqrt(np.maximum(best_resid, 0) / norm2))
+
+
+def _refine_dipoles(sensors, M, centers, moments, cost, *, max_iterations=30, max_step=5e-3):
+    """Levenberg-Marquardt on every coil's free dipole (centre and moment) at once."""
+    lam = np.full(M.shape[1], 1e-3)
+    for _ in range(max_iterations):
+        fields = coil_fields(sensors, centers, moments, jacobian=True)
+        r = (M - fields.value).T  # (K, N)
+        J = np.concatenate([-fields.d_position, fields.d_moment], axis=-1).transpose(1, 0, 2)  # (K, N, 6)
+        A = J.transpose(0, 2, 1) @ J
+        g = (J.transpose(0, 2, 1) @ r[..., None])[..., 0]
+        diag = np.einsum("kpp->kp", A)
+        step = np.linalg.solve(A + (lam[:, None] * diag)[..., None] * np.eye(6), g[..., None])[..., 0]
+        step *= np.minimum(1.0, max_step / np.maximum(np.linalg.norm(step[:, :3], axis=1), 1e-300))[:, None]
+        trial_cost = np.sum((M - coil_fields(sensors, centers + step[:, :3], moments + step[:, 3:]).value) ** 2, axis=0)
+        better = trial_cost < cost
+        if not better.any():
+            break
+        centers = np.where(better[:, None], centers + step[:, :3], centers)
+        moments = np.where(better[:, None], moments + step[:, 3:], moments)
+        done = ~better | (cost - trial_cost <= 1e-12 * cost)
+        cost = np.where(better, trial_cost, cost)
+        lam = np.where(better, lam / 3, lam * 4)
+        if done.all():
+            break
+    return centers, moments, cost
 
 
 def calibrator_pose(calibrator: CalibratorModel, dipoles: DipoleFit, coil_mask=None) -> Pose:

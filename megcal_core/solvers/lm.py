@@ -113,10 +113,11 @@ def _jacobian_columns(fields, rotations):
 
 
 def _normal_blocks(J, y, r, sw, basis):
-    U = np.einsum("nkp,nk,nkq->npq", J, sw, J)
-    W = np.einsum("nkp,nk,kz->npz", J, sw * y, basis)
+    Jw = J * sw[..., None]
+    U = Jw.transpose(0, 2, 1) @ J
+    W = (Jw * y[..., None]).transpose(0, 2, 1) @ basis
     V = basis.T @ (np.sum(sw * y * y, axis=0)[:, None] * basis)
-    g_s = np.einsum("nkp,nk->np", J, sw * r)
+    g_s = np.sum(Jw * r[..., None], axis=1)
     g_z = basis.T @ np.sum(sw * y * r, axis=0)
     return U, W, V, g_s, g_z
 
