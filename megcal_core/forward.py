@@ -110,12 +110,16 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
 
 
 def dipole_field(points, centers, moments) -> np.ndarray:
-    """Field vectors (T) at ``points`` (..., 3) of every dipole: shape (..., n_coils, 3)."""
+    """Field vectors (T) at ``points`` (..., 3) of every dipole: shape (..., n_coils, 3).
+
+    ``centers`` and ``moments`` are (n_coils, 3), or broadcast against the
+    leading axes of ``points``, e.g. (n, 1, n_coils, 3) for points (n, c, 3).
+    """
     d = np.asarray(points, float)[..., None, :] - np.asarray(centers, float)
     q = np.asarray(moments, float)
     r2 = d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2
     inv_r3 = 1.0 / (r2 * np.sqrt(r2))
-    qd = d[..., 0] * q[:, 0] + d[..., 1] * q[:, 1] + d[..., 2] * q[:, 2]
+    qd = d[..., 0] * q[..., 0] + d[..., 1] * q[..., 1] + d[..., 2] * q[..., 2]
     return MU0_OVER_4PI * (3 * (qd * inv_r3 / r2)[..., None] * d - inv_r3[..., None] * q)
 
 

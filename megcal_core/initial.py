@@ -24,7 +24,7 @@ from .frames import frame_from_normal, kabsch
 from .model import CalibratorModel, Pose
 from .sensors import SensorArray
 
-GRID_SPACING = 0.015  # m
+GRID_SPACING = 0.02  # m
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -
     return DipoleFit(positions, moments, np.sqrt(np.maximum(best_resid, 0) / norm2))
 
 
-def _refine_dipoles(sensors, M, centers, moments, cost, *, max_iterations=30, max_step=5e-3):
+def _refine_dipoles(sensors, M, centers, moments, cost, *, max_iterations=20, max_step=5e-3):
     """Levenberg-Marquardt on every coil's free dipole (centre and moment) at once."""
     lam = np.full(M.shape[1], 1e-3)
     for _ in range(max_iterations):
@@ -122,7 +122,7 @@ def _refine_dipoles(sensors, M, centers, moments, cost, *, max_iterations=30, ma
             break
         centers = np.where(better[:, None], centers + step[:, :3], centers)
         moments = np.where(better[:, None], moments + step[:, 3:], moments)
-        done = ~better | (cost - trial_cost <= 1e-12 * cost)
+        done = ~better | (cost - trial_cost <= 1e-7 * cost)
         cost = np.where(better, trial_cost, cost)
         lam = np.where(better, lam / 3, lam * 4)
         if done.all():
@@ -158,6 +158,7 @@ def sensor_starts(
     coil_mask=None,
     span: float = 0.012,
     n_per_axis: int = 4,
+    n_coils: int = 12,
 ) -> SensorArray:
     """Start each sensor at the best candidate position in a box around its nominal one.
 
@@ -173,6 +174,8 @@ def sensor_starts(
         Half-width of the box (m).
     n_per_axis : int
         Candidates along each axis.
+    n_coils : int
+        How many of each sensor's strongest coils judge its candidates.
 
     Returns
     -------
@@ -185,15 +188,21 @@ def sensor_starts(
     M = np.where(w > 0, np.asarray(amplitudes, float), 0.0)
     if coil_mask is not None:
         w = w * np.asarray(coil_mask, bool)[None, :]
+    # each sensor's strongest coils locate it; the joint fit then uses them all
+    n_use = min(n_coils, M.shape[1])
+    strongest = np.argsort(-np.abs(M) * np.sqrt(w), axis=1)[:, :n_use]
+    M = np.take_along_axis(M, strongest, axis=1)
+    w = np.take_along_axis(w, strongest, axis=1)
     axis = np.linspace(-span, span, n_per_axis)
     offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
-    # field vector of every coil at every candidate point of every sensor: (N, C, K, 3)
+    # field vector of each sensor's coils at each of its candidate points: (N, C, n_use, 3)
     x = sensors.positions[:, None, :] + offsets[None, :, :]
-    B = dipole_field(x, centers, moments)
-    A = np.einsum("nbkc,nk,nbkd->nbcd", B, w, B)
-    b = np.einsum("nbkc,nk,nk->nbc", B, w, M)
+    B = dipole_field(x, centers[strongest][:, None], moments[strongest][:, None])
+    Bw_t = (B * w[:, None, :, None]).transpose(0, 1, 3, 2)
+    A = Bw_t @ B
+    b = (Bw_t @ M[:, None, :, None])[..., 0]
     m = np.linalg.solve(A + 1e-300 * np.eye(3), b[..., None])[..., 0]
-    cost = np.sum(w * M**2, axis=1)[:, None] - np.einsum("nbc,nbc->nb", b, m)
+    cost = np.sum(w * M**2, axis=1)[:, None] - np.sum(b * m, axis=-1)
     best = np.argmin(cost, axis=1)
     idx = np.arange(len(sensors))
     m_best = m[idx, best]

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 
 CHUNK_SAMPLES = 16384
-_MAD_TO_SD = 1.4826
+STEP_BLOCK = 200  # samples per block of the robust noise estimate
 
 
 @dataclass(frozen=True)
@@ -40,8 +40,8 @@ class LockIn:
     noise : ndarray, shape (n_channels,)
         White-noise level per sample from the residual (T).
     robust_noise : ndarray, shape (n_channels,)
-        Noise per sample from the median absolute residual step (T), blind to
-        rare jumps.
+        Noise per sample from the median over blocks of the RMS residual step
+        (T), blind to rare jumps.
     max_step : ndarray, shape (n_channels,)
         Largest absolute step between consecutive residual samples (T).
     peak_to_peak : ndarray, shape (n_channels,)
@@ -153,7 +153,7 @@ def lock_in(
     for _, _, y, X in chunks():
         y -= shift[:, None]
         XtX += X.T @ X
-        XtY += X.T @ y.T
+        XtY += (y @ X).T
         YtY += np.einsum("ct,ct->c", y, y)
         lo = np.minimum(lo, y.min(axis=1))
         hi = np.maximum(hi, y.max(axis=1))
@@ -164,19 +164,21 @@ def lock_in(
 
     # second pass: residual steps, for jumps and a robust noise level
     max_step = np.zeros(n_ch)
-    step_medians = []
+    block_rms = []
     previous = None
     for _, _, y, X in chunks():
-        resid = (y - shift[:, None]) - (X @ beta).T
-        if previous is not None:
-            resid_steps = np.diff(np.concatenate([previous, resid], axis=1), axis=1)
-        else:
-            resid_steps = np.diff(resid, axis=1)
-        if resid_steps.shape[1]:
-            max_step = np.maximum(max_step, np.abs(resid_steps).max(axis=1))
-            step_medians.append(np.median(np.abs(resid_steps), axis=1))
+        resid = y - shift[:, None] - beta.T @ X.T
+        steps = np.diff(resid if previous is None else np.concatenate([previous, resid], axis=1), axis=1)
         previous = resid[:, -1:]
-    robust_noise = _MAD_TO_SD * np.median(np.array(step_medians), axis=0) / np.sqrt(2)
+        if steps.shape[1]:
+            max_step = np.maximum(max_step, np.abs(steps).max(axis=1))
+            n_blocks = steps.shape[1] // STEP_BLOCK
+            if n_blocks:
+                blocks = steps[:, : n_blocks * STEP_BLOCK].reshape(n_ch, n_blocks, STEP_BLOCK)
+                block_rms.append(np.sqrt(np.mean(blocks**2, axis=2)))
+    # the median over blocks ignores the few blocks a jump or a spike falls in; a step of
+    # white noise has sd sqrt(2) sigma
+    robust_noise = (np.median(np.concatenate(block_rms, axis=1), axis=1) if block_rms else noise * np.sqrt(2)) / np.sqrt(2)
 
     C = scipy.linalg.cho_solve(cho, np.eye(n_reg))[:2, :2]  # covariance of (sin, cos) per unit noise^2
     ab = beta[:2].T  # (n_ch, 2)
