@@ -243,8 +243,7 @@ def calibrate_amplitudes(
             sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss,
         )
         fitted = solver.geometry
-        n_rot = len(nominal.shape.rotations)
-        pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, n_rot, fitted.sensors.gains)
+        pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, fitted.sensors.gains)
         fitted_centers = fitted.coil_centers(cal)
         fitted_normals = fitted.pose.rotate(cal.normals)
         iterations = solver.nit
@@ -284,7 +283,7 @@ def calibrate_amplitudes(
     centers = motion.apply(fitted_centers)
     coil_normals = motion.rotate(fitted_normals)
 
-    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, channel_mask, coil_mask, n_params=6 * int(channel_mask.sum()) + int(coil_mask.sum()) - 1)
+    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, channel_mask, coil_mask, n_params=int(np.sum(6 + nominal.twist[channel_mask])) + int(coil_mask.sum()) - 1)
     displacement = np.linalg.norm(out.sensors.positions - nominal.positions, axis=1)
     helmet_center, _ = fit_sphere(nominal.positions)
     cal_center = out.pose.apply(cal.positions.mean(axis=0))
@@ -312,6 +311,9 @@ def calibrate_amplitudes(
                 name=name,
                 position=tuple(out.sensors.positions[i]),
                 normal=tuple(out.sensors.normals[i]),
+                ex=tuple(out.sensors.rotations[i, :, 0]),
+                ey=tuple(out.sensors.rotations[i, :, 1]),
+                coil_type=nominal.coil_types[i],
                 gain=float(out.sensors.gains[i]),
                 position_sd=_finite_or_none(pos_sd[i]) if channel_mask[i] else None,
                 normal_sd=_finite_or_none(nrm_sd[i]) if channel_mask[i] else None,

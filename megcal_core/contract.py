@@ -14,6 +14,8 @@ import math
 from datetime import datetime
 from typing import Annotated, Literal
 
+import numpy as np
+
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -53,19 +55,83 @@ class _Model(BaseModel):
 # Inputs
 
 
+# MNE-Python coil types that megcal models, and what each one is.
+COIL_TYPES = {
+    3012: "planar_gradiometer",  # Vectorview planar gradiometer T1
+    3013: "planar_gradiometer",  # Vectorview planar gradiometer T2
+    3014: "planar_gradiometer",  # Vectorview planar gradiometer T3
+    3022: "magnetometer",  # Vectorview magnetometer T1
+    3023: "magnetometer",  # Vectorview magnetometer T2
+    3024: "magnetometer",  # Vectorview magnetometer T3
+    4001: "magnetometer",  # Magnes WH2500 magnetometer
+    5001: "axial_gradiometer",  # CTF axial gradiometer
+    6001: "axial_gradiometer",  # MIT KIT gradiometer
+    7001: "axial_gradiometer",  # BabySQUID gradiometer
+    8001: "magnetometer",  # QuSpin OPM Gen1
+    8101: "magnetometer",  # FieldLine OPM Gen1
+}
+SensorKind = Literal["magnetometer", "planar_gradiometer", "axial_gradiometer"]
+
+
 class Channel(_Model):
     """One sensor channel at its nominal room-temperature geometry.
 
-    ``position`` (m) and ``normal`` are in the helmet frame; the normal points
-    out of the helmet and is normalised on input. ``gain`` is the nominal
-    sensitivity, dimensionless.
+    ``position`` (m) and the orientation are in the helmet frame. The
+    orientation is the sensor's local frame ``ex, ey, ez`` (as in MNE's
+    ``loc``), or ``normal`` alone, the short form for a sensor symmetric about
+    its normal; ``ez`` is the normal, pointing out of the helmet. Vectors are
+    normalised on input. ``coil_type`` is MNE's code and fixes the integration
+    points; without it a channel is a point magnetometer. ``gain`` is the
+    nominal sensitivity, dimensionless. A magnetometer reads tesla, a planar
+    gradiometer T/m, an axial gradiometer tesla.
     """
 
     name: ChannelName
     position: Vector3
-    normal: UnitVector3
-    kind: Literal["magnetometer"] = "magnetometer"
+    normal: UnitVector3 | None = None
+    ex: UnitVector3 | None = None
+    ey: UnitVector3 | None = None
+    ez: UnitVector3 | None = None
+    coil_type: int | None = None
+    kind: SensorKind | None = None
     gain: PositiveFloat = 1.0
+
+    @model_validator(mode="after")
+    def _orientation(self) -> Channel:
+        frame = (self.ex, self.ey, self.ez)
+        if any(v is not None for v in frame):
+            if any(v is None for v in frame):
+                raise ValueError("give all of ex, ey and ez, or the normal alone")
+            F = np.array(frame)
+            if np.max(np.abs(F @ F.T - np.eye(3))) > 1e-4 or np.linalg.det(F) < 0:
+                raise ValueError("ex, ey, ez must be orthonormal and right-handed")
+            if self.normal is not None and float(np.dot(self.normal, self.ez)) < 1 - 1e-8:
+                raise ValueError("normal and ez disagree; give one of them")
+        elif self.normal is None:
+            raise ValueError("give the orientation: a normal, or the frame ex, ey, ez")
+        if self.coil_type is not None:
+            if self.coil_type not in COIL_TYPES:
+                known = ", ".join(map(str, sorted(COIL_TYPES)))
+                raise ValueError(f"coil_type {self.coil_type} is not one megcal models; known: {known}")
+            if self.kind is not None and self.kind != COIL_TYPES[self.coil_type]:
+                raise ValueError(f"kind {self.kind!r} contradicts coil_type {self.coil_type}, a {COIL_TYPES[self.coil_type]}")
+        elif self.kind not in (None, "magnetometer"):
+            raise ValueError(f"a {self.kind} needs its coil_type, which fixes its integration points")
+        if self.resolved_kind == "planar_gradiometer" and self.ex is None:
+            raise ValueError("a planar gradiometer needs its full frame ex, ey, ez: it is not symmetric about its normal")
+        return self
+
+    @property
+    def resolved_normal(self) -> Vector3:
+        """The normal: ``ez`` when the frame is given, else ``normal``."""
+        return self.ez if self.ez is not None else self.normal
+
+    @property
+    def resolved_kind(self) -> str:
+        """The sensor kind, from ``coil_type`` when given."""
+        if self.coil_type is not None:
+            return COIL_TYPES[self.coil_type]
+        return self.kind or "magnetometer"
 
 
 class Device(_Model):
@@ -104,8 +170,6 @@ class Calibrator(_Model):
 
     @model_validator(mode="after")
     def _not_collinear(self) -> Calibrator:
-        import numpy as np
-
         pos = np.array([c.position for c in self.coils])
         centred = pos - pos.mean(axis=0)
         sv = np.linalg.svd(centred, compute_uv=False)
@@ -149,6 +213,7 @@ class Session(_Model):
 class ChannelGeometry(_Model):
     """A calibrated channel, in the output helmet frame.
 
+    ``ex, ey, normal`` is its local frame (``normal`` is ``ez``).
     ``position_sd`` (m) is the root of the trace of the 3x3 position
     covariance, the RMS length of the position error; ``normal_sd`` (rad) is
     the RMS angle of the normal's error; ``gain_sd`` is dimensionless.
@@ -157,6 +222,9 @@ class ChannelGeometry(_Model):
     name: str
     position: Vector3
     normal: Vector3
+    ex: Vector3 | None = None
+    ey: Vector3 | None = None
+    coil_type: int | None = None
     gain: FiniteFloat
     position_sd: FiniteFloat | None
     normal_sd: FiniteFloat | None

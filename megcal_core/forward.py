@@ -78,7 +78,7 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
     """
     q = np.asarray(moments, float)
     d, u, inv_r3, inv_r5, ud, r2 = _geometry(sensors, centers)
-    w = sensors.shape.weights[None, :, None] * sensors.gains[:, None, None]  # (N, P, 1)
+    w = sensors.weights[:, :, None] * sensors.gains[:, None, None]  # (N, P, 1)
     qd = np.einsum("kc,npkc->npk", q, d)
     uq = np.einsum("npc,kc->npk", u, q)
     along = 3 * ud * qd * inv_r5 - uq * inv_r3  # u . B / (mu0/4pi)
@@ -101,10 +101,9 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
     B = 3 * (qd * inv_r5)[..., None] * d - inv_r3[..., None] * q
     R = sensors.rotations
     B_local = np.einsum("nab,npka->npkb", R, B)
-    g_local = np.einsum("nab,npka->npkb", R, grad)
-    v = sensors.shape.directions[None, :, None, :]
-    p = sensors.shape.points[None, :, None, :]
-    turn = np.cross(v, B_local) + np.cross(p, g_local)
+    turn = np.cross(sensors.directions[:, :, None, :], B_local)
+    if np.any(sensors.points):
+        turn += np.cross(sensors.points[:, :, None, :], np.einsum("nab,npka->npkb", R, grad))
     d_rotation = MU0_OVER_4PI * np.einsum("npk,npkc->nkc", w, turn)
     return CoilFields(value, d_position, d_rotation, d_moment)
 
@@ -138,6 +137,6 @@ def dipole_leadfield(sensors: SensorArray, centers) -> np.ndarray:
         T per A m^2.
     """
     d, u, inv_r3, inv_r5, ud, _ = _geometry(sensors, centers)
-    w = sensors.shape.weights[None, :, None] * sensors.gains[:, None, None]
+    w = sensors.weights[:, :, None] * sensors.gains[:, None, None]
     lead = 3 * (ud * inv_r5)[..., None] * d - inv_r3[..., None] * u[:, :, None, :]
     return MU0_OVER_4PI * np.einsum("npk,npkc->knc", w, lead)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .forward import coil_fields, dipole_field, dipole_leadfield
-from .frames import frame_from_normal, kabsch
+from .frames import frame_from_normal, kabsch, rotvec_to_matrix
 from .model import CalibratorModel, Pose
 from .sensors import SensorArray
 
@@ -86,12 +86,7 @@ def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -
     M = np.asarray(amplitudes, float)
     if sensor_mask is not None:
         keep = np.asarray(sensor_mask, bool)
-        sensors = sensors.replace(
-            names=tuple(n for n, k in zip(sensors.names, keep) if k),
-            positions=sensors.positions[keep],
-            rotations=sensors.rotations[keep],
-            gains=sensors.gains[keep],
-        )
+        sensors = sensors.subset(keep)
         M = M[keep]
     grid = helmet_grid(sensors) if grid is None else grid
     Q, resid = _dipole_residual(dipole_leadfield(sensors, grid), M)
@@ -162,6 +157,12 @@ def sensor_starts(
 ) -> SensorArray:
     """Start each sensor at the best candidate position in a box around its nominal one.
 
+    A point magnetometer reads ``m . B(x)`` with ``m = gain * normal``: at
+    each candidate ``x`` the best ``m`` is a 3x3 linear solve, whatever the
+    normal. Any other sensor is linearised in a rotation ``delta`` of its
+    nominal frame: its reading ``gain * (y0 + D delta)`` is linear in
+    ``(gain, gain * delta)``.
+
     Parameters
     ----------
     sensors : SensorArray
@@ -180,21 +181,37 @@ def sensor_starts(
     Returns
     -------
     starts : SensorArray
-        Positions, normals and gains of the best candidate of each sensor;
-        a sensor whose best normal points into the helmet keeps it (and the
-        quality checks flag it).
+        Positions, orientations and gains of the best candidate of each
+        sensor; a sensor whose best normal points into the helmet keeps it
+        (and the quality checks flag it).
     """
     w = 1.0 / np.asarray(sigma, float) ** 2
     M = np.where(w > 0, np.asarray(amplitudes, float), 0.0)
     if coil_mask is not None:
         w = w * np.asarray(coil_mask, bool)[None, :]
+    axis = np.linspace(-span, span, n_per_axis)
+    offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    point = np.all(sensors.points == 0, axis=(1, 2)) & (np.count_nonzero(sensors.weights, axis=1) == 1)
+    positions = sensors.positions.copy()
+    rotations = sensors.rotations.copy()
+    gains = sensors.gains.copy()
+    if point.any():
+        sub = sensors.subset(point)
+        x, R, g = _point_starts(sub, M[point], w[point], centers, moments, offsets, n_coils)
+        positions[point], rotations[point], gains[point] = x, R, g
+    if (~point).any():
+        sub = sensors.subset(~point)
+        x, R, g = _frame_starts(sub, M[~point], w[~point], centers, moments, offsets)
+        positions[~point], rotations[~point], gains[~point] = x, R, g
+    return sensors.replace(positions=positions, rotations=rotations, gains=gains)
+
+
+def _point_starts(sensors, M, w, centers, moments, offsets, n_coils):
     # each sensor's strongest coils locate it; the joint fit then uses them all
     n_use = min(n_coils, M.shape[1])
     strongest = np.argsort(-np.abs(M) * np.sqrt(w), axis=1)[:, :n_use]
     M = np.take_along_axis(M, strongest, axis=1)
     w = np.take_along_axis(w, strongest, axis=1)
-    axis = np.linspace(-span, span, n_per_axis)
-    offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
     # field vector of each sensor's coils at each of its candidate points: (N, C, n_use, 3)
     x = sensors.positions[:, None, :] + offsets[None, :, :]
     B = dipole_field(x, centers[strongest][:, None], moments[strongest][:, None])
@@ -209,8 +226,40 @@ def sensor_starts(
     gain = np.linalg.norm(m_best, axis=1)
     seen = gain > 0  # a sensor with no usable data keeps its nominal geometry
     normal = np.where(seen[:, None], m_best / np.where(seen, gain, 1.0)[:, None], sensors.normals)
-    return sensors.replace(
-        positions=np.where(seen[:, None], x[idx, best], sensors.positions),
-        rotations=frame_from_normal(normal),
-        gains=np.where(seen, gain, sensors.gains),
+    return (
+        np.where(seen[:, None], x[idx, best], sensors.positions),
+        frame_from_normal(normal),
+        np.where(seen, gain, sensors.gains),
+    )
+
+
+def _frame_starts(sensors, M, w, centers, moments, offsets, max_angle=0.4):
+    N, C = len(sensors), len(offsets)
+    # every candidate of every sensor as one sensor array, nominal frame and unit gain
+    expanded = sensors.repeat(C).replace(
+        positions=(sensors.positions[:, None, :] + offsets[None]).reshape(-1, 3), gains=np.ones(N * C)
+    )
+    f = coil_fields(expanded, centers, moments, jacobian=True)
+    twist = expanded.twist.astype(float)
+    D = f.d_rotation * np.stack([np.ones_like(twist), np.ones_like(twist), twist], axis=-1)[:, None, :]
+    X = np.concatenate([f.value[..., None], D], axis=-1).reshape(N, C, -1, 4)  # (N, C, K, 4)
+    Xw_t = (X * w[:, None, :, None]).transpose(0, 1, 3, 2)
+    A = Xw_t @ X + 1e-300 * np.eye(4)
+    A[..., 3, 3] += (1 - twist.reshape(N, C)) * np.maximum(np.trace(A, axis1=2, axis2=3) / 4, 1e-300)
+    b = (Xw_t @ M[:, None, :, None])[..., 0]
+    c = np.linalg.solve(A, b[..., None])[..., 0]
+    cost = np.sum(w * M**2, axis=1)[:, None] - np.sum(b * c, axis=-1)
+    best = np.argmin(cost, axis=1)
+    idx = np.arange(N)
+    c_best = c[idx, best]
+    gain = c_best[:, 0]
+    seen = gain > 0
+    delta = c_best[:, 1:] / np.where(seen, gain, 1.0)[:, None]
+    angle = np.linalg.norm(delta, axis=1)
+    delta *= np.minimum(1.0, max_angle / np.maximum(angle, 1e-300))[:, None]
+    positions = expanded.positions.reshape(N, C, 3)[idx, best]
+    return (
+        np.where(seen[:, None], positions, sensors.positions),
+        np.where(seen[:, None, None], sensors.rotations @ rotvec_to_matrix(np.where(seen[:, None], delta, 0.0)), sensors.rotations),
+        np.where(seen, gain, sensors.gains),
     )

@@ -86,5 +86,4 @@ def cramer_rao(truth: Geometry, calibrator: CalibratorModel, sigma, *, sensor_ma
     bound : CramerRaoBound
     """
     blocks, _ = covariance(truth, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask)
-    n_rot = len(truth.sensors.shape.rotations)
-    return CramerRaoBound(*standard_deviations(blocks, n_rot, truth.sensors.gains))
+    return CramerRaoBound(*standard_deviations(blocks, truth.sensors.gains))

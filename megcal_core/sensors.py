@@ -1,51 +1,101 @@
 """Sensors as weighted integration points in their own local frame.
 
-A sensor is a position ``r`` and a rotation ``R`` (its local frame in the
-helmet frame, third axis along the normal) plus a set of integration points,
-each with a local position ``p_j`` (m), a local direction ``v_j`` and a weight
-``w_j``, the way MNE-Python's ``coil_def.dat`` describes coils. Its reading is
+A sensor is a position ``r`` and a rotation ``R`` (its local frame ``ex, ey,
+ez`` in the helmet frame, ``ez`` along the normal) plus a set of integration
+points, each with a local position ``p_j`` (m), a local direction ``v_j`` and
+a weight ``w_j``, as MNE-Python's ``coil_def.dat`` defines them. Its reading is
 
     y = gain * sum_j w_j (R v_j) . B(r + R p_j)
 
-A point magnetometer is one point at the origin along the local z axis.
-Finite magnetometers and gradiometers only add points; the forward model and
-the solvers do not change.
+A point magnetometer is one point at the origin along ``ez``. A planar
+gradiometer's weights are +-1/baseline, so it reads T/m. Sensors of different
+shapes share one array: shorter point lists are padded with zero weights.
+
+What the data can see of each kind:
+
+- magnetometers (point, finite, OPM) and axial gradiometers are symmetric, or
+  nearly so, about their normal: position, normal (two angles) and gain are
+  calibrated; the twist about the normal is not observable and keeps its
+  nominal value;
+- planar gradiometers are not: position, the full orientation (three
+  angles) and gain are calibrated.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from .contract import Device
+from .contract import COIL_TYPES, Device
 from .frames import frame_from_normal
+
+ACCURACIES = {"point": 0, "normal": 1, "accurate": 2}
 
 
 @dataclass(frozen=True)
 class SensorShape:
     """The integration points of one kind of sensor, in its local frame.
 
-    ``rotations`` lists which local rotation axes change its reading: a point
-    magnetometer does not see a rotation about its own normal.
+    ``twist`` says whether a rotation about its own normal changes its reading.
     """
 
     name: str
+    kind: str
     points: np.ndarray  # (P, 3) m
     directions: np.ndarray  # (P, 3) unit
     weights: np.ndarray  # (P,)
-    rotations: tuple[int, ...]
+    twist: bool
 
 
 POINT_MAGNETOMETER = SensorShape(
-    name="magnetometer",
+    name="point magnetometer",
+    kind="magnetometer",
     points=np.zeros((1, 3)),
     directions=np.array([[0.0, 0.0, 1.0]]),
     weights=np.ones(1),
-    rotations=(0, 1),
+    twist=False,
 )
 
-SHAPES = {"magnetometer": POINT_MAGNETOMETER}
+
+@functools.lru_cache(maxsize=None)
+def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
+    """The integration points MNE-Python defines for a coil type.
+
+    Parameters
+    ----------
+    coil_type : int
+        MNE's coil code, e.g. 3012 (Vectorview planar gradiometer).
+    accuracy : {"point", "normal", "accurate"}
+        Which of MNE's definitions; the most accurate one available up to
+        this level is used.
+
+    Returns
+    -------
+    shape : SensorShape
+    """
+    if coil_type not in COIL_TYPES:
+        raise ValueError(f"coil_type {coil_type} is not one megcal models; known: {sorted(COIL_TYPES)}")
+    if accuracy not in ACCURACIES:
+        raise ValueError(f"accuracy must be one of {list(ACCURACIES)}; got {accuracy!r}")
+    # MNE reads its coil_def.dat only through this private helper; there is no public one
+    from mne.forward._make_forward import _read_coil_defs
+
+    defs = [d for d in _read_coil_defs(verbose=False) if int(d["coil_type"]) == coil_type]
+    usable = [d for d in defs if d["accuracy"] <= ACCURACIES[accuracy]]
+    if not usable:
+        raise ValueError(f"MNE defines no {accuracy} integration points for coil_type {coil_type}")
+    d = max(usable, key=lambda d: d["accuracy"])
+    kind = COIL_TYPES[coil_type]
+    return SensorShape(
+        name=d["desc"].strip('"').split(" size")[0].strip(),
+        kind=kind,
+        points=np.array(d["rmag"], float),
+        directions=np.array(d["cosmag"], float),
+        weights=np.array(d["w"], float),
+        twist=kind == "planar_gradiometer",
+    )
 
 
 @dataclass(frozen=True)
@@ -58,17 +108,28 @@ class SensorArray:
     positions : ndarray, shape (n_sensors, 3)
         Sensor origins (m).
     rotations : ndarray, shape (n_sensors, 3, 3)
-        Local frames; the third column is the normal.
+        Local frames; the columns are ``ex, ey, ez`` and ``ez`` is the normal.
     gains : ndarray, shape (n_sensors,)
-    shape : SensorShape
-        The integration points, shared by every sensor of the array.
+    points, directions : ndarray, shape (n_sensors, n_points, 3)
+        Integration points (m) and their directions, in each local frame.
+    weights : ndarray, shape (n_sensors, n_points)
+        Zero for padding.
+    twist : ndarray of bool, shape (n_sensors,)
+        Whether a rotation about the normal is observable.
+    kinds : tuple of str
+    coil_types : tuple of (int | None)
     """
 
     names: tuple[str, ...]
     positions: np.ndarray
     rotations: np.ndarray
     gains: np.ndarray
-    shape: SensorShape
+    points: np.ndarray
+    directions: np.ndarray
+    weights: np.ndarray
+    twist: np.ndarray
+    kinds: tuple[str, ...]
+    coil_types: tuple
 
     @property
     def normals(self) -> np.ndarray:
@@ -78,28 +139,76 @@ class SensorArray:
         return len(self.names)
 
     @classmethod
-    def from_device(cls, device: Device) -> SensorArray:
-        """The nominal sensor array of a device."""
-        kinds = {c.kind for c in device.channels}
-        if len(kinds) != 1:
-            raise ValueError(f"one sensor kind per device is supported for now; got {sorted(kinds)}")
-        normals = np.array([c.normal for c in device.channels])
+    def from_shapes(cls, names, positions, rotations, gains, shapes, coil_types=None) -> SensorArray:
+        """Build an array from one :class:`SensorShape` per sensor."""
+        n_points = max(len(s.weights) for s in shapes)
+        points = np.zeros((len(shapes), n_points, 3))
+        directions = np.zeros((len(shapes), n_points, 3))
+        weights = np.zeros((len(shapes), n_points))
+        for i, s in enumerate(shapes):
+            p = len(s.weights)
+            points[i, :p], directions[i, :p], weights[i, :p] = s.points, s.directions, s.weights
+            directions[i, p:] = (0.0, 0.0, 1.0)
         return cls(
-            names=tuple(c.name for c in device.channels),
-            positions=np.array([c.position for c in device.channels]),
-            rotations=frame_from_normal(normals),
-            gains=np.array([c.gain for c in device.channels]),
-            shape=SHAPES[kinds.pop()],
+            names=tuple(names),
+            positions=np.asarray(positions, float),
+            rotations=np.asarray(rotations, float),
+            gains=np.asarray(gains, float),
+            points=points,
+            directions=directions,
+            weights=weights,
+            twist=np.array([s.twist for s in shapes]),
+            kinds=tuple(s.kind for s in shapes),
+            coil_types=tuple(coil_types) if coil_types is not None else (None,) * len(shapes),
+        )
+
+    @classmethod
+    def from_device(cls, device: Device, accuracy: str = "accurate") -> SensorArray:
+        """The nominal sensor array of a device.
+
+        Channels with a ``coil_type`` take MNE's integration points at
+        ``accuracy``; channels without one are point magnetometers.
+        """
+        chs = device.channels
+        rotations = []
+        for c in chs:
+            if c.ex is not None:
+                rotations.append(np.column_stack([c.ex, c.ey, c.ez]))
+            else:
+                rotations.append(frame_from_normal(np.array(c.resolved_normal)))
+        shapes = [POINT_MAGNETOMETER if c.coil_type is None else mne_shape(c.coil_type, accuracy) for c in chs]
+        return cls.from_shapes(
+            [c.name for c in chs],
+            [c.position for c in chs],
+            rotations,
+            [c.gain for c in chs],
+            shapes,
+            [c.coil_type for c in chs],
         )
 
     def replace(self, **changes) -> SensorArray:
-        fields = {k: getattr(self, k) for k in ("names", "positions", "rotations", "gains", "shape")}
-        fields.update(changes)
-        return SensorArray(**fields)
+        return replace(self, **changes)
+
+    def subset(self, mask) -> SensorArray:
+        """The sensors where ``mask`` is true."""
+        m = np.asarray(mask, bool)
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = tuple(x for x, k in zip(v, m) if k) if isinstance(v, tuple) else v[m]
+        return SensorArray(**out)
+
+    def repeat(self, count: int) -> SensorArray:
+        """Each sensor ``count`` times in a row."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = tuple(x for x in v for _ in range(count)) if isinstance(v, tuple) else np.repeat(v, count, axis=0)
+        return SensorArray(**out)
 
     def integration_points(self):
         """Global positions (N, P, 3) and directions (N, P, 3) of every point."""
         R = self.rotations
-        x = self.positions[:, None, :] + np.einsum("nab,pb->npa", R, self.shape.points)
-        u = np.einsum("nab,pb->npa", R, self.shape.directions)
+        x = self.positions[:, None, :] + np.einsum("nab,npb->npa", R, self.points)
+        u = np.einsum("nab,npb->npa", R, self.directions)
         return x, u

@@ -12,10 +12,11 @@ from megcal_core.sensors import POINT_MAGNETOMETER, SensorArray, SensorShape
 # point magnetometer leaves at zero.
 TWO_POINT = SensorShape(
     "two-point",
+    "planar_gradiometer",
     np.array([[0.0, 0.0, 0.0], [0.01, 0.005, 0.002]]),
     np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 0.95]]) / np.linalg.norm([[0, 0, 1.0], [0.3, 0, 0.95]], axis=1)[:, None],
     np.array([1.0, -0.7]),
-    (0, 1, 2),
+    True,
 )
 
 
@@ -23,8 +24,8 @@ TWO_POINT = SensorShape(
 def setup(request, rng):
     pos = rng.normal(size=(5, 3))
     pos = 0.11 * pos / np.linalg.norm(pos, axis=1, keepdims=True)
-    sensors = SensorArray(
-        tuple("abcde"), pos, frame_from_normal(pos / 0.11), rng.uniform(0.9, 1.1, 5), request.param
+    sensors = SensorArray.from_shapes(
+        tuple("abcde"), pos, frame_from_normal(pos / 0.11), rng.uniform(0.9, 1.1, 5), [request.param] * 5
     )
     return sensors, rng.normal(size=(4, 3)) * 0.03, rng.normal(size=(4, 3)) * 1e-7
 
@@ -57,7 +58,7 @@ def test_derivatives_match_central_differences(setup):
 
 def test_point_magnetometer_does_not_see_rotation_about_its_normal(rng):
     pos = 0.11 * np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
-    sensors = SensorArray(("a", "b"), pos, frame_from_normal(pos / 0.11), np.ones(2), POINT_MAGNETOMETER)
+    sensors = SensorArray.from_shapes(("a", "b"), pos, frame_from_normal(pos / 0.11), np.ones(2), [POINT_MAGNETOMETER] * 2)
     d_rot = coil_fields(sensors, rng.normal(size=(4, 3)) * 0.03, rng.normal(size=(4, 3)) * 1e-7, jacobian=True).d_rotation
     # exactly zero up to rounding: the normal is the rotation axis
     assert np.abs(d_rot[..., 2]).max() <= 1e-12 * np.abs(d_rot).max()
@@ -68,7 +69,7 @@ def test_leadfield_and_field_vectors_agree_with_readings(setup):
     value = coil_fields(sensors, c, q).value
     lead = dipole_leadfield(sensors, c)  # (K, N, 3)
     np.testing.assert_allclose(np.einsum("knc,kc->nk", lead, q), value, rtol=1e-12)
-    if sensors.shape is POINT_MAGNETOMETER:
+    if not sensors.twist.any():
         B = dipole_field(sensors.positions, c, q)  # (N, K, 3)
         np.testing.assert_allclose(
             sensors.gains[:, None] * np.einsum("nkc,nc->nk", B, sensors.normals), value, rtol=1e-12

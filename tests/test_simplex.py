@@ -9,7 +9,7 @@ import pytest
 from megcal_core import initial
 from megcal_core.metrics import sensor_errors
 from megcal_core.model import CalibratorModel, Geometry, predict
-from megcal_core.sensors import POINT_MAGNETOMETER, SensorArray
+from megcal_core.sensors import SensorArray
 from megcal_core.simulate import simulate_session
 from megcal_core.solvers.simplex import _sphere_rotation, solve_simplex
 
@@ -181,7 +181,6 @@ def test_validation(kwargs, match):
 
 def test_rejects_shapes_that_see_the_twist_about_the_normal():
     sim, cal, init = _case(40, 6)
-    twisting = dataclasses.replace(POINT_MAGNETOMETER, name="twisting", rotations=(0, 1, 2))
-    bad = dataclasses.replace(init, sensors=init.sensors.replace(shape=twisting))
-    with pytest.raises(ValueError, match="rotation about its normal"):
+    bad = dataclasses.replace(init, sensors=init.sensors.replace(twist=np.ones(len(init.sensors), bool)))
+    with pytest.raises(ValueError, match="rotation about their normal"):
         solve_simplex(sim.amplitudes, 1.0, cal, bad)

@@ -1,7 +1,7 @@
 """Joint weighted least squares over all sensors and coil intensities (Levenberg-Marquardt).
 
 Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the six
-parameters of sensor ``i`` (position, two rotations of the normal, log-gain)
+parameters of sensor ``i`` (position, rotations of its frame, log-gain)
 and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
 shaped: one small block per sensor and one dense block for the intensities.
 Each step eliminates the sensor blocks (Schur complement) and solves only the
@@ -37,9 +37,10 @@ class LMResult:
     ----------
     geometry : Geometry
         The solution, in the gauge of the initial calibrator pose.
-    sensor_covariance : ndarray, shape (n_sensors, n_params, n_params)
+    sensor_covariance : ndarray, shape (n_sensors, 7, 7)
         Covariance of each sensor's tangent parameters ``(dr_x, dr_y, dr_z,
-        rotations..., d log gain)``; NaN for sensors left out of the fit.
+        rotation about ex, ey, ez, d log gain)``; NaN for sensors left out of
+        the fit; the twist entry is meaningless where it is not observable.
     log_intensity_covariance : ndarray, shape (n_coils, n_coils)
     residual : ndarray, shape (n_sensors, n_coils)
         Whitened residuals ``(M - model) / sigma``; zero where masked.
@@ -105,11 +106,17 @@ def _robust_cost(e, loss, f_scale):
     return float(f_scale**2 * np.sum(np.log1p(a2)))
 
 
-def _jacobian_columns(fields, rotations):
-    """Per sensor and coil, the derivative with respect to the tangent parameters."""
-    return np.concatenate(
-        [fields.d_position, fields.d_rotation[..., list(rotations)], fields.value[..., None]], axis=-1
-    )
+N_PARAMS = 7  # per sensor: position (3), rotation about ex, ey, ez (3), log-gain
+TWIST = 5  # the parameter of the rotation about the normal
+
+
+def _jacobian_columns(fields, twist):
+    """Per sensor and coil, the derivative with respect to the tangent parameters.
+
+    The twist column is zero for sensors that cannot see a twist.
+    """
+    d_rotation = fields.d_rotation * np.stack([np.ones_like(twist), np.ones_like(twist), twist], axis=-1)[:, None, :]
+    return np.concatenate([fields.d_position, d_rotation, fields.value[..., None]], axis=-1)
 
 
 def _normal_blocks(J, y, r, sw, basis):
@@ -122,12 +129,17 @@ def _normal_blocks(J, y, r, sw, basis):
     return U, W, V, g_s, g_z
 
 
-def _regularise(U, sensor_mask):
-    """Keep sensor blocks invertible: identity for sensors out of the fit, a tiny ridge otherwise."""
+def _regularise(U, sensor_mask, twist):
+    """Keep sensor blocks invertible.
+
+    Identity for sensors out of the fit and for unobservable twists (their
+    steps are then exactly zero), and a tiny ridge otherwise.
+    """
     p = U.shape[-1]
     scale = np.trace(U, axis1=1, axis2=2) / p
     ridge = 1e-12 * np.where(scale > 0, scale, 1.0)
     U = U + ridge[:, None, None] * np.eye(p)
+    U[~twist, TWIST, TWIST] = 1.0
     U[~sensor_mask] = np.eye(p)
     return U
 
@@ -164,25 +176,22 @@ def schur_covariance(U, W, V):
     return blocks, Sinv
 
 
-def _apply_step(geometry, rotations, ds, dz, basis, sensor_mask):
+def _apply_step(geometry, ds, dz, basis, sensor_mask):
     sensors = geometry.sensors
-    n_rot = len(rotations)
     ds = np.where(sensor_mask[:, None], ds, 0.0)
-    w = np.zeros((len(sensors), 3))
-    w[:, list(rotations)] = ds[:, 3 : 3 + n_rot]
     sensors = sensors.replace(
         positions=sensors.positions + ds[:, :3],
-        rotations=sensors.rotations @ rotvec_to_matrix(w),
-        gains=sensors.gains * np.exp(ds[:, 3 + n_rot]),
+        rotations=sensors.rotations @ rotvec_to_matrix(ds[:, 3:6]),
+        gains=sensors.gains * np.exp(ds[:, 6]),
     )
     intensities = geometry.intensities * np.exp(basis @ dz)
     return replace(geometry, sensors=sensors, intensities=intensities)
 
 
-def _limit_step(ds, n_rot, max_translation, max_rotation):
+def _limit_step(ds, max_translation, max_rotation):
     """Shrink each sensor's step to at most the given translation (m) and rotation (rad)."""
     dr = np.linalg.norm(ds[:, :3], axis=1)
-    dw = np.linalg.norm(ds[:, 3 : 3 + n_rot], axis=1)
+    dw = np.linalg.norm(ds[:, 3:6], axis=1)
     scale = np.minimum(1.0, np.minimum(max_translation / np.maximum(dr, 1e-300), max_rotation / np.maximum(dw, 1e-300)))
     return ds * scale[:, None]
 
@@ -243,8 +252,7 @@ def solve_lm(
     coil_mask = np.ones(K, bool) if coil_mask is None else np.asarray(coil_mask, bool)
     data_mask = sensor_mask[:, None] & coil_mask[None, :]
     inv_sigma = np.where(data_mask, 1.0 / np.where(data_mask, sigma, 1.0), 0.0)
-    rotations = init.sensors.shape.rotations
-    n_rot = len(rotations)
+    twist = init.sensors.twist
     basis = _intensity_basis(coil_mask, fit_intensities)
 
     def evaluate(geometry, jacobian):
@@ -262,17 +270,17 @@ def solve_lm(
         rw = _robust_weights(e, loss, f_scale)
         cost = _robust_cost(e, loss, f_scale)
         sw = rw * inv_sigma**2
-        J = _jacobian_columns(fields, rotations)
+        J = _jacobian_columns(fields, twist)
         U, W, V, g_s, g_z = _normal_blocks(J, fields.value, M - fields.value, sw, basis)
-        U = _regularise(U, sensor_mask)
+        U = _regularise(U, sensor_mask, twist)
         diagU = np.einsum("npp->np", U)
         diagV = np.diag(V)
         while True:
             Ul = U + lam * diagU[..., None] * np.eye(U.shape[-1])
             Vl = V + lam * np.diag(diagV)
             ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
-            ds = _limit_step(ds, n_rot, max_translation, max_rotation)
-            trial = _apply_step(geometry, rotations, ds, dz, basis, sensor_mask)
+            ds = _limit_step(ds, max_translation, max_rotation)
+            trial = _apply_step(geometry, ds, dz, basis, sensor_mask)
             trial_fields, trial_e = evaluate(trial, True)
             nfev += 1
             trial_cost = _robust_cost(trial_e, loss, f_scale)
@@ -299,7 +307,7 @@ def solve_lm(
         fit_intensities=fit_intensities, weights=weights, fields=fields,
     )
     chi2 = float(np.sum((e * data_mask) ** 2))
-    n_params = int(sensor_mask.sum()) * (4 + n_rot) + basis.shape[1]
+    n_params = int(np.sum(6 + twist[sensor_mask])) + basis.shape[1]
     dof = int(data_mask.sum()) - n_params
     # never report less uncertainty than the noise implies; inflate when the model fits worse
     blocks = blocks * max(1.0, chi2 / max(dof, 1))
@@ -362,23 +370,24 @@ def covariance(
     if fields is None:
         fields = predict(geometry, calibrator, jacobian=True)
     basis = _intensity_basis(coil_mask, fit_intensities)
-    J = _jacobian_columns(fields, geometry.sensors.shape.rotations)
+    twist = geometry.sensors.twist
+    J = _jacobian_columns(fields, twist)
     U, W, V, _, _ = _normal_blocks(J, fields.value, np.zeros_like(fields.value), sw, basis)
-    blocks, Sinv = schur_covariance(_regularise(U, sensor_mask), W, V)
+    blocks, Sinv = schur_covariance(_regularise(U, sensor_mask, twist), W, V)
     blocks[~sensor_mask] = np.nan
     return blocks, basis @ Sinv @ basis.T
 
 
-def standard_deviations(sensor_blocks, n_rotations: int, gains):
+def standard_deviations(sensor_blocks, gains):
     """Per-sensor position sd (m), normal sd (rad) and gain sd from covariance blocks.
 
     The position sd is the root of the trace of the 3x3 position block, the
     RMS length of the position error; likewise the normal sd is the RMS angle
-    between true and estimated normal.
+    between true and estimated normal, from the rotations about ``ex`` and
+    ``ey`` (a twist about the normal leaves it in place).
     """
     C = np.asarray(sensor_blocks)
-    rot = slice(3, 3 + n_rotations)
     position = np.sqrt(np.trace(C[:, :3, :3], axis1=1, axis2=2))
-    normal = np.sqrt(np.trace(C[:, rot, rot], axis1=1, axis2=2))
-    gain = np.asarray(gains) * np.sqrt(C[:, -1, -1])
+    normal = np.sqrt(C[:, 3, 3] + C[:, 4, 4])
+    gain = np.asarray(gains) * np.sqrt(C[:, 6, 6])
     return position, normal, gain

@@ -158,18 +158,18 @@ def _spherical_frame(theta, phi):
     return np.stack([np.stack(c, axis=-1) for c in cols], axis=-1)
 
 
-def _sensor_points(shape, positions, theta, phi):
+def _sensor_points(points, directions, positions, theta, phi):
     """Integration points (..., P, 3) and directions (..., P, 3) of sensors with normal angles ``theta``, ``phi``."""
     R = _spherical_frame(theta, phi)
-    x = positions[..., None, :] + np.einsum("...ab,pb->...pa", R, shape.points)
-    u = np.einsum("...ab,pb->...pa", R, shape.directions)
+    x = positions[..., None, :] + np.einsum("...ab,...pb->...pa", R, points)
+    u = np.einsum("...ab,...pb->...pa", R, directions)
     return x, u
 
 
 def _unit_readings(x, u, weights, centers, moments):
     """Unit-gain readings (..., K) of sensors with points ``x``, directions ``u`` (..., P, 3)."""
     B = dipole_field(x, centers, moments)  # (..., P, K, 3)
-    return np.einsum("...pkc,...pc,p->...k", B, u, weights)
+    return np.einsum("...pkc,...pc,...p->...k", B, u, weights)
 
 
 def _nelder_mead(objective, n_position, n_angle, options):
@@ -194,10 +194,10 @@ def _validate(M, sigma, calibrator, init, sensor_mask, coil_mask, tol_displaceme
         )
     if len(init.intensities) != K:
         raise ValueError(f"init.intensities must have {K} entries, one per coil; got {len(init.intensities)}")
-    if 2 in init.sensors.shape.rotations:
+    if init.sensors.twist.any():
         raise ValueError(
-            f"sensor shape {init.sensors.shape.name!r} depends on the rotation about its normal; the paper's "
-            "five parameters per sensor (position, two angles) cannot describe it"
+            f"{int(init.sensors.twist.sum())} sensors (planar gradiometers) depend on the rotation about their "
+            "normal; the paper's five parameters per sensor (position, two angles) cannot describe them"
         )
     masks = []
     for name, mask, n, least in (("sensor_mask", sensor_mask, N, 3), ("coil_mask", coil_mask, K, 3)):
@@ -286,8 +286,7 @@ def solve_simplex(
         M, sigma, calibrator, init, sensor_mask, coil_mask, tol_displacement, max_sweeps, nm_options
     )
     options = {**NM_DEFAULTS, **(nm_options or {})}
-    shape = init.sensors.shape
-    weights = shape.weights
+    points, directions, weights = init.sensors.points, init.sensors.directions, init.sensors.weights
     sensors_idx = np.flatnonzero(sensor_mask)
     coils_idx = np.flatnonzero(coil_mask)
     Ma = M[np.ix_(sensors_idx, coils_idx)]  # the data every sum runs over
@@ -304,16 +303,16 @@ def solve_simplex(
 
     def model(pos, nrm, cen, cnrm):
         """``S I H`` of the active sensors and coils, shape (n_active_sensors, n_active_coils)."""
-        x, u = _sensor_points(shape, pos[sensors_idx], *unit_to_spherical(nrm[sensors_idx]))
+        x, u = _sensor_points(points[sensors_idx], directions[sensors_idx], pos[sensors_idx], *unit_to_spherical(nrm[sensors_idx]))
         q = calibrator.moments[coils_idx, None] * cnrm[coils_idx]
-        H = _unit_readings(x, u, weights, cen[coils_idx], q)
+        H = _unit_readings(x, u, weights[sensors_idx], cen[coils_idx], q)
         return gains[sensors_idx, None] * intensities[None, coils_idx] * H
 
     def rho_of(pos, nrm, cen, cnrm):
         return float(_correlation(Ma.ravel(), model(pos, nrm, cen, cnrm).ravel()))
 
     # Step 1: the sphere's six parameters, relative to the initial pose.
-    x_all, u_all = _sensor_points(shape, positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
+    x_all, u_all = _sensor_points(points[sensors_idx], directions[sensors_idx], positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
     scale_all = gains[sensors_idx, None] * intensities[None, coils_idx]
     p_act = calibrator.positions[coils_idx]
     q_act = unit_moments[coils_idx]
@@ -324,7 +323,7 @@ def solve_simplex(
 
     def sphere_objective(v):
         pose = sphere_pose(v)
-        H = _unit_readings(x_all, u_all, weights, pose.apply(p_act), pose.rotate(q_act))
+        H = _unit_readings(x_all, u_all, weights[sensors_idx], pose.apply(p_act), pose.rotate(q_act))
         return -float(_correlation(Ma.ravel(), (scale_all * H).ravel()))
 
     v, n, ok = _nelder_mead(sphere_objective, 3, 3, options)
@@ -348,24 +347,24 @@ def solve_simplex(
             theta0, phi0 = unit_to_spherical(normals[i])
             r0 = positions[i]
 
-            def sensor_objective(v, r0=r0, theta0=theta0, phi0=phi0, M_i=M_i):
-                x, u = _sensor_points(shape, r0 + LENGTH_SCALE * v[:3], theta0 + v[3], phi0 + v[4])
-                return -float(_correlation(M_i, I_act * _unit_readings(x, u, weights, c_act, q_act)))
+            def sensor_objective(v, r0=r0, theta0=theta0, phi0=phi0, M_i=M_i, i=i):
+                x, u = _sensor_points(points[i], directions[i], r0 + LENGTH_SCALE * v[:3], theta0 + v[3], phi0 + v[4])
+                return -float(_correlation(M_i, I_act * _unit_readings(x, u, weights[i], c_act, q_act)))
 
             v, n, ok = _nelder_mead(sensor_objective, 3, 2, options)
             nfev += n
             nm_failures += not ok
             positions[i] = r0 + LENGTH_SCALE * v[:3]
             normals[i] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
-            x, u = _sensor_points(shape, positions[i], theta0 + v[3], phi0 + v[4])
-            gains[i] = _closed_form_scale(M_i, I_act * _unit_readings(x, u, weights, c_act, q_act))
+            x, u = _sensor_points(points[i], directions[i], positions[i], theta0 + v[3], phi0 + v[4])
+            gains[i] = _closed_form_scale(M_i, I_act * _unit_readings(x, u, weights[i], c_act, q_act))
 
         displacement = float(np.max(np.linalg.norm(positions[sensors_idx] - previous, axis=1)))
         displacement_history.append(displacement)
 
         # Steps 2c-2d: each coil against all active sensors.
         if fit_coils:
-            x_all, u_all = _sensor_points(shape, positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
+            x_all, u_all = _sensor_points(points[sensors_idx], directions[sensors_idx], positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
             S_act = gains[sensors_idx]
             for k in coils_idx:
                 M_k = M[sensors_idx, k]
@@ -374,7 +373,7 @@ def solve_simplex(
 
                 def coil_objective(v, c0=c0, theta0=theta0, phi0=phi0, M_k=M_k, k=k):
                     q = calibrator.moments[k] * spherical_to_unit(theta0 + v[3], phi0 + v[4])
-                    H = _unit_readings(x_all, u_all, weights, (c0 + LENGTH_SCALE * v[:3])[None], q[None])[:, 0]
+                    H = _unit_readings(x_all, u_all, weights[sensors_idx], (c0 + LENGTH_SCALE * v[:3])[None], q[None])[:, 0]
                     return -float(_correlation(M_k, S_act * H))
 
                 v, n, ok = _nelder_mead(coil_objective, 3, 2, options)
@@ -383,7 +382,7 @@ def solve_simplex(
                 centers[k] = c0 + LENGTH_SCALE * v[:3]
                 coil_normals[k] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
                 q = calibrator.moments[k] * coil_normals[k]
-                H = _unit_readings(x_all, u_all, weights, centers[k][None], q[None])[:, 0]
+                H = _unit_readings(x_all, u_all, weights[sensors_idx], centers[k][None], q[None])[:, 0]
                 intensities[k] = _closed_form_scale(M_k, S_act * H)
 
         rho_history.append(rho_of(positions, normals, centers, coil_normals))
