@@ -70,7 +70,7 @@ def bench_hostile(n_sensors=306, seed=3):
     result = calibrate(sim.device, sim.calibrator, sim.session, recordings)
     seconds = time.perf_counter() - t
     good = result.channel_mask
-    sigma = np.full(result.sigma.shape, sim.amplitude_sigma())
+    sigma = sim.amplitude_sigma()
     crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), sigma, sensor_mask=good, coil_mask=result.coil_mask)
     doc = result.document
     samples = sum(r.size for r in recordings)

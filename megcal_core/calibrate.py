@@ -109,6 +109,7 @@ def calibrate(
     mains: float | None = 50.0,
     n_harmonics: int = 3,
     loss: str = "huber",
+    accuracy: str = "accurate",
     limits: QualityLimits | None = None,
     progress: Progress | None = None,
 ) -> CalibrationResult:
@@ -129,6 +130,8 @@ def calibrate(
         Mains harmonics projected out.
     loss : {"huber", "linear", "cauchy"}
         Robust loss of the ``lm`` fit on whitened residuals.
+    accuracy : {"accurate", "normal", "point"}
+        Which of MNE's integration points model channels with a ``coil_type``.
     limits : QualityLimits | None
         Flag and gate thresholds.
     progress : callable(stage, fraction) | None
@@ -160,7 +163,7 @@ def calibrate(
     return calibrate_amplitudes(
         device, calibrator, amplitudes, sigma,
         phase_known=session.drive_phase is not None, channel_flags=flags, method=method,
-        session_id=session_id, loss=loss, limits=limits, progress=report, lockins=lockins,
+        session_id=session_id, loss=loss, accuracy=accuracy, limits=limits, progress=report, lockins=lockins,
     )
 
 
@@ -175,6 +178,7 @@ def calibrate_amplitudes(
     method: str = "lm",
     session_id: str = "",
     loss: str = "huber",
+    accuracy: str = "accurate",
     limits: QualityLimits | None = None,
     progress: Progress | None = None,
     lockins: list | None = None,
@@ -191,7 +195,7 @@ def calibrate_amplitudes(
         sign is then resolved per coil.
     channel_flags : list of list of str | None
         Flags found in the recordings; flagged channels are left out.
-    method, session_id, loss, limits, progress
+    method, session_id, loss, accuracy, limits, progress
         As in :func:`calibrate`.
     lockins : list of LockIn | None
         Kept in the result.
@@ -217,9 +221,10 @@ def calibrate_amplitudes(
         raise SessionError(f"only {int(channel_mask.sum())} usable channels; at least 10 are needed")
 
     report("init", 0.0)
-    nominal = SensorArray.from_device(device)
+    nominal = SensorArray.from_device(device, accuracy)
+    scan = nominal.with_accuracy("point")
     cal = CalibratorModel.from_contract(calibrator)
-    dipoles = fit_dipoles(nominal, M, channel_mask)
+    dipoles = fit_dipoles(scan, M, channel_mask)
     c_flags = coil_flags(M, S, dipoles.relative_residual, channel_mask, limits)
     coil_mask = np.array([not f for f in c_flags])
     if coil_mask.sum() < 3:
@@ -227,7 +232,7 @@ def calibrate_amplitudes(
     pose = calibrator_pose(cal, dipoles, coil_mask)
     start_geometry = Geometry(nominal, pose, np.ones(n_coils))
     if not phase_known:
-        signs = coil_signs(nominal, M, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal))
+        signs = coil_signs(scan, M, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal))
         M = M * signs[None, :]
         lockins = [li.flipped() if sign < 0 else li for li, sign in zip(lockins or [], signs)]
     report("init", 1.0)
@@ -235,9 +240,9 @@ def calibrate_amplitudes(
     report("solve", 0.0)
     if method == "lm":
         starts = sensor_starts(
-            nominal, M, S, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal), coil_mask=coil_mask
+            scan, M, S, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal), coil_mask=coil_mask
         )
-        starts = _keep_nominal(starts, nominal, channel_mask)
+        starts = _keep_nominal(nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains), nominal, channel_mask)
         solver = solve_lm(
             M, S, cal, replace(start_geometry, sensors=starts),
             sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss,

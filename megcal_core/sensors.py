@@ -98,6 +98,10 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     )
 
 
+def _shapes(coil_types, accuracy):
+    return [POINT_MAGNETOMETER if t is None else mne_shape(t, accuracy) for t in coil_types]
+
+
 @dataclass(frozen=True)
 class SensorArray:
     """Geometry of every sensor of a device, in the helmet frame.
@@ -176,14 +180,22 @@ class SensorArray:
                 rotations.append(np.column_stack([c.ex, c.ey, c.ez]))
             else:
                 rotations.append(frame_from_normal(np.array(c.resolved_normal)))
-        shapes = [POINT_MAGNETOMETER if c.coil_type is None else mne_shape(c.coil_type, accuracy) for c in chs]
         return cls.from_shapes(
             [c.name for c in chs],
             [c.position for c in chs],
             rotations,
             [c.gain for c in chs],
-            shapes,
+            _shapes([c.coil_type for c in chs], accuracy),
             [c.coil_type for c in chs],
+        )
+
+    def with_accuracy(self, accuracy: str) -> SensorArray:
+        """The same sensors with MNE's integration points of another accuracy.
+
+        The initial scans use ``"point"``: cheap, and close enough to start from.
+        """
+        return SensorArray.from_shapes(
+            self.names, self.positions, self.rotations, self.gains, _shapes(self.coil_types, accuracy), self.coil_types
         )
 
     def replace(self, **changes) -> SensorArray:

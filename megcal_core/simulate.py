@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from .contract import Calibrator, Channel, Coil, Device, Session
-from .frames import euler_to_matrix, frame_from_normal, spherical_to_unit, unit_to_spherical
+from .frames import euler_to_matrix, rotation_between, rotvec_to_matrix, spherical_to_unit, unit_to_spherical
+from .initial import fit_sphere
 from .io import write_session_dir
 from .model import CalibratorModel, Geometry, Pose, predict
 from .sensors import SensorArray
@@ -79,7 +80,7 @@ class SimulatedSession:
     session: Session
     truth: Geometry
     amplitudes: np.ndarray  # (n_sensors, n_coils) noiseless lock-in amplitudes (T)
-    noise: float  # white noise per sample (T)
+    noise: np.ndarray  # (n_sensors,) white noise per sample (T, or T/m for planar gradiometers)
     duration: float  # s
     true_phase: float
     faults: Faults
@@ -89,16 +90,15 @@ class SimulatedSession:
     def n_times(self) -> int:
         return int(round(self.duration * self.session.sfreq))
 
-    def amplitude_sigma(self) -> float:
-        """Standard error of a lock-in amplitude for white noise of ``noise`` per sample (T)."""
-        return self.noise * np.sqrt(2.0 / self.n_times)
+    def amplitude_sigma(self) -> np.ndarray:
+        """Standard errors (n_sensors, n_coils) of lock-in amplitudes of white noise ``noise`` per sample."""
+        return np.broadcast_to((self.noise * np.sqrt(2.0 / self.n_times))[:, None], self.amplitudes.shape).copy()
 
     def noisy_amplitudes(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Amplitudes with the Gaussian error a lock-in of white noise leaves, and their sigma."""
-        sd = self.amplitude_sigma()
+        sigma = self.amplitude_sigma()
         rng = np.random.default_rng(seed)
-        sigma = np.full(self.amplitudes.shape, sd)
-        return self.amplitudes + sd * rng.standard_normal(self.amplitudes.shape), sigma
+        return self.amplitudes + sigma * rng.standard_normal(self.amplitudes.shape), sigma
 
     def recording(self, k: int, dtype=np.float64) -> np.ndarray:
         """The samples (T) of every channel while coil ``k`` is driven, shape (n_channels, n_times)."""
@@ -108,7 +108,7 @@ class SimulatedSession:
         t = np.arange(n) / self.session.sfreq
         ref = np.sin(2 * np.pi * self.session.drive_frequency * t + self.true_phase)
         amp = np.zeros(n_ch) if k in f.dead_coils else self.amplitudes[:, k]
-        scale = np.full(n_ch, self.noise)
+        scale = self.noise.copy()
         for ch, factor in f.noisy_channels.items():
             scale[ch] *= factor
         data = amp[:, None] * ref + scale[:, None] * rng.standard_normal((n_ch, n))
@@ -137,7 +137,7 @@ class SimulatedSession:
                 "translation": self.truth.pose.translation.tolist(),
             },
             "intensities": self.truth.intensities.tolist(),
-            "noise": self.noise,
+            "noise": self.noise.tolist(),
             "drive_phase": self.true_phase,
         }
 
@@ -163,6 +163,9 @@ def simulate_session(
     pose_offset: float = 0.005,
     pose_angle: float = 0.1,
     faults: Faults | None = None,
+    device: Device | None = None,
+    accuracy: str = "accurate",
+    gradiometer_noise: float | None = None,
 ) -> SimulatedSession:
     """Simulate one calibration session.
 
@@ -196,6 +199,14 @@ def simulate_session(
     pose_offset, pose_angle : float
         Half-widths of the calibrator's position (m) and Euler angles (rad).
     faults : Faults | None
+    device : Device | None
+        The nominal device; by default ``n_sensors`` point magnetometers on a
+        spherical cap of ``helmet_radius``.
+    accuracy : {"point", "normal", "accurate"}
+        MNE integration points used to simulate sensors with a ``coil_type``.
+    gradiometer_noise : float | None
+        White noise per sample of planar gradiometers (T/m); by default 60x
+        ``noise``, as 3 fT/cm/sqrt(Hz) stands to 5 fT/sqrt(Hz).
 
     Returns
     -------
@@ -203,14 +214,17 @@ def simulate_session(
     """
     rng = np.random.default_rng(seed)
     faults = faults or Faults()
-    nominal_pos = helmet_positions(n_sensors, helmet_radius)
-    nominal_nrm = nominal_pos / np.linalg.norm(nominal_pos, axis=1, keepdims=True)
-    names = tuple(f"MEG{i + 1:04d}" for i in range(n_sensors))
-    device = Device(
-        id=f"sim-{n_sensors}",
-        name=f"simulated {n_sensors}-channel helmet",
-        channels=[Channel(name=n, position=tuple(p), normal=tuple(v)) for n, p, v in zip(names, nominal_pos, nominal_nrm)],
-    )
+    if device is None:
+        nominal_pos = helmet_positions(n_sensors, helmet_radius)
+        nominal_nrm = nominal_pos / np.linalg.norm(nominal_pos, axis=1, keepdims=True)
+        names = tuple(f"MEG{i + 1:04d}" for i in range(n_sensors))
+        device = Device(
+            id=f"sim-{n_sensors}",
+            name=f"simulated {n_sensors}-channel helmet",
+            channels=[Channel(name=n, position=tuple(p), normal=tuple(v)) for n, p, v in zip(names, nominal_pos, nominal_nrm)],
+        )
+    nominal = SensorArray.from_device(device, accuracy)
+    n_sensors = len(nominal)
     coil_pos = calibrator_positions(calibrator_radius, n_coils)
     coil_nrm = coil_pos / np.linalg.norm(coil_pos, axis=1, keepdims=True)
     calibrator = Calibrator(
@@ -226,24 +240,30 @@ def simulate_session(
         label=f"simulated cooldown, seed {seed}",
     )
 
-    true_pos = nominal_pos + rng.uniform(-displacement / 2, displacement / 2, (n_sensors, 3))
-    theta, phi = unit_to_spherical(nominal_nrm)
+    true_pos = nominal.positions + rng.uniform(-displacement / 2, displacement / 2, (n_sensors, 3))
+    theta, phi = unit_to_spherical(nominal.normals)
     theta = theta + rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors)
     phi = phi + rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors)
-    true_nrm = spherical_to_unit(theta, phi)
-    sensors = SensorArray.from_device(device).replace(
+    tilt = rotation_between(nominal.normals, spherical_to_unit(theta, phi))
+    # a sensor that sees its twist about the normal is twisted by as much again
+    twist = np.where(nominal.twist, rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors), 0.0)
+    true_rot = tilt @ nominal.rotations @ rotvec_to_matrix(twist[:, None] * [0.0, 0.0, 1.0])
+    sensors = nominal.replace(
         positions=true_pos,
-        rotations=frame_from_normal(true_nrm),
-        gains=1 + rng.uniform(-gain_spread, gain_spread, n_sensors),
+        rotations=true_rot,
+        gains=nominal.gains * (1 + rng.uniform(-gain_spread, gain_spread, n_sensors)),
     )
+    helmet_center, _ = fit_sphere(nominal.positions)
     pose = Pose(
         euler_to_matrix(*rng.uniform(-pose_angle, pose_angle, 3)),
-        rng.uniform(-pose_offset, pose_offset, 3),
+        helmet_center + rng.uniform(-pose_offset, pose_offset, 3),
     )
     intensities = 1 + rng.uniform(-intensity_spread, intensity_spread, n_coils)
     truth = Geometry(sensors, pose, intensities)
     amplitudes = predict(truth, CalibratorModel.from_contract(calibrator)).value
-    return SimulatedSession(device, calibrator, session, truth, amplitudes, noise, duration, drive_phase, faults, seed)
+    grad_noise = 60 * noise if gradiometer_noise is None else gradiometer_noise
+    channel_noise = np.where(np.array(nominal.kinds) == "planar_gradiometer", grad_noise, noise)
+    return SimulatedSession(device, calibrator, session, truth, amplitudes, channel_noise, duration, drive_phase, faults, seed)
 
 
 def write_simulated(path, sim: SimulatedSession, dtype=np.float64) -> Path:

@@ -61,7 +61,7 @@ def test_good_channels_come_out_within_1_5x_the_cramer_rao_bound(hostile):
     sim, result = hostile
     good = result.channel_mask
     err = sensor_errors(result.fitted, sim.truth)
-    sigma = np.full(result.sigma.shape, sim.amplitude_sigma())
+    sigma = sim.amplitude_sigma()
     crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), sigma, sensor_mask=good, coil_mask=result.coil_mask)
     ratio = np.sqrt(np.mean(err.position[good] ** 2)) / crb.rms_position(good)
     assert ratio < 1.5, ratio

@@ -1,0 +1,66 @@
+"""Real sensor types: a Vectorview helmet simulated and fitted with MNE's accurate coil definitions."""
+
+import numpy as np
+import pytest
+
+from megcal_core.calibrate import calibrate_amplitudes
+from megcal_core.fif import canonical_device
+from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.model import CalibratorModel
+from megcal_core.sensors import SensorArray, mne_shape
+from megcal_core.simulate import simulate_session
+
+
+@pytest.fixture(scope="module")
+def vectorview():
+    device = canonical_device("neuromag", "vectorview")
+    sim = simulate_session(device=device, seed=2)
+    M, S = sim.noisy_amplitudes(1)
+    return device, sim, M, S
+
+
+def test_canonical_device_carries_mne_geometry(vectorview):
+    device, *_ = vectorview
+    kinds = [c.resolved_kind for c in device.channels]
+    assert len(device.channels) == 306
+    assert kinds.count("magnetometer") == 102 and kinds.count("planar_gradiometer") == 204
+    grad = next(c for c in device.channels if c.coil_type == 3012)
+    F = np.array([grad.ex, grad.ey, grad.ez])
+    np.testing.assert_allclose(F @ F.T, np.eye(3), atol=1e-12)  # re-orthonormalised from float32 loc
+    arr = SensorArray.from_device(device)
+    assert arr.twist.sum() == 204  # gradiometers see their twist, magnetometers do not
+
+
+def test_planar_gradiometer_weights_read_tesla_per_metre():
+    shape = mne_shape(3012, "accurate")
+    # +-1/baseline weights: a uniform gradient dB_z/dx = 1 T/m reads 1
+    x = shape.points[:, 0]
+    np.testing.assert_allclose(np.sum(shape.weights * x * shape.directions[:, 2]), 1.0, rtol=1e-3)
+    assert np.sum(shape.weights) == pytest.approx(0.0, abs=1e-9)  # blind to a uniform field
+
+
+def test_magnetometers_and_gradiometers_reach_the_cramer_rao_bound(vectorview):
+    device, sim, M, S = vectorview
+    result = calibrate_amplitudes(device, sim.calibrator, M, S)
+    err = sensor_errors(result.fitted, sim.truth)
+    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S)
+    kinds = np.array(sim.truth.sensors.kinds)
+    for kind in ("magnetometer", "planar_gradiometer"):
+        m = kinds == kind
+        ratio = np.sqrt(np.mean(err.position[m] ** 2)) / crb.rms_position(m)
+        # 102 or 204 sensors: the RMS scatters by 3-4%; 1.5 is the issue's bound
+        assert ratio < 1.5, (kind, ratio)
+    sd = np.array([c.position_sd for c in result.document.channels])
+    assert 0.7 <= np.sqrt(np.mean((err.position / sd) ** 2)) <= 1.4
+    assert result.document.channels[0].coil_type == device.channels[0].coil_type
+
+
+def test_a_point_model_of_the_same_data_does_measurably_worse(vectorview):
+    device, sim, M, S = vectorview
+    accurate = sensor_errors(calibrate_amplitudes(device, sim.calibrator, M, S).fitted, sim.truth)
+    point_fit = calibrate_amplitudes(device, sim.calibrator, M, S, accuracy="point")
+    point = sensor_errors(point_fit.fitted, sim.truth)
+    rms = lambda e: np.sqrt(np.mean(e.position**2))  # noqa: E731
+    # measured: ~1.4 mm against ~30 um; a factor 10 is a conservative floor for "measurably"
+    assert rms(point) > 10 * rms(accurate)
+    assert point_fit.document.fit.chi2_per_dof > 10  # and the data say so
