@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import subprocess
 import sys
 from datetime import UTC, datetime
@@ -70,8 +72,12 @@ def _serve(args) -> int:
         db.dispose()
         print(f"admin key {name!r}; its token (shown once):\n{token}", flush=True)
     workers = [
-        subprocess.Popen([sys.executable, "-m", "service.cli", "worker"]) for _ in range(settings.workers)
+        subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--exit-with-parent"])
+        for _ in range(settings.workers)
     ]
+    # uvicorn re-raises the SIGTERM it shut down on once it is done; make that
+    # an exception, so that the workers are stopped below rather than orphaned.
+    signal.signal(signal.SIGTERM, _raise_system_exit)
     try:
         uvicorn.run(
             create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"
@@ -87,11 +93,16 @@ def _serve(args) -> int:
     return 0
 
 
+def _raise_system_exit(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 # --------------------------------------------------------------- worker
 
 
 def _add_worker(commands) -> None:
     p = commands.add_parser("worker", help="run one worker: claim and run calibration jobs")
+    p.add_argument("--exit-with-parent", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=_worker)
 
 
@@ -100,7 +111,8 @@ def _worker(args) -> int:
 
     _log_to_stderr()
     # The schema is `megcal serve`'s to migrate; a worker only uses it.
-    Worker(Settings()).run_forever()
+    parent = os.getppid() if args.exit_with_parent else None
+    Worker(Settings(), parent_pid=parent).run_forever()
     return 0
 
 

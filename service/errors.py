@@ -18,6 +18,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from .auth.permissions import allowed_methods
+
 log = logging.getLogger("megcal.errors")
 
 PROBLEM_JSON = "application/problem+json"
@@ -132,8 +134,9 @@ def install_error_handlers(app: FastAPI) -> None:
         if exc.status_code == 404:
             detail = f"no route {request.url.path}; the API lives under /v1 (see /docs)"
         elif exc.status_code == 405:
-            allowed = exc.headers.get("Allow", "") if exc.headers else ""
-            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {allowed or 'none'}"
+            allowed = ", ".join(allowed_methods(request.url.path))
+            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {allowed}"
+            return problem_response(405, detail, instance=request.url.path, headers={"Allow": allowed})
         else:
             detail = str(exc.detail)
         return problem_response(exc.status_code, detail, instance=request.url.path, headers=exc.headers)

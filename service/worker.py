@@ -76,8 +76,10 @@ class Outcome:
 class Worker:
     """Runs jobs one at a time until :meth:`stop` (or SIGTERM/SIGINT)."""
 
-    def __init__(self, settings: Settings, *, name: str | None = None) -> None:
+    def __init__(self, settings: Settings, *, name: str | None = None, parent_pid: int | None = None) -> None:
+        """``parent_pid``: stop when that process is gone (a worker started by ``megcal serve``)."""
         self.settings = settings
+        self._parent_pid = parent_pid
         self.db = Database(settings.sqlalchemy_url)
         self.store = BlobStore(settings.data_dir)
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
@@ -92,6 +94,9 @@ class Worker:
         log.info("worker %s polling for jobs", self.name)
         try:
             while not self._stop.is_set():
+                if self._parent_pid is not None and os.getppid() != self._parent_pid:
+                    log.warning("worker %s: megcal serve has gone; stopping", self.name)
+                    break
                 claim = self.claim()
                 if claim is None:
                     self._stop.wait(self.settings.poll_seconds)

@@ -10,7 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
+from functools import cache
+
 from fastapi import FastAPI
+from starlette.routing import compile_path
 
 V1 = "/v1"
 
@@ -63,6 +66,16 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ),
     ("GET", "/v1/devices/{device_id}/audit"): READ,
 }
+
+
+@cache
+def _templates() -> list[tuple[str, object]]:
+    return [(method, compile_path(path)[0]) for method, path in ROUTE_ROLES]
+
+
+def allowed_methods(path: str) -> list[str]:
+    """The methods the table has for a concrete path, for a 405's Allow header."""
+    return sorted({method for method, regex in _templates() if regex.match(path)})
 
 
 def app_routes(app: FastAPI) -> set[tuple[str, str]]:

@@ -1,13 +1,80 @@
-"""Helpers the service tests share: one cooldown's requests, problem+json checks."""
+"""Helpers the service tests share: the server process, one cooldown's requests, problem+json checks."""
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 
 from megcal_core.contract import Device, Session
+
+
+MEGCAL = [sys.executable, "-m", "service.cli"]
+
+
+@dataclass
+class Server:
+    url: str
+    data_dir: Path
+    env: dict[str, str]
+    log: Path
+
+    def megcal(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        """Run the megcal command line against this server's database."""
+        return subprocess.run([*MEGCAL, *args], env=self.env, capture_output=True, text=True, check=check, timeout=120)
+
+    def client(self, token: str | None = None) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(data_dir: Path, *serve_args: str, **settings: str) -> tuple[Server, subprocess.Popen]:
+    env = os.environ | {
+        "MEGCAL_DATA_DIR": str(data_dir),
+        "MEGCAL_WORKERS": "2",
+        "MEGCAL_POLL_SECONDS": "0.1",
+        "MEGCAL_HEARTBEAT_SECONDS": "0.5",
+        "MEGCAL_LEASE_SECONDS": "5",
+    } | {f"MEGCAL_{k.upper()}": v for k, v in settings.items()}
+    port = _free_port()
+    log = data_dir / "serve.log"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as out:
+        process = subprocess.Popen(
+            [*MEGCAL, "serve", "--host", "127.0.0.1", "--port", str(port), *serve_args], env=env, stdout=out, stderr=subprocess.STDOUT
+        )
+    server = Server(f"http://127.0.0.1:{port}", data_dir, env, log)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{server.url}/v1/health", timeout=1).status_code == 200:
+                return server, process
+        except httpx.TransportError:
+            pass
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            raise RuntimeError(f"megcal serve did not come up:\n{log.read_text()}")
+        time.sleep(0.1)
+
+
+def stop_server(process: subprocess.Popen) -> None:
+    process.terminate()
+    try:
+        process.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        process.kill()
 
 
 def register(client: httpx.Client, path: Path, *, activate: bool = True) -> str:

@@ -1,0 +1,122 @@
+"""The queue's claim, lease and retry rules, on a real SQLite file, without HTTP."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from datetime import timedelta
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import update
+
+from megcal_core.simulate import simulate_session
+from service.calibrators import service as calibrators
+from service.db import Database, run_migrations, utcnow
+from service.devices import service as devices
+from service.jobs import service as jobs
+from service.jobs.models import JobRow
+from service.models import metadata
+from service.sessions import service as sessions
+from service.sessions.models import RecordingRow
+from service.sessions.schemas import SessionCreate
+from service.settings import Settings
+from service.worker import Outcome, Worker
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    settings = Settings(data_dir=tmp_path, max_attempts=2, lease_seconds=30, heartbeat_seconds=0.2)
+    run_migrations(settings.sqlalchemy_url)
+    return settings
+
+
+@pytest.fixture
+def job_id(settings, tmp_path) -> str:
+    """A queued job whose recordings are recorded (the files hold garbage)."""
+    sim = simulate_session(10, seed=0, duration=0.1, n_coils=4)
+    db = Database(settings.sqlalchemy_url)
+    with db.write() as s:
+        calibrators.register(s, sim.calibrator, actor="t")
+        devices.register(s, sim.device, actor="t")
+        body = SessionCreate.model_validate(sim.session.model_dump(exclude={"device"}))
+        session_id = sessions.register(s, sim.device.id, body, actor="t").id
+        for k in range(4):
+            blob = f"blob_{k:032x}"
+            (tmp_path / "blobs" / f"{blob}.npy").parent.mkdir(exist_ok=True)
+            (tmp_path / "blobs" / f"{blob}.npy").write_bytes(b"not an npy file")
+            s.add(RecordingRow(session_id=session_id, coil=k, bytes=15, sha256="0" * 64, blob=blob,
+                               received_at=utcnow(), received_by="t"))
+        s.commit()
+        job = jobs.enqueue(s, session_id, actor="t")
+    db.dispose()
+    return job
+
+
+def _job(settings, job_id) -> JobRow:
+    db = Database(settings.sqlalchemy_url)
+    with db.read() as s:
+        job = s.get(JobRow, job_id)
+    db.dispose()
+    return job
+
+
+def _expire_lease(settings, job_id) -> None:
+    db = Database(settings.sqlalchemy_url)
+    with db.write() as s:
+        s.execute(update(JobRow).where(JobRow.id == job_id).values(lease_expires_at=utcnow() - timedelta(seconds=1)))
+        s.commit()
+    db.dispose()
+
+
+def test_migrations_match_the_models(settings):
+    db = Database(settings.sqlalchemy_url)
+    with db.engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn), metadata) == []
+    db.dispose()
+
+
+def test_one_claim_per_job_and_reclaim_after_the_lease(settings, job_id):
+    a, b = Worker(settings, name="a"), Worker(settings, name="b")
+    claim = a.claim()
+    assert claim is not None and claim.job_id == job_id and claim.attempt == 1
+    assert b.claim() is None  # held by a's lease
+    _expire_lease(settings, job_id)  # a died
+    reclaim = b.claim()
+    assert reclaim is not None and reclaim.attempt == 2
+    job = _job(settings, job_id)
+    assert (job.status, job.worker, job.attempts) == ("running", "b", 2)
+    a._finish(claim, Outcome(error="a late result"))
+    assert _job(settings, job_id).status == "running"  # a no longer owns it: its late result is ignored
+    _expire_lease(settings, job_id)  # b died too: max_attempts (2) reached
+    assert a.claim() is None
+    job = _job(settings, job_id)
+    assert job.status == "failed" and "gave up after 2 attempts" in job.error
+
+
+def test_unusable_recordings_fail_the_job_with_a_plain_message(settings, job_id):
+    worker = Worker(settings, name="w")
+    worker.run(worker.claim())
+    job = _job(settings, job_id)
+    assert job.status == "failed" and job.attempts == 1
+    assert "is not a valid .npy file" in job.error and "Traceback" not in job.error
+
+
+def test_a_crashed_solver_leaves_the_worker_standing_and_the_job_queued(settings, job_id):
+    worker = Worker(settings, name="w")
+    claim = worker.claim()
+    runner = threading.Thread(target=worker.run, args=(claim,))
+    runner.start()
+    deadline = time.monotonic() + 30
+    while not multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    [child] = multiprocessing.active_children()
+    os.kill(child.pid, signal.SIGKILL)  # as the OOM killer would
+    runner.join(30)
+    job = _job(settings, job_id)
+    assert job.status == "queued" and job.attempts == 1 and "killed by signal 9" in job.error
+    assert worker.claim().attempt == 2  # and the worker goes on
