@@ -42,7 +42,7 @@ from .contract import (
     Session,
 )
 from .frames import kabsch
-from .initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
+from .initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, refine_dipoles, sensor_starts
 from .io import SessionError
 from .lockin import LockIn, lock_in
 from .model import CalibratorModel, Geometry, Pose, predict
@@ -292,7 +292,12 @@ def calibrate_amplitudes(
     displacement = np.linalg.norm(out.sensors.positions - nominal.positions, axis=1)
     helmet_center, _ = fit_sphere(nominal.positions)
     cal_center = out.pose.apply(cal.positions.mean(axis=0))
-    dipole_gap = np.linalg.norm(motion.apply(dipoles.positions) - out.coil_centers(cal), axis=1)[coil_mask]
+    # does the calibrator behave as the rigid body it is said to be? each coil's free dipole,
+    # refitted with the calibrated sensors, against the coils of the posed calibrator
+    free_centers, _, _ = refine_dipoles(
+        out.sensors.subset(channel_mask), M[channel_mask], out.coil_centers(cal), out.coil_moments(cal)
+    )
+    dipole_gap = np.linalg.norm(free_centers - out.coil_centers(cal), axis=1)[coil_mask]
     flagged = np.array([bool(f) for f in ch_flags])
     doc_gates = gates(
         flagged_fraction=float(flagged.mean()),

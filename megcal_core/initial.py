@@ -99,8 +99,28 @@ def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -
     return DipoleFit(positions, moments, np.sqrt(np.maximum(best_resid, 0) / norm2))
 
 
+def refine_dipoles(sensors: SensorArray, amplitudes, centers, moments, *, max_iterations=20, max_step=5e-3):
+    """Levenberg-Marquardt on every coil's free dipole (centre and moment) at once.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+    amplitudes : ndarray, shape (n_sensors, n_coils)
+    centers, moments : ndarray, shape (n_coils, 3)
+        Starting dipoles (m, A m^2).
+
+    Returns
+    -------
+    centers, moments : ndarray, shape (n_coils, 3)
+    cost : ndarray, shape (n_coils,)
+        Residual sum of squares (T^2).
+    """
+    M = np.asarray(amplitudes, float)
+    cost = np.sum((M - coil_fields(sensors, centers, moments).value) ** 2, axis=0)
+    return _refine_dipoles(sensors, M, centers, moments, cost, max_iterations=max_iterations, max_step=max_step)
+
+
 def _refine_dipoles(sensors, M, centers, moments, cost, *, max_iterations=20, max_step=5e-3):
-    """Levenberg-Marquardt on every coil's free dipole (centre and moment) at once."""
     lam = np.full(M.shape[1], 1e-3)
     for _ in range(max_iterations):
         fields = coil_fields(sensors, centers, moments, jacobian=True)

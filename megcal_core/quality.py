@@ -43,8 +43,9 @@ class QualityLimits(BaseModel):
     max_pose_offset : float
         Gate: distance (m) of the calibrator centre from the helmet centre.
     max_pose_residual : float
-        Gate: RMS distance (m) between the fitted free dipoles and the coils
-        of the posed calibrator.
+        Gate: RMS distance (m) between each coil's free dipole, refitted with
+        the calibrated sensors, and the coils of the posed calibrator: large
+        when the calibrator is not the rigid body its definition says.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -60,7 +61,7 @@ class QualityLimits(BaseModel):
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
     max_pose_offset: float = Field(0.04, gt=0)
-    max_pose_residual: float = Field(0.01, gt=0)
+    max_pose_residual: float = Field(0.003, gt=0)
 
 
 def channel_flags(lockins: list[LockIn], nominal_positions, limits: QualityLimits) -> list[list[str]]:
@@ -139,5 +140,5 @@ def gates(
         _gate("chi2_per_dof", chi2_per_dof, limits.max_chi2_per_dof, "", "chi2 per degree of freedom"),
         _gate("max_displacement", max_displacement, limits.max_displacement, " m", "largest displacement from nominal"),
         _gate("calibrator_offset", pose_offset, limits.max_pose_offset, " m", "calibrator centre's distance from the helmet centre"),
-        _gate("calibrator_fit", pose_residual, limits.max_pose_residual, " m", "RMS distance of fitted coil dipoles from the posed calibrator"),
+        _gate("calibrator_fit", pose_residual, limits.max_pose_residual, " m", "RMS distance of free coil dipoles from the posed calibrator"),
     ]
