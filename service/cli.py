@@ -38,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_worker(commands)
     _add_keys(commands)
     _add_upload(commands)
-    # Engine commands (`megcal simulate`, `megcal calibrate`) go here, one _add_* function each.
+    # Engine commands: no server, no database.
+    _add_simulate(commands)
+    _add_calibrate(commands)
     return parser
 
 
@@ -218,6 +220,78 @@ def _upload(args) -> int:
         print(f"megcal: {exc}", file=sys.stderr)
         return 1
     return 0
+
+
+# ------------------------------------------------------------- simulate
+
+
+def _add_simulate(commands) -> None:
+    p = commands.add_parser("simulate", help="write a synthetic session directory and its truth.json")
+    p.add_argument("directory", type=Path)
+    p.add_argument("--sensors", type=int, default=306, help="point magnetometers on the helmet (default 306)")
+    p.add_argument("--noise", type=float, default=1.1e-13, help="white noise per sample, T (default 1.1e-13)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of drive per coil (default 10)")
+    p.add_argument("--sfreq", type=float, default=1000.0, help="sampling frequency, Hz")
+    p.add_argument("--drive-frequency", type=float, default=12.5, help="Hz")
+    p.add_argument("--unknown-phase", action="store_true", help="leave drive_phase out of session.json")
+    p.add_argument("--float32", action="store_true", help="write float32 recordings")
+    p.set_defaults(func=_simulate)
+
+
+def _simulate(args) -> int:
+    import numpy as np
+
+    from megcal_core.simulate import simulate_session, write_simulated
+
+    sim = simulate_session(
+        args.sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
+        drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase,
+    )
+    write_simulated(args.directory, sim, np.float32 if args.float32 else np.float64)
+    print(f"wrote {args.directory}: {args.sensors} channels x {len(sim.calibrator.coils)} coils, truth in truth.json")
+    return 0
+
+
+# ------------------------------------------------------------ calibrate
+
+
+def _add_calibrate(commands) -> None:
+    p = commands.add_parser("calibrate", help="calibrate a session directory offline")
+    p.add_argument("directory", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="where to write the geometry document (JSON)")
+    p.add_argument("--method", choices=("lm", "simplex"), default="lm")
+    p.set_defaults(func=_calibrate)
+
+
+def _calibrate(args) -> int:
+    from tqdm import tqdm
+
+    from megcal_core.calibrate import calibrate
+    from megcal_core.io import load_session_dir, write_json
+
+    loaded = load_session_dir(args.directory)
+    with tqdm(total=4, unit="stage", bar_format="{desc:<10} {bar} {n_fmt}/{total_fmt}") as bar:
+        stages = []
+
+        def progress(stage: str, fraction: float) -> None:
+            if fraction >= 1.0 and stage not in stages:
+                stages.append(stage)
+                bar.set_description(stage)
+                bar.update(1)
+
+        result = calibrate(
+            loaded.device, loaded.calibrator, loaded.session, loaded.recordings(),
+            method=args.method, session_id=args.directory.name, progress=progress,
+        )
+    doc = result.document
+    write_json(args.out, doc)
+    flagged = sum(bool(c.flags) for c in doc.channels)
+    print(f"wrote {args.out}: {len(doc.channels)} channels ({flagged} flagged), chi2/dof {doc.fit.chi2_per_dof:.3f}")
+    for gate in doc.gates:
+        if not gate.passed:
+            print(f"gate failed: {gate.message}")
+    return 0 if doc.passed else 2
 
 
 def _log_to_stderr() -> None:
