@@ -46,7 +46,7 @@ from .initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, refin
 from .io import SessionError
 from .lockin import LockIn, lock_in
 from .model import CalibratorModel, Geometry, Pose, predict
-from .quality import QualityLimits, channel_flags, coil_flags, gates
+from .quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils
 from .sensors import SensorArray
 from .solvers.lm import solve_lm, standard_deviations
 
@@ -242,11 +242,16 @@ def calibrate_amplitudes(
         starts = sensor_starts(
             scan, M, S, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal), coil_mask=coil_mask
         )
-        starts = _keep_nominal(nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains), nominal, channel_mask)
-        solver = solve_lm(
-            M, S, cal, replace(start_geometry, sensors=starts),
-            sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss,
-        )
+        starts = _where(channel_mask, nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains), nominal)
+        first_guess = replace(start_geometry, sensors=starts)
+        solver = solve_lm(M, S, cal, first_guess, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
+        bad_coils = misfit_coils(solver.residual, channel_mask, coil_mask, limits)
+        if bad_coils:  # leave them out and fit again, once
+            for k, reason in bad_coils.items():
+                c_flags[k].append(reason)
+                coil_mask[k] = False
+            solver = solve_lm(M, S, cal, first_guess, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
+        misfit = misfit_channels(solver.residual, channel_mask, coil_mask, 6 + nominal.twist, limits)
         fitted = solver.geometry
         pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, fitted.sensors.gains)
         fitted_centers = fitted.coil_centers(cal)
@@ -258,6 +263,7 @@ def calibrate_amplitudes(
         solver = solve_simplex(M, S, cal, start_geometry, sensor_mask=channel_mask, coil_mask=coil_mask)
         fitted = solver.geometry
         pos_sd = nrm_sd = gain_sd = np.full(n_ch, np.nan)
+        misfit = {}
         fitted_centers, fitted_normals = solver.coil_centers, solver.coil_normals
         iterations = solver.nit
     report("solve", 1.0)
@@ -273,18 +279,25 @@ def calibrate_amplitudes(
     gain_sd = gain_sd * scale
 
     reversed_ = channel_mask & (np.sum(fitted.sensors.normals * nominal.normals, axis=1) < 0)
+    poor = np.zeros(n_ch, bool)
+    poor[list(misfit)] = True
     uncertain = channel_mask & ~(pos_sd <= limits.position_sd) & (method == "lm")
     for i in np.flatnonzero(reversed_):
         ch_flags[i].append("reversed: the fitted normal points into the helmet")
-    for i in np.flatnonzero(uncertain & ~reversed_):
+    for i, reason in misfit.items():
+        ch_flags[i].append(reason)
+    for i in np.flatnonzero(uncertain & ~reversed_ & ~poor):
         ch_flags[i].append(f"uncertain: position sd {pos_sd[i] * 1e3:.2f} mm above {limits.position_sd * 1e3:.2f} mm")
-    trusted = channel_mask & ~reversed_ & ~uncertain
+    # reversed and poorly fitted channels keep their nominal geometry, like bad data;
+    # uncertain ones keep their estimate, which their sd qualifies
+    calibrated = channel_mask & ~reversed_ & ~poor
+    trusted = calibrated & ~uncertain
     if trusted.sum() < 3:
-        trusted = channel_mask
+        trusted = calibrated if calibrated.sum() >= 3 else channel_mask
     R, t = kabsch(fitted.sensors.positions[trusted], nominal.positions[trusted])
     motion = Pose(R, t)
     out = fitted.transformed(motion)
-    out = replace(out, sensors=_keep_nominal(out.sensors, nominal, channel_mask))
+    out = replace(out, sensors=_where(calibrated, out.sensors, nominal))
     centers = motion.apply(fitted_centers)
     coil_normals = motion.rotate(fitted_normals)
 
@@ -294,15 +307,14 @@ def calibrate_amplitudes(
     cal_center = out.pose.apply(cal.positions.mean(axis=0))
     # does the calibrator behave as the rigid body it is said to be? each coil's free dipole,
     # refitted with the calibrated sensors, against the coils of the posed calibrator
-    free_centers, _, _ = refine_dipoles(
-        out.sensors.subset(channel_mask), M[channel_mask], out.coil_centers(cal), out.coil_moments(cal)
-    )
+    used = calibrated if calibrated.sum() >= 10 else channel_mask
+    free_centers, _, _ = refine_dipoles(out.sensors.subset(used), M[used], out.coil_centers(cal), out.coil_moments(cal))
     dipole_gap = np.linalg.norm(free_centers - out.coil_centers(cal), axis=1)[coil_mask]
     flagged = np.array([bool(f) for f in ch_flags])
     doc_gates = gates(
         flagged_fraction=float(flagged.mean()),
         chi2_per_dof=chi2_per_dof,
-        max_displacement=float(np.max(displacement[channel_mask], initial=0.0)),
+        max_displacement=float(np.max(displacement[calibrated], initial=0.0)),
         pose_offset=float(np.linalg.norm(cal_center - helmet_center)),
         pose_residual=float(np.sqrt(np.mean(dipole_gap**2))),
         limits=limits,
@@ -325,9 +337,9 @@ def calibrate_amplitudes(
                 ey=tuple(out.sensors.rotations[i, :, 1]),
                 coil_type=nominal.coil_types[i],
                 gain=float(out.sensors.gains[i]),
-                position_sd=_finite_or_none(pos_sd[i]) if channel_mask[i] else None,
-                normal_sd=_finite_or_none(nrm_sd[i]) if channel_mask[i] else None,
-                gain_sd=_finite_or_none(gain_sd[i]) if channel_mask[i] else None,
+                position_sd=_finite_or_none(pos_sd[i]) if calibrated[i] else None,
+                normal_sd=_finite_or_none(nrm_sd[i]) if calibrated[i] else None,
+                gain_sd=_finite_or_none(gain_sd[i]) if calibrated[i] else None,
                 flags=ch_flags[i],
             )
             for i, name in enumerate(nominal.names)
@@ -357,13 +369,13 @@ def calibrate_amplitudes(
     return CalibrationResult(document, out, fitted, M, S, channel_mask, coil_mask, list(lockins or []), solver)
 
 
-def _keep_nominal(sensors: SensorArray, nominal: SensorArray, mask) -> SensorArray:
-    """Sensors outside ``mask`` take their nominal geometry and gain."""
+def _where(mask, sensors: SensorArray, other: SensorArray) -> SensorArray:
+    """Geometry and gain of ``sensors`` where ``mask`` is true, of ``other`` elsewhere."""
     m = np.asarray(mask, bool)
     return sensors.replace(
-        positions=np.where(m[:, None], sensors.positions, nominal.positions),
-        rotations=np.where(m[:, None, None], sensors.rotations, nominal.rotations),
-        gains=np.where(m, sensors.gains, nominal.gains),
+        positions=np.where(m[:, None], sensors.positions, other.positions),
+        rotations=np.where(m[:, None, None], sensors.rotations, other.rotations),
+        gains=np.where(m, sensors.gains, other.gains),
     )
 
 

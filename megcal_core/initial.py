@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .forward import coil_fields, dipole_field, dipole_leadfield
-from .frames import frame_from_normal, kabsch, rotvec_to_matrix
+from .frames import kabsch, rotation_between, rotvec_to_matrix
 from .model import CalibratorModel, Pose
 from .sensors import SensorArray
 
@@ -246,9 +246,11 @@ def _point_starts(sensors, M, w, centers, moments, offsets, n_coils):
     gain = np.linalg.norm(m_best, axis=1)
     seen = gain > 0  # a sensor with no usable data keeps its nominal geometry
     normal = np.where(seen[:, None], m_best / np.where(seen, gain, 1.0)[:, None], sensors.normals)
+    # tilt the nominal frame onto the new normal, keeping the twist about it: finite
+    # sensors are not quite symmetric about their normal, and the fit holds the twist
     return (
         np.where(seen[:, None], x[idx, best], sensors.positions),
-        frame_from_normal(normal),
+        rotation_between(sensors.normals, normal) @ sensors.rotations,
         np.where(seen, gain, sensors.gains),
     )
 

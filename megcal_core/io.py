@@ -2,7 +2,9 @@
 
 A session directory holds ``device.json``, ``calibrator.json``,
 ``session.json`` and one ``coil_<k>.npy`` per calibrator coil, each of shape
-``(n_channels, n_times)``, float32 or float64, in tesla. Recordings are opened
+``(n_channels, n_times)``, float32 or float64, in tesla; or, instead of the
+``.npy``, a FIF raw file ``coil_<k>.fif`` whose MEG channels are matched to
+the device by name (see :mod:`megcal_core.fif`). Recordings are opened
 as read-only memory maps with ``allow_pickle=False``: nothing in a data file
 is ever executed, and no recording has to fit in memory.
 """
@@ -50,10 +52,18 @@ class SessionDirectory:
     session: Session
     recording_paths: tuple[Path, ...]
 
-    def recordings(self) -> list[np.ndarray]:
-        """Open every coil's recording as a validated read-only memory map."""
+    def recordings(self) -> list:
+        """Open every coil's recording: a validated read-only memory map, or a chunked FIF reader."""
         n_ch = len(self.device.channels)
-        return [open_recording(p, n_channels=n_ch, coil=k) for k, p in enumerate(self.recording_paths)]
+        out = []
+        for k, p in enumerate(self.recording_paths):
+            if p.suffix == ".fif":
+                from .fif import open_fif_recording  # imports MNE: only for FIF sessions
+
+                out.append(open_fif_recording(p, self.device, sfreq=self.session.sfreq, name=f"coil {k} ({p.name})"))
+            else:
+                out.append(open_recording(p, n_channels=n_ch, coil=k))
+        return out
 
 
 def read_npy_header(fileobj, *, name: str = "recording") -> NpyHeader:
@@ -145,7 +155,7 @@ def load_session_dir(path) -> SessionDirectory:
     ----------
     path : path-like
         A directory holding ``device.json``, ``calibrator.json``,
-        ``session.json`` and ``coil_<k>.npy`` for every coil.
+        ``session.json`` and ``coil_<k>.npy`` (or ``coil_<k>.fif``) for every coil.
 
     Returns
     -------
@@ -163,13 +173,24 @@ def load_session_dir(path) -> SessionDirectory:
         raise SessionError(
             f"session.json names calibrator {session.calibrator!r}, calibrator.json is {calibrator.id!r}"
         )
-    paths = tuple(path / f"coil_{k}.npy" for k in range(len(calibrator.coils)))
-    missing = [k for k, p in enumerate(paths) if not p.is_file()]
+    paths, missing, both = [], [], []
+    for k in range(len(calibrator.coils)):
+        npy, fif = path / f"coil_{k}.npy", path / f"coil_{k}.fif"
+        if npy.is_file() and fif.is_file():
+            both.append(k)
+        paths.append(fif if fif.is_file() and not npy.is_file() else npy)
+        if not (npy.is_file() or fif.is_file()):
+            missing.append(k)
     if missing:
         raise SessionError(
             f"recordings missing for coil(s) {', '.join(map(str, missing))}: "
-            f"expected coil_<k>.npy for k = 0..{len(paths) - 1}"
+            f"expected coil_<k>.npy or coil_<k>.fif for k = 0..{len(paths) - 1}"
         )
+    if both:
+        raise SessionError(
+            f"coil(s) {', '.join(map(str, both))} have both coil_<k>.npy and coil_<k>.fif; keep one of them"
+        )
+    paths = tuple(paths)
     return SessionDirectory(path, device, calibrator, session, paths)
 
 

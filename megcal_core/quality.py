@@ -11,6 +11,7 @@ into the helmet. Gates then judge the whole version.
 from __future__ import annotations
 
 import numpy as np
+import scipy.stats
 from pydantic import BaseModel, ConfigDict, Field
 
 from .contract import Gate
@@ -33,10 +34,20 @@ class QualityLimits(BaseModel):
     dead_coil_snr : float
         A coil is dead when the RMS over channels of amplitude / sigma is below this.
     dipole_residual : float
-        A coil whose best free dipole leaves more than this fraction of its
-        field unexplained is not trusted.
+        A coil whose best free dipole, fitted with the nominal sensors,
+        leaves more than this fraction of its field unexplained is nothing
+        like a dipole and is left out. Nominal sensors are centimetres off,
+        so this is loose; the fit's outlier test judges coils finely.
     position_sd : float
         A sensor whose position sd (m) exceeds this is flagged ``uncertain``.
+    outlier_sigma : float
+        A whitened residual beyond this is an outlier (5: p ~ 6e-7 each).
+    coil_outlier_fraction : float
+        A coil with outliers at this fraction of the channels (and at least
+        3) does not behave as its dipole: crosstalk, a loose turn.
+    misfit_probability : float
+        A channel whose chi2 over the coils would be exceeded with this
+        probability under the noise model is flagged ``poor_fit``.
     max_flagged_fraction, max_chi2_per_dof, max_displacement : float
         Gates: fraction of channels flagged, goodness of fit, largest
         distance (m) of a calibrated sensor from its nominal position.
@@ -55,8 +66,11 @@ class QualityLimits(BaseModel):
     jump_factor: float = Field(12.0, gt=1)
     flat_factor: float = Field(1e-3, gt=0, lt=1)
     dead_coil_snr: float = Field(5.0, gt=0)
-    dipole_residual: float = Field(0.5, gt=0)
+    dipole_residual: float = Field(0.9, gt=0)
     position_sd: float = Field(5e-4, gt=0)
+    outlier_sigma: float = Field(5.0, gt=0)
+    coil_outlier_fraction: float = Field(0.05, gt=0, le=1)
+    misfit_probability: float = Field(1e-6, gt=0, lt=1)
     max_flagged_fraction: float = Field(0.05, ge=0, le=1)
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
@@ -117,6 +131,35 @@ def coil_flags(amplitudes, sigma, dipole_residual, channel_mask, limits: Quality
         elif dipole_residual[k] > limits.dipole_residual:
             flags[k].append(f"poor_dipole_fit: {100 * dipole_residual[k]:.0f}% of the field unexplained")
     return flags
+
+
+def misfit_coils(residual, channel_mask, coil_mask, limits: QualityLimits) -> dict[int, str]:
+    """Coils whose outliers spread over many channels, with the reason.
+
+    A coil problem shows at many channels, a channel problem at many coils,
+    so the two are told apart by where the outliers line up.
+    """
+    outliers = (np.abs(residual) > limits.outlier_sigma)[channel_mask]
+    count = outliers.sum(axis=0)
+    least = max(3, int(np.ceil(limits.coil_outlier_fraction * channel_mask.sum())))
+    bad = np.flatnonzero(coil_mask & (count >= least))
+    if len(bad) > coil_mask.sum() / 3:
+        return {}  # outliers at most coils accuse the model, not the coils: the chi2 gate says so
+    return {
+        int(k): f"poor_fit: outliers beyond {limits.outlier_sigma:g} sigma at {count[k]} of {int(channel_mask.sum())} channels"
+        for k in bad
+    }
+
+
+def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: QualityLimits) -> dict[int, str]:
+    """Channels the fitted model does not explain, by their chi2 over the coils."""
+    dof = np.maximum(int(coil_mask.sum()) - np.asarray(n_params), 1)
+    chi2 = np.sum(np.asarray(residual)[:, coil_mask] ** 2, axis=1)
+    limit = scipy.stats.chi2.isf(limits.misfit_probability, dof)
+    return {
+        int(i): f"poor_fit: chi2 {chi2[i]:.0f} over {dof[i]} degrees of freedom, above {limit[i]:.0f}"
+        for i in np.flatnonzero(channel_mask & (chi2 > limit))
+    }
 
 
 def _gate(name, value, limit, unit, what):

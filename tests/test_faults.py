@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from megcal_core.calibrate import calibrate
+from megcal_core.calibrate import calibrate, calibrate_amplitudes
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.simulate import Faults, simulate_session
@@ -79,3 +79,42 @@ def test_a_session_with_30_percent_bad_channels_needs_review():
     assert "flagged_fraction" in failed
     assert "0.3" in failed["flagged_fraction"].message and "exceeds the limit 0.05" in failed["flagged_fraction"].message
     assert sum(bool(c.flags) for c in doc.channels) >= len(bad)
+
+
+@pytest.fixture(scope="module")
+def clean_fit():
+    sim = simulate_session(160, seed=5)
+    M, S = sim.noisy_amplitudes(1)
+    result = calibrate_amplitudes(sim.device, sim.calibrator, M, S)
+    return sim, M, S, sensor_errors(result.fitted, sim.truth).position
+
+
+def test_a_coil_with_crosstalk_is_flagged_and_cannot_drag_the_sensors(clean_fit):
+    sim, M, S, clean = clean_fit
+    rng = np.random.default_rng(0)
+    hit = rng.choice(160, 20, replace=False)
+    bad = M.copy()
+    bad[hit, 4] += 30 * S[hit, 4] * rng.choice([-1, 1], 20)  # 30 sigma at 20 channels, coil 4 only
+    result = calibrate_amplitudes(sim.device, sim.calibrator, bad, S)
+    assert [c.index for c in result.document.coils if c.flags] == [4]
+    assert result.document.coils[4].flags[0].startswith("poor_fit")
+    assert not any(c.flags for c in result.document.channels)
+    err = sensor_errors(result.fitted, sim.truth).position
+    # one coil fewer of 31 costs ~2% of the information; 10% bounds that with room for noise
+    assert np.sqrt(np.mean(err**2)) < 1.1 * np.sqrt(np.mean(clean**2))
+
+
+def test_a_miswired_channel_is_flagged_and_keeps_its_nominal_geometry(clean_fit):
+    sim, M, S, clean = clean_fit
+    bad = M.copy()
+    bad[17] = M[120]  # channel 17 carries the signal of a channel across the helmet
+    result = calibrate_amplitudes(sim.device, sim.calibrator, bad, S)
+    flagged = {i: c.flags for i, c in enumerate(result.document.channels) if c.flags}
+    # no sensor where channel 17 is can see what it reads: the fit either fails (poor_fit) or
+    # needs a normal pointing into the helmet (reversed); both are flags, both keep nominal
+    assert list(flagged) == [17] and flagged[17][0].split(":")[0] in ("poor_fit", "reversed")
+    assert result.document.channels[17].position == sim.device.channels[17].position
+    assert not any(c.flags for c in result.document.coils)
+    err = sensor_errors(result.fitted, sim.truth).position
+    others = np.arange(160) != 17
+    assert np.sqrt(np.mean(err[others] ** 2)) < 1.05 * np.sqrt(np.mean(clean[others] ** 2))
