@@ -308,7 +308,9 @@ def calibrate_amplitudes(
     # does the calibrator behave as the rigid body it is said to be? each coil's free dipole,
     # refitted with the calibrated sensors, against the coils of the posed calibrator
     used = calibrated if calibrated.sum() >= 10 else channel_mask
-    free_centers, _, _ = refine_dipoles(out.sensors.subset(used), M[used], out.coil_centers(cal), out.coil_moments(cal))
+    free_centers, _, _ = refine_dipoles(
+        out.sensors.subset(used), M[used], out.coil_centers(cal), out.coil_moments(cal), max_iterations=6
+    )
     dipole_gap = np.linalg.norm(free_centers - out.coil_centers(cal), axis=1)[coil_mask]
     flagged = np.array([bool(f) for f in ch_flags])
     doc_gates = gates(

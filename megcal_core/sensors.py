@@ -174,12 +174,10 @@ class SensorArray:
         ``accuracy``; channels without one are point magnetometers.
         """
         chs = device.channels
-        rotations = []
-        for c in chs:
+        rotations = frame_from_normal(np.array([c.resolved_normal for c in chs]))
+        for i, c in enumerate(chs):
             if c.ex is not None:
-                rotations.append(np.column_stack([c.ex, c.ey, c.ez]))
-            else:
-                rotations.append(frame_from_normal(np.array(c.resolved_normal)))
+                rotations[i] = np.column_stack([c.ex, c.ey, c.ez])
         return cls.from_shapes(
             [c.name for c in chs],
             [c.position for c in chs],
