@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, FastAPI
 from . import __doc__ as description
 from .audit.router import router as audit_router
 from .auth.dependencies import authorize
+from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
 from .calibrations.router import router as calibrations_router
 from .calibrators.router import router as calibrators_router
@@ -18,9 +19,11 @@ from .dependencies import ReadDB
 from .devices.router import router as devices_router
 from .errors import install_error_handlers
 from .jobs.router import router as jobs_router
+from .reports.router import router as reports_router
 from .sessions.router import router as sessions_router
 from .settings import Settings
 from .storage import BlobStore
+from .web.router import router as web_router
 
 health_router = APIRouter(prefix=V1, tags=["health"])
 
@@ -38,6 +41,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.store.sweep_partial()  # uploads cut off by a kill of this server
         yield
         app.state.db.dispose()
 
@@ -55,6 +59,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         jobs_router,
         calibrations_router,
         audit_router,
+        auth_router,
+        reports_router,
+        web_router,
     ):
         app.include_router(router, dependencies=[Depends(authorize)])
     install_error_handlers(app)

@@ -11,7 +11,8 @@ from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import DateTime, Engine, create_engine, event
+from sqlalchemy import DateTime, Engine, create_engine, event, text
+from sqlalchemy import exc as sa_exc
 from sqlalchemy.engine import Connection
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
@@ -20,6 +21,18 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 # SQLite waits this long for another writer's lock before failing (ms).
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+
+# A PostgreSQL server that does not answer a connection attempt within this
+# many seconds counts as down (rather than holding a request, or the event loop).
+CONNECT_TIMEOUT_S = 5
+
+# What a database that is down, restarting, unreachable or (SQLite) locked or
+# out of disk raises: the API answers 503 and workers retry.
+DATABASE_UNAVAILABLE: tuple[type[Exception], ...] = (
+    sa_exc.OperationalError,
+    sa_exc.InterfaceError,
+    sa_exc.TimeoutError,
+)
 
 
 class Base(DeclarativeBase):
@@ -50,10 +63,23 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+def database_now(db: Session) -> datetime:
+    """The database server's clock, by which leases are judged.
+
+    Workers on several hosts then agree on when a lease has run out, however
+    far their own clocks drift. SQLite's workers share one host and its clock.
+    """
+    if db.get_bind().dialect.name == "postgresql":
+        return db.scalar(text("SELECT clock_timestamp()")).astimezone(UTC)
+    return utcnow()
+
+
 def make_engine(url: str) -> Engine:
     """Create the engine, with SQLite set up for concurrent API and workers."""
     if not url.startswith("sqlite"):
-        return create_engine(url, pool_pre_ping=True)
+        # pre-ping: a connection the server dropped (a restart) is replaced, not handed out.
+        connect_args = {"connect_timeout": CONNECT_TIMEOUT_S} if url.startswith("postgresql") else {}
+        return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000})
 
     @event.listens_for(engine, "connect")

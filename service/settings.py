@@ -5,8 +5,12 @@ from __future__ import annotations
 from functools import cached_property
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+# A lease lasts at least this many heartbeats.
+LEASE_PER_HEARTBEAT = 3
 
 
 class Settings(BaseSettings):
@@ -24,11 +28,25 @@ class Settings(BaseSettings):
     workers: int = Field(default=1, ge=0, description="Local worker processes `megcal serve` starts.")
     max_upload_bytes: int = Field(default=4 * 2**30, gt=0)
     lease_seconds: float = Field(default=60.0, gt=0, description="How long a claimed job stays claimed without a heartbeat.")
-    heartbeat_seconds: float = Field(default=10.0, gt=0)
+    heartbeat_seconds: float = Field(
+        default=10.0, gt=0, description=f"How often a running job's lease is renewed; at most 1/{LEASE_PER_HEARTBEAT} of the lease."
+    )
     max_attempts: int = Field(default=3, ge=1, description="Claims of one job before it is failed for good.")
     poll_seconds: float = Field(default=0.5, gt=0, description="How often an idle worker looks for a job.")
     page_size: int = Field(default=50, ge=1, le=1000)
     access_log: bool = False
+
+    @model_validator(mode="after")
+    def _heartbeat_inside_the_lease(self) -> Settings:
+        # A lease must survive a few late or failed heartbeats (a loaded host,
+        # a database restart) before another worker may take a live job.
+        if self.heartbeat_seconds * LEASE_PER_HEARTBEAT > self.lease_seconds:
+            raise ValueError(
+                f"MEGCAL_HEARTBEAT_SECONDS ({self.heartbeat_seconds}) must be at most MEGCAL_LEASE_SECONDS / "
+                f"{LEASE_PER_HEARTBEAT} ({self.lease_seconds / LEASE_PER_HEARTBEAT:g}), so that a few missed "
+                "heartbeats do not lose a live worker its job"
+            )
+        return self
 
     @cached_property
     def sqlalchemy_url(self) -> str:

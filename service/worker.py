@@ -11,6 +11,12 @@ JSON over a pipe: nothing is unpickled from the engine's side.
 
 Finishing is idempotent: a session yields at most one calibration version
 (a unique constraint), so a job that was run twice stores one version.
+
+The database may go away for a while (a restart, a failover): a worker then
+keeps its child solving, keeps trying to renew its lease, retries its finish
+and its next claim with a growing pause, and never exits for it. Leases are
+judged by the database's clock, so workers on hosts whose clocks differ still
+agree on when one has run out.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ from megcal_core.io import SessionError
 from .audit import service as audit
 from .calibrations import service as calibrations
 from .calibrators.models import CalibratorRow
-from .db import Database, utcnow
+from .db import DATABASE_UNAVAILABLE, Database, database_now, utcnow
 from .devices.models import DeviceRow
 from .jobs.models import JobRow, JobStatus
 from .sessions import service as sessions
@@ -53,6 +59,10 @@ STAGES = {"lock-in": (0.0, 0.45), "init": (0.45, 0.55), "solve": (0.55, 0.95), "
 
 # Progress is written to the job row at most this often (s), and at each new stage.
 PROGRESS_INTERVAL = 0.25
+
+# While the database is unavailable a worker retries after a pause that
+# doubles from its poll interval up to this (s).
+MAX_RETRY_PAUSE = 5.0
 
 
 @dataclass(frozen=True)
@@ -92,16 +102,23 @@ class Worker:
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
         log.info("worker %s polling for jobs", self.name)
+        pause = self.settings.poll_seconds
         try:
             while not self._stop.is_set():
                 if self._parent_pid is not None and os.getppid() != self._parent_pid:
                     log.warning("worker %s: megcal serve has gone; stopping", self.name)
                     break
-                claim = self.claim()
-                if claim is None:
-                    self._stop.wait(self.settings.poll_seconds)
-                else:
-                    self.run(claim)
+                try:
+                    claim = self.claim()
+                    if claim is None:
+                        self._stop.wait(self.settings.poll_seconds)
+                    else:
+                        self.run(claim)
+                    pause = self.settings.poll_seconds
+                except DATABASE_UNAVAILABLE as exc:
+                    log.warning("worker %s: database unavailable (%s); retrying in %.1f s", self.name, _first_line(exc), pause)
+                    self._stop.wait(pause)
+                    pause = min(2 * pause, MAX_RETRY_PAUSE)
         finally:
             self.db.dispose()
 
@@ -111,7 +128,7 @@ class Worker:
         """Claim the oldest claimable job, or return None if there is none."""
         while True:
             with self.db.write() as db:
-                now = utcnow()
+                now = database_now(db)
                 query = (
                     select(JobRow, SessionRow.device_id)
                     .join(SessionRow, SessionRow.id == JobRow.session_id)
@@ -232,19 +249,43 @@ class Worker:
                 return Outcome(error=message["error"])
 
     def _progress(self, claim: Claim, stage: str, fraction: float) -> None:
+        """Write the job's progress; best effort: a database outage skips it, the solve goes on."""
         start, end = STAGES.get(stage, (0.0, 0.0))
         value = start + (end - start) * min(max(fraction, 0.0), 1.0)
-        with self.db.write() as db:
-            db.execute(
-                update(JobRow)
-                .where(JobRow.id == claim.job_id, JobRow.worker == self.name, JobRow.attempts == claim.attempt)
-                .values(stage=stage, progress=value)
-            )
-            db.commit()
+        try:
+            with self.db.write() as db:
+                db.execute(
+                    update(JobRow)
+                    .where(JobRow.id == claim.job_id, JobRow.worker == self.name, JobRow.attempts == claim.attempt)
+                    .values(stage=stage, progress=value)
+                )
+                db.commit()
+        except DATABASE_UNAVAILABLE as exc:
+            log.warning("job %s: progress not recorded, database unavailable (%s)", claim.job_id, _first_line(exc))
 
     # --------------------------------------------------------------- finish
 
     def _finish(self, claim: Claim, outcome: Outcome) -> None:
+        """Record the outcome, retrying while the database is unavailable.
+
+        Should the wait outlast the lease, another worker runs the job again
+        and this record is refused as not owned (or, were it not, made
+        harmless by the one-version-per-session rule).
+        """
+        pause = self.settings.poll_seconds
+        while True:
+            try:
+                return self._record_outcome(claim, outcome)
+            except DATABASE_UNAVAILABLE as exc:
+                if self._stop.is_set():
+                    log.warning("job %s: stopping with its outcome unrecorded; its lease will run out", claim.job_id)
+                    return
+                log.warning("job %s: outcome not recorded yet, database unavailable (%s); retrying in %.1f s",
+                            claim.job_id, _first_line(exc), pause)
+                self._stop.wait(pause)
+                pause = min(2 * pause, MAX_RETRY_PAUSE)
+
+    def _record_outcome(self, claim: Claim, outcome: Outcome) -> None:
         with self.db.write() as db:
             job = db.get(JobRow, claim.job_id)
             owned = job.status == JobStatus.running and job.worker == self.name and job.attempts == claim.attempt
@@ -289,30 +330,53 @@ class _Heartbeat(threading.Thread):
     def run(self) -> None:
         settings, claim = self._worker.settings, self._claim
         while not self._done.wait(settings.heartbeat_seconds):
-            with self._worker.db.write() as db:
-                renewed = db.execute(
-                    update(JobRow)
-                    .where(
-                        JobRow.id == claim.job_id,
-                        JobRow.status == JobStatus.running,
-                        JobRow.worker == self._worker.name,
-                        JobRow.attempts == claim.attempt,
-                    )
-                    .values(lease_expires_at=utcnow() + timedelta(seconds=settings.lease_seconds))
-                ).rowcount
-                db.commit()
+            try:
+                renewed = self._renew(settings.lease_seconds)
+            except DATABASE_UNAVAILABLE as exc:
+                # Keep solving and keep trying: the lease outlasts a few missed beats.
+                log.warning("job %s: lease not renewed, database unavailable (%s)", claim.job_id, _first_line(exc))
+                continue
             if not renewed:
+                log.warning("job %s: lease lost (another worker holds the job now); abandoning", claim.job_id)
                 self.lost.set()
                 return
+
+    def _renew(self, lease_seconds: float) -> bool:
+        claim = self._claim
+        with self._worker.db.write() as db:
+            renewed = db.execute(
+                update(JobRow)
+                .where(
+                    JobRow.id == claim.job_id,
+                    JobRow.status == JobStatus.running,
+                    JobRow.worker == self._worker.name,
+                    JobRow.attempts == claim.attempt,
+                )
+                .values(lease_expires_at=database_now(db) + timedelta(seconds=lease_seconds))
+            ).rowcount
+            db.commit()
+        return bool(renewed)
 
     def stop(self) -> None:
         self._done.set()
         self.join()
 
 
+def _first_line(exc: BaseException) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """In the child: end the solve if the worker is killed (kill -9 leaves no one to read the result)."""
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os._exit(1)
+
+
 def solve_in_child(spec_json: str, sender) -> None:
     """The child process: open the recordings, calibrate, send the document back."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker decides when the child stops
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="exit-with-parent", daemon=True).start()
 
     def send(message: dict) -> None:
         sender.send_bytes(json.dumps(message).encode())
