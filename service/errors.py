@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .auth.permissions import allowed_methods
+from .db import DATABASE_UNAVAILABLE
 
 log = logging.getLogger("megcal.errors")
 
@@ -70,6 +71,25 @@ class ContentTooLarge(Problem):
 
 class Unprocessable(Problem):
     status = 422
+
+
+class UnsupportedMediaType(Problem):
+    status = 415
+
+
+class ServiceUnavailable(Problem):
+    """A dependency (the database) is not answering; the client should retry after a pause."""
+
+    status = 503
+
+    def __init__(self, detail: str, *, retry_after: int = 5) -> None:
+        super().__init__(detail, headers={"Retry-After": str(retry_after)})
+
+
+class InsufficientStorage(Problem):
+    """The data directory's file system is full (RFC 4918's 507)."""
+
+    status = 507
 
 
 def problem_response(
@@ -140,6 +160,14 @@ def install_error_handlers(app: FastAPI) -> None:
         else:
             detail = str(exc.detail)
         return problem_response(exc.status_code, detail, instance=request.url.path, headers=exc.headers)
+
+    async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("database unavailable on %s %s: %s", request.method, request.url.path, str(exc).splitlines()[0])
+        problem = ServiceUnavailable("the database is not answering; retry in a few seconds")
+        return problem_response(problem.status, problem.detail, instance=request.url.path, headers=problem.headers)
+
+    for kind in DATABASE_UNAVAILABLE:  # a lost or refused connection, a pool timeout, SQLite's lock or full disk
+        app.add_exception_handler(kind, _database_unavailable)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

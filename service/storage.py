@@ -4,20 +4,46 @@ A blob is first written to a temporary file inside the data directory (so
 the final rename never crosses a file system), fsynced, then renamed to a
 name the store generates. Nothing a client sends ever becomes part of a
 path, and a cut-off upload leaves at most a temporary file that is removed.
+A full file system is a 507 and leaves nothing behind. A temporary file is
+named after its writer (host and pid), so that one left by a writer that was
+killed is swept when the API starts again: :meth:`BlobStore.sweep_partial`.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import logging
 import os
 import re
+import socket
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from .errors import InsufficientStorage
 from .ids import new_id
 
+log = logging.getLogger("megcal.storage")
+
 BLOB_KEY = re.compile(r"^blob_[0-9a-f]{32}$")
+
+# upload.<host>.<pid>.<random>.part: which writer a temporary file belongs to.
+PARTIAL_SUFFIX = ".part"
+
+# A temporary file this old (s) is swept whoever wrote it: its writer, on
+# whatever host, is long gone (no upload takes a day).
+PARTIAL_MAX_AGE = 24 * 3600.0
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _full(exc: OSError) -> InsufficientStorage:
+    return InsufficientStorage(
+        "the data directory's file system is full; the upload was not kept. "
+        "Free space (or grow the volume) and upload again"
+    )
 
 
 @dataclass(frozen=True)
@@ -32,7 +58,11 @@ class BlobWriter:
 
     def __init__(self, store: BlobStore) -> None:
         self._store = store
-        fd, name = tempfile.mkstemp(dir=store.tmp_dir, prefix="upload-", suffix=".part")
+        prefix = f"upload.{socket.gethostname()}.{os.getpid()}."
+        try:
+            fd, name = tempfile.mkstemp(dir=store.tmp_dir, prefix=prefix, suffix=PARTIAL_SUFFIX)
+        except OSError as exc:
+            raise _full(exc) if exc.errno in _FULL else exc
         self._tmp_path = Path(name)
         self._file = os.fdopen(fd, "wb", buffering=1024 * 1024)
         self._sha256 = hashlib.sha256()
@@ -40,7 +70,10 @@ class BlobWriter:
 
     def write(self, data: bytes) -> None:
         self._sha256.update(data)
-        self._file.write(data)
+        try:
+            self._file.write(data)
+        except OSError as exc:
+            raise _full(exc) if exc.errno in _FULL else exc
         self.size += len(data)
 
     def digest(self) -> bytes:
@@ -48,9 +81,12 @@ class BlobWriter:
 
     def commit(self) -> StoredBlob:
         """Make the blob durable and visible under a new key. Blocking: call off the event loop."""
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+        except OSError as exc:
+            raise _full(exc) if exc.errno in _FULL else exc
         key = new_id("blob")
         os.replace(self._tmp_path, self._store.path(key))
         _fsync_dir(self._store.blob_dir)
@@ -58,7 +94,10 @@ class BlobWriter:
 
     def discard(self) -> None:
         if not self._file.closed:
-            self._file.close()
+            try:
+                self._file.close()  # flushes what is buffered: fails again on a full disk
+            except OSError:
+                pass
         self._tmp_path.unlink(missing_ok=True)
 
     def __enter__(self) -> BlobWriter:
@@ -87,6 +126,40 @@ class BlobStore:
 
     def delete(self, key: str) -> None:
         self.path(key).unlink(missing_ok=True)
+
+    def sweep_partial(self) -> int:
+        """Remove the temporary files of writers that were killed; returns how many.
+
+        A file is removed if this host wrote it and its process is gone, or
+        if it is older than a day. A live writer's file, here or on another
+        host sharing the data directory, is left alone.
+        """
+        host, removed = socket.gethostname(), 0
+        for path in self.tmp_dir.glob(f"upload.*{PARTIAL_SUFFIX}"):
+            parts = path.name.removesuffix(PARTIAL_SUFFIX).split(".")
+            writer_host, pid = ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""
+            try:
+                stale = (writer_host == host and pid.isdigit() and not _alive(int(pid))) or (
+                    time.time() - path.stat().st_mtime > PARTIAL_MAX_AGE
+                )
+            except FileNotFoundError:
+                continue
+            if stale:
+                path.unlink(missing_ok=True)
+                removed += 1
+        if removed:
+            log.info("removed %d partial upload(s) left by killed writers", removed)
+        return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _fsync_dir(path: Path) -> None:
