@@ -74,13 +74,24 @@ def database_now(db: Session) -> datetime:
     return utcnow()
 
 
+# Connections are checked out on the event loop too (the hot path reads
+# there), where waiting for a free one would deadlock: a request holding one
+# in a worker thread returns it from the loop. So the pool never waits; past
+# POOL_SIZE it opens another connection. How many are open at once is
+# bounded by the requests in flight.
+POOL_SIZE = 10
+
+
 def make_engine(url: str) -> Engine:
     """Create the engine, with SQLite set up for concurrent API and workers."""
+    pool = {"pool_size": POOL_SIZE, "max_overflow": -1}
     if not url.startswith("sqlite"):
         # pre-ping: a connection the server dropped (a restart) is replaced, not handed out.
         connect_args = {"connect_timeout": CONNECT_TIMEOUT_S} if url.startswith("postgresql") else {}
-        return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000})
+        return create_engine(url, pool_pre_ping=True, connect_args=connect_args, **pool)
+    engine = create_engine(
+        url, connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}, **pool
+    )
 
     @event.listens_for(engine, "connect")
     def _pragmas(dbapi_connection, _record) -> None:

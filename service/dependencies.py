@@ -1,8 +1,14 @@
-"""Request-scoped dependencies shared by the routers."""
+"""Request-scoped dependencies shared by the routers.
+
+They are coroutines, though they do not await: FastAPI runs a plain function
+dependency in its thread pool, and those hops were most of the cost of a
+request. Creating a session does no I/O; closing one returns its connection
+to the pool (a rollback of SQLite's read transaction, microseconds).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -17,24 +23,35 @@ def _database(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_read_db(request: Request) -> Iterator[Session]:
+async def get_read_db(request: Request) -> AsyncIterator[Session]:
     with _database(request).read() as session:
         yield session
 
 
-def get_write_db(request: Request) -> Iterator[Session]:
+async def get_write_db(request: Request) -> AsyncIterator[Session]:
     with _database(request).write() as session:
         yield session
 
 
-def get_settings(request: Request) -> Settings:
+async def get_database(request: Request) -> Database:
+    """For the hot path's single indexed reads on the event loop: ``with db.engine.connect()``.
+
+    On SQLite in WAL mode a read never waits for a writer, so such a query
+    blocks the loop for its CPU time only (tens of microseconds); the
+    connection goes back to the pool before the response is sent.
+    """
+    return _database(request)
+
+
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> BlobStore:
+async def get_store(request: Request) -> BlobStore:
     return request.app.state.store
 
 
+Db = Annotated[Database, Depends(get_database)]
 ReadDB = Annotated[Session, Depends(get_read_db)]
 WriteDB = Annotated[Session, Depends(get_write_db)]
 AppSettings = Annotated[Settings, Depends(get_settings)]

@@ -9,7 +9,7 @@ import secrets
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
 
 from ..db import utcnow
@@ -67,7 +67,7 @@ def revoke_key(db: Session, name: str) -> None:
         db.commit()
 
 
-def authenticate(db: Session, authorization: str | None) -> Principal:
+def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
     """Check an ``Authorization`` header and return its key's principal."""
     if not authorization:
         raise Unauthorized("this route needs an API key: send 'Authorization: Bearer <token>'")

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Header, Query, Request, Response
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
-from ..dependencies import AppSettings, ReadDB, WriteDB
+from ..dependencies import AppSettings, Db, ReadDB, WriteDB
 from . import service
 from .schemas import Activation, ActivateBody, CalibrationPage
 
@@ -39,15 +39,23 @@ def list_calibrations(
     return service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
 
 
+# The two reads below are what pipelines poll: coroutines doing one indexed
+# read on the event loop, serving bytes stored when the version was made.
+
+
 @router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
-def get_active_calibration(device_id: str, request: Request, db: ReadDB) -> Response:
-    """What pipelines poll: send the ETag back as If-None-Match to get a 304 while it is unchanged."""
-    return _conditional(request, service.active(db, device_id))
+async def get_active_calibration(device_id: str, request: Request, db: Db) -> Response:
+    """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    with db.engine.connect() as connection:
+        representation = service.active(connection, device_id)
+    return _conditional(request, representation)
 
 
 @router.get("/{version}", responses={200: {"description": "The geometry document with version and status"}})
-def get_calibration(device_id: str, version: int, request: Request, db: ReadDB) -> Response:
-    return _conditional(request, service.one_version(db, device_id, version))
+async def get_calibration(device_id: str, version: int, request: Request, db: Db) -> Response:
+    with db.engine.connect() as connection:
+        representation = service.one_version(connection, device_id, version)
+    return _conditional(request, representation)
 
 
 @router.post("/{version}/activate")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
-from sqlalchemy import and_, func, select
+from sqlalchemy import Connection, and_, func, select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
@@ -99,7 +99,7 @@ def create_version(
     return version, True
 
 
-def active(db: Session, device_id: str) -> Representation:
+def active(db: Session | Connection, device_id: str) -> Representation:
     """The active version's representation: the pipelines' hot path, one indexed query."""
     row = db.execute(
         select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
@@ -107,12 +107,12 @@ def active(db: Session, device_id: str) -> Representation:
         .where(DeviceRow.id == device_id)
     ).first()
     if row is None:
-        get_device_row(db, device_id)
+        _require_device(db, device_id)
         raise NotFound(f"device {device_id!r} has no active calibration yet")
     return _representation(row.version, "active", row.document, row.document_sha256)
 
 
-def one_version(db: Session, device_id: str, version: int) -> Representation:
+def one_version(db: Session | Connection, device_id: str, version: int) -> Representation:
     row = db.execute(
         select(
             CalibrationVersion.document,
@@ -129,8 +129,13 @@ def one_version(db: Session, device_id: str, version: int) -> Representation:
     return _representation(version, status, row.document, row.document_sha256)
 
 
-def _no_version(db: Session, device_id: str, version: int) -> NotFound:
-    get_device_row(db, device_id)
+def _require_device(db: Session | Connection, device_id: str) -> None:
+    if db.scalar(select(DeviceRow.id).where(DeviceRow.id == device_id)) is None:
+        raise NotFound(f"no device {device_id!r} is registered")
+
+
+def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFound:
+    _require_device(db, device_id)
     newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
     have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
