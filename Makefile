@@ -17,8 +17,23 @@ install: $(STAMP)
 run: install
 	$(VENV)/bin/megcal serve --host 127.0.0.1 --port 8000 --print-admin-token
 
+# The whole suite on SQLite, then the service suite again on PostgreSQL when
+# MEGCAL_TEST_DATABASE_URL is set or a server answers at 127.0.0.1:5432 (each
+# test server gets a fresh database there, dropped after; see tests/service/databases.py).
+PG_TEST_URL := postgresql+psycopg://postgres@127.0.0.1:5432/postgres
+
 test: install
-	$(PY) -m pytest
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"
+	@url="$${MEGCAL_TEST_DATABASE_URL:-}"; \
+	if [ -z "$$url" ] && $(PY) -c "import socket; socket.create_connection(('127.0.0.1', 5432), 1)" 2>/dev/null; then \
+		url="$(PG_TEST_URL)"; \
+	fi; \
+	if [ -n "$$url" ]; then \
+		echo "== the service suite again, on PostgreSQL ($$url)"; \
+		MEGCAL_TEST_DATABASE_URL="$$url" $(PY) -m pytest tests/service; \
+	else \
+		echo "== no PostgreSQL (MEGCAL_TEST_DATABASE_URL unset, nothing at 127.0.0.1:5432): SQLite only"; \
+	fi
 
 bench: install
 	$(PY) bench/solve.py

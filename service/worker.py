@@ -175,13 +175,22 @@ class Worker:
         """Run one claimed job to its end and record how it ended."""
         log.info("job %s: attempt %d", claim.job_id, claim.attempt)
         started = time.monotonic()
+        # The lease is renewed from the claim until the outcome is recorded:
+        # waiting for the child to exit or for the device's lock to finish
+        # must not let the lease run out under a live worker.
+        heartbeat = _Heartbeat(self, claim)
+        heartbeat.start()
         try:
-            spec = self._spec(claim)
-        except SessionError as exc:
-            outcome = Outcome(error=str(exc))
-        else:
-            outcome = self._solve(claim, spec)
-        self._finish(claim, outcome)
+            try:
+                spec = self._spec(claim)
+            except SessionError as exc:
+                outcome = Outcome(error=str(exc))
+            else:
+                outcome = self._solve(claim, spec, heartbeat)
+            heartbeat.finishing = True
+            self._finish(claim, outcome)
+        finally:
+            heartbeat.stop()
         log.info("job %s: %s after %.1f s", claim.job_id, outcome.error or "done", time.monotonic() - started)
 
     def _spec(self, claim: Claim) -> str:
@@ -205,18 +214,15 @@ class Worker:
             }
         )
 
-    def _solve(self, claim: Claim, spec: str) -> Outcome:
+    def _solve(self, claim: Claim, spec: str, heartbeat: _Heartbeat) -> Outcome:
         context = multiprocessing.get_context("spawn")
         receiver, sender = context.Pipe(duplex=False)
         child = context.Process(target=solve_in_child, args=(spec, sender), name=f"megcal-solve-{claim.job_id}")
         child.start()
         sender.close()  # the child holds the only writing end now: EOF means it has gone
-        heartbeat = _Heartbeat(self, claim)
-        heartbeat.start()
         try:
             return self._follow(claim, receiver, child, heartbeat)
         finally:
-            heartbeat.stop()
             child.join(2)  # a child that has sent its result is exiting anyway
             if child.is_alive():
                 child.kill()
@@ -287,7 +293,8 @@ class Worker:
 
     def _record_outcome(self, claim: Claim, outcome: Outcome) -> None:
         with self.db.write() as db:
-            job = db.get(JobRow, claim.job_id)
+            # Locked (PostgreSQL): no other worker can reclaim the job between this check and the commit.
+            job = db.get(JobRow, claim.job_id, with_for_update=True)
             owned = job.status == JobStatus.running and job.worker == self.name and job.attempts == claim.attempt
             if not owned:
                 return  # reclaimed or cancelled meanwhile: whoever holds it now finishes it
@@ -326,6 +333,7 @@ class _Heartbeat(threading.Thread):
         self._worker, self._claim = worker, claim
         self._done = threading.Event()
         self.lost = threading.Event()
+        self.finishing = False  # set once the outcome is being recorded: a renewal refused then is no loss
 
     def run(self) -> None:
         settings, claim = self._worker.settings, self._claim
@@ -337,6 +345,8 @@ class _Heartbeat(threading.Thread):
                 log.warning("job %s: lease not renewed, database unavailable (%s)", claim.job_id, _first_line(exc))
                 continue
             if not renewed:
+                if self.finishing:
+                    return  # the finish itself finds out whether the job was still ours
                 log.warning("job %s: lease lost (another worker holds the job now); abandoning", claim.job_id)
                 self.lost.set()
                 return
