@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     max_attempts: int = Field(default=3, ge=1, description="Claims of one job before it is failed for good.")
     poll_seconds: float = Field(default=0.5, gt=0, description="How often an idle worker looks for a job.")
     page_size: int = Field(default=50, ge=1, le=1000)
+    failed_auth_audit_seconds: float = Field(
+        default=10.0, ge=0, description="At most one audit record of failed authentication per client address per this."
+    )
     access_log: bool = False
 
     @model_validator(mode="after")

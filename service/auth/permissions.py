@@ -65,6 +65,7 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
         Role.admin, refusal_action="calibration.activation_refused"
     ),
     ("GET", "/v1/devices/{device_id}/audit"): READ,
+    ("GET", "/v1/audit"): Permission(Role.admin),
 }
 
 

@@ -6,9 +6,10 @@ from fastapi import APIRouter, Header, Query, Request, Response
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
+from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
 from . import service
-from .schemas import Activation, ActivateBody, CalibrationPage
+from .schemas import Activation, ActivateBody, CalibrationPage, VersionNumber
 
 router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
 
@@ -52,16 +53,16 @@ async def get_active_calibration(device_id: str, request: Request, db: Db) -> Re
 
 
 @router.get("/{version}", responses={200: {"description": "The geometry document with version and status"}})
-async def get_calibration(device_id: str, version: int, request: Request, db: Db) -> Response:
+async def get_calibration(device_id: str, version: VersionNumber, request: Request, db: Db) -> Response:
     with db.engine.connect() as connection:
         representation = service.one_version(connection, device_id, version)
     return _conditional(request, representation)
 
 
-@router.post("/{version}/activate")
+@router.post("/{version}/activate", **JSON_BODY)
 def activate_calibration(
     device_id: str,
-    version: int,
+    version: VersionNumber,
     body: ActivateBody,
     db: WriteDB,
     caller: Caller,

@@ -3,9 +3,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
+from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 Status = Literal["active", "candidate", "needs_review"]
+
+# A version number in a path: bounded, so that a 30-digit number is a 422
+# naming the range rather than an integer the database cannot hold.
+VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1, description="The calibration version, counted from 1.")]
 
 
 class CalibrationItem(BaseModel):

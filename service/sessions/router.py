@@ -2,12 +2,15 @@ from __future__ import annotations
 
 import base64
 
-from fastapi import APIRouter, Request
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
+from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
 from ..errors import BadRequest
 from . import service
@@ -16,7 +19,7 @@ from .schemas import RecordingReceipt, SessionCreate, SessionOut
 router = APIRouter(prefix=V1, tags=["sessions"])
 
 
-@router.post("/devices/{device_id}/sessions", status_code=201)
+@router.post("/devices/{device_id}/sessions", status_code=201, **JSON_BODY)
 def register_session(device_id: str, body: SessionCreate, db: WriteDB, caller: Caller) -> SessionOut:
     return service.register(db, device_id, body, actor=caller.name)
 
@@ -34,7 +37,7 @@ def get_session(session_id: str, db: ReadDB) -> SessionOut:
 )
 async def put_recording(
     session_id: str,
-    coil: int,
+    coil: Annotated[int, Path(ge=0, le=1023, description="The coil's index in the calibrator, from 0.")],
     request: Request,
     read_db: ReadDB,
     db: WriteDB,

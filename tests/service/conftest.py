@@ -1,5 +1,6 @@
 """The real service for the tests: `megcal serve` as a subprocess on a free loopback
-port, with a SQLite file in a temporary directory and real worker processes,
+port, with a SQLite file in a temporary directory (or a fresh PostgreSQL database
+when MEGCAL_TEST_DATABASE_URL is set; see databases.py) and real worker processes,
 driven over HTTP with httpx. One server serves the whole test run; tests
 keep out of each other's way by registering their own device ids.
 """
@@ -10,6 +11,7 @@ import os
 from pathlib import Path
 
 import pytest
+from databases import fresh_database
 from http_helpers import Server, start_server, stop_server
 
 from megcal_core.contract import Device, Session
@@ -22,9 +24,18 @@ DURATION = 1.0  # s: the whole service suite stays fast
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory) -> Server:
-    server, process = start_server(tmp_path_factory.mktemp("megcal-data"))
-    yield server
-    stop_server(process)
+    with fresh_database("suite") as url:
+        settings = {"database_url": url} if url else {}
+        server, process = start_server(tmp_path_factory.mktemp("megcal-data"), **settings)
+        yield server
+        stop_server(process)
+
+
+@pytest.fixture
+def database_url(tmp_path) -> str:
+    """A fresh, migrated-by-the-caller database: a SQLite file in tmp_path, or a new PostgreSQL database."""
+    with fresh_database("unit") as url:
+        yield url or f"sqlite:///{(tmp_path / 'megcal.db').resolve()}"
 
 
 @pytest.fixture(scope="session")
@@ -64,12 +75,42 @@ def session_dir(tmp_path_factory):
     Seeds 1 and 3 pass every quality gate at this size (seed 0 misses calibrator_fit narrowly).
     """
 
-    def make(*, device_id: str | None = None, seed: int = 1, faults: Faults | None = None) -> Path:
+    def make(
+        *, device_id: str | None = None, seed: int = 1, faults: Faults | None = None,
+        n_sensors: int = N_SENSORS, duration: float = DURATION, n_coils: int | None = None,
+    ) -> Path:
         device_id = device_id or f"helmet-{os.getpid()}-{next(_counter)}"
-        sim = simulate_session(N_SENSORS, seed=seed, duration=DURATION, faults=faults)
+        coils = {} if n_coils is None else {"n_coils": n_coils}
+        sim = simulate_session(n_sensors, seed=seed, duration=duration, faults=faults, **coils)
         path = write_simulated(tmp_path_factory.mktemp(device_id), sim)
         write_json(path / "device.json", Device.model_validate(sim.device.model_dump() | {"id": device_id}))
         write_json(path / "session.json", Session.model_validate(sim.session.model_dump() | {"device": device_id}))
         return path
 
     return make
+
+
+@pytest.fixture
+def make_service(tmp_path):
+    """make_service(**settings) -> a Service (fault_helpers) on a data dir and a database of its own, started."""
+    from fault_helpers import Service
+
+    made = []
+    with fresh_database("fault") as url:
+        def make(**settings: str) -> Service:
+            service = Service(tmp_path / f"service-{len(made)}", url, **settings)
+            made.append(service)
+            service.start()
+            return service
+
+        try:
+            yield make
+        finally:
+            for service in made:
+                service.close()
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line(
+        "markers", "postgres: needs a PostgreSQL server (MEGCAL_TEST_DATABASE_URL); make test runs these in its second pass"
+    )

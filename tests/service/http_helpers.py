@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -29,6 +30,10 @@ class Server:
         """Run the megcal command line against this server's database."""
         return subprocess.run([*MEGCAL, *args], env=self.env, capture_output=True, text=True, check=check, timeout=120)
 
+    @property
+    def database_url(self) -> str:
+        return self.env.get("MEGCAL_DATABASE_URL") or f"sqlite:///{(self.data_dir / 'megcal.db').resolve()}"
+
     def client(self, token: str | None = None) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         return httpx.Client(base_url=self.url, headers=headers, timeout=30)
@@ -40,7 +45,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(data_dir: Path, *serve_args: str, **settings: str) -> tuple[Server, subprocess.Popen]:
+def start_server(data_dir: Path, /, *serve_args: str, **settings: str) -> tuple[Server, subprocess.Popen]:
     env = os.environ | {
         "MEGCAL_DATA_DIR": str(data_dir),
         "MEGCAL_WORKERS": "2",
@@ -52,8 +57,10 @@ def start_server(data_dir: Path, *serve_args: str, **settings: str) -> tuple[Ser
     log = data_dir / "serve.log"
     data_dir.mkdir(parents=True, exist_ok=True)
     with log.open("w") as out:
+        # A process group of its own: the fault tests kill the server, its workers and their solvers at once.
         process = subprocess.Popen(
-            [*MEGCAL, "serve", "--host", "127.0.0.1", "--port", str(port), *serve_args], env=env, stdout=out, stderr=subprocess.STDOUT
+            [*MEGCAL, "serve", "--host", "127.0.0.1", "--port", str(port), *serve_args],
+            env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
         )
     server = Server(f"http://127.0.0.1:{port}", data_dir, env, log)
     deadline = time.monotonic() + 60
@@ -75,6 +82,21 @@ def stop_server(process: subprocess.Popen) -> None:
         process.wait(timeout=30)
     except subprocess.TimeoutExpired:
         process.kill()
+
+
+def kill_group(process: subprocess.Popen) -> None:
+    """SIGKILL a process started by this module and everything it started (kill -9 of the service)."""
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    process.wait(timeout=30)
+
+
+def admin_token(server: Server) -> str:
+    """The token `megcal serve --print-admin-token` printed into the server's log."""
+    lines = server.log.read_text().splitlines()
+    return lines[lines.index(next(line for line in lines if "its token (shown once)" in line)) + 1].strip()
 
 
 def register(client: httpx.Client, path: Path, *, activate: bool = True) -> str:

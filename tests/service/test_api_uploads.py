@@ -8,11 +8,11 @@ import hashlib
 import io
 import json
 import socket
-import sqlite3
 
 import numpy as np
 import pytest
 from http_helpers import assert_problem, calibrate, coil_paths, register, upload
+from sqlalchemy import create_engine, text
 
 from service.errors import ContentTooLarge
 from service.sessions.service import UploadTarget, receive
@@ -68,7 +68,9 @@ def test_an_infinity_deep_in_a_large_recording_is_found(server, tech, fresh):
 
 def test_not_an_npy_file(tech, fresh):
     _, session_id = fresh
-    assert_problem(upload(tech, session_id, 0, b"PK\x03\x04 certainly not numpy"), 422, "not a valid .npy")
+    assert_problem(upload(tech, session_id, 0, b"\x00\x01 certainly not numpy"), 422, "not a valid .npy")
+    # A zip (an .npz) is refused by its first bytes, never unpacked.
+    assert_problem(upload(tech, session_id, 0, b"PK\x03\x04 certainly not numpy"), 415, "zip archive", "plain .npy")
 
 
 def test_truncated_and_overlong_bodies(server, tech, fresh):
@@ -165,8 +167,10 @@ def test_reupload_until_calibration_starts(server, tech, pipeline, fresh):
 
 def test_every_kept_file_is_a_recorded_recording(server):
     """Replaced and refused uploads leave no file behind: the blob store holds exactly what the database records."""
-    with sqlite3.connect(server.data_dir / "megcal.db") as db:
-        recorded = {row[0] for row in db.execute("SELECT blob FROM recordings")}
+    engine = create_engine(server.database_url)
+    with engine.connect() as db:
+        recorded = set(db.scalars(text("SELECT blob FROM recordings")))
+    engine.dispose()
     files = {p.stem for p in (server.data_dir / "blobs").iterdir()}
     assert recorded and files == recorded
     assert list((server.data_dir / "tmp").iterdir()) == []

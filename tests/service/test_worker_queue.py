@@ -1,4 +1,4 @@
-"""The queue's claim, lease and retry rules, on a real SQLite file, without HTTP."""
+"""The queue's claim, lease and retry rules, on a real database (SQLite file or PostgreSQL), without HTTP."""
 
 from __future__ import annotations
 
@@ -29,8 +29,10 @@ from service.worker import Outcome, Worker
 
 
 @pytest.fixture
-def settings(tmp_path) -> Settings:
-    settings = Settings(data_dir=tmp_path, max_attempts=2, lease_seconds=30, heartbeat_seconds=0.2)
+def settings(tmp_path, database_url) -> Settings:
+    settings = Settings(
+        data_dir=tmp_path, database_url=database_url, max_attempts=2, lease_seconds=30, heartbeat_seconds=0.2
+    )
     run_migrations(settings.sqlalchemy_url)
     return settings
 
