@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, FastAPI
 
 from . import __doc__ as description
 from .audit.router import router as audit_router
+from .audit.service import FailedAuthThrottle
 from .auth.dependencies import authorize
 from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
@@ -17,7 +18,8 @@ from .calibrators.router import router as calibrators_router
 from .db import Database
 from .dependencies import ReadDB
 from .devices.router import router as devices_router
-from .errors import install_error_handlers
+from .bodies import JsonBodyLimit
+from .errors import PROBLEM_RESPONSES, install_error_handlers
 from .jobs.router import router as jobs_router
 from .reports.router import router as reports_router
 from .sessions.router import router as sessions_router
@@ -49,6 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.db = Database(settings.sqlalchemy_url)
     app.state.store = BlobStore(settings.data_dir)
+    app.state.failed_auth = FailedAuthThrottle(settings.failed_auth_audit_seconds)
 
     # Every route is authorised against the route table, health included (as public).
     for router in (
@@ -63,7 +66,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         reports_router,
         web_router,
     ):
-        app.include_router(router, dependencies=[Depends(authorize)])
+        app.include_router(router, dependencies=[Depends(authorize)], responses=PROBLEM_RESPONSES)
     install_error_handlers(app)
+    app.add_middleware(JsonBodyLimit)
     check_route_table(app)
     return app

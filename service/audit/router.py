@@ -13,6 +13,20 @@ from .schemas import AuditPage
 router = APIRouter(prefix=V1, tags=["audit"])
 
 
+@router.get("/audit")
+def audit_trail(
+    db: ReadDB,
+    settings: AppSettings,
+    action: Annotated[
+        str | None, Query(max_length=64, description="Only records of this action, e.g. auth.failed.")
+    ] = None,
+    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
+    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+) -> AuditPage:
+    """The whole trail, newest first, for admins: failed authentication has no device and is read here."""
+    return service.trail(db, action=action, cursor=cursor, limit=limit or settings.page_size)
+
+
 @router.get("/devices/{device_id}/audit")
 def device_audit(
     device_id: str,

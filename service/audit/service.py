@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -24,9 +27,51 @@ def record(
     db.add(AuditRecord(actor=actor, action=action, device=device, subject=subject, reason=reason, details=details))
 
 
+class FailedAuthThrottle:
+    """At most one audit record of failed authentication per client address per ``window`` seconds.
+
+    A flood of bad tokens must not become a flood of database writes; the
+    failures left unrecorded are counted into the client's next record.
+    """
+
+    def __init__(self, window: float, max_clients: int = 10_000) -> None:
+        self.window = window
+        self.max_clients = max_clients
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def admit(self, client: str) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(client, -self.window) < self.window:
+                self._suppressed[client] = self._suppressed.get(client, 0) + 1
+                return False
+            if len(self._last) >= self.max_clients:  # forget the oldest half rather than grow without bound
+                for key in sorted(self._last, key=self._last.get)[: self.max_clients // 2]:
+                    self._last.pop(key)
+            self._last[client] = now
+            return True
+
+    def take_suppressed(self, client: str) -> int:
+        with self._lock:
+            return self._suppressed.pop(client, 0)
+
+
+def trail(db: Session, *, action: str | None, cursor: str | None, limit: int) -> AuditPage:
+    """Every record, newest first, optionally of one action (e.g. ``auth.failed``)."""
+    query = select(AuditRecord)
+    if action is not None:
+        query = query.where(AuditRecord.action == action)
+    return _page(db, query, cursor=cursor, limit=limit)
+
+
 def device_trail(db: Session, device: str, *, cursor: str | None, limit: int) -> AuditPage:
+    return _page(db, select(AuditRecord).where(AuditRecord.device == device), cursor=cursor, limit=limit)
+
+
+def _page(db: Session, query, *, cursor: str | None, limit: int) -> AuditPage:
     before = decode_cursor(cursor)
-    query = select(AuditRecord).where(AuditRecord.device == device)
     if before is not None:
         query = query.where(AuditRecord.id < before)
     rows = list(db.scalars(query.order_by(AuditRecord.id.desc()).limit(limit + 1)))

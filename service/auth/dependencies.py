@@ -9,7 +9,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..audit import service as audit
 from ..dependencies import Db
-from ..errors import Forbidden
+from ..errors import Forbidden, Unauthorized
 from .permissions import ROUTE_ROLES
 from .service import Principal, authenticate
 
@@ -20,8 +20,13 @@ async def authorize(request: Request, db: Db) -> Principal | None:
     permission = ROUTE_ROLES[(request.method, route.path)]
     if permission.role is None:
         return None
-    with db.engine.connect() as connection:
-        principal = authenticate(connection, request.headers.get("authorization"))
+    try:
+        with db.engine.connect() as connection:
+            principal = authenticate(connection, request.headers.get("authorization"))
+    except Unauthorized as exc:
+        if request.app.state.failed_auth.admit(_client(request)):
+            await run_in_threadpool(_record_failed_auth, request, exc.detail)
+        raise
     if not principal.role.allows(permission.role):
         detail = (
             f"key {principal.name!r} has role {principal.role}; "
@@ -31,6 +36,22 @@ async def authorize(request: Request, db: Db) -> Principal | None:
             await run_in_threadpool(_record_refusal, request, principal, permission.refusal_action, detail)
         raise Forbidden(detail)
     return principal
+
+
+def _client(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
+def _record_failed_auth(request: Request, detail: str) -> None:
+    """A refused token has no key and no device: recorded under the client's address, read at GET /v1/audit."""
+    client = _client(request)
+    details = {"path": request.url.path[:200], "suppressed": request.app.state.failed_auth.take_suppressed(client)}
+    with request.app.state.db.write() as db:
+        audit.record(
+            db, actor=f"unauthenticated@{client}"[:100], action="auth.failed",
+            subject=f"{request.method} {request.scope['route'].path}"[:100], reason=detail, details=details,
+        )
+        db.commit()
 
 
 def _record_refusal(request: Request, principal: Principal, action: str, detail: str) -> None:

@@ -4,6 +4,7 @@ from fastapi import APIRouter, Response
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
+from ..bodies import JSON_BODY
 from ..dependencies import ReadDB, WriteDB
 from . import service
 from .schemas import Calibrator
@@ -13,7 +14,7 @@ router = APIRouter(prefix=f"{V1}/calibrators", tags=["calibrators"])
 JSON = "application/json"
 
 
-@router.post("", status_code=201, response_model=Calibrator)
+@router.post("", status_code=201, response_model=Calibrator, **JSON_BODY)
 def register_calibrator(calibrator: Calibrator, db: WriteDB, caller: Caller) -> Response:
     created = service.register(db, calibrator, actor=caller.name)
     row = service.get_row(db, calibrator.id)

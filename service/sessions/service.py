@@ -28,7 +28,9 @@ from ..audit import service as audit
 from ..calibrators.service import get_row as get_calibrator_row
 from ..db import utcnow
 from ..devices.service import get_row as get_device_row
-from ..errors import BadRequest, Conflict, ContentTooLarge, NotFound, Unprocessable, invalid_body
+from ..errors import (
+    BadRequest, Conflict, ContentTooLarge, NotFound, Unprocessable, UnsupportedMediaType, invalid_body,
+)
 from ..ids import new_id
 from ..jobs.models import LOCKING_STATUSES, JobRow
 from ..storage import BlobStore, StoredBlob
@@ -207,7 +209,31 @@ def _all_finite(samples: np.ndarray) -> bool:
     return bool(np.isfinite(np.add.reduce(samples, dtype=np.float64)) or np.isfinite(samples).all())
 
 
+# Containers that are refused by their first bytes, never opened: an archive
+# or a compressed stream can unpack to far more than was sent (a
+# decompression bomb), and its members would need limits of their own.
+CONTAINER_MAGIC = {
+    b"PK\x03\x04": "a zip archive (an .npz file is one)",
+    b"PK\x05\x06": "an empty zip archive",
+    b"\x89HDF\r\n\x1a\n": "an HDF5 file",
+    b"\x1f\x8b": "gzip-compressed",
+    b"BZh": "bzip2-compressed",
+    b"\xfd7zXZ\x00": "xz-compressed",
+    b"\x28\xb5\x2f\xfd": "zstd-compressed",
+}
+
+
+def _refuse_containers(prefix: bytes, target: UploadTarget) -> None:
+    for magic, what in CONTAINER_MAGIC.items():
+        if prefix.startswith(magic):
+            raise UnsupportedMediaType(
+                f"{target.name} is {what}; archives and compressed files are not unpacked. "
+                "Send the recording as one plain .npy file (numpy.save), one coil per upload"
+            )
+
+
 def _parse_header(prefix: bytes, target: UploadTarget) -> NpyHeader:
+    _refuse_containers(prefix, target)
     try:
         header = read_npy_header(io.BytesIO(prefix), name=target.name)
     except SessionError as exc:
