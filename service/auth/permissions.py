@@ -66,6 +66,21 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ),
     ("GET", "/v1/devices/{device_id}/audit"): READ,
     ("GET", "/v1/audit"): Permission(Role.admin),
+    ("GET", "/v1/me"): READ,
+    # reports: the dashboard's tables, figures and PDF
+    ("GET", "/v1/reports/devices"): READ,
+    ("GET", "/v1/devices/{device_id}/history"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/report"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/report.pdf"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/plots/{name}.svg"): READ,
+    # the web pages: shells whose script calls the API with the user's token
+    ("GET", "/"): PUBLIC,
+    ("GET", "/devices"): PUBLIC,
+    ("GET", "/devices/{device_id}"): PUBLIC,
+    ("GET", "/devices/{device_id}/calibrations/{version}"): PUBLIC,
+    ("GET", "/upload"): PUBLIC,
+    ("GET", "/static/megcal.css"): PUBLIC,
+    ("GET", "/static/megcal.js"): PUBLIC,
 }
 
 

@@ -10,7 +10,7 @@ from service.auth.permissions import ROUTE_ROLES, Role, app_routes, check_route_
 from service.settings import Settings
 
 # Values for path parameters: the resources need not exist, authorisation comes first.
-PLACEHOLDERS = {"device_id": "no-such-device", "calibrator_id": "none", "session_id": "ses_none", "job_id": "job_none", "version": "1", "coil": "0"}
+PLACEHOLDERS = {"device_id": "no-such-device", "calibrator_id": "none", "session_id": "ses_none", "job_id": "job_none", "version": "1", "coil": "0", "name": "gain"}
 CASES = [(method, path, role) for (method, path) in sorted(ROUTE_ROLES) for role in Role]
 
 

@@ -10,7 +10,7 @@ from http_helpers import assert_problem, register
 def test_unknown_route_and_wrong_method(server, pipeline):
     body = assert_problem(pipeline.get("/v1/nowhere"), 404, "no route /v1/nowhere")
     assert body["instance"] == "/v1/nowhere"
-    assert_problem(pipeline.get("/"), 404, "/v1")
+    assert_problem(pipeline.get("/nowhere"), 404, "/v1")  # "/" itself is the web page (issue 8)
     r = pipeline.delete("/v1/devices")
     assert_problem(r, 405, "DELETE is not allowed", "allowed: GET, POST")
     assert r.headers["allow"] == "GET, POST"

@@ -1,0 +1,234 @@
+"""The report's figures, drawn with matplotlib's object API (no pyplot state) on the Agg backend.
+
+Each figure shows one or more quantities, a row each, on two helmet views:
+the flattened helmet (an azimuthal equidistant map from above, where every
+sensor is visible) and the side view from the left (y-z). Every row has its
+colour bar with the quantity's unit. Flagged sensors are ringed in red and
+named; calibrator coils are drawn on the displacement figure, flagged ones
+in red.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")
+matplotlib.rcParams["svg.fonttype"] = "none"  # text stays text: smaller, searchable SVGs
+matplotlib.rcParams["svg.hashsalt"] = "megcal"  # the same version renders to the same bytes
+matplotlib.rcParams["pdf.compression"] = 6
+
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.backends.backend_pdf import PdfPages  # noqa: E402
+from matplotlib.colors import Normalize, TwoSlopeNorm  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from .compare import Comparison, flattened  # noqa: E402
+
+FLAG_COLOUR = "#c4001a"
+COIL_COLOUR = "#555555"
+ROW_INCHES = 4.2
+ROW_HEADING_INCHES = 0.38  # from the top of a row's axes to its heading, above the panel titles
+MAX_NAMED_FLAGS = 12  # beyond this the names would cover the helmet; the table lists them all
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """One row of a figure: per-channel values, their label and unit, and how to colour them."""
+
+    title: str
+    unit: str
+    values: np.ndarray | None  # None: not available (say why in ``missing``)
+    missing: str = ""
+    diverging: bool = False
+    show_coils: bool = False
+
+
+@dataclass(frozen=True)
+class PlotSpec:
+    name: str
+    title: str
+    quantities: Callable[[Comparison], list[Quantity]]
+
+
+def _displacement(c: Comparison) -> list[Quantity]:
+    previous = None if c.displacement_previous is None else 1e3 * c.displacement_previous
+    return [
+        Quantity("Displacement from nominal", "mm", 1e3 * c.displacement, show_coils=True),
+        Quantity("Displacement from the previous active version", "mm", previous, "no previous active version"),
+    ]
+
+
+def _orientation(c: Comparison) -> list[Quantity]:
+    previous = None if c.rotation_previous is None else np.rad2deg(c.rotation_previous)
+    return [
+        Quantity("Change of the normal from nominal", "deg", np.rad2deg(c.rotation)),
+        Quantity("Change of the normal from the previous active version", "deg", previous, "no previous active version"),
+    ]
+
+
+def _gain(c: Comparison) -> list[Quantity]:
+    return [Quantity("Gain relative to nominal", "%", 100 * c.gain_change, diverging=True)]
+
+
+def _uncertainty(c: Comparison) -> list[Quantity]:
+    def known(values: np.ndarray, scale: float) -> np.ndarray | None:
+        return scale * values if np.isfinite(values).any() else None
+
+    return [
+        Quantity("Position uncertainty (RMS)", "mm", known(c.position_sd, 1e3), "the fit gave no covariance"),
+        Quantity("Normal uncertainty (RMS angle)", "mrad", known(c.normal_sd, 1e3), "the fit gave no covariance"),
+        Quantity("Gain uncertainty", "%", known(c.gain_sd, 100), "the fit gave no covariance"),
+    ]
+
+
+PLOTS: dict[str, PlotSpec] = {
+    spec.name: spec
+    for spec in (
+        PlotSpec("displacement", "Sensor displacement", _displacement),
+        PlotSpec("orientation", "Sensor orientation change", _orientation),
+        PlotSpec("gain", "Sensor gain", _gain),
+        PlotSpec("uncertainty", "Calibration uncertainty per sensor", _uncertainty),
+    )
+}
+
+
+def _norm(values: np.ndarray, diverging: bool) -> Normalize:
+    finite = values[np.isfinite(values)]
+    if diverging:
+        half = max(float(np.max(np.abs(finite))), 1e-12)
+        return TwoSlopeNorm(0.0, -half, half)
+    low, high = float(np.min(finite)), float(np.max(finite))
+    return Normalize(low, high if high > low else low + 1e-12)
+
+
+def _helmet_axes(ax: Axes, xlabel: str, ylabel: str, title: str) -> None:
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize="medium")
+    ax.grid(True, color="#dddddd", linewidth=0.5)
+    ax.set_axisbelow(True)
+
+
+def _row(fig: Figure, axes: tuple[Axes, Axes], cax: Axes, q: Quantity, c: Comparison, label: str) -> None:
+    flat = 1e3 * flattened(c.positions, c.helmet_center, c.helmet_radius)
+    side = 1e3 * (c.positions - c.helmet_center)
+    views = (
+        (axes[0], "flat", flat[:, 0], flat[:, 1], "x along the helmet (mm)", "y along the helmet (mm)", "flattened, from above"),
+        (axes[1], "side", side[:, 1], side[:, 2], "y, front (mm)", "z, up (mm)", "side, from the left"),
+    )
+    # the side view draws the left hemisphere last, so the sensors nearest the viewer are on top
+    order = np.argsort(-c.positions[:, 0])
+    flagged = np.array([bool(f) for f in c.flags])
+    for ax, key, x, y, xlabel, ylabel, view in views:
+        gid = f"{label}-{key}"
+        _helmet_axes(ax, xlabel, ylabel, view)
+        if q.values is None:
+            ax.scatter(x, y, s=14, color="#cccccc", gid=f"{gid}-sensors")
+            ax.text(0.5, 0.5, q.missing, transform=ax.transAxes, ha="center", va="center", fontsize="large")
+            continue
+        known = np.isfinite(q.values)
+        idx = order[known[order]]
+        points = ax.scatter(
+            x[idx], y[idx], c=q.values[idx], s=26, cmap="RdBu_r" if q.diverging else "viridis",
+            norm=_norm(q.values, q.diverging), edgecolors="black", linewidths=0.3, gid=f"{gid}-sensors",
+        )
+        if (~known).any():
+            ax.scatter(x[~known], y[~known], s=14, color="#cccccc", label="no value", gid=f"{gid}-unknown")
+        if flagged.any():
+            ax.scatter(
+                x[flagged], y[flagged], s=110, facecolors="none", edgecolors=FLAG_COLOUR, linewidths=1.5,
+                label=f"flagged sensor ({int(flagged.sum())})", gid=f"{gid}-flagged",
+            )
+            if ax is axes[0]:
+                for i in np.flatnonzero(flagged)[:MAX_NAMED_FLAGS]:
+                    ax.annotate(c.names[i], (x[i], y[i]), xytext=(4, 4), textcoords="offset points",
+                                fontsize="x-small", color=FLAG_COLOUR)
+        if q.show_coils and len(c.coil_positions):
+            _coils(ax, c, flat_view=ax is axes[0], gid=gid)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="lower right", fontsize="x-small", framealpha=0.85)
+    left = axes[0].get_position()
+    fig.text(left.x0, left.y1 + ROW_HEADING_INCHES / fig.get_figheight(), f"{q.title} ({q.unit})", fontsize="large", weight="bold", va="bottom")
+    if q.values is None:
+        cax.set_axis_off()
+        return
+    bar = fig.colorbar(points, cax=cax)
+    bar.set_label(f"{q.title} ({q.unit})")
+    cax.set_gid(f"colorbar-{label}")
+
+
+def _coils(ax: Axes, c: Comparison, *, flat_view: bool, gid: str) -> None:
+    if flat_view:
+        xy = 1e3 * flattened(c.coil_positions, c.helmet_center, c.helmet_radius * 0.5)
+    else:
+        xy = 1e3 * (c.coil_positions - c.helmet_center)[:, 1:]
+    bad = np.array([bool(f) for f in c.coil_flags])
+    ax.scatter(xy[~bad, 0], xy[~bad, 1], marker="^", s=18, color=COIL_COLOUR, label="calibrator coil", gid=f"{gid}-coils")
+    if bad.any():
+        ax.scatter(xy[bad, 0], xy[bad, 1], marker="^", s=40, color=FLAG_COLOUR,
+                   label=f"flagged coil ({int(bad.sum())})", gid=f"{gid}-coils-flagged")
+
+
+def figure(name: str, comparison: Comparison, heading: str) -> Figure:
+    """Build one of :data:`PLOTS` as a matplotlib figure (not attached to pyplot)."""
+    spec = PLOTS[name]
+    quantities = spec.quantities(comparison)
+    # A fixed layout: matplotlib's constrained layout would cost more than the drawing itself.
+    n = len(quantities)
+    height = ROW_INCHES * n + 0.7
+    fig = Figure(figsize=(11.0, height))
+    fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large")
+    grid = fig.add_gridspec(
+        n, 3, width_ratios=(1, 1, 0.045), left=0.07, right=0.92, wspace=0.3, hspace=0.55,
+        top=1 - 0.95 / height, bottom=0.45 / height,
+    )
+    for r, q in enumerate(quantities):
+        axes = (fig.add_subplot(grid[r, 0]), fig.add_subplot(grid[r, 1]))
+        _row(fig, axes, fig.add_subplot(grid[r, 2]), q, comparison, f"{name}-{r}")
+    return fig
+
+
+def svg(name: str, comparison: Comparison, heading: str) -> bytes:
+    buf = io.BytesIO()
+    figure(name, comparison, heading).savefig(buf, format="svg", metadata={"Date": None})
+    return buf.getvalue()
+
+
+def pdf(comparison: Comparison, heading: str, summary_pages: list[Figure]) -> bytes:
+    """The whole report as one PDF: the summary pages, then every figure."""
+    buf = io.BytesIO()
+    with PdfPages(buf, metadata={"Title": f"megcal calibration report - {heading}", "Creator": "megcal"}) as pages:
+        for page in summary_pages:
+            pages.savefig(page)
+        for name in PLOTS:
+            pages.savefig(figure(name, comparison, heading))
+    return buf.getvalue()
+
+
+def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) -> Figure:
+    """An A4 page of tables: each block is (heading, rows, column labels)."""
+    fig = Figure(figsize=(8.27, 11.69))
+    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top")
+    y = 0.93
+    for heading, rows, columns in blocks:
+        fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top")
+        y -= 0.02
+        height = 0.018 * (len(rows) + 1)
+        if rows:
+            ax = fig.add_axes((0.06, y - height, 0.88, height))
+            ax.axis("off")
+            table = ax.table(cellText=rows, colLabels=columns or None, loc="upper left", cellLoc="left")
+            table.auto_set_font_size(False)
+            table.set_fontsize(7)
+            table.scale(1, 1.0)
+        else:
+            fig.text(0.08, y, "none", fontsize=9, va="top")
+            height = 0.02
+        y -= height + 0.035
+    return fig

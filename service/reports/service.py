@@ -1,0 +1,347 @@
+"""Reports on calibration versions: the figures, the PDF, the tables and a device's history.
+
+A version is immutable, and so is the version it is compared against once
+chosen, so a rendered figure is cached under (device, version, previous,
+name) and rendered once per process. matplotlib is not thread-safe; renders
+take one lock.
+
+"The previous active version" of version v is the newest version older than
+v that the audit trail shows was ever activated: what the helmet was
+calibrated as before this cooldown.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from megcal_core.contract import Device, GeometryDocument
+
+from ..audit.models import AuditRecord
+from ..calibrations.models import CalibrationVersion
+from ..calibrations.service import status_of
+from ..devices.models import DeviceRow
+from ..devices.service import get_row as get_device_row
+from ..errors import NotFound
+from ..sessions.models import SessionRow
+from . import plots
+from .compare import Comparison, compare, movement_summary, worst_first
+from .schemas import (
+    Activation,
+    DeviceOverview,
+    FlaggedCoil,
+    GateOut,
+    History,
+    HistoryItem,
+    Movement,
+    Overview,
+    PlotRef,
+    Report,
+    SensorRow,
+)
+
+ACTIVATED = "calibration.activated"
+WORST_ROWS = 10
+CACHE_ENTRIES = 256
+
+
+@dataclass(frozen=True)
+class Subject:
+    """A version with everything its report compares: loaded once, then pure data."""
+
+    device: Device
+    row: CalibrationVersion
+    document: GeometryDocument
+    status: str
+    previous: int | None
+    previous_document: GeometryDocument | None
+
+    @property
+    def key(self) -> tuple[str, int, int | None]:
+        return (self.device.id, self.row.version, self.previous)
+
+    @property
+    def heading(self) -> str:
+        against = f", compared with v{self.previous}" if self.previous else ""
+        return f"{self.device.id} v{self.row.version}{against}"
+
+
+class _Cache:
+    """A small LRU of rendered bytes; versions are immutable, so entries never go stale."""
+
+    def __init__(self, size: int) -> None:
+        self._size = size
+        self._items: OrderedDict[tuple, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+        self.render_lock = threading.Lock()
+
+    def get(self, key: tuple) -> bytes | None:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            return None
+
+    def put(self, key: tuple, value: bytes) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+cache = _Cache(CACHE_ENTRIES)
+
+
+def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersion:
+    row = db.scalar(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
+    )
+    if row is None:
+        newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+        have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
+        raise NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
+    return row
+
+
+def _activations(db: Session, device_id: str) -> dict[int, list[Activation]]:
+    """Every activation of the device's versions, by version, oldest first."""
+    rows = db.execute(
+        select(AuditRecord.subject, AuditRecord.at, AuditRecord.actor, AuditRecord.reason)
+        .where(AuditRecord.device == device_id, AuditRecord.action == ACTIVATED)
+        .order_by(AuditRecord.id)
+    )
+    out: dict[int, list[Activation]] = {}
+    for r in rows:
+        if r.subject and r.subject.isdigit():
+            out.setdefault(int(r.subject), []).append(Activation(at=r.at, actor=r.actor, reason=r.reason))
+    return out
+
+
+def load(db: Session, device_id: str, version: int) -> Subject:
+    """Read a version, its device and the previous active version; raises NotFound for either missing."""
+    device_row = get_device_row(db, device_id)
+    row = _version_row(db, device_id, version)
+    ever_active = [v for v in _activations(db, device_id) if v < version]
+    previous = max(ever_active, default=None)
+    previous_document = None
+    if previous is not None:
+        previous_document = GeometryDocument.model_validate_json(_version_row(db, device_id, previous).document)
+    return Subject(
+        device=Device.model_validate_json(device_row.document),
+        row=row,
+        document=GeometryDocument.model_validate_json(row.document),
+        status=status_of(active=device_row.active_version == version, passed=row.passed),
+        previous=previous,
+        previous_document=previous_document,
+    )
+
+
+def comparison(subject: Subject) -> Comparison:
+    return compare(subject.document, subject.device, subject.previous_document)
+
+
+def _cached(key: tuple, make) -> bytes:
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
+    with cache.render_lock:
+        hit = cache.get(key)  # another request may have rendered it meanwhile
+        if hit is None:
+            hit = make()
+            cache.put(key, hit)
+    return hit
+
+
+def plot_svg(subject: Subject, name: str) -> bytes:
+    """One figure of the report as SVG."""
+    return _cached((*subject.key, name), lambda: plots.svg(name, comparison(subject), subject.heading))
+
+
+def report_pdf(subject: Subject) -> bytes:
+    """The whole report, tables and figures, as one PDF."""
+    return _cached((*subject.key, "pdf"), lambda: _render_pdf(subject))
+
+
+def _render_pdf(subject: Subject) -> bytes:
+    c = comparison(subject)
+    summary = report(subject, c)
+    doc = subject.document
+    fit = [[k, _number(v)] for k, v in summary.fit.items()]
+    gates = [[g.name, _number(g.value), _number(g.limit), "pass" if g.passed else "FAIL", g.message] for g in summary.gates]
+    worst = [_sensor_cells(s) for s in summary.worst]
+    flagged = [[s.name, "; ".join(s.flags)] for s in summary.flagged_channels]
+    coils = [[str(k.index), "; ".join(k.flags)] for k in summary.flagged_coils]
+    overview = [
+        ["device", subject.device.id], ["version", str(subject.row.version)], ["status", summary.status],
+        ["session", summary.session], ["created", summary.created_at.isoformat(timespec="seconds")],
+        ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
+        ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
+    ]
+    pages = [
+        plots.text_page(
+            f"Calibration report: {subject.heading}",
+            [
+                ("Version", overview, []),
+                ("Fit", fit, ["figure", "value"]),
+                ("Quality gates", gates, ["gate", "value", "limit", "result", "message"]),
+                (f"Worst {len(worst)} sensors", worst, SENSOR_COLUMNS),
+            ],
+        ),
+        plots.text_page(
+            f"Flags: {subject.heading}",
+            [(f"Flagged sensors ({len(flagged)})", flagged[:45], ["sensor", "reasons"]),
+             (f"Flagged coils ({len(coils)})", coils, ["coil", "reasons"])],
+        ),
+    ]
+    return plots.pdf(c, subject.heading, pages)
+
+
+SENSOR_COLUMNS = ["sensor", "from nominal (mm)", "from previous (mm)", "normal (deg)", "gain (%)",
+                  "position sd (mm)", "normal sd (mrad)", "gain sd (%)", "flags"]
+
+
+def _number(value: float | int | None, scale: float = 1.0, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, int) and scale == 1.0:
+        return str(value)
+    return f"{value * scale:.{digits}g}"
+
+
+def _sensor_cells(s: SensorRow) -> list[str]:
+    return [
+        s.name, _number(s.displacement, 1e3, 3), _number(s.displacement_previous, 1e3, 3),
+        _number(None if s.rotation is None else float(np.rad2deg(s.rotation)), 1, 3), _number(s.gain_change, 100, 3),
+        _number(s.position_sd, 1e3, 3), _number(s.normal_sd, 1e3, 3), _number(s.gain_sd, 100, 3),
+        "; ".join(f.split(":")[0] for f in s.flags),
+    ]
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def _sensor(c: Comparison, i: int) -> SensorRow:
+    return SensorRow(
+        name=c.names[i],
+        displacement=float(c.displacement[i]),
+        displacement_previous=None if c.displacement_previous is None else _finite(c.displacement_previous[i]),
+        rotation=float(c.rotation[i]),
+        rotation_previous=None if c.rotation_previous is None else _finite(c.rotation_previous[i]),
+        gain_change=float(c.gain_change[i]),
+        position_sd=_finite(c.position_sd[i]),
+        normal_sd=_finite(c.normal_sd[i]),
+        gain_sd=_finite(c.gain_sd[i]),
+        flags=c.flags[i],
+    )
+
+
+def _movement(values: np.ndarray | None) -> Movement | None:
+    summary = movement_summary(values)
+    return None if summary is None else Movement(**summary)
+
+
+def report(subject: Subject, c: Comparison | None = None) -> Report:
+    """The report's tables and figures' addresses, for the page and the PDF."""
+    c = c or comparison(subject)
+    doc, device_id, version = subject.document, subject.device.id, subject.row.version
+    base = f"/v1/devices/{device_id}/calibrations/{version}"
+    return Report(
+        device=device_id,
+        version=version,
+        status=subject.status,
+        session=subject.row.session_id,
+        created_at=subject.row.created_at,
+        method=doc.method,
+        frame=doc.frame,
+        n_channels=len(doc.channels),
+        previous=subject.previous,
+        fit=doc.fit.model_dump(),
+        gates=[GateOut(**g.model_dump()) for g in doc.gates],
+        from_nominal=_movement(c.displacement),
+        from_previous=_movement(c.displacement_previous),
+        rotation=_movement(c.rotation),
+        rotation_previous=_movement(c.rotation_previous),
+        worst=[_sensor(c, int(i)) for i in worst_first(c)[:WORST_ROWS]],
+        flagged_channels=[_sensor(c, i) for i, f in enumerate(c.flags) if f],
+        flagged_coils=[FlaggedCoil(index=k.index, flags=list(k.flags)) for k in doc.coils if k.flags],
+        plots=[PlotRef(name=s.name, title=s.title, url=f"{base}/plots/{s.name}.svg") for s in plots.PLOTS.values()],
+        pdf=f"{base}/report.pdf",
+    )
+
+
+def _last_cooldown(db: Session, device_id: str):
+    return db.scalar(select(func.max(SessionRow.created_at)).where(SessionRow.device_id == device_id))
+
+
+def history(db: Session, device_id: str) -> History:
+    """Every version of a device, newest first, with how far it moved and who activated it."""
+    device_row = get_device_row(db, device_id)
+    device = Device.model_validate_json(device_row.document)
+    rows = list(db.scalars(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id).order_by(CalibrationVersion.version)
+    ))
+    activations = _activations(db, device_id)
+    items: list[HistoryItem] = []
+    before: GeometryDocument | None = None
+    before_version: int | None = None
+    for row in rows:
+        document = GeometryDocument.model_validate_json(row.document)
+        c = compare(document, device, before)
+        items.append(HistoryItem(
+            version=row.version,
+            session=row.session_id,
+            created_at=row.created_at,
+            status=status_of(active=row.version == device_row.active_version, passed=row.passed),
+            active=row.version == device_row.active_version,
+            passed=row.passed,
+            reasons=row.reasons,
+            n_flagged_channels=sum(1 for f in c.flags if f),
+            n_flagged_coils=sum(1 for f in c.coil_flags if f),
+            from_nominal=_movement(c.displacement),
+            before=before_version,
+            from_before=_movement(c.displacement_previous),
+            activations=activations.get(row.version, []),
+        ))
+        before, before_version = document, row.version
+    items.reverse()
+    return History(
+        device=device_id, name=device_row.name, active_version=device_row.active_version,
+        last_cooldown=_last_cooldown(db, device_id), items=items,
+    )
+
+
+def overview(db: Session) -> Overview:
+    """Every device with its active version, its last cooldown and its newest version's status."""
+    newest = (
+        select(CalibrationVersion.device_id, func.max(CalibrationVersion.version).label("version"))
+        .group_by(CalibrationVersion.device_id).subquery()
+    )
+    cooldowns = (
+        select(SessionRow.device_id, func.max(SessionRow.created_at).label("at")).group_by(SessionRow.device_id).subquery()
+    )
+    rows = db.execute(
+        select(DeviceRow, newest.c.version, CalibrationVersion.passed, cooldowns.c.at)
+        .outerjoin(newest, newest.c.device_id == DeviceRow.id)
+        .outerjoin(CalibrationVersion, (CalibrationVersion.device_id == DeviceRow.id) & (CalibrationVersion.version == newest.c.version))
+        .outerjoin(cooldowns, cooldowns.c.device_id == DeviceRow.id)
+        .order_by(DeviceRow.id)
+    ).all()
+    items = []
+    for device, version, passed, at in rows:
+        status = None if version is None else status_of(active=device.active_version == version, passed=passed)
+        items.append(DeviceOverview(
+            id=device.id, name=device.name, n_channels=device.n_channels, active_version=device.active_version,
+            last_cooldown=at, newest_version=version, newest_status=status,
+        ))
+    return Overview(items=items)

@@ -1,0 +1,552 @@
+// megcal's pages: each asks the /v1 API with the token kept in this tab's sessionStorage.
+// Data is put into the page with textContent only, never as HTML.
+"use strict";
+
+(() => {
+  const ROLES = ["pipeline", "technician", "admin"];
+  const STORE = window.sessionStorage;
+  const body = document.body;
+
+  // ---------------------------------------------------------------- helpers
+
+  function el(tag, attrs = {}, ...children) {
+    const node = document.createElement(tag);
+    for (const [key, value] of Object.entries(attrs)) {
+      if (value === null || value === undefined || value === false) continue;
+      if (key === "class") node.className = value;
+      else if (key === "text") node.textContent = value;
+      else if (key.startsWith("on")) node.addEventListener(key.slice(2), value);
+      else node.setAttribute(key, value === true ? "" : value);
+    }
+    for (const child of children) {
+      if (child === null || child === undefined) continue;
+      node.append(child instanceof Node ? child : document.createTextNode(String(child)));
+    }
+    return node;
+  }
+
+  const $ = (selector) => document.querySelector(selector);
+  const dash = "\u2013";
+  const mm = (m) => (m === null || m === undefined ? dash : (1e3 * m).toFixed(2));
+  const deg = (rad) => (rad === null || rad === undefined ? dash : ((rad * 180) / Math.PI).toFixed(2));
+  const milli = (x) => (x === null || x === undefined ? dash : (1e3 * x).toFixed(2));
+  const pct = (x) => (x === null || x === undefined ? dash : (100 * x).toFixed(2));
+  const num = (x) => (Number.isInteger(x) ? String(x) : Number(x).toPrecision(4));
+  const when = (iso) => (iso ? iso.replace("T", " ").replace(/\.\d+/, "").replace(/(\+00:00|Z)$/, "") : dash);
+  const bytes = (n) => (n < 1e6 ? `${(n / 1e3).toFixed(1)} kB` : `${(n / 1e6).toFixed(1)} MB`);
+  const movement = (m) => (m ? `${mm(m.median)} (max ${mm(m.max)})` : dash);
+
+  function say(text) {
+    $("#status").textContent = text;
+  }
+
+  function fail(error) {
+    const box = $("#error");
+    box.textContent = error instanceof Error ? error.message : String(error);
+    box.hidden = false;
+    say("");
+  }
+
+  function badge(status) {
+    const label = { active: "active", candidate: "candidate", needs_review: "needs review" }[status] || status;
+    return el("span", { class: `badge badge-${status}`, text: label });
+  }
+
+  // ---------------------------------------------------------------- the token
+
+  const me = {
+    get token() { return STORE.getItem("megcal.token"); },
+    get name() { return STORE.getItem("megcal.name"); },
+    get role() { return STORE.getItem("megcal.role"); },
+    allows(needed) { return ROLES.indexOf(this.role) >= ROLES.indexOf(needed); },
+    remember(token, who) {
+      STORE.setItem("megcal.token", token);
+      STORE.setItem("megcal.name", who.name);
+      STORE.setItem("megcal.role", who.role);
+    },
+    forget() { ["megcal.token", "megcal.name", "megcal.role"].forEach((k) => STORE.removeItem(k)); },
+  };
+
+  function toSignIn() {
+    const next = location.pathname + location.search;
+    location.assign(`/?next=${encodeURIComponent(next)}`);
+  }
+
+  class ApiError extends Error {
+    constructor(status, detail) {
+      super(detail);
+      this.status = status;
+    }
+  }
+
+  async function problem(response) {
+    try {
+      const body = await response.json();
+      return new ApiError(response.status, body.detail || body.title || `HTTP ${response.status}`);
+    } catch {
+      return new ApiError(response.status, `HTTP ${response.status} ${response.statusText}`);
+    }
+  }
+
+  async function api(path, { method = "GET", json, headers = {}, token = me.token, as = "json" } = {}) {
+    const init = { method, headers: { Authorization: `Bearer ${token}`, ...headers } };
+    if (json !== undefined) {
+      init.body = JSON.stringify(json);
+      init.headers["Content-Type"] = "application/json";
+    }
+    const response = await fetch(path, init);
+    if (response.status === 401 && token === me.token) {
+      me.forget();
+      toSignIn();
+      throw new ApiError(401, "the key was refused; sign in again");
+    }
+    if (!response.ok) throw await problem(response);
+    if (as === "response") return response;
+    if (as === "blob") return response.blob();
+    return response.json();
+  }
+
+  function showIdentity() {
+    $("#nav").hidden = false;
+    $("#whoami").hidden = false;
+    $("#who-name").textContent = me.name;
+    $("#who-role").textContent = me.role;
+    document.querySelectorAll("[data-needs]").forEach((node) => { node.hidden = !me.allows(node.dataset.needs); });
+    $("#sign-out").addEventListener("click", () => { me.forget(); location.assign("/"); });
+  }
+
+  // ---------------------------------------------------------------- sign in
+
+  function safeNext() {
+    const next = new URLSearchParams(location.search).get("next") || "";
+    return next.startsWith("/") && !next.startsWith("//") ? next : "/devices";
+  }
+
+  function signInPage() {
+    const form = $("#signin-form");
+    form.addEventListener("submit", async (event) => {
+      event.preventDefault();
+      const token = $("#token").value.trim();
+      $("#error").hidden = true;
+      say("Checking the key\u2026");
+      try {
+        const who = await api("/v1/me", { token });
+        me.remember(token, who);
+        location.assign(safeNext());
+      } catch (error) {
+        fail(error.status === 401 ? "That key was not accepted: check that it is whole and not revoked." : error);
+        $("#token").focus();
+      }
+    });
+  }
+
+  // ---------------------------------------------------------------- devices
+
+  async function devicesPage() {
+    say("Loading the devices\u2026");
+    const overview = await api("/v1/reports/devices");
+    const tbody = $("#devices tbody");
+    for (const d of overview.items) {
+      const newest = d.newest_version === null ? dash
+        : el("span", {}, `v${d.newest_version} `, d.newest_status === "needs_review" ? badge("needs_review") : null);
+      tbody.append(el("tr", {},
+        el("th", { scope: "row" }, el("a", { href: `/devices/${encodeURIComponent(d.id)}`, text: d.id })),
+        el("td", { text: d.name || dash }),
+        el("td", { text: d.n_channels }),
+        el("td", { text: d.active_version === null ? "none" : `v${d.active_version}` }),
+        el("td", { text: when(d.last_cooldown) }),
+        el("td", {}, newest)));
+    }
+    $("#devices").hidden = overview.items.length === 0;
+    $("#no-devices").hidden = overview.items.length > 0;
+    say(`${overview.items.length} device(s).`);
+  }
+
+  // ---------------------------------------------------------------- a device
+
+  async function devicePage() {
+    const device = body.dataset.device;
+    const base = `/v1/devices/${encodeURIComponent(device)}`;
+    say("Loading the history\u2026");
+    const history = await api(`${base}/history`);
+    let activeEtag = null;
+    if (history.active_version !== null) {
+      activeEtag = (await api(`${base}/calibrations/active`, { as: "response" })).headers.get("ETag");
+    }
+    $("#device-summary").textContent = `${history.name || device}: `
+      + (history.active_version === null ? "no active version" : `version ${history.active_version} is active`)
+      + `; last cooldown ${when(history.last_cooldown)}.`;
+
+    const timeline = $("#timeline");
+    for (const item of history.items) timeline.append(timelineItem(device, history, item));
+    if (!history.items.length) timeline.append(el("li", { text: "No calibration version yet." }));
+    await auditTable(base);
+    say(`${history.items.length} version(s).`);
+
+    const dialog = $("#activate-dialog");
+    const form = $("#activate-form");
+    let target = null;
+    timeline.addEventListener("click", (event) => {
+      const button = event.target.closest("button[data-activate]");
+      if (!button) return;
+      target = Number(button.dataset.activate);
+      const rollback = history.active_version !== null && target < history.active_version;
+      const verb = rollback ? "Roll back" : "Activate";
+      $("#activate-title").textContent = `${verb} to version ${target}`;
+      $("#activate-what").textContent = history.active_version === null
+        ? `Version ${target} becomes the active calibration of ${device}.`
+        : `Version ${target} replaces version ${history.active_version} as the active calibration of ${device}; `
+          + "pipelines get it on their next read.";
+      $("#activate-submit").textContent = verb;
+      $("#activate-error").hidden = true;
+      $("#activate-reason").value = "";
+      dialog.showModal();
+      $("#activate-reason").focus();
+    });
+    $("#activate-cancel").addEventListener("click", () => dialog.close());
+    form.addEventListener("submit", async (event) => {
+      event.preventDefault();
+      const reason = $("#activate-reason").value.trim();
+      if (!reason) {
+        $("#activate-error").textContent = "Give a reason: it is kept in the audit trail.";
+        $("#activate-error").hidden = false;
+        $("#activate-reason").focus();
+        return;
+      }
+      $("#activate-submit").disabled = true;
+      try {
+        const headers = activeEtag ? { "If-Match": activeEtag } : {};
+        await api(`${base}/calibrations/${target}/activate`, { method: "POST", json: { reason }, headers });
+        dialog.close();
+        location.reload();
+      } catch (error) {
+        $("#activate-error").textContent = error.status === 412
+          ? `${error.message} (reload the page to see the current state)` : error.message;
+        $("#activate-error").hidden = false;
+      } finally {
+        $("#activate-submit").disabled = false;
+      }
+    });
+  }
+
+  function timelineItem(device, history, item) {
+    const report = `/devices/${encodeURIComponent(device)}/calibrations/${item.version}`;
+    const flags = `${item.n_flagged_channels} sensor(s), ${item.n_flagged_coils} coil(s)`;
+    const activations = item.activations.length
+      ? el("ul", {}, ...item.activations.map((a) => el("li", {},
+          `by ${a.actor} at ${when(a.at)}`, a.reason ? ` \u2014 \u201c${a.reason}\u201d` : "")))
+      : el("span", { text: "never" });
+    const details = el("dl", { class: "facts" },
+      el("dt", { text: "Calibrated" }), el("dd", { text: when(item.created_at) }),
+      el("dt", { text: "Session" }), el("dd", { class: "mono", text: item.session }),
+      el("dt", { text: "Moved from nominal (mm)" }), el("dd", { text: movement(item.from_nominal) }),
+      el("dt", { text: item.before ? `Moved from v${item.before} (mm)` : "Moved from the one before" }),
+      el("dd", { text: item.before ? movement(item.from_before) : "first version" }),
+      el("dt", { text: "Flagged" }), el("dd", { text: flags }),
+      el("dt", { text: "Activated" }), el("dd", {}, activations));
+    if (item.reasons.length) {
+      details.append(el("dt", { text: "Not activated automatically" }), el("dd", { text: item.reasons.join("; ") }));
+    }
+    const actions = el("p", { class: "buttons" }, el("a", { href: report, text: `Open the report of version ${item.version}` }));
+    if (me.allows("admin") && !item.active) {
+      const rollback = history.active_version !== null && item.version < history.active_version;
+      actions.append(el("button", {
+        type: "button", "data-activate": item.version,
+        text: rollback ? `Roll back to version ${item.version}` : `Activate version ${item.version}`,
+      }));
+    }
+    return el("li", { class: `version${item.active ? " is-active" : ""}`, value: item.version },
+      el("h3", {}, `Version ${item.version} `, badge(item.status)), details, actions);
+  }
+
+  async function auditTable(base) {
+    const page = await api(`${base}/audit?limit=200`);
+    const tbody = $("#audit tbody");
+    for (const r of page.items) {
+      tbody.append(el("tr", {},
+        el("td", { text: when(r.at) }), el("td", { text: r.actor }), el("td", { text: r.action }),
+        el("td", { class: "mono", text: r.subject || dash }), el("td", { text: r.reason || dash })));
+    }
+  }
+
+  // ---------------------------------------------------------------- a report
+
+  const SENSOR_COLUMNS = [
+    ["Sensor", (s) => s.name], ["From nominal (mm)", (s) => mm(s.displacement)],
+    ["From previous (mm)", (s) => mm(s.displacement_previous)], ["Normal change (deg)", (s) => deg(s.rotation)],
+    ["Gain change (%)", (s) => pct(s.gain_change)], ["Position sd (mm)", (s) => mm(s.position_sd)],
+    ["Normal sd (mrad)", (s) => milli(s.normal_sd)], ["Gain sd (%)", (s) => pct(s.gain_sd)],
+    ["Flags", (s) => s.flags.join("; ") || dash],
+  ];
+
+  async function reportPage() {
+    const device = body.dataset.device;
+    const version = body.dataset.version;
+    say("Loading the report\u2026");
+    const report = await api(`/v1/devices/${encodeURIComponent(device)}/calibrations/${version}/report`);
+    $("#report-status").append(badge(report.status));
+    $("#report-context").textContent = `${report.n_channels} channels, method ${report.method}, calibrated `
+      + `${when(report.created_at)} from session ${report.session}; compared with `
+      + (report.previous ? `version ${report.previous}, the previous active version.` : "nominal only: no earlier version was ever active.");
+
+    const fit = $("#fit tbody");
+    const rows = [
+      ["Residual RMS", num(report.fit.residual_rms)], ["\u03c7\u00b2 per degree of freedom", num(report.fit.chi2_per_dof)],
+      ["Iterations", num(report.fit.iterations)], ["Solve time (s)", num(report.fit.seconds)],
+      ["Moved from nominal (mm)", movement(report.from_nominal)],
+      ["Moved from previous (mm)", report.previous ? movement(report.from_previous) : dash],
+      ["Normal change from nominal (deg)", `${deg(report.rotation.median)} (max ${deg(report.rotation.max)})`],
+    ];
+    for (const [label, value] of rows) fit.append(el("tr", {}, el("th", { scope: "row", text: label }), el("td", { text: value })));
+    const gates = $("#gates tbody");
+    for (const g of report.gates) {
+      gates.append(el("tr", { class: g.passed ? "" : "failed" },
+        el("th", { scope: "row", text: g.name }), el("td", { text: num(g.value) }), el("td", { text: num(g.limit) }),
+        el("td", { text: g.passed ? "pass" : "FAIL" }), el("td", { text: g.message })));
+    }
+    $("#worst thead").append(el("tr", {}, ...SENSOR_COLUMNS.map(([label]) => el("th", { scope: "col", text: label }))));
+    for (const s of report.worst) {
+      $("#worst tbody").append(el("tr", { class: s.flags.length ? "failed" : "" },
+        ...SENSOR_COLUMNS.map(([, cell], i) => el(i === 0 ? "th" : "td", i === 0 ? { scope: "row", text: cell(s) } : { text: cell(s) }))));
+    }
+    const flagRows = (tbody, items, label) => {
+      for (const item of items) tbody.append(el("tr", {}, el("th", { scope: "row", text: label(item) }), el("td", { text: item.flags.join("; ") })));
+      if (!items.length) tbody.append(el("tr", {}, el("td", { colspan: 2, text: "none" })));
+    };
+    flagRows($("#flagged-channels tbody"), report.flagged_channels, (s) => s.name);
+    flagRows($("#flagged-coils tbody"), report.flagged_coils, (k) => `coil ${k.index}`);
+
+    $("#download-pdf").addEventListener("click", () => downloadPdf(report, device, version));
+    const plots = $("#plots");
+    const figures = report.plots.map((plot) => {
+      const img = el("img", { alt: `${plot.title}: loading`, "data-plot": plot.name });
+      plots.append(el("figure", { class: "plot" }, img, el("figcaption", { text: plot.title })));
+      return loadPlot(img, plot);
+    });
+    await Promise.all(figures);
+    say("Report loaded.");
+  }
+
+  async function loadPlot(img, plot) {
+    const blob = await api(plot.url, { as: "blob" });
+    await new Promise((resolve, reject) => {
+      img.addEventListener("load", resolve, { once: true });
+      img.addEventListener("error", () => reject(new Error(`the figure ${plot.name} could not be shown`)), { once: true });
+      img.src = URL.createObjectURL(blob);
+    });
+    img.alt = `${plot.title}, on two helmet views with colour bars; the tables above list the same numbers`;
+    img.dataset.loaded = "true";
+  }
+
+  async function downloadPdf(report, device, version) {
+    const button = $("#download-pdf");
+    button.disabled = true;
+    say("Rendering the PDF\u2026");
+    try {
+      const blob = await api(report.pdf, { as: "blob" });
+      const link = el("a", { href: URL.createObjectURL(blob), download: `megcal-${device}-v${version}.pdf`, hidden: true });
+      document.body.append(link);
+      link.click();
+      link.remove();
+      say("PDF downloaded.");
+    } catch (error) {
+      fail(error);
+    } finally {
+      button.disabled = false;
+    }
+  }
+
+  // ---------------------------------------------------------------- upload
+
+  function classify(file) {
+    const name = file.name;
+    if (["device.json", "calibrator.json", "session.json"].includes(name)) return { kind: name.replace(".json", "") };
+    const coil = /^coil_(\d+)\.npy$/.exec(name);
+    if (coil) return { kind: "coil", coil: Number(coil[1]) };
+    return { kind: "ignored" };
+  }
+
+  function uploadPage() {
+    const form = $("#upload-form");
+    if (!me.allows("technician")) {
+      form.hidden = true;
+      const refused = $("#upload-refused");
+      refused.textContent = `Your key has role ${me.role}; uploading needs a technician or admin key.`;
+      refused.hidden = false;
+      return;
+    }
+    let files = new Map();
+    const list = $("#file-list");
+    const choose = (chosen) => {
+      files = new Map();
+      for (const file of chosen) files.set(file.name, { file, ...classify(file) });
+      const tbody = list.querySelector("tbody");
+      tbody.replaceChildren();
+      const ordered = [...files.values()].sort((a, b) => (a.kind === "coil") - (b.kind === "coil") || (a.coil ?? 0) - (b.coil ?? 0));
+      for (const f of ordered) {
+        const what = f.kind === "coil" ? `recording of coil ${f.coil}` : f.kind === "ignored" ? "not part of the contract: ignored" : f.kind;
+        const bar = f.kind === "coil"
+          ? el("progress", { max: 1, value: 0, "data-coil": f.coil, "aria-label": `upload of ${f.file.name}` }) : "";
+        f.bar = bar || null;
+        tbody.append(el("tr", {}, el("th", { scope: "row", class: "mono", text: f.file.name }), el("td", { text: what }),
+          el("td", { text: bytes(f.file.size) }), el("td", {}, bar)));
+      }
+      list.hidden = files.size === 0;
+      say(`${files.size} file(s) chosen.`);
+    };
+    $("#files").addEventListener("change", (e) => choose(e.target.files));
+    $("#directory").addEventListener("change", (e) => choose(e.target.files));
+    const zone = $("#drop-zone");
+    zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });
+    zone.addEventListener("dragleave", () => zone.classList.remove("over"));
+    zone.addEventListener("drop", async (e) => {
+      e.preventDefault();
+      zone.classList.remove("over");
+      choose(await droppedFiles(e.dataTransfer));
+    });
+    form.addEventListener("submit", async (event) => {
+      event.preventDefault();
+      $("#error").hidden = true;
+      $("#upload-submit").disabled = true;
+      try {
+        await uploadSession(files, $("#activate").checked);
+      } catch (error) {
+        fail(error);
+      } finally {
+        $("#upload-submit").disabled = false;
+      }
+    });
+  }
+
+  async function droppedFiles(transfer) {
+    // A dropped directory arrives as an entry whose files are read one level deep.
+    const out = [];
+    const entries = [...transfer.items].map((item) => item.webkitGetAsEntry && item.webkitGetAsEntry()).filter(Boolean);
+    if (!entries.some((e) => e.isDirectory)) return [...transfer.files];
+    const fileOf = (entry) => new Promise((resolve, reject) => entry.file(resolve, reject));
+    for (const entry of entries) {
+      if (entry.isFile) out.push(await fileOf(entry));
+      else {
+        const reader = entry.createReader();
+        for (;;) {
+          const batch = await new Promise((resolve, reject) => reader.readEntries(resolve, reject));
+          if (!batch.length) break;
+          for (const child of batch) if (child.isFile) out.push(await fileOf(child));
+        }
+      }
+    }
+    return out;
+  }
+
+  async function readJson(files, kind) {
+    const entry = [...files.values()].find((f) => f.kind === kind);
+    if (!entry) throw new Error(`${kind}.json is missing: choose every file of the session directory`);
+    try {
+      return JSON.parse(await entry.file.text());
+    } catch {
+      throw new Error(`${kind}.json is not valid JSON`);
+    }
+  }
+
+  async function uploadSession(files, activate) {
+    const device = await readJson(files, "device");
+    const calibrator = await readJson(files, "calibrator");
+    const session = await readJson(files, "session");
+    if (session.device !== device.id) throw new Error(`session.json names device ${session.device}; device.json is ${device.id}`);
+    const coils = [...files.values()].filter((f) => f.kind === "coil").sort((a, b) => a.coil - b.coil);
+    const n = (calibrator.coils || []).length;
+    const missing = [...Array(n).keys()].filter((k) => !coils.some((c) => c.coil === k));
+    if (missing.length) throw new Error(`recordings missing for coil(s) ${missing.join(", ")}: expected coil_<k>.npy for k = 0..${n - 1}`);
+
+    say("Registering the calibrator, the device and the session\u2026");
+    await api("/v1/calibrators", { method: "POST", json: calibrator });
+    await api("/v1/devices", { method: "POST", json: device });
+    const { device: _device, ...rest } = session;
+    const created = await api(`/v1/devices/${encodeURIComponent(device.id)}/sessions`, { method: "POST", json: { ...rest, activate } });
+    for (const [i, c] of coils.entries()) {
+      say(`Uploading ${c.file.name} (${i + 1} of ${coils.length})\u2026`);
+      await putRecording(created.id, c);
+    }
+    say("Every recording is in; queueing the calibration\u2026");
+    const { job } = await api(`/v1/sessions/${created.id}/calibrate`, { method: "POST" });
+    await followJob(job, device.id);
+  }
+
+  async function digest(file) {
+    if (!(window.crypto && crypto.subtle)) return null;
+    const hash = new Uint8Array(await crypto.subtle.digest("SHA-256", await file.arrayBuffer()));
+    return `sha-256=:${btoa(String.fromCharCode(...hash))}:`;
+  }
+
+  async function putRecording(sessionId, c) {
+    const repr = await digest(c.file);
+    return new Promise((resolve, reject) => {
+      const xhr = new XMLHttpRequest();
+      xhr.open("PUT", `/v1/sessions/${encodeURIComponent(sessionId)}/recordings/${c.coil}`);
+      xhr.setRequestHeader("Authorization", `Bearer ${me.token}`);
+      xhr.setRequestHeader("Content-Type", "application/octet-stream");
+      if (repr) xhr.setRequestHeader("Repr-Digest", repr);
+      xhr.upload.addEventListener("progress", (e) => { if (e.lengthComputable) c.bar.value = e.loaded / e.total; });
+      xhr.addEventListener("load", () => {
+        if (xhr.status >= 200 && xhr.status < 300) {
+          c.bar.value = 1;
+          c.bar.dataset.done = "true";
+          resolve();
+        } else {
+          let detail = `HTTP ${xhr.status}`;
+          try { detail = JSON.parse(xhr.responseText).detail || detail; } catch { /* not problem+json */ }
+          reject(new Error(`${c.file.name}: ${detail}`));
+        }
+      });
+      xhr.addEventListener("error", () => reject(new Error(`${c.file.name}: the upload was interrupted`)));
+      xhr.send(c.file);
+    });
+  }
+
+  async function followJob(jobId, deviceId) {
+    const section = $("#job");
+    section.hidden = false;
+    const stages = [...document.querySelectorAll("#job-stages li")];
+    const mark = (stage) => {
+      const at = stages.findIndex((li) => li.dataset.stage === stage);
+      stages.forEach((li, i) => {
+        li.classList.toggle("done", at >= 0 && i < at);
+        if (i === at) li.setAttribute("aria-current", "step"); else li.removeAttribute("aria-current");
+      });
+    };
+    for (;;) {
+      const job = await api(`/v1/jobs/${encodeURIComponent(jobId)}`);
+      $("#job-progress").value = job.progress;
+      $("#job-percent").textContent = `${Math.round(100 * job.progress)}%`;
+      mark(job.status === "queued" ? "queued" : job.status === "running" ? job.stage || "queued" : "done");
+      $("#job-status").textContent = `Job ${job.id}: ${job.status}${job.stage && job.status === "running" ? `, ${job.stage}` : ""}`;
+      section.dataset.status = job.status;
+      if (!["queued", "running"].includes(job.status)) {
+        if (job.status !== "succeeded") throw new Error(`the calibration ${job.status}: ${job.error || "no detail"}`);
+        const v = job.calibration.version;
+        const device = encodeURIComponent(deviceId);
+        $("#job-links").replaceChildren(
+          el("a", { href: `/devices/${device}/calibrations/${v}`, id: "report-link", text: `Open the report of version ${v}` }),
+          " \u00b7 ", el("a", { href: `/devices/${device}`, text: `Open device ${deviceId}` }));
+        say(`Calibrated: version ${v} of ${deviceId}.`);
+        $("#report-link").focus();
+        return;
+      }
+      await new Promise((resolve) => setTimeout(resolve, 400));
+    }
+  }
+
+  // ---------------------------------------------------------------- start
+
+  const pages = { devices: devicesPage, device: devicePage, report: reportPage, upload: uploadPage };
+  const page = body.dataset.page;
+  if (page === "signin") {
+    if (me.token) showIdentity();
+    signInPage();
+  } else if (!me.token) {
+    toSignIn();
+  } else {
+    showIdentity();
+    Promise.resolve(pages[page]()).catch(fail);
+  }
+})();
