@@ -56,11 +56,13 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ("POST", "/v1/devices/{device_id}/sessions"): WRITE,
     ("GET", "/v1/sessions/{session_id}"): READ,
     ("PUT", "/v1/sessions/{session_id}/recordings/{coil}"): WRITE,
+    ("POST", "/v1/sessions/{session_id}/recordings"): WRITE,
     ("POST", "/v1/sessions/{session_id}/calibrate"): WRITE,
     ("GET", "/v1/jobs/{job_id}"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/active"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/fine-calibration.dat"): READ,
     ("POST", "/v1/devices/{device_id}/calibrations/{version}/activate"): Permission(
         Role.admin, refusal_action="calibration.activation_refused"
     ),

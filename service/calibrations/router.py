@@ -8,7 +8,7 @@ from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
-from . import service
+from . import finecal, service
 from .schemas import Activation, ActivateBody, CalibrationPage, VersionNumber
 
 router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
@@ -73,3 +73,21 @@ def activate_calibration(
     activation, etag = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
     response.headers["ETag"] = etag
     return activation
+
+
+@router.get(
+    "/{version}/fine-calibration.dat",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {}}, "description": "MNE/MaxFilter fine-calibration file"}},
+)
+def get_fine_calibration(device_id: str, version: VersionNumber, db: ReadDB) -> Response:
+    """The version as ``mne.preprocessing.maxwell_filter(calibration=...)`` reads it; see docs/fine-calibration.md."""
+    content, etag = finecal.fine_calibration(db, device_id, version)
+    return Response(
+        content,
+        media_type="text/plain; charset=us-ascii",
+        headers={
+            "ETag": etag,
+            "Content-Disposition": f'attachment; filename="{device_id}-v{version}-sss_cal.dat"',
+        },
+    )

@@ -316,6 +316,25 @@ def record(db: Session, target: UploadTarget, blob: StoredBlob, *, actor: str) -
     blob it replaces (to delete once this is committed).
     """
     _check_open_for_uploads(db, target.session_id)
+    outcome = _record(db, target, blob, actor=actor)
+    db.commit()
+    return outcome
+
+
+def record_many(
+    db: Session, targets: list[UploadTarget], blobs: list[StoredBlob], *, actor: str
+) -> list[tuple[RecordingReceipt, bool, str | None]]:
+    """Record several coils' blobs (a split session file) in one transaction: all or none."""
+    outcomes = []
+    if targets:
+        _check_open_for_uploads(db, targets[0].session_id)
+    for target, blob in zip(targets, blobs, strict=True):
+        outcomes.append(_record(db, target, blob, actor=actor))
+    db.commit()
+    return outcomes
+
+
+def _record(db: Session, target: UploadTarget, blob: StoredBlob, *, actor: str) -> tuple[RecordingReceipt, bool, str | None]:
     row = db.scalar(
         select(RecordingRow).where(RecordingRow.session_id == target.session_id, RecordingRow.coil == target.coil)
     )
@@ -329,5 +348,4 @@ def record(db: Session, target: UploadTarget, blob: StoredBlob, *, actor: str) -
         db, actor=actor, action="recording.uploaded", device=target.device_id, subject=target.session_id,
         details={"coil": target.coil, "bytes": blob.size, "sha256": blob.sha256, "replaced": replaced is not None},
     )
-    db.commit()
     return RecordingReceipt(coil=target.coil, bytes=blob.size, sha256=blob.sha256), replaced is None, replaced
