@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_worker(commands)
     _add_keys(commands)
     _add_upload(commands)
+    _add_device(commands)
     # Engine commands: no server, no database.
     _add_simulate(commands)
     _add_calibrate(commands)
@@ -219,6 +220,66 @@ def _upload(args) -> int:
     except (ApiError, httpx.HTTPError) as exc:
         print(f"megcal: {exc}", file=sys.stderr)
         return 1
+    return 0
+
+
+# --------------------------------------------------------------- device
+
+
+def _add_device(commands) -> None:
+    p = commands.add_parser("device", help="build devices from FIF files or MNE's canonical layouts")
+    device = p.add_subparsers(dest="device_command", required=True, metavar="ACTION")
+    imp = device.add_parser(
+        "import",
+        help="a device from a FIF file's info['chs'] (or --canonical); prints its JSON, or registers it with --server",
+    )
+    source = imp.add_mutually_exclusive_group(required=True)
+    source.add_argument("file", nargs="?", type=Path, help="a FIF file (raw or any file with measurement info)")
+    source.add_argument("--canonical", choices=("neuromag", "ctf151", "ctf275"), help="MNE's canonical sensor layout")
+    imp.add_argument("--id", required=True, help="the device id")
+    imp.add_argument("--name", default="", help="the device's name")
+    imp.add_argument("--server", help="register the device on this server instead of printing it")
+    imp.add_argument("--token", help="with --server: a technician's token")
+    imp.set_defaults(func=_device_import)
+
+
+def _device_import(args) -> int:
+    from pydantic import ValidationError
+
+    from megcal_core import fif
+
+    if args.server and not args.token:
+        print("megcal: --server needs --token", file=sys.stderr)
+        return 2
+    try:
+        if args.canonical:
+            device = fif.canonical_device(args.canonical, args.id)
+            if args.name:
+                device = device.model_copy(update={"name": args.name})
+        else:
+            import mne
+
+            if not args.file.is_file():
+                print(f"megcal: {args.file}: file not found", file=sys.stderr)
+                return 1
+            device = fif.device_from_info(mne.io.read_info(args.file, verbose="error"), args.id, name=args.name)
+    except (ValidationError, ValueError, OSError) as exc:
+        print(f"megcal: cannot build device {args.id!r}: {exc}", file=sys.stderr)
+        return 1
+    if not args.server:
+        print(device.model_dump_json(indent=2))
+        return 0
+    import httpx
+
+    from .client import ApiError, Client
+
+    try:
+        with Client(args.server, args.token, progress=False) as client:
+            r = client.request("POST", "/v1/devices", content=device.model_dump_json(), headers={"Content-Type": "application/json"})
+    except (ApiError, httpx.HTTPError) as exc:
+        print(f"megcal: {exc}", file=sys.stderr)
+        return 1
+    print(f"device {device.id}: {len(device.channels)} channels, {'registered' if r.status_code == 201 else 'registered already'}")
     return 0
 
 
