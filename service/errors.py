@@ -54,35 +54,6 @@ PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
     "5XX": {"description": "The server failed or is unavailable", "content": {PROBLEM_JSON: {"schema": PROBLEM_SCHEMA}}},
 }
 
-# The shape of every error body, declared for every route in the OpenAPI
-# schema (as the 4XX and 5XX responses), so that clients and the schema
-# fuzzer know what an error looks like.
-PROBLEM_SCHEMA = {
-    "type": "object",
-    "title": "Problem",
-    "description": "An RFC 9457 problem: what was wrong, and what was expected.",
-    "required": ["type", "title", "status", "detail"],
-    "properties": {
-        "type": {"type": "string"},
-        "title": {"type": "string"},
-        "status": {"type": "integer", "minimum": 400, "maximum": 599},
-        "detail": {"type": "string"},
-        "instance": {"type": "string"},
-        "errors": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": ["field", "message"],
-                "properties": {"field": {"type": "string"}, "message": {"type": "string"}},
-            },
-        },
-    },
-}
-PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
-    "4XX": {"description": "The request was refused; the detail says why", "content": {PROBLEM_JSON: {"schema": PROBLEM_SCHEMA}}},
-    "5XX": {"description": "The server failed or is unavailable", "content": {PROBLEM_JSON: {"schema": PROBLEM_SCHEMA}}},
-}
-
 
 class Problem(Exception):
     """An error the client can act on: an HTTP status and a plain detail."""
