@@ -9,6 +9,7 @@ client sent one. Only then is the file renamed into place and recorded.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import io
@@ -40,6 +41,7 @@ from .schemas import RecordingOut, RecordingReceipt, SessionCreate, SessionOut
 # Samples are checked in batches of about this many bytes: large enough that
 # numpy's per-call cost vanishes, small enough to keep memory flat.
 CHECK_BATCH_BYTES = 1 << 20
+PIPELINE_BATCH_BYTES = 4 << 20  # bytes handed to the writing thread at a time
 
 
 def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionOut:
@@ -267,23 +269,40 @@ async def receive(
         raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
     expected_digest = parse_repr_digest(repr_digest)
     header_window = MAX_HEADER_BYTES + 16
+    loop = asyncio.get_running_loop()
     with store.writer() as writer:
         prefix = bytearray()
         check: _SampleCheck | None = None
         received = 0
-        async for chunk in chunks:
-            received += len(chunk)
-            if received > max_bytes:
-                raise ContentTooLarge(too_large)
-            if check is not None:
-                writer.write(chunk)
-                check.feed(chunk)
-                continue
-            prefix += chunk
-            if len(prefix) >= header_window:
+        # Hashing, writing and the sample check run in a thread, one batch at a time, while
+        # the event loop receives the next batch: both sides release the GIL, so they overlap.
+        batch = bytearray()
+        in_flight: asyncio.Future | None = None
+        try:
+            async for chunk in chunks:
+                received += len(chunk)
+                if received > max_bytes:
+                    raise ContentTooLarge(too_large)
+                if check is not None:
+                    batch += chunk
+                    if len(batch) >= PIPELINE_BATCH_BYTES:
+                        if in_flight is not None:
+                            await in_flight
+                        in_flight = loop.run_in_executor(None, _consume, writer, check, batch)
+                        batch = bytearray()
+                    continue
+                prefix += chunk
+                if len(prefix) >= header_window:
+                    check = _start(prefix, target, writer, content_length, max_bytes)
+            if check is None:
                 check = _start(prefix, target, writer, content_length, max_bytes)
-        if check is None:
-            check = _start(prefix, target, writer, content_length, max_bytes)
+            if in_flight is not None:
+                await in_flight
+            in_flight = None
+            _consume(writer, check, batch)
+        finally:
+            if in_flight is not None:  # never discard the file under a thread still writing it
+                await asyncio.wait([in_flight])
         check.finish()
         if expected_digest is not None and writer.digest() != expected_digest:
             raise BadRequest(
@@ -291,6 +310,11 @@ async def receive(
                 f"Repr-Digest says {base64.b64encode(expected_digest).decode()}; the upload was damaged or mislabelled"
             )
         return await run_in_threadpool(writer.commit)
+
+
+def _consume(writer, check: _SampleCheck, data: bytearray) -> None:
+    writer.write(data)
+    check.feed(data)
 
 
 def _start(prefix: bytearray, target: UploadTarget, writer, content_length: int | None, max_bytes: int) -> _SampleCheck:
