@@ -383,9 +383,15 @@ def _exit_with_parent(parent_pid: int) -> None:
     os._exit(1)
 
 
+# Scheduling priority of solver processes relative to the API and the worker (0 to 19).
+SOLVER_NICENESS = 10
+
+
 def solve_in_child(spec_json: str, sender) -> None:
     """The child process: open the recordings, calibrate, send the document back."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker decides when the child stops
+    # A solve may take every core it is given; the API on the same host must keep answering.
+    os.nice(SOLVER_NICENESS)
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="exit-with-parent", daemon=True).start()
 
     def send(message: dict) -> None:

@@ -9,7 +9,7 @@ import secrets
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import Connection, select
+from sqlalchemy import Connection, bindparam, select
 from sqlalchemy.orm import Session
 
 from ..db import utcnow
@@ -67,6 +67,13 @@ def revoke_key(db: Session, name: str) -> None:
         db.commit()
 
 
+# Built once: every authenticated request runs it, and building a statement
+# costs as much as executing it.
+_KEY_BY_DIGEST = select(ApiKey.name, ApiKey.role, ApiKey.token_sha256).where(
+    ApiKey.token_sha256 == bindparam("digest"), ApiKey.revoked_at.is_(None)
+)
+
+
 def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
     """Check an ``Authorization`` header and return its key's principal."""
     if not authorization:
@@ -76,11 +83,7 @@ def authenticate(db: Session | Connection, authorization: str | None) -> Princip
     if scheme.lower() != "bearer" or not token:
         raise Unauthorized("the Authorization header must be 'Bearer <token>'")
     digest = hash_token(token)
-    row = db.execute(
-        select(ApiKey.name, ApiKey.role, ApiKey.token_sha256).where(
-            ApiKey.token_sha256 == digest, ApiKey.revoked_at.is_(None)
-        )
-    ).first()
+    row = db.execute(_KEY_BY_DIGEST, {"digest": digest}).first()
     # The lookup is by hash already; the constant-time compare keeps it that way
     # should the query ever change to a prefix or name lookup.
     if row is None or not hmac.compare_digest(row.token_sha256, digest):

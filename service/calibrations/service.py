@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
-from sqlalchemy import Connection, and_, func, select
+from sqlalchemy import Connection, and_, bindparam, func, select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
@@ -99,13 +99,17 @@ def create_version(
     return version, True
 
 
+# Built once: the pipelines' hot path should not pay for building the statement.
+_ACTIVE_VERSION = (
+    select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
+    .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
+    .where(DeviceRow.id == bindparam("device_id"))
+)
+
+
 def active(db: Session | Connection, device_id: str) -> Representation:
     """The active version's representation: the pipelines' hot path, one indexed query."""
-    row = db.execute(
-        select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
-        .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
-        .where(DeviceRow.id == device_id)
-    ).first()
+    row = db.execute(_ACTIVE_VERSION, {"device_id": device_id}).first()
     if row is None:
         _require_device(db, device_id)
         raise NotFound(f"device {device_id!r} has no active calibration yet")
