@@ -251,6 +251,7 @@ def calibrate_amplitudes(
                 c_flags[k].append(reason)
                 coil_mask[k] = False
             solver = solve_lm(M, S, cal, first_guess, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
+        solver = _restart_misfits(M, S, cal, solver, scan, channel_mask, coil_mask, loss, limits)
         misfit = misfit_channels(solver.residual, channel_mask, coil_mask, 6 + nominal.twist, limits)
         fitted = solver.geometry
         pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, fitted.sensors.gains)
@@ -379,6 +380,35 @@ def _where(mask, sensors: SensorArray, other: SensorArray) -> SensorArray:
         rotations=np.where(m[:, None, None], sensors.rotations, other.rotations),
         gains=np.where(m, sensors.gains, other.gains),
     )
+
+
+def _restart_misfits(M, S, cal, result, scan, channel_mask, coil_mask, loss, limits):
+    """Give the channels the joint fit cannot explain a second start, and keep it if it fits better.
+
+    A channel whose first start fell in another basin ends with a chi2 far
+    above the noise. It is scanned again, finer and against every coil,
+    refitted alone, and the joint fit is redone if any channel improved.
+    """
+    sensors = result.geometry.sensors
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, 6 + sensors.twist, limits)
+    if not misfit:
+        return result
+    suspects = np.zeros(len(sensors), bool)
+    suspects[list(misfit)] = True
+    g = result.geometry
+    rescan = sensor_starts(
+        scan.subset(suspects), M[suspects], S[suspects], g.coil_centers(cal), g.coil_moments(cal),
+        coil_mask=coil_mask, n_per_axis=7, n_coils=M.shape[1],
+    )
+    positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
+    positions[suspects], rotations[suspects], gains[suspects] = rescan.positions, rescan.rotations, rescan.gains
+    restarted = replace(g, sensors=sensors.replace(positions=positions, rotations=rotations, gains=gains))
+    alone = solve_lm(M, S, cal, restarted, sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False, loss=loss)
+    better = suspects & (np.sum(alone.residual**2, axis=1) < np.sum(result.residual**2, axis=1))
+    if not better.any():
+        return result
+    merged = replace(g, sensors=_where(better, alone.geometry.sensors, sensors))
+    return solve_lm(M, S, cal, merged, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
 
 
 def _chi2_per_dof(M, S, geometry, cal, channel_mask, coil_mask, n_params) -> float:

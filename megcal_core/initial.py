@@ -94,7 +94,7 @@ def fit_dipoles(sensors: SensorArray, amplitudes, sensor_mask=None, grid=None) -
     positions = grid[best]
     moments = Q[best, :, np.arange(M.shape[1])]
     best_resid = resid[best, np.arange(M.shape[1])]
-    positions, moments, best_resid = _refine_dipoles(sensors, M, positions, moments, best_resid)
+    positions, moments, best_resid = _refine_dipoles(sensors, M, positions, moments, best_resid, max_iterations=8)
     norm2 = np.maximum(np.sum(M**2, axis=0), 1e-300)
     return DipoleFit(positions, moments, np.sqrt(np.maximum(best_resid, 0) / norm2))
 

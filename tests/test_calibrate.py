@@ -112,3 +112,32 @@ def test_lm_is_never_worse_than_simplex():
     simplex = sensor_errors(_fit(sim, M, S, method="simplex").fitted, sim.truth)
     rms = lambda e: np.sqrt(np.mean(e.position**2))  # noqa: E731
     assert rms(lm) <= 1.05 * rms(simplex)
+
+
+def test_a_channel_started_in_the_wrong_basin_is_started_again():
+    from dataclasses import replace
+
+    from megcal_core.calibrate import _restart_misfits
+    from megcal_core.quality import QualityLimits
+    from megcal_core.sensors import SensorArray
+    from megcal_core.solvers.lm import solve_lm
+
+    sim = simulate_session(160, seed=8)
+    M, S = sim.noisy_amplitudes(0)
+    cal = CalibratorModel.from_contract(sim.calibrator)
+    # start from the truth, but throw three sensors 2 cm off with their normals turned inwards
+    truth = sim.truth.sensors
+    wrong = [5, 60, 121]
+    positions, rotations = truth.positions.copy(), truth.rotations.copy()
+    positions[wrong] += 0.02 * truth.normals[wrong]
+    rotations[wrong] = rotations[wrong] @ rotvec_to_matrix(np.array([np.pi * 0.9, 0.0, 0.0]))
+    start = replace(sim.truth, sensors=truth.replace(positions=positions, rotations=rotations))
+    first = solve_lm(M, S, cal, start, loss="huber")
+    assert first.chi2_per_dof > 10  # the premise: they are stuck
+    everything = np.ones(160, bool), np.ones(31, bool)
+    nominal = SensorArray.from_device(sim.device)
+    again = _restart_misfits(M, S, cal, first, nominal, *everything, "huber", QualityLimits())
+    # back at the noise: chi2/dof within the scatter of ~4900 residuals (2%) plus model-free slack
+    assert again.chi2_per_dof < 1.1
+    err = sensor_errors(again.geometry, sim.truth).position
+    assert np.max(err[wrong]) < 1e-4
