@@ -64,3 +64,31 @@ def test_a_point_model_of_the_same_data_does_measurably_worse(vectorview):
     # measured: ~1.4 mm against ~30 um; a factor 10 is a conservative floor for "measurably"
     assert rms(point) > 10 * rms(accurate)
     assert point_fit.document.fit.chi2_per_dof > 10  # and the data say so
+
+
+def _opm_helmet():
+    from megcal_core.contract import Channel, Device
+    from megcal_core.simulate import helmet_positions
+
+    pos = helmet_positions(100, radius=0.1)  # OPMs sit on the scalp, closer than SQUIDs
+    return Device(
+        id="opm-100",
+        channels=[
+            Channel(name=f"OPM{i:03d}", position=tuple(p), normal=tuple(p / np.linalg.norm(p)), coil_type=8101)
+            for i, p in enumerate(pos)
+        ],
+    )
+
+
+@pytest.mark.parametrize("make_device", [lambda: canonical_device("ctf275", "ctf275"), _opm_helmet], ids=["ctf275-axial", "opm"])
+def test_axial_gradiometers_and_opms_reach_the_cramer_rao_bound(make_device):
+    device = make_device()
+    sim = simulate_session(device=device, seed=3)
+    M, S = sim.noisy_amplitudes(2)
+    result = calibrate_amplitudes(device, sim.calibrator, M, S)
+    err = sensor_errors(result.fitted, sim.truth)
+    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S)
+    # 100-274 sensors: the RMS of 3-D errors scatters by ~4%; 1.5 is the bound
+    assert np.sqrt(np.mean(err.position**2)) / crb.rms_position() < 1.5
+    assert not SensorArray.from_device(device).twist.any()  # symmetric about their normal
+    assert result.document.passed
