@@ -63,6 +63,15 @@ async def put_recording(
         repr_digest=request.headers.get("repr-digest"),
         max_bytes=settings.max_upload_bytes,
     )
+    receipt, first = await _record(db, target, blob, store, caller)
+    digest = base64.b64encode(bytes.fromhex(receipt.sha256)).decode()
+    return JSONResponse(
+        receipt.model_dump(), status_code=201 if first else 200, headers={"Repr-Digest": f"sha-256=:{digest}:"}
+    )
+
+
+async def _record(db, target, blob, store, caller):
+    """Record a landed blob; on failure remove it, on success remove the blob it replaces."""
     try:
         receipt, first, replaced = await run_in_threadpool(service.record, db, target, blob, actor=caller.name)
     except BaseException:
@@ -70,10 +79,7 @@ async def put_recording(
         raise
     if replaced is not None:
         store.delete(replaced)
-    digest = base64.b64encode(bytes.fromhex(receipt.sha256)).decode()
-    return JSONResponse(
-        receipt.model_dump(), status_code=201 if first else 200, headers={"Repr-Digest": f"sha-256=:{digest}:"}
-    )
+    return receipt, first
 
 
 async def _put_fif(target, body, request, read_db, db, store, settings, caller) -> JSONResponse:
@@ -87,13 +93,7 @@ async def _put_fif(target, body, request, read_db, db, store, settings, caller) 
         blob = await run_in_threadpool(fif.convert_one, path, fif_target, target.coil, store)
     finally:
         fif.discard(path)
-    try:
-        receipt, first, replaced = await run_in_threadpool(service.record, db, target, blob, actor=caller.name)
-    except BaseException:
-        store.delete(blob.key)
-        raise
-    if replaced is not None:
-        store.delete(replaced)
+    receipt, first = await _record(db, target, blob, store, caller)
     content = receipt.model_dump() | {"format": "fif", "source_bytes": size, "source_sha256": sha256}
     return JSONResponse(content, status_code=201 if first else 200)
 
