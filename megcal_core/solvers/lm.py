@@ -145,12 +145,14 @@ def _regularise(U, sensor_mask, twist):
 
 
 def _schur_solve(U, W, V, g_s, g_z):
-    Uinv_g = np.linalg.solve(U, g_s[..., None])[..., 0]
-    Uinv_W = np.linalg.solve(U, W)
-    S = V - np.einsum("npz,npy->zy", W, Uinv_W)
-    rhs = g_z - np.einsum("npz,np->z", W, Uinv_g)
+    # one batched solve for both right-hand sides: the per-matrix overhead dominates at 7x7
+    Uinv_gW = np.linalg.solve(U, np.concatenate([g_s[..., None], W], axis=2))
+    Uinv_g, Uinv_W = Uinv_gW[..., 0], Uinv_gW[..., 1:]
+    Wt = W.reshape(W.shape[0] * W.shape[1], W.shape[2]).T  # explicit shape: m may be 0
+    S = V - Wt @ Uinv_W.reshape(Wt.shape[::-1])
+    rhs = g_z - Wt @ Uinv_g.reshape(-1)
     dz = np.linalg.solve(S, rhs) if S.size else np.zeros(0)
-    ds = Uinv_g - np.einsum("npz,z->np", Uinv_W, dz)
+    ds = Uinv_g - Uinv_W @ dz
     return ds, dz
 
 
@@ -170,9 +172,10 @@ def schur_covariance(U, W, V):
     """
     Uinv = np.linalg.inv(U)
     Uinv_W = Uinv @ W
-    S = V - np.einsum("npz,npy->zy", W, Uinv_W)
+    Wt = W.reshape(W.shape[0] * W.shape[1], W.shape[2]).T  # explicit shape: m may be 0
+    S = V - Wt @ Uinv_W.reshape(Wt.shape[::-1])
     Sinv = np.linalg.inv(S) if S.size else S
-    blocks = Uinv + np.einsum("npz,zy,nqy->npq", Uinv_W, Sinv, Uinv_W)
+    blocks = Uinv + (Uinv_W @ Sinv) @ Uinv_W.transpose(0, 2, 1)
     return blocks, Sinv
 
 
