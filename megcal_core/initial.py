@@ -226,20 +226,30 @@ def sensor_starts(
     return sensors.replace(positions=positions, rotations=rotations, gains=gains)
 
 
-def _point_starts(sensors, M, w, centers, moments, offsets, n_coils):
-    # each sensor's strongest coils locate it; the joint fit then uses them all
+def _linear_moment_fit(x, centers, moments, M, w):
+    """Best ``m = gain * normal`` at each candidate point, and the weighted misfit it leaves.
+
+    ``x`` is (N, C, 3); ``centers``, ``moments`` broadcast to (N, 1, K, 3); ``M``, ``w`` are (N, K).
+    """
+    B = dipole_field(x, centers, moments)  # (N, C, K, 3)
+    Bw_t = (B * w[:, None, :, None]).transpose(0, 1, 3, 2)
+    b = (Bw_t @ M[:, None, :, None])[..., 0]
+    m = np.linalg.solve(Bw_t @ B + 1e-300 * np.eye(3), b[..., None])[..., 0]
+    return m, np.sum(w * M**2, axis=1)[:, None] - np.sum(b * m, axis=-1)
+
+
+def _point_starts(sensors, M, w, centers, moments, offsets, n_coils, n_finalists=6):
+    # each sensor's strongest coils rank its candidates cheaply; every coil judges the finalists
     n_use = min(n_coils, M.shape[1])
     strongest = np.argsort(-np.abs(M) * np.sqrt(w), axis=1)[:, :n_use]
-    M = np.take_along_axis(M, strongest, axis=1)
-    w = np.take_along_axis(w, strongest, axis=1)
-    # field vector of each sensor's coils at each of its candidate points: (N, C, n_use, 3)
     x = sensors.positions[:, None, :] + offsets[None, :, :]
-    B = dipole_field(x, centers[strongest][:, None], moments[strongest][:, None])
-    Bw_t = (B * w[:, None, :, None]).transpose(0, 1, 3, 2)
-    A = Bw_t @ B
-    b = (Bw_t @ M[:, None, :, None])[..., 0]
-    m = np.linalg.solve(A + 1e-300 * np.eye(3), b[..., None])[..., 0]
-    cost = np.sum(w * M**2, axis=1)[:, None] - np.sum(b * m, axis=-1)
+    _, cost = _linear_moment_fit(
+        x, centers[strongest][:, None], moments[strongest][:, None],
+        np.take_along_axis(M, strongest, axis=1), np.take_along_axis(w, strongest, axis=1),
+    )
+    finalists = np.argsort(cost, axis=1)[:, :n_finalists]
+    x = np.take_along_axis(x, finalists[..., None], axis=1)
+    m, cost = _linear_moment_fit(x, centers[None, None], moments[None, None], M, w)
     best = np.argmin(cost, axis=1)
     idx = np.arange(len(sensors))
     m_best = m[idx, best]
