@@ -217,6 +217,8 @@ def calibrate_amplitudes(
     ch_flags = [list(f) for f in channel_flags] if channel_flags is not None else [[] for _ in range(n_ch)]
     channel_mask = np.array([not f for f in ch_flags])
     S = np.where(channel_mask[:, None], S, np.inf)  # a flagged channel carries no weight anywhere
+    if not (np.all(np.isfinite(M[channel_mask])) and np.all(np.isfinite(S[channel_mask]) & (S[channel_mask] > 0))):
+        raise SessionError("amplitudes must be finite and their standard errors finite and positive on usable channels")
     if channel_mask.sum() < 10:
         raise SessionError(f"only {int(channel_mask.sum())} usable channels; at least 10 are needed")
 
@@ -232,7 +234,9 @@ def calibrate_amplitudes(
     pose = calibrator_pose(cal, dipoles, coil_mask)
     start_geometry = Geometry(nominal, pose, np.ones(n_coils))
     if not phase_known:
-        signs = coil_signs(scan, M, start_geometry.coil_centers(cal), start_geometry.coil_moments(cal))
+        signs = coil_signs(
+            scan.subset(channel_mask), M[channel_mask], start_geometry.coil_centers(cal), start_geometry.coil_moments(cal)
+        )
         M = M * signs[None, :]
         lockins = [li.flipped() if sign < 0 else li for li, sign in zip(lockins or [], signs)]
     report("init", 1.0)
@@ -253,6 +257,12 @@ def calibrate_amplitudes(
             solver = solve_lm(M, S, cal, first_guess, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
         solver = _restart_misfits(M, S, cal, solver, scan, channel_mask, coil_mask, loss, limits)
         misfit = misfit_channels(solver.residual, channel_mask, coil_mask, 6 + nominal.twist, limits)
+        # what the model cannot explain must not weigh on the rest: leave it out and fit again;
+        # misfits at most channels accuse the model instead, and the chi2 gate says so
+        in_fit = channel_mask.copy()
+        if misfit and len(misfit) <= channel_mask.sum() / 3:
+            in_fit[list(misfit)] = False
+            solver = solve_lm(M, S, cal, solver.geometry, sensor_mask=in_fit, coil_mask=coil_mask, loss=loss)
         fitted = solver.geometry
         pos_sd, nrm_sd, gain_sd = standard_deviations(solver.sensor_covariance, fitted.sensors.gains)
         fitted_centers = fitted.coil_centers(cal)
@@ -265,13 +275,14 @@ def calibrate_amplitudes(
         fitted = solver.geometry
         pos_sd = nrm_sd = gain_sd = np.full(n_ch, np.nan)
         misfit = {}
+        in_fit = channel_mask
         fitted_centers, fitted_normals = solver.coil_centers, solver.coil_normals
         iterations = solver.nit
     report("solve", 1.0)
 
     report("gates", 0.0)
     # the gain-intensity gauge: geometric mean of fitted intensities is 1
-    scale = float(np.exp(np.mean(np.log(fitted.intensities[coil_mask]))))
+    scale = float(np.exp(np.mean(np.log(np.abs(fitted.intensities[coil_mask])))))
     fitted = replace(
         fitted,
         sensors=fitted.sensors.replace(gains=fitted.sensors.gains * scale),
@@ -279,12 +290,13 @@ def calibrate_amplitudes(
     )
     gain_sd = gain_sd * scale
 
-    reversed_ = channel_mask & (np.sum(fitted.sensors.normals * nominal.normals, axis=1) < 0)
+    # inward normal, or (the simplex's closed-form gains are unconstrained) a negative gain
+    reversed_ = channel_mask & ((np.sum(fitted.sensors.normals * nominal.normals, axis=1) < 0) | (fitted.sensors.gains <= 0))
     poor = np.zeros(n_ch, bool)
     poor[list(misfit)] = True
     uncertain = channel_mask & ~(pos_sd <= limits.position_sd) & (method == "lm")
     for i in np.flatnonzero(reversed_):
-        ch_flags[i].append("reversed: the fitted normal points into the helmet")
+        ch_flags[i].append("reversed: the fitted normal points into the helmet, or the gain is not positive")
     for i, reason in misfit.items():
         ch_flags[i].append(reason)
     for i in np.flatnonzero(uncertain & ~reversed_ & ~poor):
@@ -302,7 +314,8 @@ def calibrate_amplitudes(
     centers = motion.apply(fitted_centers)
     coil_normals = motion.rotate(fitted_normals)
 
-    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, channel_mask, coil_mask, n_params=int(np.sum(6 + nominal.twist[channel_mask])) + int(coil_mask.sum()) - 1)
+    n_params = int(np.sum(6 + nominal.twist[in_fit])) + int(coil_mask.sum()) - 1
+    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, in_fit, coil_mask, n_params=n_params)
     displacement = np.linalg.norm(out.sensors.positions - nominal.positions, axis=1)
     helmet_center, _ = fit_sphere(nominal.positions)
     cal_center = out.pose.apply(cal.positions.mean(axis=0))
@@ -324,7 +337,7 @@ def calibrate_amplitudes(
     )
     report("gates", 1.0)
 
-    fit_mask = channel_mask[:, None] & coil_mask[None, :]
+    fit_mask = in_fit[:, None] & coil_mask[None, :]
     document = GeometryDocument(
         device=device.id,
         session=session_id,

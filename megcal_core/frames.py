@@ -31,19 +31,6 @@ def rotvec_to_matrix(w):
     return np.eye(3) + a * K + b * (K @ K)
 
 
-def matrix_to_rotvec(R):
-    """Inverse of :func:`rotvec_to_matrix` for angles below pi."""
-    R = np.asarray(R, float)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    theta = np.arccos(cos)[..., None]
-    vee = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1
-    )
-    small = theta < 1e-8
-    scale = np.where(small, 0.5, theta / (2 * np.sin(np.where(small, 1.0, theta))))
-    return scale * vee
-
-
 def rotation_between(a, b):
     """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
     a = np.asarray(a, float)

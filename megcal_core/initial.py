@@ -10,7 +10,9 @@ For the joint fit each sensor also needs a start inside the basin of its true
 geometry. :func:`sensor_starts` scans a box of candidate positions around the
 nominal one; at each candidate the reading is linear in the vector
 ``gain * normal``, so its best value is a 3x3 weighted least-squares solve
-and no start can have a flipped normal or a negative gain.
+over every orientation at once: no start is a flipped normal with a negative
+gain, the false minimum a (normal, gain) search falls into. (Data that want
+an inward normal get one, and the result is flagged.)
 """
 
 from __future__ import annotations

@@ -23,6 +23,10 @@ import scipy.linalg
 
 CHUNK_SAMPLES = 16384
 STEP_BLOCK = 200  # samples per block of the robust noise estimate
+MIN_CYCLES = 2
+# Noise is never reported below this fraction of a channel's range: exact (simulated) data
+# would otherwise get zero noise, infinite weights and jump ratios of pure rounding.
+NOISE_FLOOR = 1e-9
 
 
 @dataclass(frozen=True)
@@ -35,8 +39,6 @@ class LockIn:
         Component along ``sin(2 pi f t + phase)`` (T).
     sigma : ndarray, shape (n_channels,)
         Standard error of ``amplitude`` (T).
-    quadrature : ndarray, shape (n_channels,)
-        Component at 90 degrees to the drive (T); pure noise for a dipole.
     noise : ndarray, shape (n_channels,)
         White-noise level per sample from the residual (T).
     robust_noise : ndarray, shape (n_channels,)
@@ -54,7 +56,6 @@ class LockIn:
 
     amplitude: np.ndarray
     sigma: np.ndarray
-    quadrature: np.ndarray
     noise: np.ndarray
     robust_noise: np.ndarray
     max_step: np.ndarray
@@ -66,7 +67,7 @@ class LockIn:
     def flipped(self) -> LockIn:
         """The same result referred to the drive phase plus pi."""
         return replace(
-            self, amplitude=-self.amplitude, quadrature=-self.quadrature, phase=float(np.mod(self.phase + np.pi, 2 * np.pi))
+            self, amplitude=-self.amplitude, phase=float(np.mod(self.phase + np.pi, 2 * np.pi))
         )
 
 
@@ -130,6 +131,12 @@ def lock_in(
     mains_freqs = _mains_frequencies(sfreq, frequency, n_times / sfreq, mains, n_harmonics)
     phase0 = 0.0 if phase is None else float(phase)
     n_reg = 4 + 2 * len(mains_freqs)
+    cycles = n_times / sfreq * frequency
+    if cycles < MIN_CYCLES:
+        raise ValueError(
+            f"a recording of {n_times} samples at {sfreq} Hz holds {cycles:.3g} cycles of the {frequency} Hz drive; "
+            f"at least {MIN_CYCLES} are needed to tell the drive from offset and drift"
+        )
     if n_times < 2 * n_reg:
         raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * n_reg}")
 
@@ -179,6 +186,8 @@ def lock_in(
     # the median over blocks ignores the few blocks a jump or a spike falls in; a step of
     # white noise has sd sqrt(2) sigma
     robust_noise = (np.median(np.concatenate(block_rms, axis=1), axis=1) if block_rms else noise * np.sqrt(2)) / np.sqrt(2)
+    floor = NOISE_FLOOR * (hi - lo)
+    noise, robust_noise = np.maximum(noise, floor), np.maximum(robust_noise, floor)
 
     C = scipy.linalg.cho_solve(cho, np.eye(n_reg))[:2, :2]  # covariance of (sin, cos) per unit noise^2
     ab = beta[:2].T  # (n_ch, 2)
@@ -193,16 +202,12 @@ def lock_in(
     else:
         delta = 0.0
     u = np.array([np.cos(delta), np.sin(delta)])
-    u_perp = np.array([-u[1], u[0]])
     Cinv = np.linalg.inv(C)
     info = u @ Cinv @ u
     amplitude = (ab @ Cinv @ u) / info
-    # quadrature: the component orthogonal to u, in the same metric
-    quadrature = ab @ u_perp
     return LockIn(
         amplitude=amplitude,
         sigma=noise / np.sqrt(info),
-        quadrature=quadrature,
         noise=noise,
         robust_noise=robust_noise,
         max_step=max_step,

@@ -46,9 +46,16 @@ def test_noisy_fit_reaches_the_cramer_rao_bound_and_reports_honest_sds(session_3
         crb = cramer_rao(sim.truth, cal, S)
         ratios.append(np.sqrt(np.mean(err.position**2)) / crb.rms_position())
         honesty.append(np.sqrt(np.mean((err.position / _sd(result)) ** 2)))
+        chans = result.document.channels
+        normal_sd = np.array([c.normal_sd for c in chans])
+        gain_sd = np.array([c.gain_sd for c in chans])
+        honesty.append(np.sqrt(np.mean((err.normal / normal_sd) ** 2)))
+        signed_gain = result.geometry.sensors.gains - sim.truth.sensors.gains
+        honesty.append(np.sqrt(np.mean((signed_gain / gain_sd) ** 2)))
     # the RMS over 306 sensors of a 3-D error scatters by ~2.3% around its expectation;
     # 1.2 leaves room for that and nothing else
     assert max(ratios) < 1.2, ratios
+    # position, normal and gain sds alike: the band for RMS(error / reported sd)
     assert all(0.7 <= h <= 1.4 for h in honesty), honesty
 
 
@@ -62,10 +69,17 @@ def test_robust_over_seeds_and_noise_levels():
             M, S = sim.noisy_amplitudes(seed)
             result = _fit(sim, M, S)
             err = sensor_errors(result.fitted, sim.truth)
-            sd = np.array([c.position_sd for c in result.document.channels])
-            assert np.all(err.position < 6 * sd + 1e-9), (seed, factor, np.max(err.position / sd))
-            assert np.all(np.sum(result.geometry.sensors.normals * sim.truth.sensors.normals, axis=1) > 0.5)
-            assert np.all(np.abs(result.geometry.sensors.gains - 1) < 0.5)
+            chans = result.document.channels
+            nan = float("nan")
+            sd = np.array([c.position_sd if c.position_sd is not None else nan for c in chans])
+            normal_sd = np.array([c.normal_sd if c.normal_sd is not None else nan for c in chans])
+            gain_sd = np.array([c.gain_sd if c.gain_sd is not None else nan for c in chans])
+            flagged = [i for i, c in enumerate(chans) if c.flags and not c.flags[0].startswith("uncertain")]
+            assert not flagged, (seed, factor, flagged)
+            assert np.all(err.position < 6 * sd + 1e-9), (seed, factor, np.nanmax(err.position / sd))
+            assert np.all(err.normal < 6 * normal_sd + 1e-9), (seed, factor, np.nanmax(err.normal / normal_sd))
+            gain_err = np.abs(result.geometry.sensors.gains - sim.truth.sensors.gains)
+            assert np.all(gain_err < 6 * gain_sd + 1e-9), (seed, factor, np.nanmax(gain_err / gain_sd))
 
 
 def test_invariant_to_a_rigid_motion_of_the_whole_truth():
@@ -98,9 +112,12 @@ def test_output_frame_is_fixed_to_the_nominal_helmet(session_306):
     result = _fit(sim, M, S)
     nominal = np.array([c.position for c in sim.device.channels])
     fitted = np.array([c.position for c in result.document.channels])
-    # the best rigid motion from the output onto nominal is the identity, so the mean
-    # displacement vanishes to rounding
+    # the best rigid motion from the output onto nominal is the identity: the mean displacement
+    # and the mean moment of the displacements about the centroid both vanish to rounding
     assert np.linalg.norm(np.mean(fitted - nominal, axis=0)) < 1e-12
+    c = nominal.mean(axis=0)
+    torque = np.sum(np.cross(fitted - c, nominal - c), axis=0) / np.sum((nominal - c) ** 2)
+    assert np.linalg.norm(torque) < 1e-12
     gmean = np.exp(np.mean(np.log([c.intensity for c in result.document.coils])))
     assert abs(gmean - 1) < 1e-12
 

@@ -118,3 +118,50 @@ def test_a_miswired_channel_is_flagged_and_keeps_its_nominal_geometry(clean_fit)
     err = sensor_errors(result.fitted, sim.truth).position
     others = np.arange(160) != 17
     assert np.sqrt(np.mean(err[others] ** 2)) < 1.05 * np.sqrt(np.mean(clean[others] ** 2))
+
+
+def test_a_channel_the_model_cannot_explain_is_left_out_and_weighs_on_nothing(clean_fit):
+    sim, M, S, clean = clean_fit
+    clean_doc = calibrate_amplitudes(sim.device, sim.calibrator, M, S).document
+    bad = M.copy()
+    bad[17] += 50 * S[17] * np.random.default_rng(1).standard_normal(31)  # 50 sigma of garbage
+    doc = calibrate_amplitudes(sim.device, sim.calibrator, bad, S).document
+    flagged = {i: c.flags for i, c in enumerate(doc.channels) if c.flags}
+    assert list(flagged) == [17] and flagged[17][0].startswith("poor_fit")
+    others = [i for i in range(160) if i != 17]
+    sd = np.array([doc.channels[i].position_sd for i in others])
+    sd_clean = np.array([clean_doc.channels[i].position_sd for i in others])
+    # left out of the fit, the channel neither inflates the others' sds nor fails the chi2 gate
+    np.testing.assert_allclose(sd, sd_clean, rtol=0.05)
+    assert doc.passed, [g.message for g in doc.gates if not g.passed]
+
+
+def test_noiseless_recordings_calibrate_exactly():
+    sim = simulate_session(60, noise=0.0, seed=2, duration=1.0, phase_known=False)
+    result = calibrate(sim.device, sim.calibrator, sim.session, [sim.recording(k) for k in range(31)])
+    assert not any(c.flags for c in result.document.channels)
+    # the noise floor (1e-9 of each channel's range) sets the weights; the data are exact
+    assert sensor_errors(result.fitted, sim.truth).position.max() < 1e-6
+
+
+def test_a_flagged_channel_cannot_decide_the_sign_of_an_estimated_phase():
+    faults = Faults(noisy_channels={5: 100.0})
+    sim = simulate_session(60, noise=1.1e-13, seed=2, duration=1.0, phase_known=False, faults=faults)
+    recordings = []
+    for k in range(31):
+        data = sim.recording(k)
+        # channel 5 also picks up the drive itself, hugely and with the opposite sign
+        t = np.arange(data.shape[1]) / sim.session.sfreq
+        data[5] -= 1e-8 * np.sin(2 * np.pi * sim.session.drive_frequency * t + sim.true_phase)
+        recordings.append(data)
+    result = calibrate(sim.device, sim.calibrator, sim.session, recordings)
+    assert [i for i, c in enumerate(result.document.channels) if c.flags] == [5]
+    assert result.document.passed
+
+
+def test_a_recording_of_too_few_drive_cycles_is_refused_plainly():
+    from megcal_core.io import SessionError
+
+    sim = simulate_session(30, seed=2, duration=0.1, drive_frequency=12.5)  # 1.25 cycles
+    with pytest.raises(SessionError, match="cycles of the 12.5 Hz drive; at least 2"):
+        calibrate(sim.device, sim.calibrator, sim.session, [sim.recording(k) for k in range(31)])

@@ -1,7 +1,8 @@
 """Joint weighted least squares over all sensors and coil intensities (Levenberg-Marquardt).
 
-Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the six
-parameters of sensor ``i`` (position, rotations of its frame, log-gain)
+Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the seven
+parameters of sensor ``i`` (position, three rotations of its frame, log-gain;
+the twist about the normal is held for sensors that cannot see it)
 and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
 shaped: one small block per sensor and one dense block for the intensities.
 Each step eliminates the sensor blocks (Schur complement) and solves only the
@@ -53,8 +54,8 @@ class LMResult:
     nfev : int
         Model evaluations.
     status : int
-        1: converged on the step size, 2: converged on the cost, 0: iteration
-        limit reached.
+        1: converged on the step size, 2: converged on the cost, 3: no step
+        decreases the cost (a minimum to rounding), 0: iteration limit reached.
     message : str
     """
 
@@ -291,7 +292,7 @@ def solve_lm(
                 break
             lam *= 4.0
         if trial_cost > cost:
-            status, message = 2, "no step decreases the cost"
+            status, message = 3, "no step decreases the cost"
             break
         geometry, fields, e = trial, trial_fields, trial_e
         nit += 1
