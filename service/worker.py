@@ -4,10 +4,11 @@ A worker claims the oldest queued job (or a running one whose lease has run
 out: its worker died) in one write transaction: ``BEGIN IMMEDIATE`` on
 SQLite, ``FOR UPDATE SKIP LOCKED`` on PostgreSQL. While the job runs, a
 heartbeat thread renews the lease; should the lease be lost (another worker
-reclaimed the job) the run is abandoned. The numerical work happens in a
-child process started with the ``spawn`` method, so that a crash or an
-out-of-memory kill of the solve ends the child only. Parent and child speak
-JSON over a pipe: nothing is unpickled from the engine's side.
+reclaimed the job, or it was cancelled) the run is abandoned and its solve
+killed. The numerical work happens in a child process started with the
+``spawn`` method, so that a crash or an out-of-memory kill of the solve ends
+the child only. Parent and child speak JSON over a pipe: nothing is
+unpickled from the engine's side.
 
 Finishing is idempotent: a session yields at most one calibration version
 (a unique constraint), so a job that was run twice stores one version.
@@ -191,7 +192,8 @@ class Worker:
             self._finish(claim, outcome)
         finally:
             heartbeat.stop()
-        log.info("job %s: %s after %.1f s", claim.job_id, outcome.error or "done", time.monotonic() - started)
+        how = outcome.error or ("abandoned" if outcome.abandoned else "done")
+        log.info("job %s: %s after %.1f s", claim.job_id, how, time.monotonic() - started)
 
     def _spec(self, claim: Claim) -> str:
         """What the child needs, as JSON: the contract documents and the recording paths."""
@@ -220,10 +222,13 @@ class Worker:
         child = context.Process(target=solve_in_child, args=(spec, sender), name=f"megcal-solve-{claim.job_id}")
         child.start()
         sender.close()  # the child holds the only writing end now: EOF means it has gone
+        outcome = Outcome(abandoned=True)
         try:
-            return self._follow(claim, receiver, child, heartbeat)
+            outcome = self._follow(claim, receiver, child, heartbeat)
+            return outcome
         finally:
-            child.join(2)  # a child that has sent its result is exiting anyway
+            if not outcome.abandoned:
+                child.join(2)  # a child that has sent its result is exiting anyway
             if child.is_alive():
                 child.kill()
                 child.join()
@@ -347,7 +352,10 @@ class _Heartbeat(threading.Thread):
             if not renewed:
                 if self.finishing:
                     return  # the finish itself finds out whether the job was still ours
-                log.warning("job %s: lease lost (another worker holds the job now); abandoning", claim.job_id)
+                if self._cancelled():
+                    log.info("job %s: cancelled; stopping its solve", claim.job_id)
+                else:
+                    log.warning("job %s: lease lost (another worker holds the job now); abandoning", claim.job_id)
                 self.lost.set()
                 return
 
@@ -366,6 +374,13 @@ class _Heartbeat(threading.Thread):
             ).rowcount
             db.commit()
         return bool(renewed)
+
+    def _cancelled(self) -> bool:
+        try:
+            with self._worker.db.read() as db:
+                return db.get(JobRow, self._claim.job_id).status == JobStatus.cancelled
+        except DATABASE_UNAVAILABLE:
+            return False
 
     def stop(self) -> None:
         self._done.set()

@@ -59,6 +59,7 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ("POST", "/v1/sessions/{session_id}/recordings"): WRITE,
     ("POST", "/v1/sessions/{session_id}/calibrate"): WRITE,
     ("GET", "/v1/jobs/{job_id}"): READ,
+    ("POST", "/v1/jobs/{job_id}/cancel"): WRITE,
     ("GET", "/v1/devices/{device_id}/calibrations"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/active"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}"): READ,

@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 from ..audit import service as audit
 from ..calibrations.models import CalibrationVersion
 from ..calibrators.service import get_row as get_calibrator_row
+from ..db import utcnow
 from ..errors import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
@@ -36,6 +37,31 @@ def enqueue(db: Session, session_id: str, *, actor: str) -> str:
     audit.record(db, actor=actor, action="job.queued", device=session.device_id, subject=job.id, details={"session": session_id})
     db.commit()
     return job.id
+
+
+def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:
+    """Cancel a queued or running job; a running one's worker sees it at its next heartbeat and stops the solve.
+
+    The job is cancelled here and now: the worker's lease renewal and its
+    finish only touch a job that is still running, so it can record nothing
+    after this, and the session takes uploads and a new calibrate at once.
+    """
+    # Locked (PostgreSQL): a worker finishing the job waits for this, or this waits for it.
+    job = db.get(JobRow, job_id, with_for_update=True)
+    if job is None:
+        raise NotFound(f"no job {job_id!r}")
+    if job.status not in (JobStatus.queued, JobStatus.running):
+        raise Conflict(f"job {job_id} has finished ({job.status}); only a queued or running job can be cancelled")
+    was = job.status
+    job.status, job.error = JobStatus.cancelled, f"cancelled by {actor}"
+    job.finished_at, job.lease_expires_at = utcnow(), None
+    session = sessions.get_row(db, job.session_id)
+    audit.record(
+        db, actor=actor, action="job.cancelled", device=session.device_id, subject=job.id,
+        details={"session": job.session_id, "was": was},
+    )
+    db.commit()
+    return describe(db, job_id)
 
 
 def describe(db: Session, job_id: str) -> JobOut:

@@ -110,7 +110,7 @@ def _check_open_for_uploads(db: Session, session_id: str) -> None:
     if job is not None:
         raise Conflict(
             f"session {session_id!r} takes no more recordings: calibration job {job} has started "
-            "(uploads are accepted until a session is calibrated; a failed job reopens it)"
+            "(uploads are accepted until a session is calibrated; a failed or cancelled job reopens it)"
         )
 
 
