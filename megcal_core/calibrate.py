@@ -315,7 +315,9 @@ def calibrate_amplitudes(
     coil_normals = motion.rotate(fitted_normals)
 
     n_params = int(np.sum(6 + nominal.twist[in_fit])) + int(coil_mask.sum()) - 1
-    chi2_per_dof = _chi2_per_dof(M, S, fitted, cal, in_fit, coil_mask, n_params=n_params)
+    fit_mask = in_fit[:, None] & coil_mask[None, :]
+    residual = (M - predict(fitted, cal).value)[fit_mask]
+    chi2_per_dof = float(np.sum((residual / S[fit_mask]) ** 2) / max(residual.size - n_params, 1))
     displacement = np.linalg.norm(out.sensors.positions - nominal.positions, axis=1)
     helmet_center, _ = fit_sphere(nominal.positions)
     cal_center = out.pose.apply(cal.positions.mean(axis=0))
@@ -337,7 +339,6 @@ def calibrate_amplitudes(
     )
     report("gates", 1.0)
 
-    fit_mask = in_fit[:, None] & coil_mask[None, :]
     document = GeometryDocument(
         device=device.id,
         session=session_id,
@@ -375,7 +376,7 @@ def calibrate_amplitudes(
             translation=tuple(out.pose.translation),
         ),
         fit=FitSummary(
-            residual_rms=float(np.sqrt(np.mean(((M - predict(fitted, cal).value)[fit_mask]) ** 2))),
+            residual_rms=float(np.sqrt(np.mean(residual**2))),
             chi2_per_dof=chi2_per_dof,
             seconds=time.perf_counter() - start,
             iterations=iterations,
@@ -422,12 +423,6 @@ def _restart_misfits(M, S, cal, result, scan, channel_mask, coil_mask, loss, lim
         return result
     merged = replace(g, sensors=_where(better, alone.geometry.sensors, sensors))
     return solve_lm(M, S, cal, merged, sensor_mask=channel_mask, coil_mask=coil_mask, loss=loss)
-
-
-def _chi2_per_dof(M, S, geometry, cal, channel_mask, coil_mask, n_params) -> float:
-    fit_mask = channel_mask[:, None] & coil_mask[None, :]
-    e = ((M - predict(geometry, cal).value) / S)[fit_mask]
-    return float(np.sum(e**2) / max(e.size - n_params, 1))
 
 
 def _finite_or_none(x) -> float | None:
