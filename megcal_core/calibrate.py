@@ -43,8 +43,8 @@ from .contract import (
 )
 from .frames import kabsch
 from .initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, refine_dipoles, sensor_starts
-from .io import SessionError
-from .lockin import LockIn, lock_in
+from .errors import SessionError
+from .lockin import lock_in_session
 from .model import CalibratorModel, Geometry, Pose, predict
 from .quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils
 from .sensors import SensorArray
@@ -106,8 +106,6 @@ def calibrate(
     *,
     method: str = "lm",
     session_id: str = "",
-    mains: float | None = 50.0,
-    n_harmonics: int = 3,
     loss: str = "huber",
     accuracy: str = "accurate",
     limits: QualityLimits | None = None,
@@ -124,10 +122,6 @@ def calibrate(
     method : {"lm", "simplex"}
     session_id : str
         Recorded in the document.
-    mains : float | None
-        Mains frequency (Hz) projected out of the lock-in; None for none.
-    n_harmonics : int
-        Mains harmonics projected out.
     loss : {"huber", "linear", "cauchy"}
         Robust loss of the ``lm`` fit on whitened residuals.
     accuracy : {"accurate", "normal", "point"}
@@ -141,30 +135,23 @@ def calibrate(
     result : CalibrationResult
     """
     report = progress or _ignore
-    n_ch, n_coils = len(device.channels), len(calibrator.coils)
+    n_coils = len(calibrator.coils)
     limits = limits or QualityLimits()
     if len(recordings) != n_coils:
         raise SessionError(f"{len(recordings)} recordings for a calibrator of {n_coils} coils")
-    lockins: list[LockIn] = []
     report("lock-in", 0.0)
-    for k, data in enumerate(recordings):
-        if data.ndim != 2 or data.shape[0] != n_ch:
-            raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_ch}, n_times)")
-        try:
-            lockins.append(
-                lock_in(data, session.sfreq, session.drive_frequency, session.drive_phase, mains=mains, n_harmonics=n_harmonics)
-            )
-        except ValueError as exc:
-            raise SessionError(f"coil {k}: {exc}") from None
-        report("lock-in", (k + 1) / n_coils)
-    amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
-    sigma = np.stack([li.sigma for li in lockins], axis=1)
-    flags = channel_flags(lockins, [c.position for c in device.channels], limits)
-    return calibrate_amplitudes(
-        device, calibrator, amplitudes, sigma,
-        phase_known=session.drive_phase is not None, channel_flags=flags, method=method,
-        session_id=session_id, loss=loss, accuracy=accuracy, limits=limits, progress=report, lockins=lockins,
+    measured = lock_in_session(
+        session, recordings, n_channels=len(device.channels), progress=lambda f: report("lock-in", f)
     )
+    flags = channel_flags(measured.lockins, [c.position for c in device.channels], limits)
+    result = calibrate_amplitudes(
+        device, calibrator, measured.amplitudes, measured.sigma,
+        phase_known=session.drive_phase is not None, channel_flags=flags, method=method,
+        session_id=session_id, loss=loss, accuracy=accuracy, limits=limits, progress=report,
+        lockins=measured.lockins,
+    )
+    document = result.document.model_copy(update={"lockin": measured.summary})
+    return replace(result, document=document)
 
 
 def calibrate_amplitudes(

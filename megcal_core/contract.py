@@ -194,6 +194,7 @@ class Session(_Model):
     sfreq: PositiveFloat
     drive_frequency: PositiveFloat
     drive_phase: FiniteFloat | None = None
+    line_frequency: PositiveFloat | None = None
     label: str = Field(default="", max_length=200)
 
     @model_validator(mode="after")
@@ -259,6 +260,17 @@ class FitSummary(_Model):
     iterations: int
 
 
+class LockInSummary(_Model):
+    """What the lock-in stage measured about the lab, recorded in the document.
+
+    ``line_frequency`` (Hz) is the mains frequency whose harmonics were
+    projected out, and ``line_frequency_source`` says where it came from.
+    """
+
+    line_frequency: PositiveFloat | None
+    line_frequency_source: Literal["given", "fif", "detected", "none"]
+
+
 class Gate(_Model):
     """One quality gate: ``value`` compared against ``limit``."""
 
@@ -281,6 +293,7 @@ class GeometryDocument(_Model):
     coils: list[CoilGeometry]
     calibrator_pose: CalibratorPose
     fit: FitSummary
+    lockin: LockInSummary | None = None
     gates: list[Gate] = Field(default_factory=list)
 
     @property

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .contract import COIL_TYPES, Channel, Device, GeometryDocument
-from .io import SessionError
+from .errors import SessionError
 
 CANONICAL_SYSTEMS = ("neuromag", "ctf151", "ctf275")
 

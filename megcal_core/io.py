@@ -19,13 +19,10 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from .contract import Calibrator, Device, GeometryDocument, Session
+from .errors import SessionError
 
 ACCEPTED_DTYPES = ("float32", "float64")
 MAX_HEADER_BYTES = 64 * 1024
-
-
-class SessionError(ValueError):
-    """A session directory or recording that cannot be used, and why."""
 
 
 @dataclass(frozen=True)

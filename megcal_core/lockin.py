@@ -16,10 +16,14 @@ show: the largest sample-to-sample step (flux jumps) and a robust noise level.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
+
+from .contract import LockInSummary, Session
+from .errors import SessionError
 
 CHUNK_SAMPLES = 16384
 STEP_BLOCK = 200  # samples per block of the robust noise estimate
@@ -216,3 +220,64 @@ def lock_in(
         phase_estimated=phase is None,
         n_times=n_times,
     )
+
+
+@dataclass(frozen=True)
+class SessionLockIn:
+    """Lock-in of every recording of one session.
+
+    Attributes
+    ----------
+    lockins : list of LockIn
+        One per recording, in coil order.
+    amplitudes, sigma : ndarray, shape (n_channels, n_coils)
+        Amplitudes and their standard errors (T).
+    summary : LockInSummary
+        What was measured about the lab, for the document.
+    """
+
+    lockins: list[LockIn]
+    amplitudes: np.ndarray
+    sigma: np.ndarray
+    summary: LockInSummary
+
+
+def lock_in_session(
+    session: Session,
+    recordings: Sequence,
+    *,
+    n_channels: int,
+    progress: Callable[[float], None] | None = None,
+) -> SessionLockIn:
+    """Demodulate every recording of a session.
+
+    Parameters
+    ----------
+    session : Session
+        Sampling and drive design; ``line_frequency`` when given.
+    recordings : sequence of array-like, shape (n_channels, n_times)
+        One per coil, in tesla.
+    n_channels : int
+        Channels of the device, checked against every recording.
+    progress : callable(fraction) | None
+        Called after each recording.
+
+    Returns
+    -------
+    result : SessionLockIn
+    """
+    line_frequency = session.line_frequency if session.line_frequency is not None else 50.0
+    summary = LockInSummary(line_frequency=line_frequency, line_frequency_source="given")
+    lockins = []
+    for k, data in enumerate(recordings):
+        if data.ndim != 2 or data.shape[0] != n_channels:
+            raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
+        try:
+            lockins.append(lock_in(data, session.sfreq, session.drive_frequency, session.drive_phase, mains=line_frequency))
+        except ValueError as exc:
+            raise SessionError(f"coil {k}: {exc}") from None
+        if progress is not None:
+            progress((k + 1) / len(recordings))
+    amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
+    sigma = np.stack([li.sigma for li in lockins], axis=1)
+    return SessionLockIn(lockins, amplitudes, sigma, summary)

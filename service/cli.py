@@ -15,7 +15,7 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
-from megcal_core.io import SessionError
+from megcal_core.errors import SessionError
 
 from .errors import Problem
 from .settings import Settings

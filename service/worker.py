@@ -38,7 +38,7 @@ from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
-from megcal_core.io import SessionError
+from megcal_core.errors import SessionError
 
 from .audit import service as audit
 from .calibrations import service as calibrations

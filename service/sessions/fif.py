@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session
 
 from megcal_core.contract import Device
 from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
-from megcal_core.io import SessionError
+from megcal_core.errors import SessionError
 
 from ..calibrators.service import get_row as get_calibrator_row
 from ..devices.service import get_row as get_device_row

@@ -23,7 +23,8 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from megcal_core.contract import Session as ContractSession
-from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, SessionError, read_npy_header
+from megcal_core.errors import SessionError
+from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
 
 from ..audit import service as audit
 from ..calibrators.service import get_row as get_calibrator_row

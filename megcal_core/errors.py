@@ -1,0 +1,7 @@
+"""The engine's exceptions: what the caller did wrong, and what the data cannot support."""
+
+from __future__ import annotations
+
+
+class SessionError(ValueError):
+    """A session, recording or design that cannot be used, and why."""
