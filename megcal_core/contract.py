@@ -217,7 +217,12 @@ class ChannelGeometry(_Model):
     ``ex, ey, normal`` is its local frame (``normal`` is ``ez``).
     ``position_sd`` (m) is the root of the trace of the 3x3 position
     covariance, the RMS length of the position error; ``normal_sd`` (rad) is
-    the RMS angle of the normal's error; ``gain_sd`` is dimensionless.
+    the RMS angle of the normal's error; ``gain_sd`` is dimensionless;
+    ``twist_sd`` (rad) is the sd of the rotation about the normal, given when
+    the twist was fitted. ``fitted`` names what the data determined and the
+    fit estimated (``position``, ``normal``, ``twist``, ``gain``); the rest
+    kept its nominal value. A flagged channel that kept its nominal geometry
+    has none.
     """
 
     name: str
@@ -230,6 +235,8 @@ class ChannelGeometry(_Model):
     position_sd: FiniteFloat | None
     normal_sd: FiniteFloat | None
     gain_sd: FiniteFloat | None
+    twist_sd: FiniteFloat | None = None
+    fitted: list[Literal["position", "normal", "twist", "gain"]] = Field(default_factory=list)
     flags: list[str] = Field(default_factory=list)
 
 
@@ -254,10 +261,21 @@ class CalibratorPose(_Model):
 
 
 class FitSummary(_Model):
+    """How the fit went: residual RMS (T), chi2 per degree of freedom, wall time (s).
+
+    ``status`` is the solver's stopping reason in its own words (for example
+    ``cost_decrease_below_tolerance`` or ``iteration_limit``), ``message``
+    says it for people, and ``success`` is false when the solver stopped
+    without converging; the ``converged`` gate then fails.
+    """
+
     residual_rms: FiniteFloat
     chi2_per_dof: FiniteFloat
     seconds: FiniteFloat
     iterations: int
+    status: str = ""
+    message: str = ""
+    success: bool = True
 
 
 class LockInSummary(_Model):

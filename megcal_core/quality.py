@@ -5,7 +5,11 @@ a channel with flux jumps, a channel far noisier than its neighbours, a coil
 whose amplitudes are indistinguishable from noise or fit no dipole. Result
 checks run after it: a sensor the data cannot pin down (its own reported
 position uncertainty above a limit), a sensor whose normal came out pointing
-into the helmet. Gates then judge the whole version.
+into the helmet. Gates then judge the whole version, the calibrator's pose
+among it by physics: its coils inside the helmet, clear of every sensor, and
+the pose well determined by the data.
+
+Room of the house: the judge's rules. Pure functions of arrays and limits.
 """
 
 from __future__ import annotations
@@ -51,8 +55,19 @@ class QualityLimits(BaseModel):
     max_flagged_fraction, max_chi2_per_dof, max_displacement : float
         Gates: fraction of channels flagged, goodness of fit, largest
         distance (m) of a calibrated sensor from its nominal position.
-    max_pose_offset : float
-        Gate: distance (m) of the calibrator centre from the helmet centre.
+    max_twist_sd : float
+        A sensor's twist about its normal is fitted when the data determine it
+        with an sd (rad) at most this. 0.07 rad (4 degrees) is the spread of
+        twists a mounting plausibly has: a twist the data see worse than that
+        changes chi2 by less than 1 if left nominal, so holding it costs
+        nothing measurable and spares a parameter the data cannot fix.
+    min_coil_clearance : float
+        Gate: every coil of the posed calibrator keeps at least this distance
+        (m) from every nominal sensor. A dewar wall keeps real coils 1.5-2 cm
+        from a SQUID; 1 cm leaves room for nominal positions centimetres off.
+    max_pose_sd : float
+        Gate: the largest position sd (m) of a coil of the posed calibrator,
+        from the pose's own Fisher information with the calibrated sensors.
     max_pose_residual : float
         Gate: RMS distance (m) between each coil's free dipole, refitted with
         the calibrated sensors, and the coils of the posed calibrator: large
@@ -74,7 +89,9 @@ class QualityLimits(BaseModel):
     max_flagged_fraction: float = Field(0.05, ge=0, le=1)
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
-    max_pose_offset: float = Field(0.04, gt=0)
+    max_twist_sd: float = Field(0.07, gt=0)
+    min_coil_clearance: float = Field(0.01, ge=0)
+    max_pose_sd: float = Field(1e-3, gt=0)
     max_pose_residual: float = Field(0.003, gt=0)
 
 
@@ -162,9 +179,36 @@ def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: Quality
     }
 
 
-def _gate(name, value, limit, unit, what):
-    passed = bool(value <= limit)
-    verdict = "within" if passed else "exceeds"
+def coils_outside_helmet(coil_centers, positions, normals, n_nearest: int = 3) -> np.ndarray:
+    """Which coils lie outside the helmet's sensor surface.
+
+    A coil is outside when it lies beyond the mean tangent plane of its
+    ``n_nearest`` sensors (their normals point out of the helmet). The helmet
+    is open below: a coil in the opening, where a neck would be, is inside.
+
+    Parameters
+    ----------
+    coil_centers : ndarray, shape (n_coils, 3)
+        Helmet frame (m).
+    positions, normals : ndarray, shape (n_sensors, 3)
+        Nominal sensor positions (m) and outward unit normals.
+    """
+    C, P, N = (np.asarray(a, float) for a in (coil_centers, positions, normals))
+    dist = np.linalg.norm(C[:, None] - P[None], axis=-1)
+    near = np.argsort(dist, axis=1)[:, :n_nearest]
+    beyond = np.einsum("knc,knc->kn", C[:, None] - P[near], N[near])
+    return beyond.mean(axis=1) > 0
+
+
+def coil_clearance(coil_centers, positions) -> float:
+    """The smallest distance (m) between any coil and any sensor."""
+    C, P = np.asarray(coil_centers, float), np.asarray(positions, float)
+    return float(np.min(np.linalg.norm(C[:, None] - P[None], axis=-1)))
+
+
+def _gate(name, value, limit, unit, what, *, at_least=False):
+    passed = bool(value >= limit) if at_least else bool(value <= limit)
+    verdict = ("meets" if passed else "falls short of") if at_least else ("within" if passed else "exceeds")
     return Gate(name=name, value=float(value), limit=float(limit), passed=passed, message=f"{what} {value:.4g}{unit} {verdict} the limit {limit:.4g}{unit}")
 
 
@@ -173,15 +217,22 @@ def gates(
     flagged_fraction: float,
     chi2_per_dof: float,
     max_displacement: float,
-    pose_offset: float,
+    coils_outside: int,
+    coil_clearance: float,
+    pose_sd: float,
     pose_residual: float,
+    converged: bool,
+    fit_message: str,
     limits: QualityLimits,
 ) -> list[Gate]:
     """The quality gates of one calibration version."""
     return [
+        Gate(name="converged", value=float(converged), limit=1.0, passed=bool(converged), message=f"the solver stopped: {fit_message}"),
         _gate("flagged_fraction", flagged_fraction, limits.max_flagged_fraction, "", "fraction of channels flagged"),
         _gate("chi2_per_dof", chi2_per_dof, limits.max_chi2_per_dof, "", "chi2 per degree of freedom"),
         _gate("max_displacement", max_displacement, limits.max_displacement, " m", "largest displacement from nominal"),
-        _gate("calibrator_offset", pose_offset, limits.max_pose_offset, " m", "calibrator centre's distance from the helmet centre"),
+        _gate("calibrator_inside", coils_outside, 0, "", "coils of the posed calibrator outside the helmet:"),
+        _gate("calibrator_clearance", coil_clearance, limits.min_coil_clearance, " m", "smallest distance of a coil from a sensor", at_least=True),
+        _gate("calibrator_pose_sd", pose_sd, limits.max_pose_sd, " m", "largest position sd of a coil of the posed calibrator"),
         _gate("calibrator_fit", pose_residual, limits.max_pose_residual, " m", "RMS distance of free coil dipoles from the posed calibrator"),
     ]

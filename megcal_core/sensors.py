@@ -11,14 +11,14 @@ A point magnetometer is one point at the origin along ``ez``. A planar
 gradiometer's weights are +-1/baseline, so it reads T/m. Sensors of different
 shapes share one array: shorter point lists are padded with zero weights.
 
-What the data can see of each kind:
+Room of the house: the sensors' shapes. Which of a sensor's angles a session
+determines is not decided here but from the data
+(:func:`megcal_core.solvers.lm.observable_twist`). Typically:
 
-- magnetometers (point, finite, OPM) and axial gradiometers are symmetric, or
-  nearly so, about their normal: position, normal (two angles) and gain are
-  calibrated; the twist about the normal is not observable and keeps its
-  nominal value;
-- planar gradiometers are not: position, the full orientation (three
-  angles) and gain are calibrated.
+- a point magnetometer does not see its twist about the normal at all;
+- an extended magnetometer (MNE's accurate square of Vectorview coil 3024)
+  sees it when the calibrator's coils come within a few centimetres;
+- a planar gradiometer sees it to first order, like its position and normal.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ._validate import _check_option
 from .contract import COIL_TYPES, Device
 from .frames import frame_from_normal
 
@@ -38,7 +39,9 @@ ACCURACIES = {"point": 0, "normal": 1, "accurate": 2}
 class SensorShape:
     """The integration points of one kind of sensor, in its local frame.
 
-    ``twist`` says whether a rotation about its own normal changes its reading.
+    ``twist`` says whether the shape is built to see a rotation about its own
+    normal to first order (a planar gradiometer); whether a session's data
+    determine it is decided from the data.
     """
 
     name: str
@@ -77,8 +80,7 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     """
     if coil_type not in COIL_TYPES:
         raise ValueError(f"coil_type {coil_type} is not one megcal models; known: {sorted(COIL_TYPES)}")
-    if accuracy not in ACCURACIES:
-        raise ValueError(f"accuracy must be one of {list(ACCURACIES)}; got {accuracy!r}")
+    _check_option("accuracy", accuracy, tuple(ACCURACIES))
     # MNE reads its coil_def.dat only through this private helper; there is no public one
     from mne.forward._make_forward import _read_coil_defs
 
@@ -119,7 +121,8 @@ class SensorArray:
     weights : ndarray, shape (n_sensors, n_points)
         Zero for padding.
     twist : ndarray of bool, shape (n_sensors,)
-        Whether a rotation about the normal is observable.
+        Whether the shape is built to see a rotation about its normal (see
+        :class:`SensorShape`).
     kinds : tuple of str
     coil_types : tuple of (int | None)
     """
@@ -198,6 +201,15 @@ class SensorArray:
 
     def replace(self, **changes) -> SensorArray:
         return replace(self, **changes)
+
+    def where(self, mask, other: SensorArray) -> SensorArray:
+        """Geometry and gain of ``self`` where ``mask`` is true, of ``other`` elsewhere."""
+        m = np.asarray(mask, bool)
+        return self.replace(
+            positions=np.where(m[:, None], self.positions, other.positions),
+            rotations=np.where(m[:, None, None], self.rotations, other.rotations),
+            gains=np.where(m, self.gains, other.gains),
+        )
 
     def subset(self, mask) -> SensorArray:
         """The sensors where ``mask`` is true."""

@@ -134,10 +134,12 @@ def test_lm_is_never_worse_than_simplex():
 def test_a_channel_started_in_the_wrong_basin_is_started_again():
     from dataclasses import replace
 
-    from megcal_core.calibrate import _restart_misfits
+    from functools import partial
+
     from megcal_core.quality import QualityLimits
     from megcal_core.sensors import SensorArray
-    from megcal_core.solvers.lm import solve_lm
+    from megcal_core.solvers.fit import Problem
+    from megcal_core.solvers.lm import _restart_misfits, solve_lm
 
     sim = simulate_session(160, seed=8)
     M, S = sim.noisy_amplitudes(0)
@@ -151,9 +153,11 @@ def test_a_channel_started_in_the_wrong_basin_is_started_again():
     start = replace(sim.truth, sensors=truth.replace(positions=positions, rotations=rotations))
     first = solve_lm(M, S, cal, start, loss="huber")
     assert first.chi2_per_dof > 10  # the premise: they are stuck
-    everything = np.ones(160, bool), np.ones(31, bool)
+    channels, coils = np.ones(160, bool), np.ones(31, bool)
     nominal = SensorArray.from_device(sim.device)
-    again = _restart_misfits(M, S, cal, first, nominal, *everything, "huber", QualityLimits())
+    problem = Problem(M, S, cal, start, nominal, channels, coils, "huber", QualityLimits())
+    solve = partial(solve_lm, M, S, cal, twist=first.twist, loss="huber")
+    again = _restart_misfits(problem, first, solve, coils)
     # back at the noise: chi2/dof within the scatter of ~4900 residuals (2%) plus model-free slack
     assert again.chi2_per_dof < 1.1
     err = sensor_errors(again.geometry, sim.truth).position

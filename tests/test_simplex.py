@@ -11,6 +11,7 @@ from megcal_core.metrics import sensor_errors
 from megcal_core.model import CalibratorModel, Geometry, predict
 from megcal_core.sensors import SensorArray
 from megcal_core.simulate import simulate_session
+from megcal_core.solvers.fit import FitStatus
 from megcal_core.solvers.simplex import _sphere_rotation, solve_simplex
 
 
@@ -54,7 +55,7 @@ def test_noiseless_meets_the_papers_claim():
 def test_diagnostics_are_populated():
     sim, cal, _ = _case(60, 3)
     res = _noiseless_fit(60, 3)
-    assert res.status == 1 and "converged" in res.message
+    assert res.status is FitStatus.SETTLED and res.status.success and "converged" in res.message
     assert 1 <= res.nit < 20
     assert res.displacement_history.shape == (res.nit,)
     assert res.rho_history.shape == (res.nit + 1,)
@@ -125,7 +126,7 @@ def test_sphere_only():
     sim, cal, init = _case(40, 6)
     M = sim.amplitudes
     res = solve_simplex(M, np.ones_like(M), cal, init, max_sweeps=0)
-    assert res.nit == 0 and res.status == 0
+    assert res.nit == 0 and res.status is FitStatus.ITERATION_LIMIT and not res.status.success
     assert res.rho_history.shape == (1,) and res.displacement_history.shape == (0,)
     np.testing.assert_array_equal(res.geometry.sensors.positions, init.sensors.positions)
     # step 1 can only improve on the starting pose's correlation (NM starts there)
@@ -140,7 +141,7 @@ def test_noisy_data_stay_within_the_claim():
     res = solve_simplex(M, sigma, cal, init)
     # 5 fT/sqrt(Hz) leaves an amplitude SNR of ~1e4 on the weakest sensor, so
     # the paper's 4 mm should hold for every sensor, noise included
-    assert res.status == 1
+    assert res.status is FitStatus.SETTLED
     assert sensor_errors(res.geometry, sim.truth).position.max() < 4e-3
 
 

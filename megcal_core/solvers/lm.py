@@ -1,8 +1,13 @@
 """Joint weighted least squares over all sensors and coil intensities (Levenberg-Marquardt).
 
+Room of the house: the joint solver. :func:`solve_lm` is the iteration (as
+``trf`` is to ``least_squares``); :func:`fit_lm` is the :class:`~.fit.Solver`
+the calibration calls, which decides which twists the data determine, gives
+misfit channels a second start and leaves out what the model cannot explain.
+
 Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the seven
 parameters of sensor ``i`` (position, three rotations of its frame, log-gain;
-the twist about the normal is held for sensors that cannot see it)
+the twist about the normal is held where the data do not determine it)
 and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
 shaped: one small block per sensor and one dense block for the intensities.
 Each step eliminates the sensor blocks (Schur complement) and solves only the
@@ -23,11 +28,16 @@ singularity exists.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 
+from .._validate import _check_option
 from ..frames import rotvec_to_matrix
+from ..initial import sensor_starts
 from ..model import CalibratorModel, Geometry, predict
+from ..quality import misfit_channels, misfit_coils
+from .fit import Fit, FitStatus, Problem, sensor_parameters
 
 
 @dataclass(frozen=True)
@@ -53,10 +63,12 @@ class LMResult:
         Accepted steps.
     nfev : int
         Model evaluations.
-    status : int
-        1: converged on the step size, 2: converged on the cost, 3: no step
-        decreases the cost (a minimum to rounding), 0: iteration limit reached.
+    status : FitStatus
+        ``STEP``, ``COST``, ``STALLED`` (no step decreases the cost: a minimum
+        to rounding) or ``ITERATION_LIMIT``.
     message : str
+    twist : ndarray of bool, shape (n_sensors,)
+        Sensors whose twist about the normal was fitted.
     """
 
     geometry: Geometry
@@ -67,8 +79,9 @@ class LMResult:
     dof: int
     nit: int
     nfev: int
-    status: int
+    status: FitStatus
     message: str
+    twist: np.ndarray
 
     @property
     def chi2_per_dof(self) -> float:
@@ -107,7 +120,7 @@ def _robust_cost(e, loss, f_scale):
     return float(f_scale**2 * np.sum(np.log1p(a2)))
 
 
-N_PARAMS = 7  # per sensor: position (3), rotation about ex, ey, ez (3), log-gain
+LOSSES = ("linear", "huber", "cauchy")
 TWIST = 5  # the parameter of the rotation about the normal
 
 
@@ -209,6 +222,7 @@ def solve_lm(
     sensor_mask=None,
     coil_mask=None,
     fit_intensities: bool = True,
+    twist=None,
     loss: str = "linear",
     f_scale: float = 3.0,
     max_iterations: int = 100,
@@ -232,6 +246,9 @@ def solve_lm(
         Which sensors and coils take part; the others keep their initial values.
     fit_intensities : bool
         Fit the coil intensities (with their mean log held fixed).
+    twist : ndarray of bool, shape (n_sensors,) | None
+        Sensors whose twist about the normal is fitted; by default those whose
+        shape is built to see it (``init.sensors.twist``).
     loss : {"linear", "huber", "cauchy"}
         Applied to whitened residuals by iterative reweighting; ``f_scale`` is
         the whitened residual where it departs from least squares.
@@ -248,15 +265,14 @@ def solve_lm(
     -------
     result : LMResult
     """
-    if loss not in ("linear", "huber", "cauchy"):
-        raise ValueError(f"loss must be 'linear', 'huber' or 'cauchy'; got {loss!r}")
+    _check_option("loss", loss, LOSSES)
     M = np.asarray(amplitudes, float)
     N, K = M.shape
     sensor_mask = np.ones(N, bool) if sensor_mask is None else np.asarray(sensor_mask, bool)
     coil_mask = np.ones(K, bool) if coil_mask is None else np.asarray(coil_mask, bool)
     data_mask = sensor_mask[:, None] & coil_mask[None, :]
     inv_sigma = np.where(data_mask, 1.0 / np.where(data_mask, sigma, 1.0), 0.0)
-    twist = init.sensors.twist
+    twist = init.sensors.twist if twist is None else np.asarray(twist, bool)
     basis = _intensity_basis(coil_mask, fit_intensities)
 
     def evaluate(geometry, jacobian):
@@ -269,7 +285,7 @@ def solve_lm(
     nfev = 1
     lam = 1e-3
     nit = 0
-    status, message = 0, "iteration limit reached"
+    status, message = FitStatus.ITERATION_LIMIT, f"iteration limit ({max_iterations}) reached"
     for _ in range(max_iterations):
         rw = _robust_weights(e, loss, f_scale)
         cost = _robust_cost(e, loss, f_scale)
@@ -292,26 +308,26 @@ def solve_lm(
                 break
             lam *= 4.0
         if trial_cost > cost:
-            status, message = 3, "no step decreases the cost"
+            status, message = FitStatus.STALLED, "no step decreases the cost"
             break
         geometry, fields, e = trial, trial_fields, trial_e
         nit += 1
         lam = max(lam / 3.0, 1e-12)
         step = float(np.max(np.linalg.norm(ds[:, :3], axis=1), initial=0.0))
         if step < xtol:
-            status, message = 1, "converged: sensor steps below xtol"
+            status, message = FitStatus.STEP, "converged: sensor steps below xtol"
             break
         if cost - trial_cost <= ftol * cost:
-            status, message = 2, "converged: relative cost decrease below ftol"
+            status, message = FitStatus.COST, "converged: relative cost decrease below ftol"
             break
 
     weights = _robust_weights(e, loss, f_scale)
     blocks, log_intensity_cov = covariance(
         geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask,
-        fit_intensities=fit_intensities, weights=weights, fields=fields,
+        fit_intensities=fit_intensities, weights=weights, fields=fields, twist=twist,
     )
     chi2 = float(np.sum((e * data_mask) ** 2))
-    n_params = int(np.sum(6 + twist[sensor_mask])) + basis.shape[1]
+    n_params = int(np.sum(sensor_parameters(twist[sensor_mask]))) + basis.shape[1]
     dof = int(data_mask.sum()) - n_params
     # never report less uncertainty than the noise implies; inflate when the model fits worse
     blocks = blocks * max(1.0, chi2 / max(dof, 1))
@@ -326,6 +342,7 @@ def solve_lm(
         nfev=nfev,
         status=status,
         message=message,
+        twist=twist,
     )
 
 
@@ -339,6 +356,7 @@ def covariance(
     fit_intensities: bool = True,
     weights=None,
     fields=None,
+    twist=None,
 ):
     """Covariance of the sensor parameters and log-intensities in the solver's gauge.
 
@@ -357,6 +375,8 @@ def covariance(
         Extra per-residual weights (robust reweighting).
     fields : CoilFields | None
         The model at ``geometry`` with its Jacobian, if already computed.
+    twist : ndarray of bool | None
+        Sensors whose twist is a parameter; by default ``geometry.sensors.twist``.
 
     Returns
     -------
@@ -374,7 +394,7 @@ def covariance(
     if fields is None:
         fields = predict(geometry, calibrator, jacobian=True)
     basis = _intensity_basis(coil_mask, fit_intensities)
-    twist = geometry.sensors.twist
+    twist = geometry.sensors.twist if twist is None else np.asarray(twist, bool)
     J = _jacobian_columns(fields, twist)
     U, W, V, _, _ = _normal_blocks(J, fields.value, np.zeros_like(fields.value), sw, basis)
     blocks, Sinv = schur_covariance(_regularise(U, sensor_mask, twist), W, V)
@@ -395,3 +415,122 @@ def standard_deviations(sensor_blocks, gains):
     normal = np.sqrt(C[:, 3, 3] + C[:, 4, 4])
     gain = np.asarray(gains) * np.sqrt(C[:, 6, 6])
     return position, normal, gain
+
+
+def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float):
+    """Which sensors' twist about the normal the data determine, from the Fisher information.
+
+    Every sensor's twist is made a parameter, and its standard deviation is
+    read from the inverse of the Fisher information at ``geometry`` (with
+    every other parameter of the sensor and the intensities free). A twist
+    is fitted where that sd is at most ``max_sd``. A point magnetometer's
+    reading does not change with its twist at all (infinite sd); a planar
+    gradiometer's changes to first order; an extended magnetometer (MNE's
+    accurate square of coil 3024) in between, depending on how close the
+    coils come.
+
+    Returns
+    -------
+    twist : ndarray of bool, shape (n_sensors,)
+    twist_sd : ndarray, shape (n_sensors,)
+        The sd (rad) the data would give each twist; NaN outside ``sensor_mask``.
+    """
+    every = np.ones(len(geometry.sensors), bool)
+    blocks, _ = covariance(geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask, twist=every)
+    with np.errstate(invalid="ignore"):
+        sd = np.sqrt(np.abs(blocks[:, TWIST, TWIST]))
+    return np.asarray(sensor_mask, bool) & (sd <= max_sd), sd
+
+
+def fit_lm(problem: Problem) -> Fit:
+    """The joint fit as a :class:`~.fit.Solver`: starts, twists, misfits, restarts.
+
+    1. each sensor starts at the best candidate of a scan around its nominal
+       geometry (:func:`megcal_core.initial.sensor_starts`);
+    2. the twists the data determine are chosen (:func:`observable_twist`,
+       limit ``problem.limits.max_twist_sd``);
+    3. one joint fit; coils whose outliers spread over many channels are left
+       out and the fit is done again, once;
+    4. channels the fit cannot explain get a second start
+       (:func:`_restart_misfits`);
+    5. channels still unexplained are left out of a last fit, unless they are
+       so many that they accuse the model (then the chi2 gate says so).
+    """
+    p = problem
+    M, S, cal, limits = p.amplitudes, p.sigma, p.calibrator, p.limits
+    channel_mask, coil_mask = p.channel_mask, p.coil_mask.copy()
+    nominal = p.start.sensors
+    starts = sensor_starts(p.scan, M, S, p.start.coil_centers(cal), p.start.coil_moments(cal), coil_mask=coil_mask)
+    starts = nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains)
+    first_guess = replace(p.start, sensors=starts.where(channel_mask, nominal))
+    twist, _ = observable_twist(
+        first_guess, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
+    )
+    solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
+    result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
+    bad_coils = misfit_coils(result.residual, channel_mask, coil_mask, limits)
+    if bad_coils:  # leave them out and fit again, once
+        coil_mask[list(bad_coils)] = False
+        result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
+    result = _restart_misfits(problem, result, solve, coil_mask)
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist), limits)
+    # what the model cannot explain must not weigh on the rest: leave it out and fit again;
+    # misfits at most channels accuse the model instead, and the chi2 gate says so
+    in_fit = channel_mask.copy()
+    if misfit and len(misfit) <= channel_mask.sum() / 3:
+        in_fit[list(misfit)] = False
+        result = solve(result.geometry, sensor_mask=in_fit, coil_mask=coil_mask)
+    return _as_fit(result, cal, in_fit, coil_mask, misfit, bad_coils)
+
+
+def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, bad_coils) -> Fit:
+    g = result.geometry
+    position_sd, normal_sd, gain_sd = standard_deviations(result.sensor_covariance, g.sensors.gains)
+    twist_sd = np.where(result.twist & in_fit, np.sqrt(np.abs(result.sensor_covariance[:, TWIST, TWIST])), np.nan)
+    return Fit(
+        geometry=g,
+        coil_centers=g.coil_centers(cal),
+        coil_normals=g.pose.rotate(cal.normals),
+        position_sd=position_sd,
+        normal_sd=normal_sd,
+        gain_sd=gain_sd,
+        twist_sd=twist_sd,
+        in_fit=in_fit,
+        twist=result.twist & in_fit,
+        coil_mask=coil_mask,
+        misfit_channels=misfit,
+        misfit_coils=bad_coils,
+        iterations=result.nit,
+        status=result.status,
+        message=result.message,
+    )
+
+
+def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LMResult:
+    """Give the channels the joint fit cannot explain a second start, and keep it if it fits better.
+
+    A channel whose first start fell in another basin ends with a chi2 far
+    above the noise. It is scanned again, finer and against every coil,
+    refitted alone, and the joint fit is redone if any channel improved.
+    """
+    M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
+    g = result.geometry
+    sensors = g.sensors
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(result.twist), problem.limits)
+    if not misfit:
+        return result
+    suspects = np.zeros(len(sensors), bool)
+    suspects[list(misfit)] = True
+    rescan = sensor_starts(
+        problem.scan.subset(suspects), M[suspects], S[suspects], g.coil_centers(cal), g.coil_moments(cal),
+        coil_mask=coil_mask, n_per_axis=7, n_coils=M.shape[1],
+    )
+    positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
+    positions[suspects], rotations[suspects], gains[suspects] = rescan.positions, rescan.rotations, rescan.gains
+    restarted = replace(g, sensors=sensors.replace(positions=positions, rotations=rotations, gains=gains))
+    alone = solve(restarted, sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False)
+    better = suspects & (np.sum(alone.residual**2, axis=1) < np.sum(result.residual**2, axis=1))
+    if not better.any():
+        return result
+    merged = replace(g, sensors=alone.geometry.sensors.where(better, sensors))
+    return solve(merged, sensor_mask=channel_mask, coil_mask=coil_mask)

@@ -62,6 +62,7 @@ import scipy.optimize
 from ..forward import dipole_field
 from ..frames import euler_to_matrix, frame_from_normal, kabsch, spherical_to_unit, unit_to_spherical
 from ..model import CalibratorModel, Geometry, Pose
+from .fit import Fit, FitStatus, Problem
 
 LENGTH_SCALE = 0.01  # m per unit of a Nelder-Mead position coordinate
 POSITION_STEP = 0.3  # initial simplex edge along a position axis (3 mm)
@@ -109,9 +110,9 @@ class SimplexResult:
         Outer sweeps (step 2 of the paper).
     nfev : int
         Objective evaluations in total.
-    status : int
-        1: the largest sensor displacement of a sweep fell below
-        ``tol_displacement``; 0: ``max_sweeps`` reached first.
+    status : FitStatus
+        ``SETTLED``: the largest sensor displacement of a sweep fell below
+        ``tol_displacement``; ``ITERATION_LIMIT``: ``max_sweeps`` reached first.
     message : str
     """
 
@@ -127,7 +128,7 @@ class SimplexResult:
     nm_failures: int
     nit: int
     nfev: int
-    status: int
+    status: FitStatus
     message: str
 
 
@@ -335,7 +336,7 @@ def solve_simplex(
 
     rho_history = [rho_of(positions, normals, centers, coil_normals)]
     displacement_history = []
-    status, message = 0, f"max_sweeps ({max_sweeps}) reached before the sensors settled"
+    status, message = FitStatus.ITERATION_LIMIT, f"max_sweeps ({max_sweeps}) reached before the sensors settled"
     for _ in range(max_sweeps):
         previous = positions[sensors_idx].copy()
         q_act = calibrator.moments[coils_idx, None] * coil_normals[coils_idx]
@@ -387,7 +388,7 @@ def solve_simplex(
 
         rho_history.append(rho_of(positions, normals, centers, coil_normals))
         if displacement < tol_displacement:
-            status = 1
+            status = FitStatus.SETTLED
             message = f"converged: largest sensor displacement {displacement:.3g} m below tol_displacement"
             break
 
@@ -418,5 +419,34 @@ def solve_simplex(
         nit=len(displacement_history),
         nfev=nfev,
         status=status,
+        message=message,
+    )
+
+
+def fit_simplex(problem: Problem) -> Fit:
+    """The paper's algorithm as a :class:`~.fit.Solver`, from the initialisation's pose.
+
+    It gives no uncertainties (NaN), fits no twist and leaves out nothing
+    beyond what the data checks left out: the paper has no outlier test.
+    """
+    p = problem
+    res = solve_simplex(p.amplitudes, p.sigma, p.calibrator, p.start, sensor_mask=p.channel_mask, coil_mask=p.coil_mask)
+    none = np.full(len(p.channel_mask), np.nan)
+    message = res.message + (f"; {res.nm_failures} Nelder-Mead runs hit their iteration limit" if res.nm_failures else "")
+    return Fit(
+        geometry=res.geometry,
+        coil_centers=res.coil_centers,
+        coil_normals=res.coil_normals,
+        position_sd=none,
+        normal_sd=none,
+        gain_sd=none,
+        twist_sd=none,
+        in_fit=p.channel_mask,
+        twist=np.zeros(len(p.channel_mask), bool),
+        coil_mask=p.coil_mask,
+        misfit_channels={},
+        misfit_coils={},
+        iterations=res.nit,
+        status=res.status,
         message=message,
     )

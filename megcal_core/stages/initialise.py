@@ -1,0 +1,50 @@
+"""Stage 2, initialise: each coil's dipole, dead coils out, the calibrator pose, the signs of an estimated phase.
+
+Room of the house: the engine's first guess (the numerics live in :mod:`megcal_core.initial`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SessionError
+from ..initial import calibrator_pose, coil_signs, fit_dipoles
+from ..model import Geometry
+from ..quality import coil_flags
+from .prepare import Prepared
+
+
+@dataclass(frozen=True)
+class Initialised:
+    """Where the fit starts.
+
+    ``amplitudes`` have the sign of each coil resolved when the drive phase
+    was estimated; ``start`` is the nominal sensors with the calibrator pose
+    of the dipole fit and unit intensities.
+    """
+
+    amplitudes: np.ndarray
+    start: Geometry
+    coil_mask: np.ndarray
+    coil_flags: tuple
+    lockins: tuple
+
+
+def initialise(prepared: Prepared) -> Initialised:
+    """Fit each coil's dipole on a grid, flag dead coils, pose the calibrator by Kabsch."""
+    p = prepared
+    M, S, mask = p.amplitudes, p.sigma, p.channel_mask
+    dipoles = fit_dipoles(p.scan, M, mask)
+    flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits))
+    coil_mask = np.array([not f for f in flags])
+    if coil_mask.sum() < 3:
+        raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
+    start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
+    lockins = p.lockins
+    if not p.phase_known:
+        signs = coil_signs(p.scan.subset(mask), M[mask], start.coil_centers(p.model), start.coil_moments(p.model))
+        M = M * signs[None, :]
+        lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(lockins, signs))
+    return Initialised(M, start, coil_mask, flags, lockins)
