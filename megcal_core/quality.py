@@ -57,10 +57,12 @@ class QualityLimits(BaseModel):
         distance (m) of a calibrated sensor from its nominal position.
     max_twist_sd : float
         A sensor's twist about its normal is fitted when the data determine it
-        with an sd (rad) at most this. 0.07 rad (4 degrees) is the spread of
-        twists a mounting plausibly has: a twist the data see worse than that
-        changes chi2 by less than 1 if left nominal, so holding it costs
-        nothing measurable and spares a parameter the data cannot fix.
+        with an sd (rad) at most this. Left nominal, a mounting twist of up to
+        4 degrees then adds at most (4 / 1)^2 = 16 to the channel's chi2 over
+        the coils, far below the ``poor_fit`` limit (about 70 for 31 coils),
+        while fitting such weakly determined angles stalls the joint fit
+        (measured: four Vectorview magnetometers at sd 2-4 degrees held it at
+        its 100-iteration limit, against 13 iterations without them).
     min_coil_clearance : float
         Gate: every coil of the posed calibrator keeps at least this distance
         (m) from every nominal sensor. A dewar wall keeps real coils 1.5-2 cm
@@ -89,7 +91,7 @@ class QualityLimits(BaseModel):
     max_flagged_fraction: float = Field(0.05, ge=0, le=1)
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
-    max_twist_sd: float = Field(0.07, gt=0)
+    max_twist_sd: float = Field(np.deg2rad(1.0), gt=0)
     min_coil_clearance: float = Field(0.01, ge=0)
     max_pose_sd: float = Field(1e-3, gt=0)
     max_pose_residual: float = Field(0.003, gt=0)

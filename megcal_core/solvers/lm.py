@@ -33,7 +33,7 @@ from functools import partial
 import numpy as np
 
 from .._validate import _check_option
-from ..frames import rotvec_to_matrix
+from ..frames import rotation_between, rotvec_to_matrix
 from ..initial import sensor_starts
 from ..model import CalibratorModel, Geometry, predict
 from ..quality import misfit_channels, misfit_coils
@@ -443,17 +443,22 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
 
 
 def fit_lm(problem: Problem) -> Fit:
-    """The joint fit as a :class:`~.fit.Solver`: starts, twists, misfits, restarts.
+    """The joint fit as a :class:`~.fit.Solver`: starts, misfits, restarts, and the twists the data see.
 
     1. each sensor starts at the best candidate of a scan around its nominal
        geometry (:func:`megcal_core.initial.sensor_starts`);
-    2. the twists the data determine are chosen (:func:`observable_twist`,
-       limit ``problem.limits.max_twist_sd``);
-    3. one joint fit; coils whose outliers spread over many channels are left
-       out and the fit is done again, once;
-    4. channels the fit cannot explain get a second start
-       (:func:`_restart_misfits`);
-    5. channels still unexplained are left out of a last fit, unless they are
+    2. a first joint fit frees the twists of the shapes built to see them
+       (planar gradiometers); coils whose outliers spread over many channels
+       are left out and the fit is done again, once; channels the fit cannot
+       explain get a second start (:func:`_restart_misfits`);
+    3. at that solution the Fisher information decides, channel by channel,
+       which twists the data determine (:func:`observable_twist`, limit
+       ``problem.limits.max_twist_sd``); if that differs, the fit goes on from
+       there with those twists free and the others nominal. Freeing a twist
+       only near the solution keeps a weakly coupled angle from absorbing the
+       start's tilt errors and wandering into another basin (a square
+       magnetometer repeats every 90 degrees);
+    4. channels still unexplained are left out of a last fit, unless they are
        so many that they accuse the model (then the chi2 gate says so).
     """
     p = problem
@@ -462,17 +467,23 @@ def fit_lm(problem: Problem) -> Fit:
     nominal = p.start.sensors
     starts = sensor_starts(p.scan, M, S, p.start.coil_centers(cal), p.start.coil_moments(cal), coil_mask=coil_mask)
     starts = nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains)
+    # the scan's linearised start may turn a frame about its normal; a twist held stays nominal
+    starts = _nominal_twist(starts, nominal, ~nominal.twist)
     first_guess = replace(p.start, sensors=starts.where(channel_mask, nominal))
-    twist, _ = observable_twist(
-        first_guess, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
-    )
-    solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
+    solve = partial(solve_lm, M, S, cal, twist=nominal.twist, loss=p.loss)
     result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
     bad_coils = misfit_coils(result.residual, channel_mask, coil_mask, limits)
     if bad_coils:  # leave them out and fit again, once
         coil_mask[list(bad_coils)] = False
         result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
     result = _restart_misfits(problem, result, solve, coil_mask)
+    twist, _ = observable_twist(
+        result.geometry, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
+    )
+    if np.any(twist != result.twist):
+        solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
+        held = replace(result.geometry, sensors=_nominal_twist(result.geometry.sensors, nominal, ~twist))
+        result = solve(held, sensor_mask=channel_mask, coil_mask=coil_mask)
     misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist), limits)
     # what the model cannot explain must not weigh on the rest: leave it out and fit again;
     # misfits at most channels accuse the model instead, and the chi2 gate says so
@@ -481,6 +492,18 @@ def fit_lm(problem: Problem) -> Fit:
         in_fit[list(misfit)] = False
         result = solve(result.geometry, sensor_mask=in_fit, coil_mask=coil_mask)
     return _as_fit(result, cal, in_fit, coil_mask, misfit, bad_coils)
+
+
+def _nominal_twist(sensors, nominal, mask):
+    """``sensors`` with the frames under ``mask`` turned back to their nominal twist about the normal.
+
+    The frame becomes the nominal one tilted by the smallest rotation that
+    takes the nominal normal onto the current one.
+    """
+    tilt = rotation_between(nominal.normals[mask], sensors.normals[mask])
+    rotations = sensors.rotations.copy()
+    rotations[mask] = tilt @ nominal.rotations[mask]
+    return sensors.replace(rotations=rotations)
 
 
 def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, bad_coils) -> Fit:
