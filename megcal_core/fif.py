@@ -14,6 +14,7 @@ import numpy as np
 
 from .contract import COIL_TYPES, Channel, Device, GeometryDocument
 from .errors import SessionError
+from .frames import tangent_basis
 
 CANONICAL_SYSTEMS = ("neuromag", "ctf151", "ctf275")
 
@@ -370,7 +371,7 @@ def fine_calibration(document: GeometryDocument) -> dict:
         if ch.ex is not None and ch.ey is not None:
             ex, ey = np.asarray(ch.ex, float), np.asarray(ch.ey, float)
         else:  # a point magnetometer: any frame about its normal
-            ex, ey = _complete_frame(ez)
+            ex, ey = tangent_basis(ez / np.linalg.norm(ez))
         # MaxFilter's files name channels without spaces (``MEG0113``, written
         # as ``113``); MNE matches them to ``info`` with spaces removed
         names.append(ch.name.replace(" ", ""))
@@ -407,11 +408,3 @@ def write_fine_calibration(fname, document: GeometryDocument) -> Path:
         raise ValueError(f"a fine-calibration file must end in .dat; got {fname.name!r}")
     mne.preprocessing.write_fine_calibration(fname, fine_calibration(document))
     return fname
-
-
-def _complete_frame(ez):
-    ez = ez / np.linalg.norm(ez)
-    helper = np.eye(3)[np.argmin(np.abs(ez))]
-    ex = np.cross(helper, ez)
-    ex /= np.linalg.norm(ex)
-    return ex, np.cross(ez, ex)

@@ -1,5 +1,11 @@
 """Rotations, spherical angles and rigid alignment (Kabsch).
 
+Room of the house: the geometry toolbox. Rotations come from
+``scipy.spatial.transform.Rotation`` (rotation vectors, Euler angles, and
+``align_vectors`` for the weighted Kabsch fit); what scipy has no word for
+(the cross-product matrix, the smallest rotation between two vectors in a
+batch, a frame around a normal, spherical angles) is written here once.
+
 All functions broadcast over leading axes: a rotation vector of shape
 ``(..., 3)`` maps to a matrix of shape ``(..., 3, 3)``.
 """
@@ -7,6 +13,7 @@ All functions broadcast over leading axes: a rotation vector of shape
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def skew(v):
@@ -20,15 +27,9 @@ def skew(v):
 
 
 def rotvec_to_matrix(w):
-    """Rodrigues' formula: the rotation by angle ``|w|`` about ``w / |w|``."""
+    """The rotation by angle ``|w|`` about ``w / |w|`` (rad), as matrices."""
     w = np.asarray(w, float)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = skew(w)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
 def rotation_between(a, b):
@@ -74,16 +75,8 @@ def unit_to_spherical(n):
 
 
 def euler_to_matrix(alpha, beta, gamma):
-    """Rotation from z-y-z Euler angles (rad), the convention of the seed paper."""
-    def rz(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-    def ry(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
-
-    return rz(alpha) @ ry(beta) @ rz(gamma)
+    """Rotation from z-y-z Euler angles (rad), the convention of the seed paper: ``Rz(alpha) Ry(beta) Rz(gamma)``."""
+    return Rotation.from_euler("ZYZ", [alpha, beta, gamma]).as_matrix()
 
 
 def kabsch(source, target, weights=None):
@@ -108,10 +101,7 @@ def kabsch(source, target, weights=None):
     w = np.ones(len(P)) if weights is None else np.asarray(weights, float)
     w = w / w.sum()
     pc, qc = w @ P, w @ Q
-    H = ((P - pc) * w[:, None]).T @ (Q - qc)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    R = Rotation.align_vectors(Q - qc, P - pc, weights=w)[0].as_matrix()
     return R, qc - R @ pc
 
 

@@ -223,8 +223,3 @@ def write_json(path, model: BaseModel) -> None:
 def read_geometry(path) -> GeometryDocument:
     """Read a geometry document written by :func:`write_json`."""
     return _read_model(Path(path), GeometryDocument)
-
-
-def read_json(path) -> dict:
-    """Read a plain JSON file (e.g. ``truth.json``)."""
-    return json.loads(Path(path).read_text())

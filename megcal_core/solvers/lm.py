@@ -293,14 +293,9 @@ def solve_lm(
         J = _jacobian_columns(fields, twist)
         U, W, V, g_s, g_z = _normal_blocks(J, fields.value, M - fields.value, sw, basis)
         U = _regularise(U, sensor_mask, twist)
-        diagU = np.einsum("npp->np", U)
-        diagV = np.diag(V)
-        while True:
-            Ul = U + lam * diagU[..., None] * np.eye(U.shape[-1])
-            Vl = V + lam * np.diag(diagV)
-            ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
-            ds = _limit_step(ds, max_translation, max_rotation)
-            trial = _apply_step(geometry, ds, dz, basis, sensor_mask)
+        step_of = partial(_step, geometry, (U, W, V, g_s, g_z), basis, sensor_mask, (max_translation, max_rotation))
+        while True:  # raise the damping until a step decreases the cost, or give up
+            ds, trial = step_of(lam)
             trial_fields, trial_e = evaluate(trial, True)
             nfev += 1
             trial_cost = _robust_cost(trial_e, loss, f_scale)
@@ -321,6 +316,25 @@ def solve_lm(
             status, message = FitStatus.COST, "converged: relative cost decrease below ftol"
             break
 
+    return _lm_result(
+        geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale,
+        (sensor_mask, coil_mask, fit_intensities), (nit, nfev, status, message),
+    )
+
+
+def _step(geometry, blocks, basis, sensor_mask, limits, lam):
+    """The Levenberg-Marquardt step at damping ``lam``: the tangent step and the geometry it leads to."""
+    U, W, V, g_s, g_z = blocks
+    Ul = U + lam * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
+    Vl = V + lam * np.diag(np.diag(V))
+    ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
+    ds = _limit_step(ds, *limits)
+    return ds, _apply_step(geometry, ds, dz, basis, sensor_mask)
+
+
+def _lm_result(geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale, masks, stop) -> LMResult:
+    """Covariance, chi2 and degrees of freedom at the solution."""
+    sensor_mask, coil_mask, fit_intensities = masks
     weights = _robust_weights(e, loss, f_scale)
     blocks, log_intensity_cov = covariance(
         geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask,
@@ -331,6 +345,7 @@ def solve_lm(
     dof = int(data_mask.sum()) - n_params
     # never report less uncertainty than the noise implies; inflate when the model fits worse
     blocks = blocks * max(1.0, chi2 / max(dof, 1))
+    nit, nfev, status, message = stop
     return LMResult(
         geometry=geometry,
         sensor_covariance=blocks,

@@ -55,6 +55,7 @@ tolerance, not the inner one, limits the accuracy.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 import scipy.optimize
@@ -62,6 +63,7 @@ import scipy.optimize
 from ..forward import dipole_field
 from ..frames import euler_to_matrix, frame_from_normal, kabsch, spherical_to_unit, unit_to_spherical
 from ..model import CalibratorModel, Geometry, Pose
+from ..sensors import SensorArray
 from .fit import Fit, FitStatus, Problem
 
 LENGTH_SCALE = 0.01  # m per unit of a Nelder-Mead position coordinate
@@ -184,6 +186,7 @@ def _nelder_mead(objective, n_position, n_angle, options):
 
 
 def _sphere_rotation(angles):
+    """The chart's rotation for angles ``(alpha, beta, gamma)``: the identity at zero (see ``_EULER_CHART``)."""
     return euler_to_matrix(angles[0], angles[1] + np.pi / 2, angles[2]) @ _EULER_CHART.T
 
 
@@ -286,138 +289,197 @@ def solve_simplex(
     sensor_mask, coil_mask = _validate(
         M, sigma, calibrator, init, sensor_mask, coil_mask, tol_displacement, max_sweeps, nm_options
     )
-    options = {**NM_DEFAULTS, **(nm_options or {})}
-    points, directions, weights = init.sensors.points, init.sensors.directions, init.sensors.weights
-    sensors_idx = np.flatnonzero(sensor_mask)
-    coils_idx = np.flatnonzero(coil_mask)
-    Ma = M[np.ix_(sensors_idx, coils_idx)]  # the data every sum runs over
-
-    positions = init.sensors.positions.copy()
-    normals = init.sensors.normals.copy()
-    gains = init.sensors.gains.astype(float)
-    intensities = init.intensities.astype(float)
-    unit_moments = calibrator.moments[:, None] * calibrator.normals  # Q(k) of eq. (4), calibrator frame
-    centers = init.coil_centers(calibrator)
-    coil_normals = init.pose.rotate(calibrator.normals)
-    nfev = 0
-    nm_failures = 0
-
-    def model(pos, nrm, cen, cnrm):
-        """``S I H`` of the active sensors and coils, shape (n_active_sensors, n_active_coils)."""
-        x, u = _sensor_points(points[sensors_idx], directions[sensors_idx], pos[sensors_idx], *unit_to_spherical(nrm[sensors_idx]))
-        q = calibrator.moments[coils_idx, None] * cnrm[coils_idx]
-        H = _unit_readings(x, u, weights[sensors_idx], cen[coils_idx], q)
-        return gains[sensors_idx, None] * intensities[None, coils_idx] * H
-
-    def rho_of(pos, nrm, cen, cnrm):
-        return float(_correlation(Ma.ravel(), model(pos, nrm, cen, cnrm).ravel()))
-
-    # Step 1: the sphere's six parameters, relative to the initial pose.
-    x_all, u_all = _sensor_points(points[sensors_idx], directions[sensors_idx], positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
-    scale_all = gains[sensors_idx, None] * intensities[None, coils_idx]
-    p_act = calibrator.positions[coils_idx]
-    q_act = unit_moments[coils_idx]
-
-    def sphere_pose(v):
-        R = init.pose.rotation @ _sphere_rotation(v[3:])
-        return Pose(R, init.pose.translation + LENGTH_SCALE * v[:3])
-
-    def sphere_objective(v):
-        pose = sphere_pose(v)
-        H = _unit_readings(x_all, u_all, weights[sensors_idx], pose.apply(p_act), pose.rotate(q_act))
-        return -float(_correlation(Ma.ravel(), (scale_all * H).ravel()))
-
-    v, n, ok = _nelder_mead(sphere_objective, 3, 3, options)
-    nfev += n
-    nm_failures += not ok
-    pose = sphere_pose(v)
-    centers[coils_idx] = pose.apply(p_act)
-    coil_normals[coils_idx] = pose.rotate(calibrator.normals[coils_idx])
-
-    rho_history = [rho_of(positions, normals, centers, coil_normals)]
+    state = _State.start(M, calibrator, init, sensor_mask, coil_mask, {**NM_DEFAULTS, **(nm_options or {})})
+    _fit_sphere(state, init.pose)
+    rho_history = [state.rho()]
     displacement_history = []
     status, message = FitStatus.ITERATION_LIMIT, f"max_sweeps ({max_sweeps}) reached before the sensors settled"
     for _ in range(max_sweeps):
-        previous = positions[sensors_idx].copy()
-        q_act = calibrator.moments[coils_idx, None] * coil_normals[coils_idx]
-        c_act = centers[coils_idx]
-        I_act = intensities[coils_idx]
-        # Steps 2a-2b: each sensor against all active coils.
-        for i in sensors_idx:
-            M_i = M[i, coils_idx]
-            theta0, phi0 = unit_to_spherical(normals[i])
-            r0 = positions[i]
-
-            def sensor_objective(v, r0=r0, theta0=theta0, phi0=phi0, M_i=M_i, i=i):
-                x, u = _sensor_points(points[i], directions[i], r0 + LENGTH_SCALE * v[:3], theta0 + v[3], phi0 + v[4])
-                return -float(_correlation(M_i, I_act * _unit_readings(x, u, weights[i], c_act, q_act)))
-
-            v, n, ok = _nelder_mead(sensor_objective, 3, 2, options)
-            nfev += n
-            nm_failures += not ok
-            positions[i] = r0 + LENGTH_SCALE * v[:3]
-            normals[i] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
-            x, u = _sensor_points(points[i], directions[i], positions[i], theta0 + v[3], phi0 + v[4])
-            gains[i] = _closed_form_scale(M_i, I_act * _unit_readings(x, u, weights[i], c_act, q_act))
-
-        displacement = float(np.max(np.linalg.norm(positions[sensors_idx] - previous, axis=1)))
+        displacement = _sweep_sensors(state)
         displacement_history.append(displacement)
-
-        # Steps 2c-2d: each coil against all active sensors.
         if fit_coils:
-            x_all, u_all = _sensor_points(points[sensors_idx], directions[sensors_idx], positions[sensors_idx], *unit_to_spherical(normals[sensors_idx]))
-            S_act = gains[sensors_idx]
-            for k in coils_idx:
-                M_k = M[sensors_idx, k]
-                theta0, phi0 = unit_to_spherical(coil_normals[k])
-                c0 = centers[k]
-
-                def coil_objective(v, c0=c0, theta0=theta0, phi0=phi0, M_k=M_k, k=k):
-                    q = calibrator.moments[k] * spherical_to_unit(theta0 + v[3], phi0 + v[4])
-                    H = _unit_readings(x_all, u_all, weights[sensors_idx], (c0 + LENGTH_SCALE * v[:3])[None], q[None])[:, 0]
-                    return -float(_correlation(M_k, S_act * H))
-
-                v, n, ok = _nelder_mead(coil_objective, 3, 2, options)
-                nfev += n
-                nm_failures += not ok
-                centers[k] = c0 + LENGTH_SCALE * v[:3]
-                coil_normals[k] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
-                q = calibrator.moments[k] * coil_normals[k]
-                H = _unit_readings(x_all, u_all, weights[sensors_idx], centers[k][None], q[None])[:, 0]
-                intensities[k] = _closed_form_scale(M_k, S_act * H)
-
-        rho_history.append(rho_of(positions, normals, centers, coil_normals))
+            _sweep_coils(state)
+        rho_history.append(state.rho())
         if displacement < tol_displacement:
             status = FitStatus.SETTLED
             message = f"converged: largest sensor displacement {displacement:.3g} m below tol_displacement"
             break
+    return _simplex_result(state, init, np.array(rho_history), np.array(displacement_history), status, message)
 
-    predicted_active = model(positions, normals, centers, coil_normals)
-    predicted = np.zeros_like(M)
-    predicted[np.ix_(sensors_idx, coils_idx)] = predicted_active
-    sensor_corr = np.full(len(M), np.nan)
-    sensor_corr[sensors_idx] = _correlation(Ma, predicted_active)
-    coil_corr = np.full(M.shape[1], np.nan)
-    coil_corr[coils_idx] = _correlation(Ma.T, predicted_active.T)
 
-    R, t = kabsch(calibrator.positions[coils_idx], centers[coils_idx])
+# --------------------------------------------------------------------------
+# The three objectives, negated for minimisation. Each takes the Nelder-Mead
+# point ``v`` first (positions in LENGTH_SCALE units, then angles) and the
+# data it is fitted to as keywords, bound with functools.partial.
+
+
+def _sphere_objective(v, *, pose, x, u, weights, coil_positions, coil_moments, scale, data):
+    """``-rho`` of eq. (8): the whole calibrator moved rigidly by ``v`` from ``pose``."""
+    moved = _sphere_pose(pose, v)
+    H = _unit_readings(x, u, weights, moved.apply(coil_positions), moved.rotate(coil_moments))
+    return -float(_correlation(data, (scale * H).ravel()))
+
+
+def _sensor_objective(v, *, r0, theta0, phi0, points, directions, weights, intensities, centers, moments, data):
+    """``-F`` of eq. (10): one sensor moved by ``v`` from ``r0`` and turned from ``theta0, phi0``."""
+    x, u = _sensor_points(points, directions, r0 + LENGTH_SCALE * v[:3], theta0 + v[3], phi0 + v[4])
+    return -float(_correlation(data, intensities * _unit_readings(x, u, weights, centers, moments)))
+
+
+def _coil_objective(v, *, c0, theta0, phi0, moment, x, u, weights, gains, data):
+    """``-F`` of eq. (13): one coil moved by ``v`` from ``c0`` and turned from ``theta0, phi0``."""
+    q = moment * spherical_to_unit(theta0 + v[3], phi0 + v[4])
+    H = _unit_readings(x, u, weights, (c0 + LENGTH_SCALE * v[:3])[None], q[None])[:, 0]
+    return -float(_correlation(data, gains * H))
+
+
+def _sphere_pose(pose: Pose, v) -> Pose:
+    """The calibrator pose after the step ``v`` (translation, chart angles) of step 1."""
+    return Pose(pose.rotation @ _sphere_rotation(v[3:]), pose.translation + LENGTH_SCALE * v[:3])
+
+
+# --------------------------------------------------------------------------
+# The state the paper's steps update in place, and the steps themselves.
+
+
+@dataclass
+class _State:
+    """Everything steps 1 and 2 update: sensors, coils, and the bookkeeping of Nelder-Mead runs."""
+
+    M: np.ndarray
+    calibrator: CalibratorModel
+    sensors: SensorArray
+    sensors_idx: np.ndarray
+    coils_idx: np.ndarray
+    positions: np.ndarray
+    normals: np.ndarray
+    gains: np.ndarray
+    intensities: np.ndarray
+    centers: np.ndarray
+    coil_normals: np.ndarray
+    options: dict
+    nfev: int = 0
+    nm_failures: int = 0
+
+    @classmethod
+    def start(cls, M, calibrator, init: Geometry, sensor_mask, coil_mask, options) -> _State:
+        return cls(
+            M=M, calibrator=calibrator, sensors=init.sensors,
+            sensors_idx=np.flatnonzero(sensor_mask), coils_idx=np.flatnonzero(coil_mask),
+            positions=init.sensors.positions.copy(), normals=init.sensors.normals.copy(),
+            gains=init.sensors.gains.astype(float), intensities=init.intensities.astype(float),
+            centers=init.coil_centers(calibrator), coil_normals=init.pose.rotate(calibrator.normals),
+            options=options,
+        )
+
+    @property
+    def data(self) -> np.ndarray:
+        """The amplitudes every sum runs over: active sensors by active coils."""
+        return self.M[np.ix_(self.sensors_idx, self.coils_idx)]
+
+    def minimise(self, objective, n_angle: int) -> np.ndarray:
+        v, nfev, ok = _nelder_mead(objective, 3, n_angle, self.options)
+        self.nfev += nfev
+        self.nm_failures += not ok
+        return v
+
+    def active_sensor_points(self):
+        i = self.sensors_idx
+        return _sensor_points(self.sensors.points[i], self.sensors.directions[i], self.positions[i], *unit_to_spherical(self.normals[i]))
+
+    def model(self) -> np.ndarray:
+        """``S I H`` of the active sensors and coils, shape (n_active_sensors, n_active_coils)."""
+        i, k = self.sensors_idx, self.coils_idx
+        x, u = self.active_sensor_points()
+        q = self.calibrator.moments[k, None] * self.coil_normals[k]
+        H = _unit_readings(x, u, self.sensors.weights[i], self.centers[k], q)
+        return self.gains[i, None] * self.intensities[None, k] * H
+
+    def rho(self) -> float:
+        return float(_correlation(self.data.ravel(), self.model().ravel()))
+
+
+def _fit_sphere(state: _State, pose: Pose) -> None:
+    """Step 1: the sphere's six parameters, relative to the initial pose, by maximising eq. (8)."""
+    i, k, cal = state.sensors_idx, state.coils_idx, state.calibrator
+    x, u = state.active_sensor_points()
+    objective = partial(
+        _sphere_objective, pose=pose, x=x, u=u, weights=state.sensors.weights[i],
+        coil_positions=cal.positions[k], coil_moments=cal.moments[k, None] * cal.normals[k],
+        scale=state.gains[i, None] * state.intensities[None, k], data=state.data.ravel(),
+    )
+    moved = _sphere_pose(pose, state.minimise(objective, 3))
+    state.centers[k] = moved.apply(cal.positions[k])
+    state.coil_normals[k] = moved.rotate(cal.normals[k])
+
+
+def _sweep_sensors(state: _State) -> float:
+    """Steps 2a-2b: each sensor against all active coils (eq. 10), then its gain (eq. 12).
+
+    Returns the largest sensor displacement (m) of the sweep.
+    """
+    k, s = state.coils_idx, state.sensors
+    previous = state.positions[state.sensors_idx].copy()
+    coils = dict(
+        intensities=state.intensities[k], centers=state.centers[k],
+        moments=state.calibrator.moments[k, None] * state.coil_normals[k],
+    )
+    for i in state.sensors_idx:
+        theta0, phi0 = unit_to_spherical(state.normals[i])
+        shape = dict(points=s.points[i], directions=s.directions[i], weights=s.weights[i])
+        r0 = state.positions[i]
+        v = state.minimise(partial(_sensor_objective, r0=r0, theta0=theta0, phi0=phi0, **shape, **coils, data=state.M[i, k]), 2)
+        state.positions[i] = r0 + LENGTH_SCALE * v[:3]
+        state.normals[i] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
+        x, u = _sensor_points(shape["points"], shape["directions"], state.positions[i], theta0 + v[3], phi0 + v[4])
+        H = _unit_readings(x, u, shape["weights"], coils["centers"], coils["moments"])
+        state.gains[i] = _closed_form_scale(state.M[i, k], coils["intensities"] * H)
+    return float(np.max(np.linalg.norm(state.positions[state.sensors_idx] - previous, axis=1)))
+
+
+def _sweep_coils(state: _State) -> None:
+    """Steps 2c-2d: each coil against all active sensors (eq. 13), then its intensity (after eq. 14)."""
+    i = state.sensors_idx
+    x, u = state.active_sensor_points()
+    sensors = dict(x=x, u=u, weights=state.sensors.weights[i], gains=state.gains[i])
+    for k in state.coils_idx:
+        theta0, phi0 = unit_to_spherical(state.coil_normals[k])
+        c0, moment = state.centers[k], state.calibrator.moments[k]
+        v = state.minimise(partial(_coil_objective, c0=c0, theta0=theta0, phi0=phi0, moment=moment, **sensors, data=state.M[i, k]), 2)
+        state.centers[k] = c0 + LENGTH_SCALE * v[:3]
+        state.coil_normals[k] = spherical_to_unit(theta0 + v[3], phi0 + v[4])
+        q = moment * state.coil_normals[k]
+        H = _unit_readings(x, u, sensors["weights"], state.centers[k][None], q[None])[:, 0]
+        state.intensities[k] = _closed_form_scale(state.M[i, k], sensors["gains"] * H)
+
+
+def _simplex_result(state: _State, init: Geometry, rho_history, displacement_history, status, message) -> SimplexResult:
+    """The paper's output with its diagnostics; the pose is the Kabsch fit of the coils onto their fitted centres."""
+    i, k = state.sensors_idx, state.coils_idx
+    predicted_active = state.model()
+    predicted = np.zeros_like(state.M)
+    predicted[np.ix_(i, k)] = predicted_active
+    sensor_corr = np.full(len(state.M), np.nan)
+    sensor_corr[i] = _correlation(state.data, predicted_active)
+    coil_corr = np.full(state.M.shape[1], np.nan)
+    coil_corr[k] = _correlation(state.data.T, predicted_active.T)
+    R, t = kabsch(state.calibrator.positions[k], state.centers[k])
     rotations = init.sensors.rotations.copy()
-    rotations[sensors_idx] = frame_from_normal(normals[sensors_idx])
-    sensors = init.sensors.replace(positions=positions, rotations=rotations, gains=gains)
-    geometry = replace(init, sensors=sensors, pose=Pose(R, t), intensities=intensities)
+    rotations[i] = frame_from_normal(state.normals[i])
+    sensors = init.sensors.replace(positions=state.positions, rotations=rotations, gains=state.gains)
     return SimplexResult(
-        geometry=geometry,
-        coil_centers=centers,
-        coil_normals=coil_normals,
+        geometry=replace(init, sensors=sensors, pose=Pose(R, t), intensities=state.intensities),
+        coil_centers=state.centers,
+        coil_normals=state.coil_normals,
         predicted=predicted,
-        rho=rho_history[-1],
+        rho=float(rho_history[-1]),
         sensor_correlation=sensor_corr,
         coil_correlation=coil_corr,
-        rho_history=np.array(rho_history),
-        displacement_history=np.array(displacement_history),
-        nm_failures=int(nm_failures),
+        rho_history=rho_history,
+        displacement_history=displacement_history,
+        nm_failures=int(state.nm_failures),
         nit=len(displacement_history),
-        nfev=nfev,
+        nfev=state.nfev,
         status=status,
         message=message,
     )

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from megcal_core.contract import Device, GeometryDocument
-from megcal_core.initial import fit_sphere
+from megcal_core import angle_between, fit_sphere
 
 
 @dataclass(frozen=True)
@@ -39,13 +39,6 @@ class Comparison:
     coil_flags: list[list[str]]
     helmet_center: np.ndarray  # (3,) m, of the sphere through the nominal positions
     helmet_radius: float  # m
-
-
-def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle (rad) between unit vectors row by row; atan2 keeps small angles exact."""
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1))
 
 
 def _optional(values: list[float | None]) -> np.ndarray:
@@ -92,7 +85,7 @@ def compare(document: GeometryDocument, device: Device, previous: GeometryDocume
         before = np.array([[*c.position, *c.normal] for c in previous.channels], float)
         before = _aligned(document, [c.name for c in previous.channels], before)
         displacement_previous = np.linalg.norm(positions - before[:, :3], axis=1)
-        rotation_previous = _angle(normals, before[:, 3:])
+        rotation_previous = angle_between(normals, before[:, 3:])
     center, radius = fit_sphere(np.array([c.position for c in device.channels], float))
     return Comparison(
         names=names,
@@ -100,7 +93,7 @@ def compare(document: GeometryDocument, device: Device, previous: GeometryDocume
         nominal_positions=nominal_positions,
         displacement=np.linalg.norm(positions - nominal_positions, axis=1),
         displacement_previous=displacement_previous,
-        rotation=_angle(normals, nominal_normals),
+        rotation=angle_between(normals, nominal_normals),
         rotation_previous=rotation_previous,
         gain_change=gains / nominal_gains - 1,
         position_sd=_optional([c.position_sd for c in document.channels]),
