@@ -40,6 +40,13 @@ def test_geometry_document_round_trip(session_dir, tmp_path):
     write_json(tmp_path / "geometry.json", doc)
     again = read_geometry(tmp_path / "geometry.json")
     assert again == doc
+    assert again.fit.success and again.fit.status and again.fit.message
+    assert {g.name for g in again.gates} >= {"converged", "calibrator_inside", "calibrator_clearance", "calibrator_pose_sd"}
+    # a document stored before the fit carried its status still reads
+    old = json.loads(doc.model_dump_json())
+    for key in ("status", "message", "success"):
+        del old["fit"][key]
+    assert GeometryDocument.model_validate(old).fit.status == ""
     assert set(json.loads((tmp_path / "geometry.json").read_text())) >= {
         "device", "session", "method", "created_at", "frame", "channels", "coils", "calibrator_pose", "fit",
     }
@@ -122,4 +129,6 @@ def test_contract_rejects_nan_and_normalises_normals():
         Device(id="../etc", channels=[{"name": "A", "position": [0, 0, 0.1], "normal": [0, 0, 1]}])
     with pytest.raises(ValidationError, match="one line"):
         Calibrator(id="c", coils=[{"position": [0, 0, z], "normal": [0, 0, 1], "moment": 1e-7} for z in (0, 1, 2)])
-    assert "gates" in GeometryDocument.model_fields
+    # a misspelt key is refused, not silently replaced by a default
+    with pytest.raises(ValidationError, match="line_frequncy"):
+        Session(device="d", calibrator="c", sfreq=1000.0, drive_frequency=10.0, line_frequncy=50.0)

@@ -1,0 +1,237 @@
+"""Unit tests of the engine's small parts: frames, quality flags and gates, the initialisation, argument checks."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from megcal_core._validate import _check_option, _validate_type
+from megcal_core.calibrate import calibrate, calibrate_amplitudes
+from megcal_core.frames import (
+    angle_between,
+    euler_to_matrix,
+    frame_from_normal,
+    kabsch,
+    rotation_between,
+    rotvec_to_matrix,
+    skew,
+    spherical_to_unit,
+    tangent_basis,
+    unit_to_spherical,
+)
+from megcal_core.initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
+from megcal_core.model import CalibratorModel
+from megcal_core.quality import QualityLimits, coil_flags, gates, misfit_channels, misfit_coils
+from megcal_core.sensors import SensorArray
+from megcal_core.simulate import simulate_session
+from megcal_core.solvers.fit import FitStatus
+
+# ---------------------------------------------------------------- frames
+
+
+def test_rotvec_matches_rodrigues_by_hand(rng):
+    w = rng.normal(size=(5, 3))
+    theta = np.linalg.norm(w, axis=1)[:, None, None]
+    K = skew(w / theta[..., 0])
+    by_hand = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    np.testing.assert_allclose(rotvec_to_matrix(w), by_hand, atol=1e-14)
+    assert rotvec_to_matrix(np.zeros((2, 4, 3))).shape == (2, 4, 3, 3)
+    np.testing.assert_array_equal(rotvec_to_matrix(np.zeros(3)), np.eye(3))
+
+
+def test_skew_is_the_cross_product(rng):
+    v, a = rng.normal(size=(2, 3))
+    np.testing.assert_allclose(skew(v) @ a, np.cross(v, a), atol=1e-15)
+
+
+def test_euler_is_the_papers_z_y_z_product():
+    def rz(a):
+        return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+    def ry(a):
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    np.testing.assert_allclose(euler_to_matrix(0.3, -1.1, 2.0), rz(0.3) @ ry(-1.1) @ rz(2.0), atol=1e-14)
+
+
+@pytest.mark.parametrize("b", [[0.0, 1.0, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, -1.0]], ids=["orthogonal", "oblique", "antiparallel"])
+def test_rotation_between_maps_a_onto_b(b):
+    a = np.array([0.0, 0.0, 1.0])
+    R = rotation_between(a, np.array(b))
+    np.testing.assert_allclose(R @ a, b, atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_frames_and_spherical_angles_round_trip(rng):
+    n = rng.normal(size=(50, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    F = frame_from_normal(n)
+    np.testing.assert_allclose(F.transpose(0, 2, 1) @ F, np.broadcast_to(np.eye(3), F.shape), atol=1e-12)
+    assert np.all(np.linalg.det(F) > 0)
+    np.testing.assert_allclose(F[..., 2], n, atol=1e-15)
+    e1, e2 = tangent_basis(n)
+    np.testing.assert_allclose(np.cross(e1, e2), n, atol=1e-12)
+    np.testing.assert_allclose(spherical_to_unit(*unit_to_spherical(n)), n, atol=1e-12)
+
+
+def test_kabsch_recovers_a_weighted_rigid_motion(rng):
+    P = rng.normal(size=(20, 3))
+    R = Rotation.from_rotvec([0.4, -0.2, 1.0]).as_matrix()
+    t = np.array([0.01, -0.02, 0.03])
+    Q = P @ R.T + t
+    R2, t2 = kabsch(P, Q)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+    # an outlier with zero weight changes nothing; with weight it would
+    Q_bad = Q.copy()
+    Q_bad[0] += 1.0
+    w = np.ones(20)
+    w[0] = 0.0
+    np.testing.assert_allclose(kabsch(P, Q_bad, w)[0], R, atol=1e-12)
+    assert not np.allclose(kabsch(P, Q_bad)[0], R, atol=1e-3)
+    with pytest.raises(ValueError, match=r"two \(n, 3\) point sets"):
+        kabsch(P, Q[:5])
+
+
+def test_angle_between_is_exact_near_zero_and_pi():
+    a = np.array([1.0, 0.0, 0.0])
+    assert angle_between(a, [np.cos(1e-9), np.sin(1e-9), 0.0]) == pytest.approx(1e-9, rel=1e-6)
+    assert angle_between(a, [-1.0, 1e-9, 0.0]) == pytest.approx(np.pi - 1e-9, rel=1e-12)
+    assert angle_between(2 * a, [0.0, 5.0, 0.0]) == pytest.approx(np.pi / 2)  # scale-free
+
+
+# ---------------------------------------------------------------- initial
+
+
+def test_fit_sphere_recovers_centre_and_radius(rng):
+    u = rng.normal(size=(40, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    center, radius = fit_sphere(np.array([0.01, -0.02, 0.03]) + 0.12 * u)
+    np.testing.assert_allclose(center, [0.01, -0.02, 0.03], atol=1e-12)
+    assert radius == pytest.approx(0.12, rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def small():
+    sim = simulate_session(80, seed=5)
+    return sim, CalibratorModel.from_contract(sim.calibrator), SensorArray.from_device(sim.device)
+
+
+def test_dipole_fit_and_pose_land_near_the_truth(small):
+    sim, cal, nominal = small
+    dipoles = fit_dipoles(nominal.with_accuracy("point"), sim.amplitudes)
+    true_centers = sim.truth.coil_centers(cal)
+    # nominal sensors are up to 1.7 cm off (a 2 cm cube), so the dipoles are centimetres off, not more
+    assert np.max(np.linalg.norm(dipoles.positions - true_centers, axis=1)) < 0.03
+    assert np.all(dipoles.relative_residual < 0.5)
+    pose = calibrator_pose(cal, dipoles)
+    assert np.linalg.norm(pose.translation - sim.truth.pose.translation) < 0.01
+
+
+def test_coil_signs_undo_a_flip(small):
+    sim, cal, nominal = small
+    flip = np.ones(31)
+    flip[[2, 9]] = -1
+    signs = coil_signs(nominal, sim.amplitudes * flip, sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
+    np.testing.assert_array_equal(signs, flip)
+
+
+def test_sensor_starts_are_closer_than_nominal(small):
+    sim, cal, nominal = small
+    starts = sensor_starts(nominal, sim.amplitudes, np.full(sim.amplitudes.shape, 1e-15),
+                           sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
+    before = np.linalg.norm(nominal.positions - sim.truth.sensors.positions, axis=1)
+    after = np.linalg.norm(starts.positions - sim.truth.sensors.positions, axis=1)
+    # a 4-point grid over +-12 mm: each start is within a grid step (8 mm) of the truth in each axis
+    assert np.median(after) < np.median(before)
+    assert np.max(after) < np.sqrt(3) * 0.008
+
+
+# ---------------------------------------------------------------- quality
+
+
+def test_coil_flags_name_dead_and_non_dipolar_coils():
+    M = np.ones((20, 3))
+    S = np.full((20, 3), 0.01)
+    S[:, 1] = 10.0  # snr 0.1
+    flags = coil_flags(M, S, np.array([0.1, 0.1, 0.95]), np.ones(20, bool), QualityLimits())
+    assert flags[0] == [] and flags[1][0].startswith("dead") and flags[2][0].startswith("poor_dipole_fit")
+
+
+def test_misfit_channels_by_chi2_and_coils_by_spread_outliers():
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(100, 31))
+    r[7] *= 10  # chi2 ~ 3100 over 24 dof
+    limits = QualityLimits()
+    channels = misfit_channels(r, np.ones(100, bool), np.ones(31, bool), np.full(100, 7), limits)
+    assert list(channels) == [7] and "over 24 degrees of freedom" in channels[7]
+    r = rng.normal(size=(100, 31))
+    r[:10, 4] = 8.0  # one coil wrong at 10% of channels
+    coils = misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits)
+    assert list(coils) == [4]
+    r[:10, :] = 8.0  # every coil at the same channels: the channels are to blame, not the coils
+    assert misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits) == {}
+
+
+def test_gates_pass_and_fail_at_their_limits():
+    limits = QualityLimits()
+    good = dict(flagged_fraction=0.0, chi2_per_dof=1.0, max_displacement=0.01, coils_outside=0,
+                coil_clearance=0.03, pose_sd=1e-6, pose_residual=1e-4, converged=True, fit_message="ok", limits=limits)
+    assert all(g.passed for g in gates(**good))
+    for change, name in [({"converged": False}, "converged"), ({"coils_outside": 1}, "calibrator_inside"),
+                         ({"coil_clearance": 0.005}, "calibrator_clearance"), ({"pose_sd": 0.01}, "calibrator_pose_sd"),
+                         ({"chi2_per_dof": 5.0}, "chi2_per_dof")]:
+        failed = [g.name for g in gates(**{**good, **change}) if not g.passed]
+        assert failed == [name]
+
+
+# ---------------------------------------------------------------- checks and status
+
+
+def test_validation_helpers_say_what_was_expected():
+    assert _check_option("method", "lm", ("lm", "simplex")) == "lm"
+    with pytest.raises(ValueError, match=r"method must be 'lm' or 'simplex'; got 'trf'"):
+        _check_option("method", "trf", ("lm", "simplex"))
+    with pytest.raises(TypeError, match="limits must be a QualityLimits; got dict"):
+        _validate_type({}, QualityLimits, "limits", "a QualityLimits")
+
+
+class _Exploding:
+    """A recording that must never be read: it proves the checks ran before the lock-in."""
+
+    shape = (80, 1000)
+
+    def __getitem__(self, key):
+        raise AssertionError("the lock-in started before the arguments were checked")
+
+    def __array__(self, *args, **kwargs):
+        raise AssertionError("the lock-in started before the arguments were checked")
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"method": "trf"}, "method must be 'lm' or 'simplex'; got 'trf'"),
+    ({"loss": "l2"}, "loss must be 'linear', 'huber' or 'cauchy'; got 'l2'"),
+    ({"accuracy": "high"}, "accuracy must be 'point', 'normal' or 'accurate'; got 'high'"),
+])
+def test_arguments_are_checked_before_any_lock_in(small, kwargs, message):
+    sim, *_ = small
+    with pytest.raises(ValueError, match=message):
+        calibrate(sim.device, sim.calibrator, sim.session, [_Exploding()] * 31, **kwargs)
+
+
+def test_a_fit_stopped_by_its_iteration_limit_fails_the_convergence_gate(small, monkeypatch):
+    from megcal_core.solvers import lm
+
+    sim, *_ = small
+    M, S = sim.noisy_amplitudes(0)
+    monkeypatch.setattr(lm, "solve_lm", _with_iterations(lm.solve_lm, 1))
+    doc = calibrate_amplitudes(sim.device, sim.calibrator, M, S).document
+    assert doc.fit.status == FitStatus.ITERATION_LIMIT.value and not doc.fit.success
+    gate = {g.name: g for g in doc.gates}["converged"]
+    assert not gate.passed and "iteration limit" in gate.message and not doc.passed
+
+
+def _with_iterations(solve, n):
+    def limited(*args, **kwargs):
+        return solve(*args, **{**kwargs, "max_iterations": n})
+
+    return limited
