@@ -79,6 +79,7 @@ def bench_hostile(n_sensors=306, seed=3):
     print(f"  flagged coils: {[c.index for c in doc.coils if c.flags]}   flagged channels: {[i for i, c in enumerate(doc.channels) if c.flags]}")
     print(_row("lm", seconds, result, sim, crb.rms_position(good), good))
     print(f"  whole calibrate() incl. lock-in of {samples / 1e6:.0f} M samples: {seconds:.1f} s ({samples / seconds / 1e6:.0f} M samples/s)")
+    print(f"  fit: {doc.fit.status} after {doc.fit.iterations} iterations ({doc.fit.message})")
     print(f"  gates passed: {doc.passed}")
 
 

@@ -1,5 +1,7 @@
 """The file contract: what goes into a calibration and what comes out.
 
+Room of the house: the file contract, shared by the command line, the service and the tests.
+
 One definition serves the command line, the service's request and response
 bodies and the tests. Every length is in metres, every field in tesla, every
 coil moment in A m^2 per unit of the drive reference, every angle in radians.

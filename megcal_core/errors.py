@@ -1,4 +1,7 @@
-"""The engine's exceptions: what the caller did wrong, and what the data cannot support."""
+"""The engine's exceptions: what the caller did wrong, and what the data cannot support.
+
+Room of the house: the engine's exceptions.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
 """FIF and MNE-Python: devices from ``info["chs"]``, recordings in, fine calibration out.
 
+Room of the house: the FIF boundary: devices and recordings in, fine-calibration files out (MNE-Python's formats).
+
 MNE is imported lazily, inside each function, so that nothing pays for it
 unless FIF is in use. Positions and frames in ``info["chs"][i]["loc"]`` are
 in MNE's device frame, metres: ``loc[0:3]`` is the position and ``loc[3:6]``,

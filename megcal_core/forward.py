@@ -1,5 +1,7 @@
 """The field of every calibrator coil along every sensor, with its derivatives.
 
+Room of the house: the physics: dipole fields and their derivatives.
+
 Each coil is a magnetic dipole of moment ``q`` (A m^2) at ``c`` (m); its
 field at ``x`` is
 

@@ -1,5 +1,7 @@
 """Starting values: dipole fit of each coil, the calibrator pose, each sensor alone.
 
+Room of the house: the first guess (used by the initialise stage and the lm solver's starts).
+
 The paper's initialisation (Sec. 3): a grid scan of each coil's field for the
 best-fitting dipole (its eq. 6), then the Kabsch rotation and translation that
 brings the calibrator's own coil positions onto the fitted ones. Every grid

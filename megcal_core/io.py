@@ -1,5 +1,7 @@
 """Reading and writing session directories, recordings and geometry documents.
 
+Room of the house: the session directory on disk: reading and writing the contract's files.
+
 A session directory holds ``device.json``, ``calibrator.json``,
 ``session.json`` and one ``coil_<k>.npy`` per calibrator coil, each of shape
 ``(n_channels, n_times)``, float32 or float64, in tesla; or, instead of the

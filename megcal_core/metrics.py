@@ -1,5 +1,7 @@
 """Errors against a known truth, after the paper's roto-translation, and the Cramer-Rao bound.
 
+Room of the house: the measuring tape for tests and benchmarks: errors against a known truth, the Cramer-Rao bound.
+
 The data fix sensors only relative to the calibrator, so a fitted geometry is
 compared with the truth after the rigid motion that takes the fitted
 calibrator pose onto the true one (the paper's eq. 18). The same gauge, pose

@@ -1,5 +1,7 @@
 """The measurement model: geometry state, calibrator, and predicted amplitudes.
 
+Room of the house: the measurement model every solver fits.
+
 The lock-in amplitude of sensor ``i`` while coil ``k`` is driven is modelled as
 
     M[i, k] = gain_i * sum_j w_j (R_i v_j) . B(r_i + R_i p_j; c_k, q_k)

@@ -1,5 +1,7 @@
 """The seed paper's calibration: Nelder-Mead on correlation coefficients, sensor by sensor.
 
+Room of the house: the seed paper's solver, faithfully; one helper per step of its Sec. 3.
+
 Vivaldi, Sommariva and Sorrentino (Sec. 3) fit the geometry in two stages:
 
 1. the six sphere parameters of the calibrator (centre and z-y-z Euler
