@@ -85,7 +85,11 @@ class Fit:
         Fitted coil centres (m) and unit normals in the same gauge.
     position_sd, normal_sd, gain_sd, twist_sd : ndarray, shape (n_channels,)
         Standard deviations (m, rad, dimensionless, rad); NaN where the
-        solver gives none (the simplex, channels out of the fit, twists held).
+        solver gives none (the simplex, channels out of the fit, twists held)
+        or the data do not determine the parameter.
+    gives_sd : bool
+        Whether the solver estimates uncertainties at all (lm does, the
+        paper's simplex does not); where it does, a NaN sd means undetermined.
     in_fit : ndarray of bool, shape (n_channels,)
         Channels whose data the final fit used.
     twist : ndarray of bool, shape (n_channels,)
@@ -106,6 +110,7 @@ class Fit:
     normal_sd: np.ndarray
     gain_sd: np.ndarray
     twist_sd: np.ndarray
+    gives_sd: bool
     in_fit: np.ndarray
     twist: np.ndarray
     coil_mask: np.ndarray

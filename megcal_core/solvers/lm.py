@@ -426,10 +426,16 @@ def standard_deviations(sensor_blocks, gains):
     ``ey`` (a twist about the normal leaves it in place).
     """
     C = np.asarray(sensor_blocks)
-    position = np.sqrt(np.trace(C[:, :3, :3], axis1=1, axis2=2))
-    normal = np.sqrt(C[:, 3, 3] + C[:, 4, 4])
-    gain = np.asarray(gains) * np.sqrt(C[:, 6, 6])
+    position = _root(np.trace(C[:, :3, :3], axis1=1, axis2=2))
+    normal = _root(C[:, 3, 3] + C[:, 4, 4])
+    gain = np.asarray(gains) * _root(C[:, 6, 6])
     return position, normal, gain
+
+
+def _root(variance):
+    """Square root of variances; NaN where a variance is not positive (the data leave it undetermined)."""
+    v = np.asarray(variance, float)
+    return np.sqrt(np.where(v > 0, v, np.nan))
 
 
 def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float):
@@ -451,10 +457,20 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
         The sd (rad) the data would give each twist; NaN outside ``sensor_mask``.
     """
     every = np.ones(len(geometry.sensors), bool)
-    blocks, _ = covariance(geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask, twist=every)
-    with np.errstate(invalid="ignore"):
-        sd = np.sqrt(np.abs(blocks[:, TWIST, TWIST]))
-    return np.asarray(sensor_mask, bool) & (sd <= max_sd), sd
+    fields = predict(geometry, calibrator, jacobian=True)
+    blocks, _ = covariance(
+        geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask, twist=every, fields=fields
+    )
+    variance = blocks[:, TWIST, TWIST]
+    # the twist's information with everything else known: zero for a reading blind to it, and a
+    # bound the marginal sd cannot beat, so that an ill-posed inverse cannot make a twist look seen
+    data = (np.asarray(sensor_mask, bool)[:, None] & np.asarray(coil_mask, bool)[None, :]).astype(float)
+    weight = data / np.where(data > 0, np.asarray(sigma, float), 1.0) ** 2
+    own = np.sum(weight * _jacobian_columns(fields, every)[..., TWIST] ** 2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.where(variance > 0, np.sqrt(np.abs(variance)), np.inf)
+        seen = (sd <= max_sd) & (1.0 / np.sqrt(own) <= max_sd) & (sd * np.sqrt(own) >= 1 - 1e-9)
+    return np.asarray(sensor_mask, bool) & seen, np.where(sensor_mask, sd, np.nan)
 
 
 def fit_lm(problem: Problem) -> Fit:
@@ -524,7 +540,7 @@ def _nominal_twist(sensors, nominal, mask):
 def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, bad_coils) -> Fit:
     g = result.geometry
     position_sd, normal_sd, gain_sd = standard_deviations(result.sensor_covariance, g.sensors.gains)
-    twist_sd = np.where(result.twist & in_fit, np.sqrt(np.abs(result.sensor_covariance[:, TWIST, TWIST])), np.nan)
+    twist_sd = np.where(result.twist & in_fit, _root(result.sensor_covariance[:, TWIST, TWIST]), np.nan)
     return Fit(
         geometry=g,
         coil_centers=g.coil_centers(cal),
@@ -533,6 +549,7 @@ def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, b
         normal_sd=normal_sd,
         gain_sd=gain_sd,
         twist_sd=twist_sd,
+        gives_sd=True,
         in_fit=in_fit,
         twist=result.twist & in_fit,
         coil_mask=coil_mask,

@@ -505,6 +505,7 @@ def fit_simplex(problem: Problem) -> Fit:
         normal_sd=none,
         gain_sd=none,
         twist_sd=none,
+        gives_sd=False,
         in_fit=p.channel_mask,
         twist=np.zeros(len(p.channel_mask), bool),
         coil_mask=p.coil_mask,

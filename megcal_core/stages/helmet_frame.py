@@ -63,7 +63,8 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     reversed_ = mask & ((np.sum(fitted.sensors.normals * nominal.normals, axis=1) < 0) | (fitted.sensors.gains <= 0))
     poor = np.zeros(len(mask), bool)
     poor[list(fit.misfit_channels)] = True
-    uncertain = mask & (fit.position_sd > limits.position_sd)  # NaN (no sd given) is not uncertain
+    # a solver that estimates uncertainty and leaves a channel's undetermined (NaN) calls it uncertain
+    uncertain = mask & ~(fit.position_sd <= limits.position_sd) & fit.gives_sd
     flags = [list(f) for f in prepared.channel_flags]
     for i in np.flatnonzero(reversed_):
         flags[i].append("reversed: the fitted normal points into the helmet, or the gain is not positive")
