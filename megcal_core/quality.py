@@ -61,8 +61,9 @@ class QualityLimits(BaseModel):
         4 degrees then adds at most (4 / 1)^2 = 16 to the channel's chi2 over
         the coils, far below the ``poor_fit`` limit (about 70 for 31 coils),
         while fitting such weakly determined angles stalls the joint fit
-        (measured: four Vectorview magnetometers at sd 2-4 degrees held it at
-        its 100-iteration limit, against 13 iterations without them).
+        (measured on a 306-channel Vectorview session: freeing four
+        magnetometer twists at sd 2-4 degrees held it at its 100-iteration
+        limit, against 13 iterations without them).
     min_coil_clearance : float
         Gate: every coil of the posed calibrator keeps at least this distance
         (m) from every nominal sensor. A dewar wall keeps real coils 1.5-2 cm
