@@ -235,3 +235,18 @@ def _with_iterations(solve, n):
         return solve(*args, **{**kwargs, "max_iterations": n})
 
     return limited
+
+
+def test_the_stages_are_pure_and_hand_on_frozen_results(small):
+    import dataclasses
+
+    sim, *_ = small
+    M, S = sim.noisy_amplitudes(0)
+    M0, S0 = M.copy(), S.copy()
+    a = calibrate_amplitudes(sim.device, sim.calibrator, M, S)
+    b = calibrate_amplitudes(sim.device, sim.calibrator, M, S)
+    np.testing.assert_array_equal(M, M0)  # the inputs are not touched
+    np.testing.assert_array_equal(S, S0)
+    np.testing.assert_array_equal(a.geometry.sensors.positions, b.geometry.sensors.positions)  # same in, same out
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.fit.status = FitStatus.STEP
