@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ._validate import _validate_type
 from .contract import Calibrator, Device, GeometryDocument, Session
 from .errors import SessionError
 from .lockin import lock_in_session
@@ -122,6 +123,9 @@ def calibrate(
     result : CalibrationResult
     """
     options = check_options(device, calibrator, method=method, loss=loss, accuracy=accuracy, limits=limits, session_id=session_id)
+    _validate_type(session, Session, "session", "a megcal_core.contract.Session")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be a callable(stage, fraction) or None; got {type(progress).__name__}")
     report = progress or _ignore
     n_coils = len(calibrator.coils)
     if len(recordings) != n_coils:

@@ -250,3 +250,11 @@ def test_the_stages_are_pure_and_hand_on_frozen_results(small):
     np.testing.assert_array_equal(a.geometry.sensors.positions, b.geometry.sensors.positions)  # same in, same out
     with pytest.raises(dataclasses.FrozenInstanceError):
         a.fit.status = FitStatus.STEP
+
+
+def test_wrong_types_are_named_before_any_lock_in(small):
+    sim, *_ = small
+    with pytest.raises(TypeError, match="session must be a megcal_core.contract.Session; got dict"):
+        calibrate(sim.device, sim.calibrator, {}, [_Exploding()] * 31)
+    with pytest.raises(TypeError, match="progress must be a callable"):
+        calibrate(sim.device, sim.calibrator, sim.session, [_Exploding()] * 31, progress=3)
