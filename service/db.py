@@ -7,7 +7,6 @@ lock (``BEGIN IMMEDIATE`` on SQLite) and the connection pragmas.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -137,14 +136,8 @@ class Database:
         self.engine.dispose()
 
 
-def session_scope(factory: sessionmaker) -> Iterator[Session]:
-    """Yield a session that is closed (and rolled back if uncommitted) after use."""
-    with factory() as session:
-        yield session
-
-
-def run_migrations(url: str) -> None:
-    """Bring the database at ``url`` to the newest schema (alembic upgrade head)."""
+def run_migrations(url: str, revision: str = "head") -> None:
+    """Bring the database at ``url`` to ``revision`` of the schema (alembic upgrade; the newest by default)."""
     from alembic import command
     from alembic.config import Config
 
@@ -153,4 +146,4 @@ def run_migrations(url: str) -> None:
     config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
     if url.startswith("sqlite:///"):
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    command.upgrade(config, "head")
+    command.upgrade(config, revision)

@@ -2,7 +2,7 @@
 
 from .audit.models import AuditRecord
 from .auth.models import ApiKey
-from .calibrations.models import CalibrationVersion
+from .calibrations.models import ActivationRow, CalibrationVersion
 from .calibrators.models import CalibratorRow
 from .db import Base
 from .devices.models import DeviceRow
@@ -12,6 +12,6 @@ from .sessions.models import RecordingRow, SessionRow
 metadata = Base.metadata
 
 __all__ = [
-    "ApiKey", "AuditRecord", "CalibrationVersion", "CalibratorRow", "DeviceRow", "JobRow", "RecordingRow",
+    "ActivationRow", "ApiKey", "AuditRecord", "CalibrationVersion", "CalibratorRow", "DeviceRow", "JobRow", "RecordingRow",
     "SessionRow", "metadata",
 ]

@@ -11,21 +11,25 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from datetime import datetime
 
-from sqlalchemy import Connection, and_, bindparam, func, select
+from sqlalchemy import Connection, and_, bindparam, select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
 
 from ..audit import service as audit
+from ..db import utcnow
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
 from ..errors import Conflict, NotFound, PreconditionFailed, Problem
 from ..pagination import decode_cursor, encode_cursor
+from . import repository
 from .models import CalibrationVersion
 from .schemas import Activation, CalibrationItem, CalibrationPage, Status
 
 NOT_AUTO_ACTIVATED = "the session was registered with activate=false"
+AUTOMATIC = "automatic: every quality gate passed and the session asked for activation"
 
 
 @dataclass(frozen=True)
@@ -59,11 +63,7 @@ def create_version(
     commits.
     """
     device = get_device_row(db, device_id, for_update=True)
-    existing = db.scalar(
-        select(CalibrationVersion.version).where(
-            CalibrationVersion.device_id == device_id, CalibrationVersion.session_id == session_id
-        )
-    )
+    existing = repository.version_of_session(db, device_id, session_id)
     if existing is not None:
         return existing, False
     passed = document.passed
@@ -71,7 +71,7 @@ def create_version(
     if not activate:
         reasons.append(NOT_AUTO_ACTIVATED)
     body = document.model_dump_json().encode()
-    version = (db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id)) or 0) + 1
+    version = (repository.newest_version(db, device_id) or 0) + 1
     db.add(
         CalibrationVersion(
             device_id=device_id,
@@ -90,13 +90,50 @@ def create_version(
         details={"session": session_id, "job": job_id, "passed": passed, "reasons": reasons},
     )
     if activate and passed:
-        previous, device.active_version = device.active_version, version
-        audit.record(
-            db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
-            reason="automatic: every quality gate passed and the session asked for activation",
-            details={"previous": previous},
-        )
+        _move_pointer(db, device, version, actor=actor, reason=AUTOMATIC)
     return version, True
+
+
+def _move_pointer(db: Session, device: DeviceRow, version: int, *, actor: str, reason: str) -> int | None:
+    """Make ``version`` active: the pointer, the activations row and the audit record; returns the replaced version."""
+    previous, device.active_version = device.active_version, version
+    repository.add_activation(
+        db, device_id=device.id, version=version, by=actor, reason=reason, replaced=previous, at=utcnow()
+    )
+    audit.record(
+        db, actor=actor, action="calibration.activated", device=device.id, subject=str(version),
+        reason=reason, details={"previous": previous},
+    )
+    return previous
+
+
+@dataclass(frozen=True)
+class ActivationRecord:
+    """One move of the active pointer, as the history reads it."""
+
+    version: int
+    at: datetime
+    by: str
+    reason: str | None
+    replaced: int | None
+
+
+def activation_history(db: Session, device_id: str) -> list[ActivationRecord]:
+    """Every activation of the device's versions, oldest first; raises NotFound for an unknown device."""
+    get_device_row(db, device_id)
+    return [
+        ActivationRecord(r.version, r.activated_at, r.activated_by, r.reason, r.replaced_version)
+        for r in repository.activations(db, device_id)
+    ]
+
+
+def active_at(db: Session, device_id: str, at: datetime) -> int | None:
+    """The version that was active at time ``at`` (timezone-aware), or None if none was yet."""
+    if at.tzinfo is None:
+        raise ValueError("active_at needs a timezone-aware time")
+    get_device_row(db, device_id)
+    row = repository.last_activation_until(db, device_id, at)
+    return None if row is None else row.version
 
 
 # Built once: the pipelines' hot path should not pay for building the statement.
@@ -140,7 +177,7 @@ def _require_device(db: Session | Connection, device_id: str) -> None:
 
 def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFound:
     _require_device(db, device_id)
-    newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+    newest = repository.newest_version(db, device_id)
     have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
 
@@ -202,19 +239,12 @@ def activate(
         db.commit()
         return problem
 
-    target = db.scalar(
-        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
-    )
+    target = repository.version_row(db, device_id, version)
     if target is None:
         raise refuse(_no_version(db, device_id, version))
     current_etag = None
     if device.active_version is not None:
-        current_sha = db.scalar(
-            select(CalibrationVersion.document_sha256).where(
-                CalibrationVersion.device_id == device_id, CalibrationVersion.version == device.active_version
-            )
-        )
-        current_etag = _etag(current_sha, "active")
+        current_etag = _etag(repository.document_sha256(db, device_id, device.active_version), "active")
     if if_match is not None and not _if_match(if_match, current_etag):
         now = f"version {device.active_version} is active, ETag {current_etag}" if current_etag else "no version is active"
         raise refuse(
@@ -225,11 +255,7 @@ def activate(
         )
     if device.active_version == version:
         raise refuse(Conflict(f"version {version} of device {device_id!r} is active already"))
-    previous, device.active_version = device.active_version, version
-    audit.record(
-        db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
-        reason=reason, details={"previous": previous},
-    )
+    previous = _move_pointer(db, device, version, actor=actor, reason=reason)
     db.commit()
     activation = Activation(device=device_id, version=version, previous=previous, status="active")
     return activation, _etag(target.document_sha256, "active")

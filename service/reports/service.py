@@ -6,8 +6,8 @@ name) and rendered once per process. matplotlib is not thread-safe; renders
 take one lock.
 
 "The previous active version" of version v is the newest version older than
-v that the audit trail shows was ever activated: what the helmet was
-calibrated as before this cooldown.
+v that was ever activated (the calibrations room's activation history): what
+the helmet was calibrated as before this cooldown.
 """
 
 from __future__ import annotations
@@ -22,9 +22,8 @@ from sqlalchemy.orm import Session
 
 from megcal_core.contract import Device, GeometryDocument
 
-from ..audit.models import AuditRecord
 from ..calibrations.models import CalibrationVersion
-from ..calibrations.service import status_of
+from ..calibrations.service import activation_history, status_of
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
 from ..errors import NotFound
@@ -45,7 +44,6 @@ from .schemas import (
     SensorRow,
 )
 
-ACTIVATED = "calibration.activated"
 WORST_ROWS = 10
 CACHE_ENTRIES = 256
 
@@ -115,15 +113,9 @@ def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersio
 
 def _activations(db: Session, device_id: str) -> dict[int, list[Activation]]:
     """Every activation of the device's versions, by version, oldest first."""
-    rows = db.execute(
-        select(AuditRecord.subject, AuditRecord.at, AuditRecord.actor, AuditRecord.reason)
-        .where(AuditRecord.device == device_id, AuditRecord.action == ACTIVATED)
-        .order_by(AuditRecord.id)
-    )
     out: dict[int, list[Activation]] = {}
-    for r in rows:
-        if r.subject and r.subject.isdigit():
-            out.setdefault(int(r.subject), []).append(Activation(at=r.at, actor=r.actor, reason=r.reason))
+    for a in activation_history(db, device_id):
+        out.setdefault(a.version, []).append(Activation(at=a.at, actor=a.by, reason=a.reason))
     return out
 
 

@@ -1,0 +1,65 @@
+"""The calibrations room's queries: every read and insert of the versions and activations tables.
+
+Plain functions of a session (or connection) returning rows or plain values;
+no HTTP, no audit, no commits: the service decides what they mean.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import Connection, func, select
+from sqlalchemy.orm import Session
+
+from .models import ActivationRow, CalibrationVersion
+
+
+def version_row(db: Session, device_id: str, version: int) -> CalibrationVersion | None:
+    return db.scalar(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
+    )
+
+
+def newest_version(db: Session | Connection, device_id: str) -> int | None:
+    return db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+
+
+def version_of_session(db: Session, device_id: str, session_id: str) -> int | None:
+    return db.scalar(
+        select(CalibrationVersion.version).where(
+            CalibrationVersion.device_id == device_id, CalibrationVersion.session_id == session_id
+        )
+    )
+
+
+def document_sha256(db: Session, device_id: str, version: int) -> str | None:
+    return db.scalar(
+        select(CalibrationVersion.document_sha256).where(
+            CalibrationVersion.device_id == device_id, CalibrationVersion.version == version
+        )
+    )
+
+
+def add_activation(
+    db: Session, *, device_id: str, version: int, by: str, reason: str | None, replaced: int | None, at: datetime
+) -> None:
+    db.add(ActivationRow(
+        device_id=device_id, version=version, activated_at=at, activated_by=by, reason=reason, replaced_version=replaced,
+    ))
+
+
+def activations(db: Session, device_id: str) -> list[ActivationRow]:
+    """Every activation of the device, oldest first."""
+    return list(db.scalars(
+        select(ActivationRow).where(ActivationRow.device_id == device_id).order_by(ActivationRow.activated_at, ActivationRow.id)
+    ))
+
+
+def last_activation_until(db: Session, device_id: str, at: datetime) -> ActivationRow | None:
+    """The newest activation of the device made at or before ``at``."""
+    return db.scalar(
+        select(ActivationRow)
+        .where(ActivationRow.device_id == device_id, ActivationRow.activated_at <= at)
+        .order_by(ActivationRow.activated_at.desc(), ActivationRow.id.desc())
+        .limit(1)
+    )
