@@ -1,13 +1,12 @@
-"""Devices from FIF: a file's ``info["chs"]`` made into a device.
+"""The devices room, from FIF: a file's ``info["chs"]`` made into a device.
 
-The body is spooled like a FIF recording (see :mod:`service.sessions.fif`)
-and only its measurement info is read (:func:`mne.io.read_info`), never
-its samples.
+The body is spooled by the uploads room (service/uploads.py) like a FIF
+recording, and only its measurement info is read (:func:`mne.io.read_info`),
+never its samples.
 """
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -16,32 +15,10 @@ from megcal_core.contract import Device
 from megcal_core.fif import device_from_info
 
 from ..errors import Unprocessable
-from ..sessions import fif as fif_uploads
-from ..storage import BlobStore
 
 
-async def receive_device(
-    body: AsyncIterator[bytes],
-    store: BlobStore,
-    *,
-    device_id: str,
-    name: str,
-    max_bytes: int,
-    content_length: int | None,
-) -> Device:
-    """Spool a FIF body and build the nominal device of its MEG channels."""
-    path, _, _ = await fif_uploads.spool(
-        body, store, max_bytes=max_bytes, content_length=content_length, repr_digest=None, name="the device file"
-    )
-    try:
-        from starlette.concurrency import run_in_threadpool
-
-        return await run_in_threadpool(_device, path, device_id, name)
-    finally:
-        fif_uploads.discard(path)
-
-
-def _device(path: Path, device_id: str, name: str) -> Device:
+def device_from_file(path: Path, device_id: str, name: str) -> Device:
+    """The nominal device of a FIF file's MEG channels; a 422 naming what is wrong with the file."""
     import mne
 
     try:

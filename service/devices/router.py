@@ -10,9 +10,8 @@ from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
 from ..errors import BadRequest, ContentTooLarge, invalid_body
-from ..sessions.fif import is_fif_body, sniff
+from ..uploads import device_from_fif, is_fif_body, sniff
 from . import service
-from .fif import receive_device
 from .schemas import Device, DeviceList
 
 router = APIRouter(prefix=f"{V1}/devices", tags=["devices"])
@@ -52,8 +51,8 @@ async def register_device(
     if is_fif_body(head):
         if id is None:
             raise BadRequest("a device from a FIF file needs its id: POST /v1/devices?id=<device id>")
-        device = await receive_device(
-            body, store, device_id=id, name=name, max_bytes=settings.max_upload_bytes,
+        device = await device_from_fif(
+            store, body, device_id=id, name=name, max_bytes=settings.max_upload_bytes,
             content_length=_content_length(request),
         )
     else:

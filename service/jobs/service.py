@@ -12,7 +12,7 @@ from ..db import utcnow
 from ..errors import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
-from .models import JobRow, JobStatus
+from .models import LOCKING_STATUSES, JobRow, JobStatus
 from .schemas import CalibrationRef, JobOut
 
 
@@ -37,6 +37,11 @@ def enqueue(db: Session, session_id: str, *, actor: str) -> str:
     audit.record(db, actor=actor, action="job.queued", device=session.device_id, subject=job.id, details={"session": session_id})
     db.commit()
     return job.id
+
+
+def locking_job(db: Session, session_id: str) -> str | None:
+    """The job that closes the session to uploads (queued, running or succeeded), if any."""
+    return db.scalar(select(JobRow.id).where(JobRow.session_id == session_id, JobRow.status.in_(LOCKING_STATUSES)))
 
 
 def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:

@@ -1,18 +1,20 @@
+"""The sessions room's edge: registering a session, and its uploads (the work is service/uploads.py)."""
+
 from __future__ import annotations
 
 import base64
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query, Request
+from fastapi import APIRouter, Header, Path, Query, Request
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
 from ..errors import BadRequest
-from . import fif, service
+from .. import uploads
+from . import service
 from .schemas import RecordingReceipt, SessionCreate, SessionOut
 
 router = APIRouter(prefix=V1, tags=["sessions"])
@@ -28,10 +30,20 @@ def get_session(session_id: str, db: ReadDB) -> SessionOut:
     return service.describe(db, session_id)
 
 
+def _body(request: Request) -> uploads.Body:
+    return uploads.Body(request.stream(), _content_length(request), request.headers.get("repr-digest"))
+
+
+REPLACE = Query(description="Replace a recording of different content that is there already (else a 409).")
+
+
 @router.put(
     "/sessions/{session_id}/recordings/{coil}",
     response_model=RecordingReceipt,
-    responses={201: {"description": "The coil's first recording"}, 200: {"description": "A replaced recording"}},
+    responses={
+        201: {"description": "The coil's first recording"},
+        200: {"description": "A replaced recording, or the same bytes again (nothing changed)"},
+    },
     openapi_extra={"requestBody": {"required": True, "content": {"application/octet-stream": {}}}},
 )
 async def put_recording(
@@ -43,59 +55,28 @@ async def put_recording(
     store: Store,
     settings: AppSettings,
     caller: Caller,
+    replace: Annotated[bool, REPLACE] = False,
+    if_match: Annotated[str | None, Header(description='Replace only the recording of this sha256 ("<hex>").')] = None,
 ) -> JSONResponse:
     """Stream one coil's recording in, ``.npy`` or FIF raw (told apart by content); it is checked before it is kept.
 
     A FIF body is stored as the ``.npy`` of the device's channels; the
     receipt describes that stored recording, plus ``source_bytes`` and
-    ``source_sha256`` of the FIF body received.
+    ``source_sha256`` of the FIF body received. A coil that has a recording
+    of other content already is a 409 unless ``?replace=true`` or
+    ``If-Match: "<its sha256>"``; the same bytes again are a 200.
     """
-    target = await run_in_threadpool(service.upload_target, read_db, session_id, coil)
-    await run_in_threadpool(read_db.close)  # hold no transaction while the body streams in
-    head, body = await fif.sniff(request.stream())
-    if fif.is_fif_body(head):
-        return await _put_fif(target, body, request, read_db, db, store, settings, caller)
-    blob = await service.receive(
-        body,
-        target,
-        store,
-        content_length=_content_length(request),
-        repr_digest=request.headers.get("repr-digest"),
-        max_bytes=settings.max_upload_bytes,
+    landed, source = await uploads.put_recording(
+        read_db, db, store, session_id, coil, _body(request), uploads.Replacement(replace, if_match),
+        max_bytes=settings.max_upload_bytes, actor=caller.name,
     )
-    receipt, first = await _record(db, target, blob, store, caller)
-    digest = base64.b64encode(bytes.fromhex(receipt.sha256)).decode()
+    receipt = landed.receipt
+    headers = {"ETag": f'"{receipt.sha256}"'}
+    if source is None:
+        headers["Repr-Digest"] = f"sha-256=:{base64.b64encode(bytes.fromhex(receipt.sha256)).decode()}:"
     return JSONResponse(
-        receipt.model_dump(), status_code=201 if first else 200, headers={"Repr-Digest": f"sha-256=:{digest}:"}
+        receipt.model_dump() | (source or {}), status_code=201 if landed.first else 200, headers=headers
     )
-
-
-async def _record(db, target, blob, store, caller):
-    """Record a landed blob; on failure remove it, on success remove the blob it replaces."""
-    try:
-        receipt, first, replaced = await run_in_threadpool(service.record, db, target, blob, actor=caller.name)
-    except BaseException:
-        store.delete(blob.key)
-        raise
-    if replaced is not None:
-        store.delete(replaced)
-    return receipt, first
-
-
-async def _put_fif(target, body, request, read_db, db, store, settings, caller) -> JSONResponse:
-    fif_target = await run_in_threadpool(fif.fif_target, read_db, target.session_id)
-    await run_in_threadpool(read_db.close)
-    path, size, sha256 = await fif.spool(
-        body, store, max_bytes=settings.max_upload_bytes, content_length=_content_length(request),
-        repr_digest=request.headers.get("repr-digest"), name=target.name,
-    )
-    try:
-        blob = await run_in_threadpool(fif.convert_one, path, fif_target, target.coil, store)
-    finally:
-        fif.discard(path)
-    receipt, first = await _record(db, target, blob, store, caller)
-    content = receipt.model_dump() | {"format": "fif", "source_bytes": size, "source_sha256": sha256}
-    return JSONResponse(content, status_code=201 if first else 200)
 
 
 @router.post(
@@ -112,47 +93,21 @@ async def post_session_recording(
     settings: AppSettings,
     caller: Caller,
     trigger: Annotated[str, Query(min_length=1, max_length=64, description="The trigger channel, e.g. STI101")],
+    replace: Annotated[bool, REPLACE] = False,
 ) -> JSONResponse:
     """Take one continuous FIF raw file of the whole session and split it into per-coil recordings.
 
     The channel named by ``trigger`` holds ``k + 1`` while coil ``k`` is
     driven; each coil's run becomes its recording (``t = 0`` at the run's
-    first sample), stored as every other recording is, replacing any before.
-    The file may be as large as all the per-coil uploads together
-    (``n_coils * MEGCAL_MAX_UPLOAD_BYTES``).
+    first sample), stored as every other recording is. A coil whose
+    recording differs from the one there already is a 409 (nothing is kept)
+    unless ``?replace=true``. The file may be as large as all the per-coil
+    uploads together (``n_coils * MEGCAL_MAX_UPLOAD_BYTES``).
     """
-    fif_target = await run_in_threadpool(fif.fif_target, read_db, session_id)
-    await run_in_threadpool(read_db.close)
-    head, body = await fif.sniff(request.stream())
-    if not fif.is_fif_body(head):
-        raise fif.UnsupportedMediaType("a whole session is taken as one FIF raw file; this body is not FIF")
-    path, size, sha256 = await fif.spool(
-        body, store, max_bytes=settings.max_upload_bytes * fif_target.n_coils, content_length=_content_length(request),
-        repr_digest=request.headers.get("repr-digest"), name="the session file",
+    content = await uploads.put_session_file(
+        read_db, db, store, session_id, trigger, _body(request), uploads.Replacement(replace),
+        max_bytes=settings.max_upload_bytes, actor=caller.name,
     )
-    try:
-        blobs = await run_in_threadpool(fif.convert_split, path, fif_target, trigger, store)
-    finally:
-        fif.discard(path)
-    targets = [
-        service.UploadTarget(session_id, fif_target.device.id, k, len(fif_target.device.channels)) for k in range(len(blobs))
-    ]
-    try:
-        outcome = await run_in_threadpool(service.record_many, db, targets, blobs, actor=caller.name)
-    except BaseException:
-        for blob in blobs:
-            store.delete(blob.key)
-        raise
-    for _, _, replaced in outcome:
-        if replaced is not None:
-            store.delete(replaced)
-    content = {
-        "session": session_id,
-        "trigger": trigger,
-        "source_bytes": size,
-        "source_sha256": sha256,
-        "recordings": [receipt.model_dump() | {"format": "fif"} for receipt, _, _ in outcome],
-    }
     return JSONResponse(content, status_code=201)
 
 

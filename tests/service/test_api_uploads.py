@@ -15,8 +15,8 @@ from http_helpers import assert_problem, calibrate, coil_paths, register, upload
 from sqlalchemy import create_engine, text
 
 from service.errors import ContentTooLarge
-from service.sessions.service import UploadTarget, receive
 from service.storage import BlobStore
+from service.uploads import UploadTarget, receive
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -147,8 +147,8 @@ def test_reupload_until_calibration_starts(server, tech, pipeline, fresh):
     coils = coil_paths(path)
     first = upload(tech, session_id, 0, coils[1].read_bytes())
     assert first.status_code == 201
-    replaced = upload(tech, session_id, 0, coils[0].read_bytes())
-    assert replaced.status_code == 200
+    replaced = tech.put(f"/v1/sessions/{session_id}/recordings/0", params={"replace": "true"}, content=coils[0].read_bytes())
+    assert replaced.status_code == 200, replaced.text
     recordings = pipeline.get(f"/v1/sessions/{session_id}").json()["recordings"]
     assert recordings["0"]["sha256"] == hashlib.sha256(coils[0].read_bytes()).hexdigest()
 

@@ -1,0 +1,608 @@
+"""The uploads room: one unit of work for every upload kind, above the domains it records into.
+
+Every upload (an ``.npy`` recording of one coil, a FIF recording of one coil,
+one FIF file of a whole session, a device's FIF file) goes the same way::
+
+    receive  -> the body streams in, bounded by MEGCAL_MAX_UPLOAD_BYTES, hashed,
+                checked against Content-Length and Repr-Digest
+    validate -> .npy: header and every sample as they stream; FIF: spooled to a
+                private directory, then opened with MNE (open_fif, one call)
+    land     -> a blob in the store (storage.py: fsynced, atomically renamed)
+    record   -> one write transaction in the sessions room: the re-upload rules
+                below, the recording row, the audit record
+    clean up -> on any failure every blob this upload landed is deleted; on
+                success the blobs it replaced are: written once, in _landed()
+
+Re-uploading a coil (issue: a mislabelled coil must not go unnoticed): the
+same bytes again are an idempotent 200 that changes nothing; different bytes
+are a 409 naming both sha256 unless the client says ``?replace=true`` or
+sends ``If-Match: "<current sha256>"`` (a stale If-Match is a 412). The
+audit keeps the replaced hash. The rule is checked in the record step, under
+the session's row lock (PostgreSQL) or SQLite's write lock, so of two
+concurrent PUTs of one coil exactly one wins and the other gets the 409.
+
+A FIF body is told from an ``.npy`` one by its first bytes (the FIFF file-id
+tag), never by a name. Unlike an ``.npy``, a FIF file cannot be checked as
+it streams (its directory may sit at the end), so it is first spooled to a
+private temporary directory, then opened with MNE (``preload=False``). Its
+MEG channels are matched to the device by name and its sampling frequency
+to the session's; the device's channels are copied, chunk by chunk and in
+device order, into an ``.npy`` blob (float64, Fortran order so that chunks of
+time are written in sequence): the worker reads one kind of file for every
+upload, and MNE never runs in the worker. Gzip-compressed FIF is refused
+with a 415: decompressing it would be unbounded work for a few bytes sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import hashlib
+import io
+import shutil
+import tempfile
+from collections.abc import AsyncIterator, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from megcal_core.contract import Device
+from megcal_core.errors import SessionError
+from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
+from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
+
+from .calibrators.service import get_row as get_calibrator_row
+from .devices import fif as device_fif
+from .devices.service import get_row as get_device_row
+from .errors import BadRequest, Conflict, ContentTooLarge, NotFound, PreconditionFailed, Unprocessable, UnsupportedMediaType
+from .jobs import service as jobs
+from .sessions import service as sessions
+from .sessions.schemas import RecordingReceipt
+from .storage import BlobStore, StoredBlob
+
+# Samples are checked in batches of about this many bytes: large enough that
+# numpy's per-call cost vanishes, small enough to keep memory flat.
+CHECK_BATCH_BYTES = 1 << 20
+PIPELINE_BATCH_BYTES = 4 << 20  # bytes handed to the writing thread at a time
+
+
+@dataclass(frozen=True)
+class Body:
+    """An upload's body as it arrives, with what its headers say about it."""
+
+    chunks: AsyncIterator[bytes]
+    content_length: int | None = None
+    repr_digest: str | None = None
+
+
+@dataclass(frozen=True)
+class Replacement:
+    """What the client said about replacing a coil's recording that is there already."""
+
+    replace: bool = False
+    if_match: str | None = None
+
+
+@dataclass(frozen=True)
+class Landed:
+    """One coil's recording after the record step."""
+
+    receipt: RecordingReceipt
+    first: bool  # the coil had no recording before
+    replaced: str | None = None  # the blob it replaced, deleted once committed
+    unchanged: bool = False  # the same bytes as the coil's recording: nothing was recorded
+
+
+def _check_open(db: Session, session_id: str) -> None:
+    job = jobs.locking_job(db, session_id)
+    if job is not None:
+        raise Conflict(
+            f"session {session_id!r} takes no more recordings: calibration job {job} has started "
+            "(uploads are accepted until a session is calibrated; a failed or cancelled job reopens it)"
+        )
+
+
+# --------------------------------------------------------------------------
+# Receive and validate: an .npy recording, as it streams
+
+
+@dataclass(frozen=True)
+class UploadTarget:
+    """Where a recording goes and what it must look like."""
+
+    session_id: str
+    device_id: str
+    coil: int
+    n_channels: int
+
+    @property
+    def name(self) -> str:
+        return f"coil {self.coil}"
+
+
+def upload_target(db: Session, session_id: str, coil: int) -> UploadTarget:
+    """Check that the session exists, has this coil and still takes uploads."""
+    row = sessions.get_row(db, session_id)
+    n_coils = get_calibrator_row(db, row.calibrator_id).n_coils
+    if not 0 <= coil < n_coils:
+        raise NotFound(f"calibrator {row.calibrator_id!r} has coils 0..{n_coils - 1}; there is no coil {coil}")
+    _check_open(db, session_id)
+    return UploadTarget(session_id, row.device_id, coil, get_device_row(db, row.device_id).n_channels)
+
+
+def parse_repr_digest(value: str | None) -> bytes | None:
+    """The sha-256 member of an RFC 9530 ``Repr-Digest`` field, if any."""
+    if value is None:
+        return None
+    for member in value.split(","):
+        algorithm, sep, encoded = member.strip().partition("=")
+        if algorithm.strip().lower() != "sha-256":
+            continue
+        encoded = encoded.strip()
+        if not (sep and len(encoded) >= 2 and encoded[0] == encoded[-1] == ":"):
+            break
+        try:
+            digest = base64.b64decode(encoded[1:-1], validate=True)
+        except binascii.Error:
+            break
+        if len(digest) == 32:
+            return digest
+        break
+    else:
+        return None  # only other algorithms: nothing we can check
+    raise BadRequest("Repr-Digest must carry sha-256 as a byte sequence, e.g. 'sha-256=:<base64 of 32 bytes>:'")
+
+
+class _SampleCheck:
+    """Checks the data part of a recording as it streams: count and finiteness."""
+
+    def __init__(self, header: NpyHeader, name: str) -> None:
+        self._dtype = header.dtype
+        self._name = name
+        self._itemsize = header.dtype.itemsize
+        self._expected = header.data_bytes
+        self._pending = bytearray()
+        self.received = 0
+
+    def feed(self, data: bytes | memoryview) -> None:
+        self.received += len(data)
+        if self.received > self._expected:
+            raise Unprocessable(
+                f"{self._name} is longer than its .npy header declares ({self._expected} data bytes); "
+                "expected exactly the array the header describes"
+            )
+        self._pending += data
+        if len(self._pending) >= CHECK_BATCH_BYTES:
+            self._check_complete_items()
+
+    def finish(self) -> None:
+        if self.received < self._expected:
+            raise BadRequest(
+                f"{self._name} is truncated: {self.received} data bytes arrived, "
+                f"its .npy header declares {self._expected}"
+            )
+        self._check_complete_items()
+
+    def _check_complete_items(self) -> None:
+        usable = len(self._pending) - len(self._pending) % self._itemsize
+        samples = np.frombuffer(self._pending, dtype=self._dtype, count=usable // self._itemsize)
+        if not _all_finite(samples):
+            raise Unprocessable(f"{self._name} holds NaN or infinite samples; expected finite values in tesla")
+        del samples  # release the buffer export before resizing
+        del self._pending[:usable]
+
+
+def _all_finite(samples: np.ndarray) -> bool:
+    # A float64 sum reads the batch once without a temporary array and is
+    # finite whenever every sample is; only a non-finite sum (a NaN or an
+    # infinity, or astronomically large values) needs the element-wise check.
+    return bool(np.isfinite(np.add.reduce(samples, dtype=np.float64)) or np.isfinite(samples).all())
+
+
+# Containers that are refused by their first bytes, never opened: an archive
+# or a compressed stream can unpack to far more than was sent (a
+# decompression bomb), and its members would need limits of their own.
+CONTAINER_MAGIC = {
+    b"PK\x03\x04": "a zip archive (an .npz file is one)",
+    b"PK\x05\x06": "an empty zip archive",
+    b"\x89HDF\r\n\x1a\n": "an HDF5 file",
+    b"\x1f\x8b": "gzip-compressed",
+    b"BZh": "bzip2-compressed",
+    b"\xfd7zXZ\x00": "xz-compressed",
+    b"\x28\xb5\x2f\xfd": "zstd-compressed",
+}
+
+
+def _refuse_containers(prefix: bytes, target: UploadTarget) -> None:
+    for magic, what in CONTAINER_MAGIC.items():
+        if prefix.startswith(magic):
+            raise UnsupportedMediaType(
+                f"{target.name} is {what}; archives and compressed files are not unpacked. "
+                "Send the recording as one plain .npy file (numpy.save), one coil per upload"
+            )
+
+
+def _parse_header(prefix: bytes, target: UploadTarget) -> NpyHeader:
+    _refuse_containers(prefix, target)
+    try:
+        header = read_npy_header(io.BytesIO(prefix), name=target.name)
+    except SessionError as exc:
+        raise Unprocessable(str(exc)) from None
+    if header.shape[0] != target.n_channels:
+        raise Unprocessable(
+            f"{target.name} has {header.shape[0]} channels (rows); device {target.device_id!r} has "
+            f"{target.n_channels}: expected shape ({target.n_channels}, n_times)"
+        )
+    if header.shape[1] < 2:
+        raise Unprocessable(f"{target.name} has {header.shape[1]} samples; expected a recording of at least 2")
+    return header
+
+
+async def receive(
+    chunks: AsyncIterator[bytes],
+    target: UploadTarget,
+    store: BlobStore,
+    *,
+    content_length: int | None,
+    repr_digest: str | None,
+    max_bytes: int,
+) -> StoredBlob:
+    """Stream a recording into the blob store, checking it on the way.
+
+    Raises a 4xx :class:`~service.errors.Problem` and keeps nothing if any
+    check fails.
+    """
+    too_large = f"a recording may be at most {max_bytes} bytes (MEGCAL_MAX_UPLOAD_BYTES)"
+    if content_length is not None and content_length > max_bytes:
+        raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
+    expected_digest = parse_repr_digest(repr_digest)
+    header_window = MAX_HEADER_BYTES + 16
+    loop = asyncio.get_running_loop()
+    with store.writer() as writer:
+        prefix = bytearray()
+        check: _SampleCheck | None = None
+        received = 0
+        # Hashing, writing and the sample check run in a thread, one batch at a time, while
+        # the event loop receives the next batch: both sides release the GIL, so they overlap.
+        batch = bytearray()
+        in_flight: asyncio.Future | None = None
+        try:
+            async for chunk in chunks:
+                received += len(chunk)
+                if received > max_bytes:
+                    raise ContentTooLarge(too_large)
+                if check is not None:
+                    batch += chunk
+                    if len(batch) >= PIPELINE_BATCH_BYTES:
+                        if in_flight is not None:
+                            await in_flight
+                        in_flight = loop.run_in_executor(None, _consume, writer, check, batch)
+                        batch = bytearray()
+                    continue
+                prefix += chunk
+                if len(prefix) >= header_window:
+                    check = _start(prefix, target, writer, content_length, max_bytes)
+            if check is None:
+                check = _start(prefix, target, writer, content_length, max_bytes)
+            if in_flight is not None:
+                await in_flight
+            in_flight = None
+            _consume(writer, check, batch)
+        finally:
+            if in_flight is not None:  # never discard the file under a thread still writing it
+                await asyncio.wait([in_flight])
+        check.finish()
+        if expected_digest is not None and writer.digest() != expected_digest:
+            raise BadRequest(
+                f"{target.name}: the body's sha-256 is {base64.b64encode(writer.digest()).decode()}, "
+                f"Repr-Digest says {base64.b64encode(expected_digest).decode()}; the upload was damaged or mislabelled"
+            )
+        return await run_in_threadpool(writer.commit)
+
+
+def _consume(writer, check: _SampleCheck, data: bytearray) -> None:
+    writer.write(data)
+    check.feed(data)
+
+
+def _start(prefix: bytearray, target: UploadTarget, writer, content_length: int | None, max_bytes: int) -> _SampleCheck:
+    """Validate the header at the start of the body, then hand its remainder on."""
+    header = _parse_header(bytes(prefix), target)
+    total = header.data_offset + header.data_bytes
+    if total > max_bytes:
+        raise ContentTooLarge(
+            f"{target.name} declares {total} bytes; a recording may be at most {max_bytes} (MEGCAL_MAX_UPLOAD_BYTES)"
+        )
+    if content_length is not None and content_length != total:
+        raise BadRequest(f"Content-Length is {content_length}; the .npy header of {target.name} declares {total} bytes")
+    check = _SampleCheck(header, target.name)
+    writer.write(prefix)
+    check.feed(memoryview(prefix)[header.data_offset :])
+    return check
+
+
+
+
+# --------------------------------------------------------------------------
+# Receive and validate: a FIF body, spooled, then opened with MNE
+
+
+SNIFF_BYTES = 8
+CONVERT_CHUNK_SAMPLES = 16384
+
+
+@dataclass(frozen=True)
+class SessionTarget:
+    """What a FIF upload of a session must match."""
+
+    session_id: str
+    device: Device
+    sfreq: float
+    n_coils: int
+
+
+def session_target(db: Session, session_id: str) -> SessionTarget:
+    """The session's device, sampling frequency and coil count; refuses a session that takes no uploads."""
+    row = sessions.get_row(db, session_id)
+    _check_open(db, session_id)
+    device = Device.model_validate_json(get_device_row(db, row.device_id).document)
+    n_coils = get_calibrator_row(db, row.calibrator_id).n_coils
+    return SessionTarget(session_id, device, sessions.contract_session(row).sfreq, n_coils)
+
+
+async def sniff(chunks: AsyncIterator[bytes]) -> tuple[bytes, AsyncIterator[bytes]]:
+    """The body's first bytes, and the whole body again as an iterator.
+
+    Reads no further than it must: as soon as the bytes so far cannot begin
+    a FIF or a gzip file (an ``.npy`` body, after its first byte), it stops,
+    so the ``.npy`` path keeps its early checks.
+    """
+    head = bytearray()
+    iterator = chunks.__aiter__()
+    async for chunk in iterator:
+        head += chunk
+        if len(head) >= SNIFF_BYTES or not (FIF_MAGIC.startswith(bytes(head)) or GZIP_MAGIC.startswith(bytes(head[:2]))):
+            break
+
+    async def replay() -> AsyncIterator[bytes]:
+        if head:
+            yield bytes(head)
+        async for chunk in iterator:
+            yield chunk
+
+    return bytes(head[:SNIFF_BYTES]), replay()
+
+
+def is_fif_body(head: bytes) -> bool:
+    """Whether a body is FIF; a gzip body is refused here, whatever it holds."""
+    if head.startswith(GZIP_MAGIC):
+        raise UnsupportedMediaType(
+            "the body is gzip-compressed; send an uncompressed FIF raw file (or an .npy recording)"
+        )
+    return is_fif(head)
+
+
+async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> tuple[Path, int, str]:
+    """Stream a body into ``<tmp>/fif-*/upload_raw.fif``; returns (path, bytes, sha256 hex).
+
+    The file lives alone in a fresh directory, so a split-file reference in
+    it finds nothing beside it; the caller removes the directory (_spooled).
+    """
+    content_length = body.content_length
+    too_large = f"{name} may be at most {max_bytes} bytes (MEGCAL_MAX_UPLOAD_BYTES)"
+    if content_length is not None and content_length > max_bytes:
+        raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
+    expected = parse_repr_digest(body.repr_digest)
+    directory = Path(tempfile.mkdtemp(dir=store.tmp_dir, prefix="fif-"))
+    path = directory / "upload_raw.fif"
+    sha, size = hashlib.sha256(), 0
+    try:
+        with path.open("wb") as f:
+            async for chunk in body.chunks:
+                size += len(chunk)
+                if size > max_bytes:
+                    raise ContentTooLarge(too_large)
+                sha.update(chunk)
+                f.write(chunk)
+        if content_length is not None and size != content_length:
+            raise BadRequest(f"{name}: {size} bytes arrived; Content-Length says {content_length}")
+        if expected is not None and sha.digest() != expected:
+            raise BadRequest(
+                f"{name}: the body's sha-256 is {base64.b64encode(sha.digest()).decode()}, "
+                f"Repr-Digest says {base64.b64encode(expected).decode()}; the upload was damaged or mislabelled"
+            )
+    except BaseException:
+        shutil.rmtree(directory, ignore_errors=True)
+        raise
+    return path, size, sha.hexdigest()
+
+
+def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore) -> StoredBlob:
+    """Check one coil's FIF file and store the device's channels as an ``.npy`` blob."""
+    name = f"coil {coil}"
+    try:
+        recording = open_fif_recording(path, target.device, sfreq=target.sfreq, name=name)
+    except MissingChannelsError as exc:
+        raise Unprocessable(str(exc), missing=exc.missing) from None
+    except SessionError as exc:
+        raise Unprocessable(str(exc).replace("upload_raw.fif", name)) from None
+    return _store_npy(recording, store, name)
+
+
+def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobStore, blobs: list[StoredBlob]) -> None:
+    """Split one continuous FIF file by its trigger channel into one ``.npy`` blob per coil, appended to ``blobs``."""
+    try:
+        recordings = split_fif_session(path, target.device, target.n_coils, trigger, sfreq=target.sfreq)
+    except MissingChannelsError as exc:
+        raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file"), missing=exc.missing) from None
+    except SessionError as exc:
+        raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file")) from None
+    for k, recording in enumerate(recordings):
+        blobs.append(_store_npy(recording, store, f"coil {k}"))
+
+
+def _store_npy(recording, store: BlobStore, name: str) -> StoredBlob:
+    n_ch, n_times = recording.shape
+    with store.writer() as writer:
+        np.lib.format.write_array_header_1_0(
+            writer, {"descr": np.lib.format.dtype_to_descr(np.dtype("<f8")), "fortran_order": True, "shape": (n_ch, n_times)}
+        )
+        for start in range(0, n_times, CONVERT_CHUNK_SAMPLES):
+            block = recording[:, start : min(start + CONVERT_CHUNK_SAMPLES, n_times)]
+            if not np.isfinite(block).all():
+                raise Unprocessable(f"{name} holds NaN or infinite samples; expected finite values in tesla")
+            # Fortran order of (n_ch, n) is C order of its transpose: time-major
+            writer.write(np.ascontiguousarray(block.T, dtype="<f8").tobytes())
+        return writer.commit()
+
+
+# --------------------------------------------------------------------------
+# Record: the re-upload rules, in the sessions room's transaction
+
+
+def _current_tags(if_match: str) -> list[str]:
+    return [t.strip().removeprefix("W/").strip('"') for t in if_match.split(",")]
+
+
+def _check_replacement(target: UploadTarget, current: str | None, new: str, rule: Replacement) -> None:
+    """Refuse to put ``new`` over ``current`` (sha256 hex) unless the client asked for it."""
+    if rule.if_match is not None:
+        tags = _current_tags(rule.if_match)
+        if not (current is not None and ("*" in tags or current in tags)):
+            now = f'its recording is sha256 "{current}"' if current else "it has no recording yet"
+            raise PreconditionFailed(
+                f"If-Match {rule.if_match} does not match {target.name} of session {target.session_id!r}: {now}; "
+                "fetch the session again and decide anew"
+            )
+    elif current is not None and not rule.replace:
+        raise Conflict(
+            f"{target.name} of session {target.session_id!r} has a recording already, sha256 {current}; "
+            f"this body differs, sha256 {new}. To replace it, repeat the upload with ?replace=true "
+            f'or If-Match: "{current}"',
+            current_sha256=current, sha256=new,
+        )
+
+
+def _record_coil(db: Session, target: UploadTarget, blob: StoredBlob, rule: Replacement, *, actor: str) -> Landed:
+    receipt = RecordingReceipt(coil=target.coil, bytes=blob.size, sha256=blob.sha256)
+    current = sessions.recording_row(db, target.session_id, target.coil)
+    if current is not None and current.sha256 == blob.sha256:
+        return Landed(receipt, first=False, replaced=blob.key, unchanged=True)  # the new copy is the one to delete
+    _check_replacement(target, current.sha256 if current else None, blob.sha256, rule)
+    replaced = sessions.save_recording(
+        db, target.session_id, target.device_id, target.coil, blob, actor=actor
+    )
+    return Landed(receipt, first=current is None, replaced=replaced)
+
+
+def record(db: Session, targets: list[UploadTarget], blobs: list[StoredBlob], rule: Replacement, *, actor: str) -> list[Landed]:
+    """Record landed blobs as their coils' recordings in one transaction: all or none."""
+    if targets:
+        sessions.lock(db, targets[0].session_id)  # concurrent uploads to one session record one at a time
+        _check_open(db, targets[0].session_id)
+    landed = [_record_coil(db, t, b, rule, actor=actor) for t, b in zip(targets, blobs, strict=True)]
+    db.commit()
+    return landed
+
+
+# --------------------------------------------------------------------------
+# Clean up: written once, for every upload kind
+
+
+@contextmanager
+def _landed(store: BlobStore) -> Iterator[list[StoredBlob]]:
+    """Collect the blobs an upload lands; should anything after fail, delete every one of them."""
+    blobs: list[StoredBlob] = []
+    try:
+        yield blobs
+    except BaseException:
+        for blob in blobs:
+            store.delete(blob.key)
+        raise
+
+
+async def _record_and_clean(db, store: BlobStore, targets, blobs, rule: Replacement, actor: str) -> list[Landed]:
+    landed = await run_in_threadpool(record, db, targets, blobs, rule, actor=actor)
+    for outcome in landed:
+        if outcome.replaced is not None:
+            store.delete(outcome.replaced)
+    return landed
+
+
+@contextmanager
+def _spooled(path: Path) -> Iterator[Path]:
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------
+# The units of work
+
+
+async def put_recording(
+    read_db: Session, db: Session, store: BlobStore, session_id: str, coil: int, body: Body,
+    rule: Replacement, *, max_bytes: int, actor: str,
+) -> tuple[Landed, dict | None]:
+    """One coil's recording, ``.npy`` or FIF: returns how it landed and, for FIF, the source body's size and hash."""
+    target = await run_in_threadpool(upload_target, read_db, session_id, coil)
+    await run_in_threadpool(read_db.close)  # hold no transaction while the body streams in
+    head, chunks = await sniff(body.chunks)
+    body, fif_target = Body(chunks, body.content_length, body.repr_digest), None
+    if is_fif_body(head):
+        fif_target = await run_in_threadpool(session_target, read_db, session_id)
+        await run_in_threadpool(read_db.close)
+    with _landed(store) as blobs:
+        source = None
+        if fif_target is None:
+            blobs.append(await receive(body.chunks, target, store, content_length=body.content_length,
+                                       repr_digest=body.repr_digest, max_bytes=max_bytes))
+        else:
+            path, size, sha256 = await spool(body, store, max_bytes=max_bytes, name=target.name)
+            with _spooled(path):
+                blobs.append(await run_in_threadpool(convert_one, path, fif_target, coil, store))
+            source = {"format": "fif", "source_bytes": size, "source_sha256": sha256}
+        [landed] = await _record_and_clean(db, store, [target], blobs, rule, actor)
+    return landed, source
+
+
+async def put_session_file(
+    read_db: Session, db: Session, store: BlobStore, session_id: str, trigger: str, body: Body,
+    rule: Replacement, *, max_bytes: int, actor: str,
+) -> dict:
+    """One FIF file of a whole session, split by its trigger channel into every coil's recording."""
+    target = await run_in_threadpool(session_target, read_db, session_id)
+    await run_in_threadpool(read_db.close)
+    head, chunks = await sniff(body.chunks)
+    if not is_fif_body(head):
+        raise UnsupportedMediaType("a whole session is taken as one FIF raw file; this body is not FIF")
+    path, size, sha256 = await spool(
+        Body(chunks, body.content_length, body.repr_digest), store,
+        max_bytes=max_bytes * target.n_coils, name="the session file",
+    )
+    with _landed(store) as blobs:
+        with _spooled(path):
+            await run_in_threadpool(convert_split, path, target, trigger, store, blobs)
+        targets = [UploadTarget(session_id, target.device.id, k, len(target.device.channels)) for k in range(len(blobs))]
+        landed = await _record_and_clean(db, store, targets, blobs, rule, actor)
+    return {
+        "session": session_id,
+        "trigger": trigger,
+        "source_bytes": size,
+        "source_sha256": sha256,
+        "recordings": [outcome.receipt.model_dump() | {"format": "fif"} for outcome in landed],
+    }
+
+
+async def device_from_fif(store: BlobStore, chunks: AsyncIterator[bytes], *, device_id: str, name: str,
+                          max_bytes: int, content_length: int | None) -> Device:
+    """A device's FIF file: spooled, its measurement info read (never its samples); nothing is landed."""
+    path, _, _ = await spool(Body(chunks, content_length), store, max_bytes=max_bytes, name="the device file")
+    with _spooled(path):
+        return await run_in_threadpool(device_fif.device_from_file, path, device_id, name)
