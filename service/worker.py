@@ -1,8 +1,9 @@
-"""Workers: claim a job, run the engine in a child process, record the result.
+"""The worker room: a thin supervisor of solver processes and heartbeats.
 
-A worker claims the oldest queued job (or a running one whose lease has run
-out: its worker died) in one write transaction: ``BEGIN IMMEDIATE`` on
-SQLite, ``FOR UPDATE SKIP LOCKED`` on PostgreSQL. While the job runs, a
+Every change of a job's state is a transition in service/jobs/queue.py
+(claim, progress, renew, succeed, requeue, fail); this module decides when
+to make them. A worker claims the oldest queued job (or a running one whose
+lease has run out: its worker died). While the job runs, a
 heartbeat thread renews the lease; should the lease be lost (another worker
 reclaimed the job, or it was cancelled) the run is abandoned and its solve
 killed. The numerical work happens in a child process started with the
@@ -32,22 +33,16 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass
-from datetime import timedelta
-
-from sqlalchemy import and_, or_, select, update
-from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
 from megcal_core.errors import SessionError
 
-from .audit import service as audit
-from .calibrations import service as calibrations
-from .calibrators.models import CalibratorRow
-from .db import DATABASE_UNAVAILABLE, Database, database_now, utcnow
-from .devices.models import DeviceRow
-from .jobs.models import JobRow, JobStatus
+from .calibrators import service as calibrators
+from .db import DATABASE_UNAVAILABLE, Database
+from .devices import service as devices
+from .jobs import queue
+from .jobs.queue import Claim
 from .sessions import service as sessions
-from .sessions.models import SessionRow
 from .settings import Settings
 from .storage import BlobStore
 
@@ -64,14 +59,6 @@ PROGRESS_INTERVAL = 0.25
 # While the database is unavailable a worker retries after a pause that
 # doubles from its poll interval up to this (s).
 MAX_RETRY_PAUSE = 5.0
-
-
-@dataclass(frozen=True)
-class Claim:
-    job_id: str
-    session_id: str
-    device_id: str
-    attempt: int
 
 
 @dataclass(frozen=True)
@@ -127,48 +114,10 @@ class Worker:
 
     def claim(self) -> Claim | None:
         """Claim the oldest claimable job, or return None if there is none."""
-        while True:
-            with self.db.write() as db:
-                now = database_now(db)
-                query = (
-                    select(JobRow, SessionRow.device_id)
-                    .join(SessionRow, SessionRow.id == JobRow.session_id)
-                    .where(
-                        or_(
-                            JobRow.status == JobStatus.queued,
-                            and_(JobRow.status == JobStatus.running, JobRow.lease_expires_at < now),
-                        )
-                    )
-                    .order_by(JobRow.created_at)
-                    .limit(1)
-                )
-                if self.db.dialect == "postgresql":
-                    query = query.with_for_update(of=JobRow, skip_locked=True)
-                row = db.execute(query).first()
-                if row is None:
-                    return None
-                job, device_id = row
-                if job.attempts >= self.settings.max_attempts:
-                    # Only a job whose worker vanished gets here; give up on it and look again.
-                    self._fail(
-                        db, job, device_id,
-                        f"gave up after {job.attempts} attempts: each time the worker running it stopped "
-                        "before it finished (lease expired)",
-                    )
-                    db.commit()
-                    continue
-                job.status = JobStatus.running
-                job.attempts += 1
-                job.worker = self.name
-                job.lease_expires_at = now + timedelta(seconds=self.settings.lease_seconds)
-                job.started_at = job.started_at or now
-                job.progress, job.stage = 0.0, None
-                audit.record(
-                    db, actor=f"worker:{self.name}", action="job.started", device=device_id, subject=job.id,
-                    details={"attempt": job.attempts},
-                )
-                db.commit()
-                return Claim(job.id, job.session_id, device_id, job.attempts)
+        with self.db.write() as db:
+            return queue.claim(
+                db, worker=self.name, lease_seconds=self.settings.lease_seconds, max_attempts=self.settings.max_attempts
+            )
 
     # ------------------------------------------------------------------ run
 
@@ -199,8 +148,8 @@ class Worker:
         """What the child needs, as JSON: the contract documents and the recording paths."""
         with self.db.read() as db:
             session = sessions.get_row(db, claim.session_id)
-            device = db.get(DeviceRow, session.device_id)
-            calibrator = db.get(CalibratorRow, session.calibrator_id)
+            device = devices.get_row(db, session.device_id)
+            calibrator = calibrators.get_row(db, session.calibrator_id)
             received = sessions.recordings(db, claim.session_id)
         missing = sorted(set(range(calibrator.n_coils)) - received.keys())
         if missing:
@@ -265,12 +214,7 @@ class Worker:
         value = start + (end - start) * min(max(fraction, 0.0), 1.0)
         try:
             with self.db.write() as db:
-                db.execute(
-                    update(JobRow)
-                    .where(JobRow.id == claim.job_id, JobRow.worker == self.name, JobRow.attempts == claim.attempt)
-                    .values(stage=stage, progress=value)
-                )
-                db.commit()
+                queue.progress(db, claim, stage=stage, value=value)
         except DATABASE_UNAVAILABLE as exc:
             log.warning("job %s: progress not recorded, database unavailable (%s)", claim.job_id, _first_line(exc))
 
@@ -297,37 +241,16 @@ class Worker:
                 pause = min(2 * pause, MAX_RETRY_PAUSE)
 
     def _record_outcome(self, claim: Claim, outcome: Outcome) -> None:
+        """The outcome as its transition; one refused as not ours (reclaimed or cancelled meanwhile) is dropped."""
         with self.db.write() as db:
-            # Locked (PostgreSQL): no other worker can reclaim the job between this check and the commit.
-            job = db.get(JobRow, claim.job_id, with_for_update=True)
-            owned = job.status == JobStatus.running and job.worker == self.name and job.attempts == claim.attempt
-            if not owned:
-                return  # reclaimed or cancelled meanwhile: whoever holds it now finishes it
             if outcome.abandoned:
-                # Stopping: hand the job back rather than wait for the lease to run out.
-                job.status, job.worker, job.lease_expires_at = JobStatus.queued, None, None
+                queue.requeue(db, claim)  # stopping: hand the job back rather than wait for the lease to run out
             elif outcome.document is not None:
-                session = sessions.get_row(db, claim.session_id)
-                version, _ = calibrations.create_version(
-                    db, device_id=claim.device_id, session_id=claim.session_id, job_id=claim.job_id,
-                    activate=session.activate, document=outcome.document,
-                )
-                job.status, job.progress, job.finished_at, job.lease_expires_at = JobStatus.succeeded, 1.0, utcnow(), None
-                audit.record(
-                    db, actor=f"worker:{self.name}", action="job.succeeded", device=claim.device_id, subject=job.id,
-                    details={"version": version, "passed": outcome.document.passed},
-                )
+                queue.succeed(db, claim, outcome.document)
             elif outcome.retry and claim.attempt < self.settings.max_attempts:
-                job.status, job.worker, job.lease_expires_at, job.error = JobStatus.queued, None, None, outcome.error
+                queue.requeue(db, claim, error=outcome.error)
             else:
-                self._fail(db, job, claim.device_id, outcome.error or "failed")
-            db.commit()
-
-    def _fail(self, db: Session, job: JobRow, device_id: str, error: str) -> None:
-        job.status, job.error, job.finished_at, job.lease_expires_at = JobStatus.failed, error, utcnow(), None
-        audit.record(
-            db, actor=f"worker:{self.name}", action="job.failed", device=device_id, subject=job.id, reason=error
-        )
+                queue.fail(db, claim, outcome.error or "failed")
 
 
 class _Heartbeat(threading.Thread):
@@ -360,25 +283,13 @@ class _Heartbeat(threading.Thread):
                 return
 
     def _renew(self, lease_seconds: float) -> bool:
-        claim = self._claim
         with self._worker.db.write() as db:
-            renewed = db.execute(
-                update(JobRow)
-                .where(
-                    JobRow.id == claim.job_id,
-                    JobRow.status == JobStatus.running,
-                    JobRow.worker == self._worker.name,
-                    JobRow.attempts == claim.attempt,
-                )
-                .values(lease_expires_at=database_now(db) + timedelta(seconds=lease_seconds))
-            ).rowcount
-            db.commit()
-        return bool(renewed)
+            return queue.renew(db, self._claim, lease_seconds=lease_seconds)
 
     def _cancelled(self) -> bool:
         try:
             with self._worker.db.read() as db:
-                return db.get(JobRow, self._claim.job_id).status == JobStatus.cancelled
+                return queue.is_cancelled(db, self._claim.job_id)
         except DATABASE_UNAVAILABLE:
             return False
 

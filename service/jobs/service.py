@@ -1,4 +1,7 @@
-"""Queueing calibrations and reporting on them. Claiming and running them is worker.py's."""
+"""The jobs room's service: queueing a calibration, describing and cancelling jobs.
+
+Every change of a job's state after it is queued is a transition in queue.py.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +11,10 @@ from sqlalchemy.orm import Session
 from ..audit import service as audit
 from ..calibrations.models import CalibrationVersion
 from ..calibrators.service import get_row as get_calibrator_row
-from ..db import utcnow
 from ..errors import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
+from . import queue
 from .models import LOCKING_STATUSES, JobRow, JobStatus
 from .schemas import CalibrationRef, JobOut
 
@@ -45,27 +48,8 @@ def locking_job(db: Session, session_id: str) -> str | None:
 
 
 def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:
-    """Cancel a queued or running job; a running one's worker sees it at its next heartbeat and stops the solve.
-
-    The job is cancelled here and now: the worker's lease renewal and its
-    finish only touch a job that is still running, so it can record nothing
-    after this, and the session takes uploads and a new calibrate at once.
-    """
-    # Locked (PostgreSQL): a worker finishing the job waits for this, or this waits for it.
-    job = db.get(JobRow, job_id, with_for_update=True)
-    if job is None:
-        raise NotFound(f"no job {job_id!r}")
-    if job.status not in (JobStatus.queued, JobStatus.running):
-        raise Conflict(f"job {job_id} has finished ({job.status}); only a queued or running job can be cancelled")
-    was = job.status
-    job.status, job.error = JobStatus.cancelled, f"cancelled by {actor}"
-    job.finished_at, job.lease_expires_at = utcnow(), None
-    session = sessions.get_row(db, job.session_id)
-    audit.record(
-        db, actor=actor, action="job.cancelled", device=session.device_id, subject=job.id,
-        details={"session": job.session_id, "was": was},
-    )
-    db.commit()
+    """Cancel a queued or running job (see queue.cancel); returns the job as it is now."""
+    queue.cancel(db, job_id, actor=actor)
     return describe(db, job_id)
 
 

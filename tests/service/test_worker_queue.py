@@ -122,3 +122,31 @@ def test_a_crashed_solver_leaves_the_worker_standing_and_the_job_queued(settings
     job = _job(settings, job_id)
     assert job.status == "queued" and job.attempts == 1 and "killed by signal 9" in job.error
     assert worker.claim().attempt == 2  # and the worker goes on
+
+
+def test_each_transition_checks_the_state_it_leaves(settings, job_id):
+    """A claim that is not the job's current one (lost lease, cancel) can change nothing."""
+    from service.errors import Conflict
+    from service.jobs import queue
+
+    db = Database(settings.sqlalchemy_url)
+    try:
+        with db.write() as s:
+            claim = queue.claim(s, worker="a", lease_seconds=30, max_attempts=2)
+        stale = queue.Claim(claim.job_id, claim.session_id, claim.device_id, claim.attempt, "b")  # not b's job
+        with db.write() as s:
+            assert not queue.renew(s, stale, lease_seconds=30)
+            assert not queue.progress(s, stale, stage="solve", value=0.5)
+            assert not queue.requeue(s, stale) and not queue.fail(s, stale, "b's error")
+            assert queue.progress(s, claim, stage="solve", value=0.5) and queue.renew(s, claim, lease_seconds=30)
+        with db.write() as s:
+            queue.cancel(s, job_id, actor="t")
+        with db.write() as s:  # cancelled: the worker's transitions are refused, and so is a second cancel
+            assert not queue.renew(s, claim, lease_seconds=30) and not queue.fail(s, claim, "late")
+            assert queue.is_cancelled(s, job_id)
+            with pytest.raises(Conflict, match="has finished \\(cancelled\\)"):
+                queue.cancel(s, job_id, actor="t")
+        job = _job(settings, job_id)
+        assert (job.status, job.error, job.progress) == ("cancelled", "cancelled by t", 0.5)
+    finally:
+        db.dispose()
