@@ -1,3 +1,5 @@
+"""The audit room's edge: the whole trail for admins (a device's trail is served by the devices router)."""
+
 from __future__ import annotations
 
 from typing import Annotated
@@ -6,7 +8,6 @@ from fastapi import APIRouter, Query
 
 from ..auth.permissions import V1
 from ..dependencies import AppSettings, ReadDB
-from ..devices.service import get_row as get_device_row
 from . import service
 from .schemas import AuditPage
 
@@ -25,16 +26,3 @@ def audit_trail(
 ) -> AuditPage:
     """The whole trail, newest first, for admins: failed authentication has no device and is read here."""
     return service.trail(db, action=action, cursor=cursor, limit=limit or settings.page_size)
-
-
-@router.get("/devices/{device_id}/audit")
-def device_audit(
-    device_id: str,
-    db: ReadDB,
-    settings: AppSettings,
-    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
-    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
-) -> AuditPage:
-    """Who did what to this device, when and why, newest first."""
-    get_device_row(db, device_id)
-    return service.device_trail(db, device_id, cursor=cursor, limit=limit or settings.page_size)

@@ -1,3 +1,5 @@
+"""The devices room's edge: registering devices (JSON or FIF), reading them and their audit trail."""
+
 from __future__ import annotations
 
 from typing import Annotated
@@ -6,6 +8,8 @@ from fastapi import APIRouter, Query, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from ..audit import service as audit
+from ..audit.schemas import AuditPage
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
@@ -86,3 +90,16 @@ def list_devices(db: ReadDB) -> DeviceList:
 @router.get("/{device_id}", response_model=Device)
 def get_device(device_id: str, db: ReadDB) -> Response:
     return Response(service.get_row(db, device_id).document, media_type=JSON)
+
+
+@router.get("/{device_id}/audit", tags=["audit"])
+def device_audit(
+    device_id: str,
+    db: ReadDB,
+    settings: AppSettings,
+    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
+    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+) -> AuditPage:
+    """Who did what to this device, when and why, newest first."""
+    service.get_row(db, device_id)
+    return audit.device_trail(db, device_id, cursor=cursor, limit=limit or settings.page_size)

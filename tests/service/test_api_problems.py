@@ -48,6 +48,20 @@ def test_path_parameters_are_checked(pipeline):
     assert_problem(pipeline.get("/v1/devices/x/calibrations", params={"limit": 0}), 422, "limit")
 
 
-def test_no_traceback_in_any_error(server):
-    log = server.log.read_text()
-    assert "Traceback" not in log, log[-3000:]
+def test_errors_log_no_traceback(server, tech, pipeline):
+    """Refusals of every kind, made here, add no traceback to the server's log (whatever ran before)."""
+    start = server.log.stat().st_size
+    statuses = [
+        pipeline.get("/v1/nowhere").status_code,
+        pipeline.delete("/v1/devices").status_code,
+        tech.post("/v1/devices", content=b"{not json", headers={"Content-Type": "application/json"}).status_code,
+        pipeline.get("/v1/devices/x/calibrations/latest").status_code,
+        tech.put("/v1/sessions/ses_nope/recordings/0", content=b"\x93NUMPY").status_code,
+        pipeline.post("/v1/devices", json={}).status_code,
+        tech.post("/v1/jobs/job_nope/cancel").status_code,
+    ]
+    assert statuses == [404, 405, 422, 422, 404, 403, 404]
+    with server.log.open() as log:
+        log.seek(start)
+        written = log.read()
+    assert "Traceback" not in written, written[-3000:]

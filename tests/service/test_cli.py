@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 from http_helpers import device_of, start_server, stop_server
 
 from service.auth.service import TOKEN_PREFIX
@@ -52,9 +51,9 @@ def test_upload_calibrate_wait(server, tokens, pipeline, session_dir):
     assert [i["version"] for i in pipeline.get(f"/v1/devices/{device}/calibrations").json()["items"]] == [2, 1]
 
 
-@pytest.mark.parametrize("role", ["pipeline"])
-def test_upload_refused_for_a_reader(server, tokens, session_dir, role):
-    result = server.megcal("upload", str(session_dir()), "--server", server.url, "--token", tokens[role], check=False)
+def test_upload_refused_for_a_reader(server, tokens, session_dir):
+    # pipeline is the one role that reads only; technician and admin upload (test_upload_and_calibrate).
+    result = server.megcal("upload", str(session_dir()), "--server", server.url, "--token", tokens["pipeline"], check=False)
     assert result.returncode == 1 and "403" in result.stderr and "needs role technician" in result.stderr
 
 

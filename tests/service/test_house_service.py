@@ -1,0 +1,151 @@
+"""The house rules of service/, read from its source: function length, import circles, layering.
+
+Walks the AST of every file, so the rules hold for code not yet written too.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+SERVICE = ROOT / "service"
+MAX_FUNCTION_LINES = 80
+
+# The domains from the bottom up: a domain's modules import only domains below
+# it. Routers are the HTTP edge: they may import auth (the guard on every route)
+# and the uploads room (which sits above the domains it records into).
+DOMAINS = ["audit", "auth", "calibrators", "devices", "calibrations", "sessions", "jobs", "reports", "web"]
+EDGE_EXTRAS = {"auth", "uploads"}
+
+
+def _modules() -> dict[str, Path]:
+    return {".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in SERVICE.rglob("*.py")}
+
+
+def _tree(path: Path) -> ast.Module:
+    return ast.parse(path.read_text(), filename=str(path))
+
+
+def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The service modules a module imports, anywhere in it (a lazy import inside a function counts)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(_tree(path)):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package.split(".")
+            if node.level:
+                base = base[: len(base) - node.level + 1]
+                prefix = ".".join(base + ([node.module] if node.module else []))
+            else:
+                prefix = node.module or ""
+            targets = [f"{prefix}.{a.name}" for a in node.names] + [prefix]
+        else:
+            continue
+        for target in targets:
+            while target and target not in modules:
+                target = target.rpartition(".")[0]
+            if target and target != name and target != "service":
+                found.add(target)
+    return found
+
+
+def _graph() -> dict[str, set[str]]:
+    modules = _modules()
+    graph = {name: _imports(name, path, modules) for name, path in modules.items()}
+    # A package's __init__ is imported on the way to each of its modules; it is no edge of its own.
+    return {n: {t for t in ts if not (modules[t].name == "__init__.py" and n.startswith(t + "."))} for n, ts in graph.items()}
+
+
+def test_no_function_is_longer_than_80_lines():
+    long = []
+    for name, path in _modules().items():
+        for node in ast.walk(_tree(path)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                start = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                if node.end_lineno - start + 1 > MAX_FUNCTION_LINES:
+                    long.append(f"{name}.{node.name}: {node.end_lineno - start + 1} lines")
+    assert long == []
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        stack.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)):
+            return found
+    return None
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_no_import_circle_between_files():
+    assert _cycle(_graph()) is None
+
+
+def _domain(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 2 and parts[1] in DOMAINS else None
+
+
+def test_every_domain_package_is_ranked():
+    packages = {p.parent.name for p in SERVICE.glob("*/__init__.py")}
+    assert packages == set(DOMAINS)
+
+
+def test_domains_import_only_lower_domains():
+    wrong = []
+    for module, targets in _graph().items():
+        domain = _domain(module)
+        if domain is None:
+            continue
+        allowed = set(DOMAINS[: DOMAINS.index(domain) + 1])
+        edge = module.endswith(".router")
+        for target in targets:
+            other = _domain(target) or target.split(".")[1]
+            if other in DOMAINS and other not in allowed and not (edge and other in EDGE_EXTRAS):
+                wrong.append(f"{module} imports {target}")
+            if other == "uploads" and not edge:
+                wrong.append(f"{module} imports {target}: the uploads room is above the domains")
+    assert wrong == []
+
+
+def test_the_worker_imports_services_not_models():
+    models = sorted(t for t in _graph()["service.worker"] if t.endswith(".models") or t == "service.models")
+    assert models == []
+
+
+@pytest.mark.parametrize("rule", ["worker", "layering"])
+def test_the_rules_see_a_violation(rule, monkeypatch):
+    """Each rule fails on a graph that breaks it: the checks are not vacuous."""
+    graph = _graph()
+    if rule == "worker":
+        graph["service.worker"] = graph["service.worker"] | {"service.jobs.models"}
+        monkeypatch.setattr(__import__(__name__), "_graph", lambda: graph, raising=False)
+        with pytest.raises(AssertionError):
+            test_the_worker_imports_services_not_models()
+    else:
+        graph["service.audit.service"] = graph["service.audit.service"] | {"service.jobs.service"}
+        monkeypatch.setattr(__import__(__name__), "_graph", lambda: graph, raising=False)
+        with pytest.raises(AssertionError):
+            test_domains_import_only_lower_domains()
