@@ -1,5 +1,5 @@
-"""The real service for the tests: `megcal serve` as a subprocess on a free loopback
-port, with a SQLite file in a temporary directory (or a fresh PostgreSQL database
+"""The real service for the tests: the app in this process (``api``, over httpx.ASGITransport),
+or `megcal serve` as a subprocess on a free loopback port, with a SQLite file in a temporary directory (or a fresh PostgreSQL database
 when MEGCAL_TEST_DATABASE_URL is set; see databases.py) and real worker processes,
 driven over HTTP with httpx. One server serves the whole test run; tests
 keep out of each other's way by registering their own device ids.
@@ -29,6 +29,24 @@ def server(tmp_path_factory) -> Server:
         server, process = start_server(tmp_path_factory.mktemp("megcal-data"), **settings)
         yield server
         stop_server(process)
+
+
+@pytest.fixture(scope="session")
+def api(tmp_path_factory):
+    """The app in this process on a database of its own, with one key per role; see inprocess.py."""
+    from inprocess import start_api, stop_api
+
+    with fresh_database("inprocess") as url:
+        api = start_api(tmp_path_factory.mktemp("megcal-inprocess"), url)
+        yield api
+        stop_api(api)
+
+
+@pytest.fixture
+def api_tech(api):
+    client = api.client("technician")
+    yield client
+    client.close()
 
 
 @pytest.fixture

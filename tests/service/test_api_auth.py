@@ -1,4 +1,4 @@
-"""Every route against every role, generated from the one route table."""
+"""Every route against every role, generated from the one route table, in the app in this process (ASGI)."""
 
 from __future__ import annotations
 
@@ -42,9 +42,9 @@ def test_an_app_with_an_unlisted_route_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize(("method", "path", "role"), CASES, ids=[f"{m} {p} as {r}" for m, p, r in CASES])
-def test_role_boundary(server, tokens, method, path, role):
+def test_role_boundary(api, method, path, role):
     needed = ROUTE_ROLES[(method, path)].role
-    with server.client(tokens[role]) as client:
+    with api.client(role.value) as client:
         response = _call(client, method, path)
     if needed is None or role.allows(needed):
         assert response.status_code not in (401, 403) and response.status_code < 500, response.text
@@ -55,8 +55,8 @@ def test_role_boundary(server, tokens, method, path, role):
 
 
 @pytest.mark.parametrize(("method", "path"), sorted(ROUTE_ROLES), ids=[f"{m} {p}" for m, p in sorted(ROUTE_ROLES)])
-def test_without_a_token(server, method, path):
-    with server.client() as anonymous:
+def test_without_a_token(api, method, path):
+    with api.client() as anonymous:
         response = _call(anonymous, method, path)
     if ROUTE_ROLES[(method, path)].role is None:
         assert response.status_code == 200
@@ -67,8 +67,8 @@ def test_without_a_token(server, method, path):
 
 
 @pytest.mark.parametrize("header", ["Bearer mgc_not-a-real-token", "Basic dXNlcjpwYXNz", "Bearer", "mgc_token-without-scheme"])
-def test_a_bad_token_is_401(server, header):
-    with server.client() as client:
+def test_a_bad_token_is_401(api, header):
+    with api.client() as client:
         response = client.get("/v1/devices", headers={"Authorization": header})
     assert response.status_code == 401
     assert response.headers["content-type"].startswith("application/problem+json")
