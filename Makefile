@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test bench clean
+.PHONY: install run test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,15 @@ test: install
 	else \
 		echo "== no PostgreSQL (MEGCAL_TEST_DATABASE_URL unset, nothing at 127.0.0.1:5432): SQLite only"; \
 	fi
+
+# The edit loop: the engine's tests but the slow ones, and the service tests that
+# need no server process (the app in-process over ASGI, the migrations, the house rules).
+FAST_SERVICE := tests/service/test_house_service.py tests/service/test_migrations.py \
+	tests/service/test_api_auth.py tests/service/test_reupload.py
+RACE := tests/service/test_reupload.py::test_of_two_concurrent_puts_of_one_coil_exactly_one_wins
+
+test-fast: install
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -m "not slow" tests/test_*.py $(FAST_SERVICE) --deselect $(RACE)
 
 bench: install
 	$(PY) bench/solve.py
