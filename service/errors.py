@@ -1,7 +1,8 @@
-"""Every error as ``application/problem+json`` (RFC 9457).
+"""The edge of the house: every error as ``application/problem+json`` (RFC 9457).
 
-Services raise a :class:`Problem` subclass with a ``detail`` that names what
-was wrong and what was expected; the handlers here render it, and render
+Services raise a domain error (service/exceptions.py) with a ``detail`` that
+names what was wrong and what was expected; :data:`STATUS` here is the one
+mapping to HTTP, and the handlers render it, and render
 FastAPI's own errors (validation, unknown route, wrong method) the same way.
 An unexpected exception becomes a 500 whose body says nothing of the code.
 """
@@ -20,6 +21,30 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .auth.permissions import allowed_methods
 from .db import DATABASE_UNAVAILABLE
+from .exceptions import (  # re-exported: the edge and its callers name them from here too
+    BadRequest,
+    Conflict,
+    ContentTooLarge,
+    Forbidden,
+    InsufficientStorage,
+    NotFound,
+    PreconditionFailed,
+    Problem,
+    ServiceUnavailable,
+    Unauthorized,
+    Unprocessable,
+    UnsupportedMediaType,
+    invalid_body,
+    unprocessable,
+    validation_errors,
+)
+
+__all__ = [
+    "BadRequest", "Conflict", "ContentTooLarge", "Forbidden", "InsufficientStorage", "NotFound", "PreconditionFailed",
+    "Problem", "ServiceUnavailable", "Unauthorized", "Unprocessable", "UnsupportedMediaType", "invalid_body",
+    "unprocessable", "validation_errors", "STATUS", "PROBLEM_JSON", "PROBLEM_RESPONSES", "install_error_handlers",
+    "problem_response", "status_of",
+]
 
 log = logging.getLogger("megcal.errors")
 
@@ -55,70 +80,32 @@ PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-class Problem(Exception):
-    """An error the client can act on: an HTTP status and a plain detail."""
-
-    status: int = 400
-
-    def __init__(self, detail: str, *, headers: dict[str, str] | None = None, **extra: Any) -> None:
-        super().__init__(detail)
-        self.detail = detail
-        self.headers = headers
-        self.extra = extra
-
-
-class BadRequest(Problem):
-    status = 400
-
-
-class Unauthorized(Problem):
-    status = 401
-
-    def __init__(self, detail: str) -> None:
-        super().__init__(detail, headers={"WWW-Authenticate": "Bearer"})
+# The one place a domain error becomes HTTP: its status (and a header or two).
+STATUS: dict[type[Problem], int] = {
+    BadRequest: 400,
+    Unauthorized: 401,
+    Forbidden: 403,
+    NotFound: 404,
+    Conflict: 409,
+    PreconditionFailed: 412,
+    ContentTooLarge: 413,
+    UnsupportedMediaType: 415,
+    Unprocessable: 422,
+    ServiceUnavailable: 503,
+    InsufficientStorage: 507,
+}
 
 
-class Forbidden(Problem):
-    status = 403
+def status_of(problem: Problem) -> int:
+    return next((STATUS[kind] for kind in type(problem).__mro__ if kind in STATUS), 400)
 
 
-class NotFound(Problem):
-    status = 404
-
-
-class Conflict(Problem):
-    status = 409
-
-
-class PreconditionFailed(Problem):
-    status = 412
-
-
-class ContentTooLarge(Problem):
-    status = 413
-
-
-class Unprocessable(Problem):
-    status = 422
-
-
-class UnsupportedMediaType(Problem):
-    status = 415
-
-
-class ServiceUnavailable(Problem):
-    """A dependency (the database) is not answering; the client should retry after a pause."""
-
-    status = 503
-
-    def __init__(self, detail: str, *, retry_after: int = 5) -> None:
-        super().__init__(detail, headers={"Retry-After": str(retry_after)})
-
-
-class InsufficientStorage(Problem):
-    """The data directory's file system is full (RFC 4918's 507)."""
-
-    status = 507
+def _headers(problem: Problem) -> dict[str, str] | None:
+    if isinstance(problem, Unauthorized):
+        return {"WWW-Authenticate": "Bearer"}
+    if isinstance(problem, ServiceUnavailable):
+        return {"Retry-After": str(problem.retry_after)}
+    return None
 
 
 def problem_response(
@@ -131,51 +118,14 @@ def problem_response(
     return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_JSON)
 
 
-def _field(loc: tuple) -> str:
-    # ("body", "channels", 3, "normal") -> "channels[3].normal"; the body prefix says nothing.
-    parts = list(loc[1:] if loc and loc[0] == "body" and len(loc) > 1 else loc)
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
-    return out or "body"
-
-
-def _plain(error: dict) -> str:
-    kind, msg = error.get("type", ""), error.get("msg", "")
-    if kind == "missing":
-        return "is required but missing"
-    if kind == "extra_forbidden":
-        return "is not a field of this resource; unknown fields are rejected, check the spelling"
-    if kind == "json_invalid":
-        return f"the body is not valid JSON ({error.get('ctx', {}).get('error', msg)})"
-    got = error.get("input")
-    shown = repr(got) if isinstance(got, (int, float, str, bool)) and len(repr(got)) <= 60 else None
-    msg = msg.removeprefix("Value error, ")
-    return f"{msg[:1].lower()}{msg[1:]}" + (f" (got {shown})" if shown is not None else "")
-
-
-def validation_errors(errors: list[dict]) -> list[dict[str, str]]:
-    return [{"field": _field(tuple(e.get("loc", ()))), "message": _plain(e)} for e in errors]
-
-
-def invalid_body(errors: list[dict]) -> Unprocessable:
-    """A 422 for pydantic errors found after FastAPI's own validation (locations relative to the body)."""
-    return _unprocessable([{**e, "loc": ("body", *e.get("loc", ()))} for e in errors])
-
-
-def _unprocessable(errors: list[dict]) -> Unprocessable:
-    plain = validation_errors(errors)
-    return Unprocessable("; ".join(f"{e['field']}: {e['message']}" for e in plain), errors=plain)
-
-
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
-        return problem_response(exc.status, exc.detail, instance=request.url.path, headers=exc.headers, **exc.extra)
+        return problem_response(status_of(exc), exc.detail, instance=request.url.path, headers=_headers(exc), **exc.extra)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        problem = _unprocessable(list(exc.errors()))
+        problem = unprocessable(list(exc.errors()))
         return problem_response(422, problem.detail, instance=request.url.path, **problem.extra)
 
     @app.exception_handler(StarletteHTTPException)
@@ -193,7 +143,7 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
         log.warning("database unavailable on %s %s: %s", request.method, request.url.path, str(exc).splitlines()[0])
         problem = ServiceUnavailable("the database is not answering; retry in a few seconds")
-        return problem_response(problem.status, problem.detail, instance=request.url.path, headers=problem.headers)
+        return problem_response(503, problem.detail, instance=request.url.path, headers=_headers(problem))
 
     for kind in DATABASE_UNAVAILABLE:  # a lost or refused connection, a pool timeout, SQLite's lock or full disk
         app.add_exception_handler(kind, _database_unavailable)

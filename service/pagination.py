@@ -5,7 +5,7 @@ from __future__ import annotations
 import base64
 import json
 
-from .errors import BadRequest
+from .exceptions import BadRequest
 
 
 def encode_cursor(before: int) -> str:

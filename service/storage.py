@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InsufficientStorage
+from .exceptions import InsufficientStorage
 from .ids import new_id
 
 log = logging.getLogger("megcal.storage")

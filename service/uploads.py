@@ -59,7 +59,7 @@ from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
 from .calibrators.service import get_row as get_calibrator_row
 from .devices import fif as device_fif
 from .devices.service import get_row as get_device_row
-from .errors import BadRequest, Conflict, ContentTooLarge, NotFound, PreconditionFailed, Unprocessable, UnsupportedMediaType
+from .exceptions import BadRequest, Conflict, ContentTooLarge, NotFound, PreconditionFailed, Unprocessable, UnsupportedMediaType
 from .jobs import service as jobs
 from .sessions import service as sessions
 from .sessions.schemas import RecordingReceipt

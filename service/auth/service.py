@@ -13,7 +13,7 @@ from sqlalchemy import Connection, bindparam, select
 from sqlalchemy.orm import Session
 
 from ..db import utcnow
-from ..errors import Conflict, NotFound, Unauthorized, Unprocessable
+from ..exceptions import Conflict, NotFound, Unauthorized, Unprocessable
 from .models import ApiKey
 from .permissions import Role
 

@@ -22,7 +22,7 @@ from ..audit import service as audit
 from ..db import utcnow
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
-from ..errors import Conflict, NotFound, PreconditionFailed, Problem
+from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
 from ..pagination import decode_cursor, encode_cursor
 from . import repository
 from .models import CalibrationVersion
@@ -234,7 +234,7 @@ def activate(
     def refuse(problem: Problem) -> Problem:
         audit.record(
             db, actor=actor, action="calibration.activation_refused", device=device_id, subject=str(version),
-            reason=reason, details={"refused": problem.detail, "status": problem.status},
+            reason=reason, details={"refused": problem.detail, "kind": type(problem).__name__},
         )
         db.commit()
         return problem

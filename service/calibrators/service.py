@@ -7,7 +7,7 @@ from sqlalchemy.orm import Session
 from megcal_core.contract import Calibrator
 
 from ..audit import service as audit
-from ..errors import Conflict, NotFound
+from ..exceptions import Conflict, NotFound
 from .models import CalibratorRow
 
 

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from megcal_core.contract import Device
 from megcal_core.fif import device_from_info
 
-from ..errors import Unprocessable
+from ..exceptions import Unprocessable
 
 
 def device_from_file(path: Path, device_id: str, name: str) -> Device:

@@ -8,7 +8,7 @@ from sqlalchemy.orm import Session
 from megcal_core.contract import Device
 
 from ..audit import service as audit
-from ..errors import Conflict, NotFound
+from ..exceptions import Conflict, NotFound
 from .models import DeviceRow
 from .schemas import DeviceList, DeviceSummary
 

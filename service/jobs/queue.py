@@ -41,7 +41,7 @@ from megcal_core.contract import GeometryDocument
 from ..audit import service as audit
 from ..calibrations import service as calibrations
 from ..db import database_now, utcnow
-from ..errors import Conflict, NotFound
+from ..exceptions import Conflict, NotFound
 from ..sessions import service as sessions
 from ..sessions.models import SessionRow
 from .models import JobRow, JobStatus

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from ..audit import service as audit
 from ..calibrations.models import CalibrationVersion
 from ..calibrators.service import get_row as get_calibrator_row
-from ..errors import Conflict, NotFound
+from ..exceptions import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
 from . import queue

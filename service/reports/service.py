@@ -26,7 +26,7 @@ from ..calibrations.models import CalibrationVersion
 from ..calibrations.service import activation_history, status_of
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
-from ..errors import NotFound
+from ..exceptions import NotFound
 from ..sessions.models import SessionRow
 from . import plots
 from .compare import Comparison, compare, movement_summary, worst_first

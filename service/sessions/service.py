@@ -17,7 +17,7 @@ from ..audit import service as audit
 from ..calibrators.service import get_row as get_calibrator_row
 from ..db import utcnow
 from ..devices.service import get_row as get_device_row
-from ..errors import NotFound, invalid_body
+from ..exceptions import NotFound, invalid_body
 from ..ids import new_id
 from ..storage import StoredBlob
 from .models import RecordingRow, SessionRow

@@ -149,3 +149,23 @@ def test_the_rules_see_a_violation(rule, monkeypatch):
         monkeypatch.setattr(__import__(__name__), "_graph", lambda: graph, raising=False)
         with pytest.raises(AssertionError):
             test_domains_import_only_lower_domains()
+
+
+SPEAKS_NO_HTTP = ("service.py", "repository.py", "queue.py", "models.py")
+
+
+def _http_imports(path: Path) -> list[str]:
+    found = []
+    for node in ast.walk(_tree(path)):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+            [("." * node.level) + (node.module or "")] if isinstance(node, ast.ImportFrom) else []
+        )
+        found += [n for n in names if n.split(".")[0] in ("fastapi", "starlette") or n.lstrip(".") == "errors"]
+    return found
+
+
+def test_domain_services_and_the_worker_speak_no_http():
+    """They raise domain errors (service/exceptions.py); only the edge (errors.py, routers) knows HTTP."""
+    paths = [p for p in SERVICE.glob("*/*.py") if p.name in SPEAKS_NO_HTTP] + [SERVICE / "worker.py"]
+    assert len(paths) > 10
+    assert {str(p.relative_to(ROOT)): _http_imports(p) for p in paths if _http_imports(p)} == {}
