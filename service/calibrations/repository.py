@@ -55,11 +55,11 @@ def activations(db: Session, device_id: str) -> list[ActivationRow]:
     ))
 
 
-def last_activation_until(db: Session, device_id: str, at: datetime) -> ActivationRow | None:
-    """The newest activation of the device made at or before ``at``."""
-    return db.scalar(
-        select(ActivationRow)
+def last_activation_until(db: Session | Connection, device_id: str, at: datetime):
+    """The newest activation of the device made at or before ``at`` (its row's columns), or None."""
+    return db.execute(
+        select(ActivationRow.version, ActivationRow.activated_at)
         .where(ActivationRow.device_id == device_id, ActivationRow.activated_at <= at)
         .order_by(ActivationRow.activated_at.desc(), ActivationRow.id.desc())
         .limit(1)
-    )
+    ).first()

@@ -1,8 +1,11 @@
+"""The calibrations room's edge: versions, the active one (now or at a time), activation, fine-calibration files."""
+
 from __future__ import annotations
 
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
+from pydantic import AwareDatetime
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
@@ -45,10 +48,18 @@ def list_calibrations(
 
 
 @router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
-async def get_active_calibration(device_id: str, request: Request, db: Db) -> Response:
+async def get_active_calibration(
+    device_id: str,
+    request: Request,
+    db: Db,
+    at: Annotated[
+        AwareDatetime | None,
+        Query(description="The version that was active at this time (ISO 8601 with its time zone), not the one now."),
+    ] = None,
+) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
     with db.engine.connect() as connection:
-        representation = service.active(connection, device_id)
+        representation = service.active(connection, device_id) if at is None else service.active_then(connection, device_id, at)
     return _conditional(request, representation)
 
 

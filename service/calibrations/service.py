@@ -127,11 +127,11 @@ def activation_history(db: Session, device_id: str) -> list[ActivationRecord]:
     ]
 
 
-def active_at(db: Session, device_id: str, at: datetime) -> int | None:
+def active_at(db: Session | Connection, device_id: str, at: datetime) -> int | None:
     """The version that was active at time ``at`` (timezone-aware), or None if none was yet."""
     if at.tzinfo is None:
         raise ValueError("active_at needs a timezone-aware time")
-    get_device_row(db, device_id)
+    _require_device(db, device_id)
     row = repository.last_activation_until(db, device_id, at)
     return None if row is None else row.version
 
@@ -151,6 +151,14 @@ def active(db: Session | Connection, device_id: str) -> Representation:
         _require_device(db, device_id)
         raise NotFound(f"device {device_id!r} has no active calibration yet")
     return _representation(row.version, "active", row.document, row.document_sha256)
+
+
+def active_then(db: Session | Connection, device_id: str, at: datetime) -> Representation:
+    """The representation of the version that was active at ``at`` (its status is the one it has now)."""
+    version = active_at(db, device_id, at)
+    if version is None:
+        raise NotFound(f"device {device_id!r} had no active calibration at {at.isoformat()}")
+    return one_version(db, device_id, version)
 
 
 def one_version(db: Session | Connection, device_id: str, version: int) -> Representation:

@@ -124,3 +124,38 @@ def test_active_at_reads_the_upgraded_history(release_database):
             assert (last.version, last.by, last.reason, last.replaced) == (2, "test", "after the upgrade", 1)
     finally:
         database.dispose()
+
+
+def test_get_active_at_a_time_over_http(release_database, tmp_path):
+    """GET .../calibrations/active?at= on the upgraded database, in this process over ASGI."""
+    import asyncio
+
+    from inprocess import InProcessClient
+
+    from service.app import create_app
+    from service.auth.permissions import Role
+    from service.auth.service import create_key
+    from service.settings import Settings
+
+    run_migrations(release_database)
+    app = create_app(Settings(data_dir=tmp_path, database_url=release_database))
+    loop = asyncio.new_event_loop()
+    try:
+        with app.state.db.write() as db:
+            token = create_key(db, name="reader", role=Role.pipeline)
+        with app.state.db.read() as db:
+            first, second, third, rollback = activation_history(db, "helmet-a")
+        url = "/v1/devices/helmet-a/calibrations/active"
+        with InProcessClient(app, loop, token) as client:
+            now = client.get(url)
+            then = client.get(url, params={"at": (rollback.at - timedelta(microseconds=1)).isoformat()})
+            assert (now.json()["version"], then.json()["version"]) == (1, 3)
+            assert then.json()["status"] == "candidate"  # v3 as it is now: no longer active
+            assert then.content == client.get("/v1/devices/helmet-a/calibrations/3").content
+            early = client.get(url, params={"at": (first.at - timedelta(seconds=1)).isoformat()})
+            assert early.status_code == 404 and "had no active calibration at" in early.json()["detail"]
+            naive = client.get(url, params={"at": "2026-12-15T00:00:00"})
+            assert naive.status_code == 422 and "at" in naive.json()["detail"]
+    finally:
+        app.state.db.dispose()
+        loop.close()
