@@ -526,12 +526,11 @@ def _landed(store: BlobStore) -> Iterator[list[StoredBlob]]:
         raise
 
 
-async def _record_and_clean(db, store: BlobStore, targets, blobs, rule: Replacement, actor: str) -> list[Landed]:
-    landed = await run_in_threadpool(record, db, targets, blobs, rule, actor=actor)
+def _delete_replaced(store: BlobStore, landed: list[Landed]) -> None:
+    """After the commit, and outside _landed: the blobs just recorded must survive a failure here."""
     for outcome in landed:
         if outcome.replaced is not None:
             store.delete(outcome.replaced)
-    return landed
 
 
 @contextmanager
@@ -568,8 +567,9 @@ async def put_recording(
             with _spooled(path):
                 blobs.append(await run_in_threadpool(convert_one, path, fif_target, coil, store))
             source = {"format": "fif", "source_bytes": size, "source_sha256": sha256}
-        [landed] = await _record_and_clean(db, store, [target], blobs, rule, actor)
-    return landed, source
+        landed = await run_in_threadpool(record, db, [target], blobs, rule, actor=actor)
+    _delete_replaced(store, landed)
+    return landed[0], source
 
 
 async def put_session_file(
@@ -590,7 +590,8 @@ async def put_session_file(
         with _spooled(path):
             await run_in_threadpool(convert_split, path, target, trigger, store, blobs)
         targets = [UploadTarget(session_id, target.device.id, k, len(target.device.channels)) for k in range(len(blobs))]
-        landed = await _record_and_clean(db, store, targets, blobs, rule, actor)
+        landed = await run_in_threadpool(record, db, targets, blobs, rule, actor=actor)
+    _delete_replaced(store, landed)
     return {
         "session": session_id,
         "trigger": trigger,

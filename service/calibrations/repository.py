@@ -8,10 +8,52 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import Connection, func, select
+from sqlalchemy import Connection, and_, bindparam, func, select
 from sqlalchemy.orm import Session
 
+from ..devices.models import DeviceRow
 from .models import ActivationRow, CalibrationVersion
+
+# Built once: the pipelines' hot path should not pay for building the statement.
+_ACTIVE_VERSION = (
+    select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
+    .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
+    .where(DeviceRow.id == bindparam("device_id"))
+)
+
+
+def active_version(db: Session | Connection, device_id: str):
+    """The active version's number, document bytes and their hash, or None: one indexed query."""
+    return db.execute(_ACTIVE_VERSION, {"device_id": device_id}).first()
+
+
+def version_with_pointer(db: Session | Connection, device_id: str, version: int):
+    """A version's document, hash and gate verdict, with the device's active version; or None."""
+    return db.execute(
+        select(
+            CalibrationVersion.document,
+            CalibrationVersion.document_sha256,
+            CalibrationVersion.passed,
+            DeviceRow.active_version,
+        )
+        .join(DeviceRow, DeviceRow.id == CalibrationVersion.device_id)
+        .where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
+    ).first()
+
+
+def versions_before(db: Session, device_id: str, before: int | None, limit: int):
+    """Up to ``limit`` versions' listing columns, newest first, older than ``before`` if given."""
+    query = select(
+        CalibrationVersion.version,
+        CalibrationVersion.session_id,
+        CalibrationVersion.job_id,
+        CalibrationVersion.passed,
+        CalibrationVersion.reasons,
+        CalibrationVersion.created_at,
+    ).where(CalibrationVersion.device_id == device_id)
+    if before is not None:
+        query = query.where(CalibrationVersion.version < before)
+    return db.execute(query.order_by(CalibrationVersion.version.desc()).limit(limit)).all()
 
 
 def version_row(db: Session, device_id: str, version: int) -> CalibrationVersion | None:

@@ -1,4 +1,8 @@
-"""Calibration versions: creating them, serving them, moving the active pointer.
+"""The calibrations room's service: creating versions, serving them, moving the active pointer.
+
+Every move of the pointer is a row of the activations table (who, when, why,
+replacing which) as well as an audit record; the history and "which version
+was active at time t" are read from that table.
 
 A version is served as its geometry document with ``version`` and ``status``
 in front. The document's bytes are stored once, when the version is made, so
@@ -13,7 +17,7 @@ import hashlib
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import Connection, and_, bindparam, select
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
@@ -22,6 +26,7 @@ from ..audit import service as audit
 from ..db import utcnow
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
+from ..devices.service import require as require_device
 from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
 from ..pagination import decode_cursor, encode_cursor
 from . import repository
@@ -131,24 +136,16 @@ def active_at(db: Session | Connection, device_id: str, at: datetime) -> int | N
     """The version that was active at time ``at`` (timezone-aware), or None if none was yet."""
     if at.tzinfo is None:
         raise ValueError("active_at needs a timezone-aware time")
-    _require_device(db, device_id)
+    require_device(db, device_id)
     row = repository.last_activation_until(db, device_id, at)
     return None if row is None else row.version
 
 
-# Built once: the pipelines' hot path should not pay for building the statement.
-_ACTIVE_VERSION = (
-    select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
-    .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
-    .where(DeviceRow.id == bindparam("device_id"))
-)
-
-
 def active(db: Session | Connection, device_id: str) -> Representation:
     """The active version's representation: the pipelines' hot path, one indexed query."""
-    row = db.execute(_ACTIVE_VERSION, {"device_id": device_id}).first()
+    row = repository.active_version(db, device_id)
     if row is None:
-        _require_device(db, device_id)
+        require_device(db, device_id)
         raise NotFound(f"device {device_id!r} has no active calibration yet")
     return _representation(row.version, "active", row.document, row.document_sha256)
 
@@ -162,29 +159,15 @@ def active_then(db: Session | Connection, device_id: str, at: datetime) -> Repre
 
 
 def one_version(db: Session | Connection, device_id: str, version: int) -> Representation:
-    row = db.execute(
-        select(
-            CalibrationVersion.document,
-            CalibrationVersion.document_sha256,
-            CalibrationVersion.passed,
-            DeviceRow.active_version,
-        )
-        .join(DeviceRow, DeviceRow.id == CalibrationVersion.device_id)
-        .where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
-    ).first()
+    row = repository.version_with_pointer(db, device_id, version)
     if row is None:
         raise _no_version(db, device_id, version)
     status = status_of(active=row.active_version == version, passed=row.passed)
     return _representation(version, status, row.document, row.document_sha256)
 
 
-def _require_device(db: Session | Connection, device_id: str) -> None:
-    if db.scalar(select(DeviceRow.id).where(DeviceRow.id == device_id)) is None:
-        raise NotFound(f"no device {device_id!r} is registered")
-
-
 def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFound:
-    _require_device(db, device_id)
+    require_device(db, device_id)
     newest = repository.newest_version(db, device_id)
     have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
@@ -193,18 +176,7 @@ def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFo
 def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> CalibrationPage:
     """Versions newest first, ``limit`` per page."""
     device = get_device_row(db, device_id)
-    before = decode_cursor(cursor)
-    query = select(
-        CalibrationVersion.version,
-        CalibrationVersion.session_id,
-        CalibrationVersion.job_id,
-        CalibrationVersion.passed,
-        CalibrationVersion.reasons,
-        CalibrationVersion.created_at,
-    ).where(CalibrationVersion.device_id == device_id)
-    if before is not None:
-        query = query.where(CalibrationVersion.version < before)
-    rows = db.execute(query.order_by(CalibrationVersion.version.desc()).limit(limit + 1)).all()
+    rows = repository.versions_before(db, device_id, decode_cursor(cursor), limit + 1)
     items = [
         CalibrationItem(
             version=r.version,

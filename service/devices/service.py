@@ -1,8 +1,8 @@
-"""Registering and reading devices."""
+"""The devices room's service: registering and reading devices."""
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import Device
@@ -41,6 +41,12 @@ def get_row(db: Session, device_id: str, *, for_update: bool = False) -> DeviceR
     if row is None:
         raise NotFound(f"no device {device_id!r} is registered")
     return row
+
+
+def require(db: Session | Connection, device_id: str) -> None:
+    """Raise NotFound unless the device is registered (one indexed read; works on a bare connection too)."""
+    if db.scalar(select(DeviceRow.id).where(DeviceRow.id == device_id)) is None:
+        raise NotFound(f"no device {device_id!r} is registered")
 
 
 def list_devices(db: Session) -> DeviceList:

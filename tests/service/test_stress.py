@@ -58,7 +58,7 @@ def test_racing_activations_one_wins_one_412_both_audited(server, tokens, tech, 
     activated = [a for a in trail if a["action"] == "calibration.activated"]
     refused = [a for a in trail if a["action"] == "calibration.activation_refused"]
     assert len(activated) == ROUNDS and len(refused) == ROUNDS
-    assert all(a["details"]["status"] == 412 for a in refused)
+    assert all(a["details"]["kind"] == "PreconditionFailed" for a in refused)  # the 412s
 
 
 @pytest.mark.postgres
