@@ -39,10 +39,13 @@ test: install
 # need no server process (the app in-process over ASGI, the migrations, the house rules).
 FAST_SERVICE := tests/service/test_house_service.py tests/service/test_migrations.py \
 	tests/service/test_api_auth.py tests/service/test_reupload.py
-RACE := tests/service/test_reupload.py::test_of_two_concurrent_puts_of_one_coil_exactly_one_wins
+# Left to make test: the race needs the real server; the point-model comparison is the
+# heaviest engine test not marked slow (over half the target's time on its own).
+FAST_SKIP := --deselect tests/service/test_reupload.py::test_of_two_concurrent_puts_of_one_coil_exactly_one_wins \
+	--deselect tests/test_mne_sensors.py::test_a_point_model_of_the_same_data_does_measurably_worse
 
 test-fast: install
-	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -m "not slow" tests/test_*.py $(FAST_SERVICE) --deselect $(RACE)
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -m "not slow" tests/test_*.py $(FAST_SERVICE) $(FAST_SKIP)
 
 bench: install
 	$(PY) bench/solve.py
