@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test bench clean
+.PHONY: install run test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,18 @@ test: install
 	else \
 		echo "== no PostgreSQL (MEGCAL_TEST_DATABASE_URL unset, nothing at 127.0.0.1:5432): SQLite only"; \
 	fi
+
+# The edit loop: the engine's tests but the slow ones, and the service tests that
+# need no server process (the app in-process over ASGI, the migrations, the house rules).
+FAST_SERVICE := tests/service/test_house_service.py tests/service/test_migrations.py \
+	tests/service/test_api_auth.py tests/service/test_reupload.py
+# Left to make test: the race needs the real server; the point-model comparison is the
+# heaviest engine test not marked slow (over half the target's time on its own).
+FAST_SKIP := --deselect tests/service/test_reupload.py::test_of_two_concurrent_puts_of_one_coil_exactly_one_wins \
+	--deselect tests/test_mne_sensors.py::test_a_point_model_of_the_same_data_does_measurably_worse
+
+test-fast: install
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -m "not slow" tests/test_*.py $(FAST_SERVICE) $(FAST_SKIP)
 
 bench: install
 	$(PY) bench/solve.py

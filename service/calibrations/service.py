@@ -1,4 +1,8 @@
-"""Calibration versions: creating them, serving them, moving the active pointer.
+"""The calibrations room's service: creating versions, serving them, moving the active pointer.
+
+Every move of the pointer is a row of the activations table (who, when, why,
+replacing which) as well as an audit record; the history and "which version
+was active at time t" are read from that table.
 
 A version is served as its geometry document with ``version`` and ``status``
 in front. The document's bytes are stored once, when the version is made, so
@@ -11,21 +15,26 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from datetime import datetime
 
-from sqlalchemy import Connection, and_, bindparam, func, select
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
 
 from ..audit import service as audit
+from ..db import utcnow
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
-from ..errors import Conflict, NotFound, PreconditionFailed, Problem
+from ..devices.service import require as require_device
+from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
 from ..pagination import decode_cursor, encode_cursor
+from . import repository
 from .models import CalibrationVersion
 from .schemas import Activation, CalibrationItem, CalibrationPage, Status
 
 NOT_AUTO_ACTIVATED = "the session was registered with activate=false"
+AUTOMATIC = "automatic: every quality gate passed and the session asked for activation"
 
 
 @dataclass(frozen=True)
@@ -59,11 +68,7 @@ def create_version(
     commits.
     """
     device = get_device_row(db, device_id, for_update=True)
-    existing = db.scalar(
-        select(CalibrationVersion.version).where(
-            CalibrationVersion.device_id == device_id, CalibrationVersion.session_id == session_id
-        )
-    )
+    existing = repository.version_of_session(db, device_id, session_id)
     if existing is not None:
         return existing, False
     passed = document.passed
@@ -71,7 +76,7 @@ def create_version(
     if not activate:
         reasons.append(NOT_AUTO_ACTIVATED)
     body = document.model_dump_json().encode()
-    version = (db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id)) or 0) + 1
+    version = (repository.newest_version(db, device_id) or 0) + 1
     db.add(
         CalibrationVersion(
             device_id=device_id,
@@ -90,57 +95,80 @@ def create_version(
         details={"session": session_id, "job": job_id, "passed": passed, "reasons": reasons},
     )
     if activate and passed:
-        previous, device.active_version = device.active_version, version
-        audit.record(
-            db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
-            reason="automatic: every quality gate passed and the session asked for activation",
-            details={"previous": previous},
-        )
+        _move_pointer(db, device, version, actor=actor, reason=AUTOMATIC)
     return version, True
 
 
-# Built once: the pipelines' hot path should not pay for building the statement.
-_ACTIVE_VERSION = (
-    select(CalibrationVersion.version, CalibrationVersion.document, CalibrationVersion.document_sha256)
-    .join(DeviceRow, and_(DeviceRow.id == CalibrationVersion.device_id, DeviceRow.active_version == CalibrationVersion.version))
-    .where(DeviceRow.id == bindparam("device_id"))
-)
+def _move_pointer(db: Session, device: DeviceRow, version: int, *, actor: str, reason: str) -> int | None:
+    """Make ``version`` active: the pointer, the activations row and the audit record; returns the replaced version."""
+    previous, device.active_version = device.active_version, version
+    repository.add_activation(
+        db, device_id=device.id, version=version, by=actor, reason=reason, replaced=previous, at=utcnow()
+    )
+    audit.record(
+        db, actor=actor, action="calibration.activated", device=device.id, subject=str(version),
+        reason=reason, details={"previous": previous},
+    )
+    return previous
+
+
+@dataclass(frozen=True)
+class ActivationRecord:
+    """One move of the active pointer, as the history reads it."""
+
+    version: int
+    at: datetime
+    by: str
+    reason: str | None
+    replaced: int | None
+
+
+def activation_history(db: Session, device_id: str) -> list[ActivationRecord]:
+    """Every activation of the device's versions, oldest first; raises NotFound for an unknown device."""
+    get_device_row(db, device_id)
+    return [
+        ActivationRecord(r.version, r.activated_at, r.activated_by, r.reason, r.replaced_version)
+        for r in repository.activations(db, device_id)
+    ]
+
+
+def active_at(db: Session | Connection, device_id: str, at: datetime) -> int | None:
+    """The version that was active at time ``at`` (timezone-aware), or None if none was yet."""
+    if at.tzinfo is None:
+        raise ValueError("active_at needs a timezone-aware time")
+    require_device(db, device_id)
+    row = repository.last_activation_until(db, device_id, at)
+    return None if row is None else row.version
 
 
 def active(db: Session | Connection, device_id: str) -> Representation:
     """The active version's representation: the pipelines' hot path, one indexed query."""
-    row = db.execute(_ACTIVE_VERSION, {"device_id": device_id}).first()
+    row = repository.active_version(db, device_id)
     if row is None:
-        _require_device(db, device_id)
+        require_device(db, device_id)
         raise NotFound(f"device {device_id!r} has no active calibration yet")
     return _representation(row.version, "active", row.document, row.document_sha256)
 
 
+def active_then(db: Session | Connection, device_id: str, at: datetime) -> Representation:
+    """The representation of the version that was active at ``at`` (its status is the one it has now)."""
+    version = active_at(db, device_id, at)
+    if version is None:
+        raise NotFound(f"device {device_id!r} had no active calibration at {at.isoformat()}")
+    return one_version(db, device_id, version)
+
+
 def one_version(db: Session | Connection, device_id: str, version: int) -> Representation:
-    row = db.execute(
-        select(
-            CalibrationVersion.document,
-            CalibrationVersion.document_sha256,
-            CalibrationVersion.passed,
-            DeviceRow.active_version,
-        )
-        .join(DeviceRow, DeviceRow.id == CalibrationVersion.device_id)
-        .where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
-    ).first()
+    row = repository.version_with_pointer(db, device_id, version)
     if row is None:
         raise _no_version(db, device_id, version)
     status = status_of(active=row.active_version == version, passed=row.passed)
     return _representation(version, status, row.document, row.document_sha256)
 
 
-def _require_device(db: Session | Connection, device_id: str) -> None:
-    if db.scalar(select(DeviceRow.id).where(DeviceRow.id == device_id)) is None:
-        raise NotFound(f"no device {device_id!r} is registered")
-
-
 def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFound:
-    _require_device(db, device_id)
-    newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+    require_device(db, device_id)
+    newest = repository.newest_version(db, device_id)
     have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
 
@@ -148,18 +176,7 @@ def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFo
 def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> CalibrationPage:
     """Versions newest first, ``limit`` per page."""
     device = get_device_row(db, device_id)
-    before = decode_cursor(cursor)
-    query = select(
-        CalibrationVersion.version,
-        CalibrationVersion.session_id,
-        CalibrationVersion.job_id,
-        CalibrationVersion.passed,
-        CalibrationVersion.reasons,
-        CalibrationVersion.created_at,
-    ).where(CalibrationVersion.device_id == device_id)
-    if before is not None:
-        query = query.where(CalibrationVersion.version < before)
-    rows = db.execute(query.order_by(CalibrationVersion.version.desc()).limit(limit + 1)).all()
+    rows = repository.versions_before(db, device_id, decode_cursor(cursor), limit + 1)
     items = [
         CalibrationItem(
             version=r.version,
@@ -197,24 +214,17 @@ def activate(
     def refuse(problem: Problem) -> Problem:
         audit.record(
             db, actor=actor, action="calibration.activation_refused", device=device_id, subject=str(version),
-            reason=reason, details={"refused": problem.detail, "status": problem.status},
+            reason=reason, details={"refused": problem.detail, "kind": type(problem).__name__},
         )
         db.commit()
         return problem
 
-    target = db.scalar(
-        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
-    )
+    target = repository.version_row(db, device_id, version)
     if target is None:
         raise refuse(_no_version(db, device_id, version))
     current_etag = None
     if device.active_version is not None:
-        current_sha = db.scalar(
-            select(CalibrationVersion.document_sha256).where(
-                CalibrationVersion.device_id == device_id, CalibrationVersion.version == device.active_version
-            )
-        )
-        current_etag = _etag(current_sha, "active")
+        current_etag = _etag(repository.document_sha256(db, device_id, device.active_version), "active")
     if if_match is not None and not _if_match(if_match, current_etag):
         now = f"version {device.active_version} is active, ETag {current_etag}" if current_etag else "no version is active"
         raise refuse(
@@ -225,11 +235,7 @@ def activate(
         )
     if device.active_version == version:
         raise refuse(Conflict(f"version {version} of device {device_id!r} is active already"))
-    previous, device.active_version = device.active_version, version
-    audit.record(
-        db, actor=actor, action="calibration.activated", device=device_id, subject=str(version),
-        reason=reason, details={"previous": previous},
-    )
+    previous = _move_pointer(db, device, version, actor=actor, reason=reason)
     db.commit()
     activation = Activation(device=device_id, version=version, previous=previous, status="active")
     return activation, _etag(target.document_sha256, "active")
