@@ -19,6 +19,7 @@ import json
 import os
 import re
 import tempfile
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -118,6 +119,13 @@ class Client:
         return fname
 
 
+class GeometryMismatch(ValueError):
+    """:func:`apply_to_info` refused: the geometry does not look like the Info's device.
+
+    The message names what was found; ``force=True`` applies it anyway, with a warning.
+    """
+
+
 @dataclass
 class ApplyReport:
     """What :func:`apply_to_info` and :func:`apply_to_raw` did.
@@ -130,6 +138,9 @@ class ApplyReport:
         MEG channels of ``info`` the geometry does not have (left as they were).
     missing_in_info : list of str
         Geometry channels ``info`` does not have.
+    problems : list of str
+        Why the geometry did not look like the Info's device (empty unless
+        ``force=True`` overrode them).
     gains : dict
         With :func:`apply_to_raw`: the gain each channel's data was divided by.
     """
@@ -137,11 +148,29 @@ class ApplyReport:
     matched: list[str] = field(default_factory=list)
     missing_in_geometry: list[str] = field(default_factory=list)
     missing_in_info: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
     gains: dict[str, float] = field(default_factory=dict)
 
 
-def apply_to_info(info, geometry: dict) -> ApplyReport:
+# MNE's FIFFV_COIL_POINT_MAGNETOMETER: what a geometry channel without coil_type is.
+POINT_MAGNETOMETER = 1
+# MNE's magnetometer coil types (mne.io.constants.FIFF.FIFFV_COIL_*), which a point
+# magnetometer stands for: point, Vectorview T1-T3, Magnes, QuSpin, FieldLine, Kernel.
+MAGNETOMETER_COILS = frozenset({1, 3022, 3023, 3024, 4001, 8001, 8002, 8101, 8201})
+
+
+def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool = False) -> ApplyReport:
     """Write the calibrated positions and frames into ``info["chs"][i]["loc"]``, in place.
+
+    Before writing anything it checks that the geometry is this Info's
+    device, and refuses (:class:`GeometryMismatch`, naming what it found) when
+
+    - a matched channel's coil type differs (a geometry channel without
+      ``coil_type`` is a point magnetometer, which agrees only with an Info
+      magnetometer);
+    - ``info["device_info"]["serial"]`` is set and is not the geometry's
+      ``device`` id;
+    - fewer than ``min_match`` of the Info's MEG channels are in the geometry.
 
     Parameters
     ----------
@@ -149,6 +178,11 @@ def apply_to_info(info, geometry: dict) -> ApplyReport:
         Its channels are in MNE's device frame, as the geometry is.
     geometry : dict
         As :meth:`Client.active_geometry` returns it.
+    min_match : float
+        The least share (0..1) of the Info's MEG channels the geometry must have.
+    force : bool
+        Apply despite the problems above, with a :class:`UserWarning` naming
+        them; they are also kept in ``report.problems``.
 
     Returns
     -------
@@ -166,12 +200,30 @@ def apply_to_info(info, geometry: dict) -> ApplyReport:
     to float32 (about 1e-8 m), so keep the geometry document, not a saved
     file, as the reference.
     """
+    if not 0 <= min_match <= 1:
+        raise ValueError(f"min_match is a share of channels, between 0 and 1; got {min_match!r}")
+    by_name = {ch["name"].replace(" ", ""): ch for ch in geometry["channels"]}
+    report, pairs = _match(info, by_name)
+    report.problems = _mismatches(info, geometry, pairs, report, min_match)
+    if report.problems and not force:
+        raise GeometryMismatch(
+            "this geometry does not look like the Info's device, so nothing was written: "
+            + "; ".join(report.problems) + ". Pass force=True to apply it anyway."
+        )
+    if report.problems:
+        warnings.warn("applying a geometry that does not look like the Info's device (force=True): "
+                      + "; ".join(report.problems), UserWarning, stacklevel=2)
+    for ch, cal in pairs:
+        ch["loc"] = _calibrated_loc(np.array(ch["loc"], dtype=np.float64), cal)
+    return report
+
+
+def _match(info, by_name: dict) -> tuple[ApplyReport, list]:
+    """Pair the Info's channels with the geometry's by name, spaces ignored."""
     import mne
 
-    by_name = {ch["name"].replace(" ", ""): ch for ch in geometry["channels"]}
     meg = set(mne.pick_types(info, meg=True, ref_meg=False, exclude=()).tolist())
-    report = ApplyReport()
-    seen = set()
+    report, pairs, seen = ApplyReport(), [], set()
     for i, ch in enumerate(info["chs"]):
         key = ch["ch_name"].replace(" ", "")
         cal = by_name.get(key)
@@ -180,24 +232,58 @@ def apply_to_info(info, geometry: dict) -> ApplyReport:
                 report.missing_in_geometry.append(ch["ch_name"])
             continue
         seen.add(key)
-        loc = np.array(ch["loc"], dtype=np.float64)
-        ez = _unit(cal["normal"])
-        if cal.get("ex") is not None and cal.get("ey") is not None:
-            ex, ey = _unit(cal["ex"]), _unit(cal["ey"])
-        elif _is_frame(loc[3:12]):
-            R = _rotation_between(_unit(loc[9:12]), ez)
-            ex, ey = R @ loc[3:6], R @ loc[6:9]
-        else:  # no frame in info (e.g. NaN from mne.create_info): any frame about the normal
-            ex = _unit(np.cross(np.eye(3)[np.argmin(np.abs(ez))], ez))
-            ey = np.cross(ez, ex)
-        loc[:3], loc[3:6], loc[6:9], loc[9:12] = cal["position"], ex, ey, ez
-        ch["loc"] = loc
+        pairs.append((ch, cal))
         report.matched.append(ch["ch_name"])
-    report.missing_in_info = [c["name"] for c in geometry["channels"] if c["name"].replace(" ", "") not in seen]
-    return report
+    report.missing_in_info = [c["name"] for key, c in by_name.items() if key not in seen]
+    return report, pairs
 
 
-def apply_to_raw(raw, geometry: dict) -> ApplyReport:
+def _mismatches(info, geometry: dict, pairs: list, report: ApplyReport, min_match: float) -> list[str]:
+    """Why ``geometry`` is not this Info's device, one plain sentence each."""
+    import mne
+
+    problems = []
+    wrong = [f"{ch['ch_name']} is coil type {int(ch['coil_type'])} in the Info but "
+             f"{cal.get('coil_type') or f'{POINT_MAGNETOMETER} (a point magnetometer)'} in the geometry"
+             for ch, cal in pairs if not _same_coil(ch, cal)]
+    if wrong:
+        problems.append(f"{len(wrong)} of {len(pairs)} matched channels disagree on coil type ("
+                        + ", ".join(wrong[:3]) + (", ..." if len(wrong) > 3 else "") + ")")
+    serial = str((info.get("device_info") or {}).get("serial") or "")
+    if serial and serial != geometry.get("device"):
+        problems.append(f"the Info says it was recorded on device {serial!r}, the geometry is of {geometry.get('device')!r}")
+    n_meg = len(mne.pick_types(info, meg=True, ref_meg=False, exclude=()))
+    n_matched = n_meg - len(report.missing_in_geometry)
+    if n_meg and n_matched < min_match * n_meg:
+        problems.append(f"only {n_matched} of the Info's {n_meg} MEG channels are in the geometry "
+                        f"(at least {min_match:.0%} needed); the Info has e.g. {report.missing_in_geometry[0]!r}"
+                        + (f", the geometry {report.missing_in_info[0]!r}" if report.missing_in_info else ""))
+    return problems
+
+
+def _same_coil(ch: dict, cal: dict) -> bool:
+    """Whether an Info channel and a geometry channel are the same kind of sensor."""
+    if cal.get("coil_type") is not None:
+        return int(ch["coil_type"]) == int(cal["coil_type"])
+    return int(ch["coil_type"]) in MAGNETOMETER_COILS  # no coil_type: a point magnetometer
+
+
+def _calibrated_loc(loc: np.ndarray, cal: dict) -> np.ndarray:
+    """``loc`` with the calibrated position and frame of one channel."""
+    ez = _unit(cal["normal"])
+    if cal.get("ex") is not None and cal.get("ey") is not None:
+        ex, ey = _unit(cal["ex"]), _unit(cal["ey"])
+    elif _is_frame(loc[3:12]):
+        R = _rotation_between(_unit(loc[9:12]), ez)
+        ex, ey = R @ loc[3:6], R @ loc[6:9]
+    else:  # no frame in info (e.g. NaN from mne.create_info): any frame about the normal
+        ex = _unit(np.cross(np.eye(3)[np.argmin(np.abs(ez))], ez))
+        ey = np.cross(ez, ex)
+    loc[:3], loc[3:6], loc[6:9], loc[9:12] = cal["position"], ex, ey, ez
+    return loc
+
+
+def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = False) -> ApplyReport:
     """Apply the geometry to ``raw.info`` and correct every matched channel's gain, in place.
 
     Parameters
@@ -207,6 +293,8 @@ def apply_to_raw(raw, geometry: dict) -> ApplyReport:
         idempotent.
     geometry : dict
         As :meth:`Client.active_geometry` returns it.
+    min_match, force
+        As for :func:`apply_to_info`, which refuses a geometry of another device.
 
     Returns
     -------
@@ -225,7 +313,7 @@ def apply_to_raw(raw, geometry: dict) -> ApplyReport:
     """
     if not raw.preload:
         raise ValueError("apply_to_raw needs loaded data: raw.load_data() first")
-    report = apply_to_info(raw.info, geometry)
+    report = apply_to_info(raw.info, geometry, min_match=min_match, force=force)
     gains = {c["name"].replace(" ", ""): float(c["gain"]) for c in geometry["channels"]}
     picks = [raw.ch_names.index(n) for n in report.matched]
     g = np.array([gains[raw.ch_names[p].replace(" ", "")] for p in picks])
