@@ -11,7 +11,6 @@ into the helmet. Gates then judge the whole version.
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
 from pydantic import BaseModel, ConfigDict, Field
 
 from .contract import Gate
@@ -155,7 +154,9 @@ def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: Quality
     """Channels the fitted model does not explain, by their chi2 over the coils."""
     dof = np.maximum(int(coil_mask.sum()) - np.asarray(n_params), 1)
     chi2 = np.sum(np.asarray(residual)[:, coil_mask] ** 2, axis=1)
-    limit = scipy.stats.chi2.isf(limits.misfit_probability, dof)
+    from scipy import stats  # here, not at the top: scipy.stats alone costs ~0.4 s of every start-up
+
+    limit = stats.chi2.isf(limits.misfit_probability, dof)
     return {
         int(i): f"poor_fit: chi2 {chi2[i]:.0f} over {dof[i]} degrees of freedom, above {limit[i]:.0f}"
         for i in np.flatnonzero(channel_mask & (chi2 > limit))

@@ -1,7 +1,10 @@
 """The ``megcal`` command line.
 
 Each subcommand is one ``_add_<name>`` function that registers its parser
-and points it at its handler; :func:`build_parser` lists them.
+and points it at its handler; :func:`build_parser` lists them. Everything
+heavy (the service, mne, matplotlib, pydantic-settings) is imported inside
+the handler that uses it, so that ``megcal --help`` and an offline
+``megcal calibrate`` start fast (``bench/cli.py`` measures it).
 """
 
 from __future__ import annotations
@@ -10,24 +13,42 @@ import argparse
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
+import time
 from datetime import UTC, datetime
 from pathlib import Path
 
 from megcal_core.errors import SessionError
-
-from .errors import Problem
-from .settings import Settings
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args) or 0
-    except (Problem, SessionError) as exc:
+    except Exception as exc:
+        if not _is_user_error(exc):
+            raise
         print(f"megcal: {exc}", file=sys.stderr)
         return 1
+
+
+def _is_user_error(exc: Exception) -> bool:
+    """A refusal to print plainly: a session error, a problem, or the server's answer."""
+    if isinstance(exc, SessionError):
+        return True
+    # Only a module that was imported can have raised its exception; importing
+    # them here would cost the start-up time the lazy imports save.
+    errors, client = sys.modules.get(f"{__package__}.errors"), sys.modules.get(f"{__package__}.client")
+    return (errors is not None and isinstance(exc, errors.Problem)) or (client is not None and isinstance(exc, client.ApiError))
+
+
+def _settings():
+    from .settings import Settings
+
+    return Settings()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_worker(commands)
     _add_keys(commands)
     _add_upload(commands)
+    _add_calibrate_session(commands)
+    _add_jobs(commands)
+    _add_versions(commands)
+    _add_activate(commands)
     _add_device(commands)
     # Engine commands: no server, no database.
     _add_simulate(commands)
@@ -60,20 +85,22 @@ def _serve(args) -> int:
     import uvicorn
 
     from .app import create_app
-    from .auth.permissions import Role
-    from .auth.service import create_key
-    from .db import Database, run_migrations
+    from .db import run_migrations
 
-    settings = Settings()
+    settings = _settings()
     _log_to_stderr()
+    # Bind first: a busy port ends here, before any worker starts or any token is minted.
+    try:
+        sock = socket.create_server((args.host, args.port))
+    except OSError as exc:
+        print(f"megcal: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}; "
+              f"is another server running there? (make run PORT=... picks another port)", file=sys.stderr)
+        return 1
     run_migrations(settings.sqlalchemy_url)
+    server = uvicorn.Server(uvicorn.Config(
+        create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"))
     if args.print_admin_token:
-        db = Database(settings.sqlalchemy_url)
-        name = f"admin-{datetime.now(UTC):%Y%m%dT%H%M%S}"
-        with db.write() as session:
-            token = create_key(session, name=name, role=Role.admin)
-        db.dispose()
-        print(f"admin key {name!r}; its token (shown once):\n{token}", flush=True)
+        threading.Thread(target=_admin_token_once_up, args=(server, settings, args), daemon=True).start()
     workers = [
         subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--exit-with-parent"])
         for _ in range(settings.workers)
@@ -82,9 +109,7 @@ def _serve(args) -> int:
     # an exception, so that the workers are stopped below rather than orphaned.
     signal.signal(signal.SIGTERM, _raise_system_exit)
     try:
-        uvicorn.run(
-            create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"
-        )
+        server.run(sockets=[sock])
     finally:
         for worker in workers:
             worker.terminate()
@@ -94,6 +119,32 @@ def _serve(args) -> int:
             except subprocess.TimeoutExpired:
                 worker.kill()
     return 0
+
+
+def _admin_token_once_up(server, settings, args) -> None:
+    """Mint an admin key once the server answers, and print its token last and plainly."""
+    from .auth.permissions import Role
+    from .auth.service import create_key
+    from .db import Database
+
+    while not server.started:
+        if server.should_exit:
+            return
+        time.sleep(0.05)
+    db = Database(settings.sqlalchemy_url)
+    name = f"admin-{datetime.now(UTC):%Y%m%dT%H%M%S}"
+    with db.write() as session:
+        token = create_key(session, name=name, role=Role.admin)
+    db.dispose()
+    print(f"\nmegcal is up at http://{args.host}:{args.port}/ (database {_safe_url(settings.sqlalchemy_url)})\n"
+          f"admin key {name!r}; its token, shown once, is the next line:\n{token}", flush=True)
+
+
+def _safe_url(url: str) -> str:
+    """A database URL without its password, for messages."""
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
 
 
 def _raise_system_exit(signum, _frame) -> None:
@@ -115,7 +166,7 @@ def _worker(args) -> int:
     _log_to_stderr()
     # The schema is `megcal serve`'s to migrate; a worker only uses it.
     parent = os.getppid() if args.exit_with_parent else None
-    Worker(Settings(), parent_pid=parent).run_forever()
+    Worker(_settings(), parent_pid=parent).run_forever()
     return 0
 
 
@@ -135,11 +186,22 @@ def _add_keys(commands) -> None:
     revoke.set_defaults(func=_keys_revoke)
 
 
-def _key_db():
+def _key_db(announce: bool = False):
+    """The database keys live in; with ``announce``, say which one, and warn when it is new."""
+    from sqlalchemy.engine import make_url
+
     from .db import Database, run_migrations
 
-    settings = Settings()
+    settings = _settings()
+    url = make_url(settings.sqlalchemy_url)
+    new = url.get_backend_name() == "sqlite" and not Path(url.database or "").exists()
     run_migrations(settings.sqlalchemy_url)
+    if announce:
+        print(f"database: {_safe_url(settings.sqlalchemy_url)}")
+    if new:
+        print(f"megcal: warning: there was no database at {url.database}, so a new, empty one was made; "
+              "a server started with another MEGCAL_DATA_DIR (or from another directory) will not know this key "
+              "and will answer 401. Run this where the server runs, with its MEGCAL_DATA_DIR.", file=sys.stderr)
     return Database(settings.sqlalchemy_url)
 
 
@@ -147,7 +209,7 @@ def _keys_create(args) -> int:
     from .auth.permissions import Role
     from .auth.service import create_key
 
-    db = _key_db()
+    db = _key_db(announce=True)
     with db.write() as session:
         token = create_key(session, name=args.name, role=Role(args.role))
     db.dispose()
@@ -187,8 +249,7 @@ def _keys_revoke(args) -> int:
 def _add_upload(commands) -> None:
     p = commands.add_parser("upload", help="send a session directory to a server")
     p.add_argument("directory", type=Path)
-    p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8000")
-    p.add_argument("--token", required=True)
+    _add_server_arguments(p)
     p.add_argument("--no-activate", action="store_true", help="keep the result a candidate even if it passes")
     p.add_argument("--calibrate", action="store_true", help="start the calibration once every coil is up")
     p.add_argument("--wait", action="store_true", help="with --calibrate: follow the job to its end")
@@ -196,31 +257,118 @@ def _add_upload(commands) -> None:
 
 
 def _upload(args) -> int:
-    import httpx
+    with _client(args) as client:
+        session_id = client.upload_session(args.directory, activate=not args.no_activate)
+        print(f"session {session_id}: every coil uploaded")
+        if not args.calibrate:
+            return 0
+        return _queue_and_follow(client, session_id, args.wait)
 
-    from .client import ApiError, Client
 
-    try:
-        with Client(args.server, args.token) as client:
-            session_id = client.upload_session(args.directory, activate=not args.no_activate)
-            print(f"session {session_id}: every coil uploaded")
-            if not args.calibrate:
-                return 0
-            job_id = client.calibrate(session_id)
-            print(f"job {job_id} queued")
-            if not args.wait:
-                return 0
-            job = client.wait(job_id)
-            if job["status"] != "succeeded":
-                print(f"megcal: job {job_id} {job['status']}: {job['error']}", file=sys.stderr)
-                return 1
-            ref = job["calibration"]
-            version = client.request("GET", f"/v1/devices/{ref['device']}/calibrations/{ref['version']}").json()
-            print(f"device {ref['device']} version {ref['version']}: {version['status']}")
-    except (ApiError, httpx.HTTPError) as exc:
-        print(f"megcal: {exc}", file=sys.stderr)
+def _queue_and_follow(client, session_id: str, wait: bool) -> int:
+    """Queue a session's calibration; with ``wait``, follow the job and print the version it made."""
+    job_id = client.calibrate(session_id)
+    print(f"job {job_id} queued")
+    if not wait:
+        return 0
+    job = client.wait(job_id)
+    if job["status"] != "succeeded":
+        print(f"megcal: job {job_id} {job['status']}: {job['error']}", file=sys.stderr)
         return 1
+    ref = job["calibration"]
+    version = client.request("GET", f"/v1/devices/{ref['device']}/calibrations/{ref['version']}").json()
+    print(f"device {ref['device']} version {ref['version']}: {version['status']}")
+    for reason in version.get("reasons") or []:
+        print(f"  {reason}")
     return 0
+
+
+def _add_server_arguments(p) -> None:
+    """``--server`` and ``--token``, defaulting to ``$MEGCAL_SERVER`` and ``$MEGCAL_TOKEN``."""
+    server, token = os.environ.get("MEGCAL_SERVER"), os.environ.get("MEGCAL_TOKEN")
+    p.add_argument("--server", default=server, required=server is None,
+                   help="e.g. http://127.0.0.1:8000 (default $MEGCAL_SERVER)")
+    p.add_argument("--token", default=token, required=token is None,
+                   help="an API key's token (default $MEGCAL_TOKEN, which keeps it out of ps and shell history)")
+
+
+def _client(args, progress: bool = True):
+    from .client import Client
+
+    return Client(args.server, args.token, progress=progress)
+
+
+# ------------------------------------------- calibrate-session, jobs, versions, activate
+
+
+def _add_calibrate_session(commands) -> None:
+    p = commands.add_parser("calibrate-session", help="queue the calibration of a session already uploaded")
+    p.add_argument("session", help="the session id")
+    p.add_argument("--wait", action="store_true", help="follow the job to its end")
+    _add_server_arguments(p)
+    p.set_defaults(func=lambda args: _with_client(args, lambda c: _queue_and_follow(c, args.session, args.wait)))
+
+
+def _add_jobs(commands) -> None:
+    p = commands.add_parser("jobs", help="look at calibration jobs")
+    jobs = p.add_subparsers(dest="jobs_command", required=True, metavar="ACTION")
+    show = jobs.add_parser("show", help="a job's status, stage, progress and error")
+    show.add_argument("job", help="the job id")
+    _add_server_arguments(show)
+    show.set_defaults(func=lambda args: _with_client(args, lambda c: _jobs_show(c, args.job)))
+
+
+def _jobs_show(client, job_id: str) -> int:
+    job = client.request("GET", f"/v1/jobs/{job_id}").json()
+    ref = job["calibration"]
+    rows = [("job", job["id"]), ("session", job["session"]), ("status", job["status"]),
+            ("stage", job["stage"] or "-"), ("progress", f"{job['progress']:.0%}"), ("attempts", job["attempts"]),
+            ("created", job["created_at"]), ("started", job["started_at"] or "-"), ("finished", job["finished_at"] or "-"),
+            ("version", f"{ref['device']} version {ref['version']}" if ref else "-"), ("error", job["error"] or "-")]
+    for label, value in rows:
+        print(f"{label:<9} {value}")
+    return 0
+
+
+def _add_versions(commands) -> None:
+    p = commands.add_parser("versions", help="a device's calibration versions, newest first")
+    p.add_argument("device", help="the device id")
+    _add_server_arguments(p)
+    p.set_defaults(func=lambda args: _with_client(args, lambda c: _versions(c, args.device)))
+
+
+def _versions(client, device: str) -> int:
+    cursor = None
+    while True:
+        page = client.request("GET", f"/v1/devices/{device}/calibrations", params={"cursor": cursor} if cursor else None).json()
+        if cursor is None:
+            print(f"{'VERSION':<8} {'STATUS':<13} {'ACTIVE':<7} {'CREATED':<33} SESSION")
+        for item in page["items"]:
+            active = "yes" if item["active"] else ""
+            print(f"{item['version']:<8} {item['status']:<13} {active:<7} {item['created_at']:<33} {item['session']}")
+        if not (cursor := page["next"]):
+            return 0
+
+
+def _add_activate(commands) -> None:
+    p = commands.add_parser("activate", help="make a version the active one (an admin's token)")
+    p.add_argument("device", help="the device id")
+    p.add_argument("version", type=int)
+    p.add_argument("--reason", required=True, help="why; kept in the audit trail")
+    _add_server_arguments(p)
+    p.set_defaults(func=lambda args: _with_client(args, lambda c: _activate(c, args.device, args.version, args.reason)))
+
+
+def _activate(client, device: str, version: int, reason: str) -> int:
+    r = client.request("POST", f"/v1/devices/{device}/calibrations/{version}/activate", json={"reason": reason}).json()
+    previous = f"version {r['previous']}" if r["previous"] is not None else "no version"
+    print(f"device {r['device']}: version {r['version']} is active ({previous} was)")
+    return 0
+
+
+def _with_client(args, run) -> int:
+    with _client(args, progress=False) as client:
+        return run(client)
 
 
 # --------------------------------------------------------------- device
@@ -238,8 +386,9 @@ def _add_device(commands) -> None:
     source.add_argument("--canonical", choices=("neuromag", "ctf151", "ctf275"), help="MNE's canonical sensor layout")
     imp.add_argument("--id", required=True, help="the device id")
     imp.add_argument("--name", default="", help="the device's name")
-    imp.add_argument("--server", help="register the device on this server instead of printing it")
-    imp.add_argument("--token", help="with --server: a technician's token")
+    imp.add_argument("--server", default=os.environ.get("MEGCAL_SERVER"),
+                     help="register the device on this server instead of printing it (default $MEGCAL_SERVER)")
+    imp.add_argument("--token", default=os.environ.get("MEGCAL_TOKEN"), help="with --server: a technician's token (default $MEGCAL_TOKEN)")
     imp.set_defaults(func=_device_import)
 
 
@@ -269,16 +418,8 @@ def _device_import(args) -> int:
     if not args.server:
         print(device.model_dump_json(indent=2))
         return 0
-    import httpx
-
-    from .client import ApiError, Client
-
-    try:
-        with Client(args.server, args.token, progress=False) as client:
-            r = client.request("POST", "/v1/devices", content=device.model_dump_json(), headers={"Content-Type": "application/json"})
-    except (ApiError, httpx.HTTPError) as exc:
-        print(f"megcal: {exc}", file=sys.stderr)
-        return 1
+    with _client(args, progress=False) as client:
+        r = client.request("POST", "/v1/devices", content=device.model_dump_json(), headers={"Content-Type": "application/json"})
     print(f"device {device.id}: {len(device.channels)} channels, {'registered' if r.status_code == 201 else 'registered already'}")
     return 0
 

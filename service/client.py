@@ -1,9 +1,14 @@
-"""A small client of the API, for ``megcal upload``: send a session directory, calibrate, wait."""
+"""A small client of the API, for the ``megcal`` commands: send a session directory, calibrate, wait.
+
+Progress goes to stderr: bars on a terminal, plain one-line logs otherwise
+(a log file or CI gets no bar debris).
+"""
 
 from __future__ import annotations
 
 import base64
 import hashlib
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,11 +27,13 @@ class ApiError(Exception):
 
 
 class Client:
+    """The API at ``server`` with ``token``; ``progress`` shows bars (or log lines) on stderr."""
+
     def __init__(self, server: str, token: str, *, progress: bool = True) -> None:
-        self._http = httpx.Client(
-            base_url=server.rstrip("/"), headers={"Authorization": f"Bearer {token}"}, timeout=httpx.Timeout(60.0)
-        )
+        self.server = server.rstrip("/")
+        self._http = httpx.Client(base_url=self.server, headers={"Authorization": f"Bearer {token}"}, timeout=httpx.Timeout(60.0))
         self._progress = progress
+        self._bars = progress and sys.stderr.isatty()
 
     def close(self) -> None:
         self._http.close()
@@ -38,7 +45,10 @@ class Client:
         self.close()
 
     def request(self, method: str, path: str, **kwargs) -> httpx.Response:
-        response = self._http.request(method, path, **kwargs)
+        try:
+            response = self._http.request(method, path, **kwargs)
+        except httpx.TransportError as exc:
+            raise ApiError(f"{method} {self.server}{path}: cannot reach the server at {self.server} ({exc or type(exc).__name__})") from exc
         if response.is_error:
             try:
                 detail = response.json().get("detail", response.text)
@@ -55,16 +65,17 @@ class Client:
             self.request("POST", f"/v1/{kind}", content=model.model_dump_json(), headers={"Content-Type": "application/json"})
         body = sd.session.model_dump(exclude={"device"}) | {"activate": activate}
         session_id = self.request("POST", f"/v1/devices/{sd.device.id}/sessions", json=body).json()["id"]
+        n = len(sd.recording_paths)
         for coil, path in enumerate(sd.recording_paths):
-            self.upload_recording(session_id, coil, path)
+            self.upload_recording(session_id, coil, path, label=f"coil {coil + 1}/{n}")
         return session_id
 
-    def upload_recording(self, session_id: str, coil: int, path: Path) -> dict:
+    def upload_recording(self, session_id: str, coil: int, path: Path, *, label: str | None = None) -> dict:
+        """PUT one coil's recording (``coil`` counts from 0); ``label`` names it in the progress."""
         size = path.stat().st_size
         digest = _sha256(path)
-        with tqdm(
-            total=size, unit="B", unit_scale=True, desc=f"coil {coil}", disable=not self._progress, leave=False
-        ) as bar:
+        label = label or f"coil {coil + 1}"
+        with tqdm(total=size, unit="B", unit_scale=True, desc=label, disable=not self._bars, leave=False) as bar:
             response = self.request(
                 "PUT",
                 f"/v1/sessions/{session_id}/recordings/{coil}",
@@ -75,19 +86,30 @@ class Client:
                     "Repr-Digest": f"sha-256=:{base64.b64encode(digest).decode()}:",
                 },
             )
+        if self._progress and not self._bars:
+            print(f"{label} uploaded ({size / 1e6:.1f} MB)", file=sys.stderr, flush=True)
         return response.json()
 
     def calibrate(self, session_id: str) -> str:
         return self.request("POST", f"/v1/sessions/{session_id}/calibrate").json()["job"]
 
     def wait(self, job_id: str) -> dict:
-        """Poll a job until it ends, showing its progress; returns the final job."""
-        with tqdm(total=1.0, desc="calibration", disable=not self._progress, bar_format="{l_bar}{bar}| {postfix}") as bar:
+        """Poll a job until it ends, showing its stage, progress and elapsed time; returns the final job."""
+        fmt = "{desc:<24} {bar} {percentage:3.0f}% {elapsed}"
+        start, shown = time.monotonic(), None
+        with tqdm(total=1.0, desc="calibration", disable=not self._bars, bar_format=fmt) as bar:
             while True:
                 job = self.request("GET", f"/v1/jobs/{job_id}").json()
+                stage = job["stage"] or job["status"]
+                done = job["status"] not in ("queued", "running")
+                if done:
+                    stage = job["status"]
                 bar.n = job["progress"]
-                bar.set_postfix_str(job["stage"] or job["status"])
-                if job["status"] not in ("queued", "running"):
+                bar.set_description(f"calibration: {stage}")
+                if self._progress and not self._bars and stage != shown:
+                    print(f"job {job_id}: {stage} ({time.monotonic() - start:.0f} s)", file=sys.stderr, flush=True)
+                    shown = stage
+                if done:
                     return job
                 time.sleep(POLL_SECONDS)
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import subprocess
+import time
+
 import pytest
-from http_helpers import device_of, start_server, stop_server
+from http_helpers import MEGCAL, device_of, start_server, stop_server
 
 from service.auth.service import TOKEN_PREFIX
 
@@ -45,7 +48,10 @@ def test_upload_calibrate_wait(server, tokens, pipeline, session_dir):
     args = ["upload", str(path), "--server", server.url, "--token", tokens["technician"], "--calibrate", "--wait"]
     first = server.megcal(*args)
     assert first.stdout.strip().splitlines()[-1] == f"device {device} version 1: active"
-    assert "coil 0" in first.stderr and "calibration" in first.stderr  # the progress bars
+    # stderr is a pipe here, not a terminal: plain one-line logs, no bar debris
+    n_coils = len(list(path.glob("coil_*.npy")))
+    assert f"coil 1/{n_coils} uploaded" in first.stderr and f"coil {n_coils}/{n_coils} uploaded" in first.stderr
+    assert "\r" not in first.stderr and "job job_" in first.stderr and "succeeded (" in first.stderr
     # The next cooldown of the same helmet: device and calibrator are known already.
     second = server.megcal(*args)
     assert second.stdout.strip().splitlines()[-1] == f"device {device} version 2: active"
@@ -63,14 +69,66 @@ def test_upload_of_a_broken_directory(server, tokens, tmp_path):
     assert result.returncode == 1 and "device.json is missing" in result.stderr
 
 
-def test_serve_prints_an_admin_token(tmp_path):
+def test_serve_prints_an_admin_token_last_once_up_and_none_on_a_busy_port(tmp_path):
     server, process = start_server(tmp_path / "data", "--print-admin-token", workers="0")
     try:
+        deadline = time.monotonic() + 10  # minted just after the server answers its first request
+        while "admin key" not in server.log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
         lines = server.log.read_text().splitlines()
-        token = lines[lines.index(next(line for line in lines if line.startswith("admin key"))) + 1]
+        at = lines.index(next(line for line in lines if line.startswith("admin key")))
+        assert any(line.startswith(f"megcal is up at http://127.0.0.1:{server.url.rsplit(':', 1)[1]}/") for line in lines[:at])
+        assert lines[at - 1].startswith("megcal is up") and "Application startup complete" in "\n".join(lines[:at])
+        token = lines[at + 1]
         assert token.startswith(TOKEN_PREFIX)
         with server.client(token) as admin:
             r = admin.post("/v1/devices/none/calibrations/1/activate", json={"reason": "role check"})
         assert r.status_code == 404  # allowed to activate, there is just nothing to activate
+
+        port = server.url.rsplit(":", 1)[1]
+        busy = subprocess.run([*MEGCAL, "serve", "--port", port, "--print-admin-token"], env=server.env,
+                              capture_output=True, text=True, timeout=60)
+        assert busy.returncode == 1 and f"cannot listen on 127.0.0.1:{port}" in busy.stderr
+        assert TOKEN_PREFIX not in busy.stdout + busy.stderr
+        listing = server.megcal("keys", "list").stdout
+        assert len([line for line in listing.splitlines() if line.startswith("admin-")]) == 1  # none minted
     finally:
         stop_server(process)
+
+
+def test_work_without_the_web_page_with_server_and_token_from_the_environment(server, tokens, session_dir):
+    path = session_dir()
+    device = device_of(path)
+    tech = server.env | {"MEGCAL_SERVER": server.url, "MEGCAL_TOKEN": tokens["technician"]}
+
+    def megcal(*args, env=tech):
+        return subprocess.run([*MEGCAL, *args], env=env, capture_output=True, text=True, timeout=120)
+
+    uploaded = megcal("upload", str(path), "--no-activate")  # no --server, no --token: a token stays out of ps
+    assert uploaded.returncode == 0, uploaded.stderr
+    session = uploaded.stdout.split()[1].rstrip(":")
+    calibrated = megcal("calibrate-session", session, "--wait")
+    assert calibrated.returncode == 0, calibrated.stderr
+    assert calibrated.stdout.strip().splitlines()[-1].startswith(f"device {device} version 1: candidate")
+    job = calibrated.stdout.split()[1]
+    shown = megcal("jobs", "show", job).stdout
+    assert f"job       {job}" in shown and "status    succeeded" in shown and f"version   {device} version 1" in shown
+    listed = megcal("versions", device).stdout.splitlines()
+    assert listed[0].split() == ["VERSION", "STATUS", "ACTIVE", "CREATED", "SESSION"]
+    assert listed[1].split()[:2] == ["1", "candidate"] and listed[1].split()[-1] == session
+
+    refused = megcal("activate", device, "1", "--reason", "checked by hand")  # a technician may not
+    assert refused.returncode == 1 and "403" in refused.stderr
+    admin = tech | {"MEGCAL_TOKEN": tokens["admin"]}
+    activated = megcal("activate", device, "1", "--reason", "checked by hand", env=admin)
+    assert activated.stdout.strip() == f"device {device}: version 1 is active (no version was)"
+    assert megcal("versions", device).stdout.splitlines()[1].split()[:3] == ["1", "active", "yes"]
+    no_reason = megcal("activate", device, "1", env=admin)
+    assert no_reason.returncode == 2 and "--reason" in no_reason.stderr
+
+
+def test_a_refused_connection_names_the_url(server):
+    env = server.env | {"MEGCAL_TOKEN": "mgc_x"}
+    r = subprocess.run([*MEGCAL, "jobs", "show", "job_1", "--server", "http://127.0.0.1:9"], env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "cannot reach the server at http://127.0.0.1:9" in r.stderr and "Traceback" not in r.stderr
