@@ -431,13 +431,16 @@ def _add_simulate(commands) -> None:
     p = commands.add_parser("simulate", help="write a synthetic session directory and its truth.json")
     p.add_argument("directory", type=Path)
     p.add_argument("--sensors", type=int, default=306, help="point magnetometers on the helmet (default 306)")
+    p.add_argument("--device", metavar="FILE|canonical:SYSTEM",
+                   help="simulate this helmet instead: a device JSON, a FIF file's channels, or "
+                        "canonical:neuromag (ctf151, ctf275), MNE's canonical layout")
     p.add_argument("--noise", type=float, default=1.1e-13, help="white noise per sample, T (default 1.1e-13)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=10.0, help="seconds of drive per coil (default 10)")
     p.add_argument("--sfreq", type=float, default=1000.0, help="sampling frequency, Hz")
     p.add_argument("--drive-frequency", type=float, default=12.5, help="Hz")
     p.add_argument("--unknown-phase", action="store_true", help="leave drive_phase out of session.json")
-    p.add_argument("--float32", action="store_true", help="write float32 recordings")
+    p.add_argument("--float64", action="store_true", help="write float64 recordings (default float32, half the size)")
     p.set_defaults(func=_simulate)
 
 
@@ -446,13 +449,42 @@ def _simulate(args) -> int:
 
     from megcal_core.simulate import simulate_session, write_simulated
 
+    device = _simulated_device(args.device) if args.device else None
+    n_sensors = len(device.channels) if device else args.sensors
     sim = simulate_session(
-        args.sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
-        drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase,
+        n_sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
+        drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase, device=device,
     )
-    write_simulated(args.directory, sim, np.float32 if args.float32 else np.float64)
-    print(f"wrote {args.directory}: {args.sensors} channels x {len(sim.calibrator.coils)} coils, truth in truth.json")
+    dtype = np.dtype(np.float64 if args.float64 else np.float32)
+    n_coils, n_times = len(sim.calibrator.coils), int(round(args.duration * args.sfreq))
+    size = n_coils * n_sensors * n_times * dtype.itemsize
+    print(f"writing {args.directory}: {n_coils} coils x {n_sensors} channels x {n_times} samples of {dtype.name}, "
+          f"{size / 1e6:.0f} MB", flush=True)
+    write_simulated(args.directory, sim, dtype.type)
+    print(f"wrote {args.directory}: device {sim.device.id}, truth in truth.json")
     return 0
+
+
+def _simulated_device(spec: str):
+    """The helmet ``--device`` names: ``canonical:SYSTEM``, a ``.fif`` file, or a device JSON file."""
+    from megcal_core import fif
+    from megcal_core.contract import Device
+    from megcal_core.io import _read_model
+
+    if spec.startswith("canonical:"):
+        system = spec.split(":", 1)[1]
+        try:
+            return fif.canonical_device(system, f"sim-{system}")
+        except ValueError as exc:
+            raise SessionError(f"--device {spec}: {exc}") from None
+    path = Path(spec)
+    if not path.is_file():
+        raise SessionError(f"--device {spec}: no such file (give a device JSON, a FIF file, or canonical:neuromag)")
+    if path.suffix == ".fif":
+        import mne
+
+        return fif.device_from_info(mne.io.read_info(path, verbose="error"), f"sim-{path.stem}"[:64])
+    return _read_model(path, Device)  # a plain message naming the bad field, as for a session directory
 
 
 # ------------------------------------------------------------ calibrate

@@ -42,3 +42,26 @@ def test_a_malformed_directory_gives_a_message_not_a_traceback(tmp_path):
     assert "device.json is not a valid device" in out.stderr
     assert "Traceback" not in out.stderr
     assert not (tmp_path / "g.json").exists()
+
+
+def test_simulate_writes_float32_says_how_much_and_takes_a_device(tmp_path):
+    out = _run("simulate", str(tmp_path / "s"), "--device", "canonical:neuromag", "--duration", "0.2", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    # 31 coils x 306 channels x 200 samples x 4 bytes = 7.6 MB, announced before writing
+    assert "31 coils x 306 channels x 200 samples of float32, 8 MB" in out.stdout
+    rec = np.load(tmp_path / "s" / "coil_0.npy", allow_pickle=False)
+    assert rec.dtype == np.float32 and rec.shape == (306, 200)
+    device = json.loads((tmp_path / "s" / "device.json").read_text())
+    assert device["channels"][0]["name"] == "MEG 0113" and device["channels"][0]["coil_type"] == 3012
+    wide = _run("simulate", str(tmp_path / "d"), "--sensors", "10", "--duration", "0.2", "--float64", cwd=tmp_path)
+    assert wide.returncode == 0 and np.load(tmp_path / "d" / "coil_0.npy", allow_pickle=False).dtype == np.float64
+    bad = _run("simulate", str(tmp_path / "b"), "--device", "canonical:elekta", cwd=tmp_path)
+    assert bad.returncode == 1 and "system must be one of neuromag" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_help_is_fast_enough_to_not_import_the_service():
+    # `megcal --help` must not import the service, mne or matplotlib (issue 16's 0.3 s budget);
+    # checking the modules loaded is a test that load on a shared machine cannot make flaky.
+    code = "import sys, service.cli as c; c.build_parser(); print(sorted(m for m in ('fastapi', 'mne', 'matplotlib', 'sqlalchemy', 'scipy') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "[]", out.stderr
