@@ -168,6 +168,22 @@ def _unprocessable(errors: list[dict]) -> Unprocessable:
     return Unprocessable("; ".join(f"{e['field']}: {e['message']}" for e in plain), errors=plain)
 
 
+def _name_missing_body_fields(request: Request, errors: list[dict]) -> list[dict]:
+    """A body missing altogether becomes one error per field it needed (``reason: ...``), not ``body: ...``."""
+    field = getattr(request.scope.get("route"), "body_field", None)
+    model = getattr(getattr(field, "field_info", None), "annotation", None)
+    if not (isinstance(model, type) and hasattr(model, "model_fields")):
+        return errors
+    required = [name for name, info in model.model_fields.items() if info.is_required()]
+    out = []
+    for e in errors:
+        if tuple(e.get("loc", ())) == ("body",) and e.get("type") == "missing" and required:
+            out += [{**e, "loc": ("body", name)} for name in required]
+        else:
+            out.append(e)
+    return out
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
@@ -175,7 +191,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        problem = _unprocessable(list(exc.errors()))
+        problem = _unprocessable(_name_missing_body_fields(request, list(exc.errors())))
         return problem_response(422, problem.detail, instance=request.url.path, **problem.extra)
 
     @app.exception_handler(StarletteHTTPException)

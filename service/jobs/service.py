@@ -23,8 +23,8 @@ def enqueue(db: Session, session_id: str, *, actor: str) -> str:
     missing = sorted(set(range(n_coils)) - sessions.recordings(db, session_id).keys())
     if missing:
         raise Conflict(
-            f"session {session_id!r} lacks the recordings of coil(s) {', '.join(map(str, missing))} "
-            f"of {n_coils}; upload each with PUT /v1/sessions/{session_id}/recordings/<coil> first",
+            f"session {session_id!r} lacks the recordings of coil(s) {_ranges(missing)} "
+            f"({len(missing)} of {n_coils}); upload each with PUT /v1/sessions/{session_id}/recordings/<coil> first",
             missing=missing,
         )
     for job in db.scalars(select(JobRow).where(JobRow.session_id == session_id)):
@@ -87,3 +87,14 @@ def describe(db: Session, job_id: str) -> JobOut:
         finished_at=job.finished_at,
         calibration=CalibrationRef(device=device, version=version) if succeeded and version is not None else None,
     )
+
+
+def _ranges(numbers: list[int]) -> str:
+    """Sorted numbers as runs: ``0, 1, 3–30`` (a run of three or more with an en dash)."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
