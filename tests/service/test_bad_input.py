@@ -305,7 +305,7 @@ def _upload_cases(w: World) -> list[Case]:
 def _other_cases(w: World) -> list[Case]:
     long = "a" * 10_000
     return [
-        Case("calibrate-incomplete", "POST", "/v1/sessions/{session_id}/calibrate", 409, ("lacks the recordings", "coil(s) 0, 1")),
+        Case("calibrate-incomplete", "POST", "/v1/sessions/{session_id}/calibrate", 409, ("lacks the recordings", "coil(s) 0–30 (31 of 31)")),
         Case("calibrate-unknown-session", "POST", "/v1/sessions/ses_nope/calibrate", 404, ("no session",)),
         Case("activate-version-0", "POST", "/v1/devices/other-helmet/calibrations/0/activate", 422,
              ("version", "greater than or equal to 1"), json={"reason": "x"}, role="admin"),
