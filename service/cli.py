@@ -505,14 +505,18 @@ def _calibrate(args) -> int:
     from megcal_core.io import load_session_dir, write_json
 
     loaded = load_session_dir(args.directory)
-    with tqdm(total=4, unit="stage", bar_format="{desc:<10} {bar} {n_fmt}/{total_fmt}") as bar:
+    fmt = "{desc:<16} {bar} {n_fmt}/{total_fmt} stages {elapsed}"
+    start, terminal = time.monotonic(), sys.stderr.isatty()
+    with tqdm(total=4, bar_format=fmt, desc="lock-in", disable=not terminal) as bar:
         stages = []
 
         def progress(stage: str, fraction: float) -> None:
             if fraction >= 1.0 and stage not in stages:
                 stages.append(stage)
-                bar.set_description(stage)
+                bar.set_description(f"{stage} done")
                 bar.update(1)
+                if not terminal:  # a log or CI: one plain line per stage, no bar debris
+                    print(f"calibrate: {stage} done ({time.monotonic() - start:.1f} s)", file=sys.stderr, flush=True)
 
         result = calibrate(
             loaded.device, loaded.calibrator, loaded.session, loaded.recordings(),
