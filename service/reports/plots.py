@@ -11,6 +11,7 @@ in red.
 from __future__ import annotations
 
 import io
+import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -80,7 +81,7 @@ def _uncertainty(c: Comparison) -> list[Quantity]:
         return scale * values if np.isfinite(values).any() else None
 
     return [
-        Quantity("Position uncertainty (RMS)", "mm", known(c.position_sd, 1e3), "the fit gave no covariance"),
+        Quantity("Position uncertainty (RMS)", "\u00b5m", known(c.position_sd, 1e6), "the fit gave no covariance"),
         Quantity("Normal uncertainty (RMS angle)", "mrad", known(c.normal_sd, 1e3), "the fit gave no covariance"),
         Quantity("Gain uncertainty", "%", known(c.gain_sd, 100), "the fit gave no covariance"),
     ]
@@ -146,9 +147,7 @@ def _row(fig: Figure, axes: tuple[Axes, Axes], cax: Axes, q: Quantity, c: Compar
                 label=f"flagged sensor ({int(flagged.sum())})", gid=f"{gid}-flagged",
             )
             if ax is axes[0]:
-                for i in np.flatnonzero(flagged)[:MAX_NAMED_FLAGS]:
-                    ax.annotate(c.names[i], (x[i], y[i]), xytext=(4, 4), textcoords="offset points",
-                                fontsize="x-small", color=FLAG_COLOUR)
+                _name_flagged(fig, ax, x, y, [(int(i), c.names[i]) for i in np.flatnonzero(flagged)[:MAX_NAMED_FLAGS]])
         if q.show_coils and len(c.coil_positions):
             _coils(ax, c, flat_view=ax is axes[0], gid=gid)
         if ax.get_legend_handles_labels()[0]:
@@ -161,6 +160,36 @@ def _row(fig: Figure, axes: tuple[Axes, Axes], cax: Axes, q: Quantity, c: Compar
     bar = fig.colorbar(points, cax=cax)
     bar.set_label(f"{q.title} ({q.unit})")
     cax.set_gid(f"colorbar-{label}")
+
+
+# Where a flagged sensor's name may go, in points from the sensor: close first, then
+# further out on a leader line; each name takes the first place no other name holds.
+LABEL_OFFSETS = [(dx * r, dy * r) for r in (6, 16, 28, 42) for dx, dy in
+                 ((1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1), (0, -1))]
+LABEL_POINTS = 5.8  # matplotlib's "x-small" at the default 10 pt
+
+
+def _name_flagged(fig: Figure, ax: Axes, x: np.ndarray, y: np.ndarray, named: list[tuple[int, str]]) -> None:
+    """Label flagged sensors by name so that no two names overlap, with leader lines when moved away."""
+    ax.autoscale_view()
+    (x0, x1), (y0, y1), box = ax.get_xlim(), ax.get_ylim(), ax.get_position()
+    # points per data unit, from the axes' size on the page (aspect "equal" shrinks one side to the other)
+    scale = 72 * min(box.width * fig.get_figwidth() / (x1 - x0), box.height * fig.get_figheight() / (y1 - y0))
+    taken: list[tuple[float, float, float, float]] = []
+    for i, name in named:
+        w, h = 0.62 * LABEL_POINTS * len(name), 1.3 * LABEL_POINTS
+        px, py = x[i] * scale, y[i] * scale
+        for dx, dy in LABEL_OFFSETS:
+            left = px + dx - (w if dx < 0 else 0 if dx > 0 else w / 2)
+            bottom = py + dy - (h if dy < 0 else 0 if dy > 0 else h / 2)
+            rect = (left, bottom, left + w, bottom + h)
+            if not any(rect[0] < r[2] and r[0] < rect[2] and rect[1] < r[3] and r[1] < rect[3] for r in taken):
+                break
+        taken.append(rect)
+        ax.annotate(name, (x[i], y[i]), xytext=(dx, dy), textcoords="offset points", fontsize=LABEL_POINTS,
+                    color=FLAG_COLOUR, ha="right" if dx < 0 else "left" if dx > 0 else "center",
+                    va="top" if dy < 0 else "bottom" if dy > 0 else "center",
+                    arrowprops=None if abs(dx) + abs(dy) <= 12 else {"arrowstyle": "-", "color": FLAG_COLOUR, "lw": 0.5})
 
 
 def _coils(ax: Axes, c: Comparison, *, flat_view: bool, gid: str) -> None:
@@ -178,15 +207,20 @@ def _coils(ax: Axes, c: Comparison, *, flat_view: bool, gid: str) -> None:
 def figure(name: str, comparison: Comparison, heading: str) -> Figure:
     """Build one of :data:`PLOTS` as a matplotlib figure (not attached to pyplot)."""
     spec = PLOTS[name]
-    quantities = spec.quantities(comparison)
+    everything = spec.quantities(comparison)
+    # A row with nothing to show (no previous version) collapses to one line under the title.
+    quantities = [q for q in everything if q.values is not None] or everything[:1]
+    missing = [f"{q.title}: {q.missing}." for q in everything if q not in quantities]
     # A fixed layout: matplotlib's constrained layout would cost more than the drawing itself.
     n = len(quantities)
-    height = ROW_INCHES * n + 0.7
+    height = ROW_INCHES * n + 0.7 + 0.25 * len(missing)
     fig = Figure(figsize=(11.0, height))
     fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large")
+    for k, line in enumerate(missing):
+        fig.text(0.07, 1 - (0.55 + 0.25 * k) / height, line, color="#555d66", va="top", gid=f"{name}-missing-{k}")
     grid = fig.add_gridspec(
         n, 3, width_ratios=(1, 1, 0.045), left=0.07, right=0.92, wspace=0.3, hspace=0.55,
-        top=1 - 0.95 / height, bottom=0.45 / height,
+        top=1 - (0.95 + 0.25 * len(missing)) / height, bottom=0.45 / height,
     )
     for r, q in enumerate(quantities):
         axes = (fig.add_subplot(grid[r, 0]), fig.add_subplot(grid[r, 1]))
@@ -211,24 +245,57 @@ def pdf(comparison: Comparison, heading: str, summary_pages: list[Figure]) -> by
     return buf.getvalue()
 
 
+# Text pages: A4, 7 pt table text. LINE is one line of it as a share of the
+# page's height; CHARS about how many characters fit across a table, with room
+# for each cell's padding (PAD_CHARS).
+LINE, CHARS, PAD_CHARS = 0.0115, 118, 3
+
+
 def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) -> Figure:
-    """An A4 page of tables: each block is (heading, rows, column labels)."""
+    """An A4 page of tables: each block is (heading, rows, column labels).
+
+    Columns get widths by their longest text, and text wider than its column
+    wraps (rows grow), so that nothing runs off the page or over a neighbour.
+    """
     fig = Figure(figsize=(8.27, 11.69))
     fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top")
     y = 0.93
     for heading, rows, columns in blocks:
         fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top")
         y -= 0.02
-        height = 0.018 * (len(rows) + 1)
         if rows:
-            ax = fig.add_axes((0.06, y - height, 0.88, height))
-            ax.axis("off")
-            table = ax.table(cellText=rows, colLabels=columns or None, loc="upper left", cellLoc="left")
-            table.auto_set_font_size(False)
-            table.set_fontsize(7)
-            table.scale(1, 1.0)
+            y -= _table(fig, y, rows, columns)
         else:
             fig.text(0.08, y, "none", fontsize=9, va="top")
-            height = 0.02
-        y -= height + 0.035
+            y -= 0.02
+        y -= 0.035
     return fig
+
+
+def _table(fig: Figure, top: float, rows: list[list[str]], columns: list[str]) -> float:
+    """Draw one wrapped table with its top at ``top``; returns its height (share of the page)."""
+    texts = [columns, *rows] if columns else rows
+    widths = _column_widths([max(len(str(r[j])) for r in texts) for j in range(len(texts[0]))], CHARS - PAD_CHARS * len(texts[0]))
+    wrapped = [["\n".join(textwrap.wrap(str(cell), w, break_long_words=True) or [""]) for cell, w in zip(r, widths)]
+               for r in texts]
+    widths = [w + PAD_CHARS for w in widths]
+    heights = [LINE * (0.6 + max(cell.count("\n") + 1 for cell in r)) for r in wrapped]
+    height = sum(heights)
+    ax = fig.add_axes((0.06, top - height, 0.88, height))
+    ax.axis("off")
+    table = ax.table(cellText=wrapped[1:] if columns else wrapped, colLabels=wrapped[0] if columns else None,
+                     colWidths=[w / sum(widths) for w in widths], loc="upper left", cellLoc="left")
+    table.auto_set_font_size(False)
+    table.set_fontsize(7)
+    for (r, _), cell in table.get_celld().items():
+        cell.set_height(heights[r] / height)
+        cell.get_text().set_verticalalignment("center")
+    return height
+
+
+def _column_widths(longest: list[int], total: int) -> list[int]:
+    """Characters per column: each its longest text, the widest cut down one at a time until they fit."""
+    widths = [max(3, n) for n in longest]
+    while sum(widths) > total and max(widths) > 6:
+        widths[widths.index(max(widths))] -= 1
+    return widths

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -34,6 +35,8 @@ class FlaggedCoil(BaseModel):
 
 class GateOut(BaseModel):
     name: str
+    label: str = Field(description="The gate's name for people, e.g. 'Largest displacement from nominal'.")
+    unit: Literal["m", "fraction", ""] = Field(description="What value and limit are in: metres, a fraction (0..1), or a plain number.")
     value: float
     limit: float
     passed: bool
@@ -95,7 +98,8 @@ class History(BaseModel):
     device: str
     name: str
     active_version: int | None
-    last_cooldown: datetime | None = Field(description="When the device's newest session was registered.")
+    last_cooldown: datetime | None = Field(description="When the device's newest calibrated session was registered.")
+    uploading: bool = Field(description="Whether a newer session is still open: uploading, or not calibrated yet.")
     items: list[HistoryItem] = Field(description="Newest first.")
 
 
@@ -104,7 +108,7 @@ class DeviceOverview(BaseModel):
     name: str
     n_channels: int
     active_version: int | None
-    last_cooldown: datetime | None
+    last_cooldown: datetime | None = Field(description="When the device's newest calibrated session was registered.")
     newest_version: int | None
     newest_status: Status | None
 

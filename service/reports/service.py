@@ -46,6 +46,14 @@ from .schemas import (
 )
 
 ACTIVATED = "calibration.activated"
+# Each gate of megcal_core.quality for people: its label and what its value is in.
+GATE_LABELS = {
+    "flagged_fraction": ("Flagged channels", "fraction"),
+    "chi2_per_dof": ("\u03c7\u00b2 per degree of freedom", ""),
+    "max_displacement": ("Largest displacement from nominal", "m"),
+    "calibrator_offset": ("Calibrator offset from the helmet centre", "m"),
+    "calibrator_fit": ("Calibrator rigidity (RMS coil distance)", "m"),
+}
 WORST_ROWS = 10
 CACHE_ENTRIES = 256
 
@@ -176,14 +184,17 @@ def _render_pdf(subject: Subject) -> bytes:
     c = comparison(subject)
     summary = report(subject, c)
     doc = subject.document
-    fit = [[k, _number(v)] for k, v in summary.fit.items()]
-    gates = [[g.name, _number(g.value), _number(g.limit), "pass" if g.passed else "FAIL", g.message] for g in summary.gates]
-    worst = [_sensor_cells(s) for s in summary.worst]
+    fit = [["residual RMS", _quantity(doc.fit.residual_rms, "T")], ["\u03c7\u00b2 per degree of freedom", _number(doc.fit.chi2_per_dof)],
+           ["iterations", str(doc.fit.iterations)], ["solve time", f"{doc.fit.seconds:.3g} s"]]
+    gates = [[g.label, _quantity(g.value, g.unit), _quantity(g.limit, g.unit), "pass" if g.passed else "FAIL", g.message]
+             for g in summary.gates]
+    columns = SENSOR_COLUMNS if subject.previous else [c for c in SENSOR_COLUMNS if c != PREVIOUS_COLUMN]
+    worst = [[cell for label, cell in zip(SENSOR_COLUMNS, _sensor_cells(s)) if label in columns] for s in summary.worst]
     flagged = [[s.name, "; ".join(s.flags)] for s in summary.flagged_channels]
     coils = [[str(k.index), "; ".join(k.flags)] for k in summary.flagged_coils]
     overview = [
         ["device", subject.device.id], ["version", str(subject.row.version)], ["status", summary.status],
-        ["session", summary.session], ["created", summary.created_at.isoformat(timespec="seconds")],
+        ["session", summary.session], ["created", f"{summary.created_at:%Y-%m-%d %H:%M:%S} UTC"],
         ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
@@ -194,7 +205,7 @@ def _render_pdf(subject: Subject) -> bytes:
                 ("Version", overview, []),
                 ("Fit", fit, ["figure", "value"]),
                 ("Quality gates", gates, ["gate", "value", "limit", "result", "message"]),
-                (f"Worst {len(worst)} sensors", worst, SENSOR_COLUMNS),
+                (f"Worst {len(worst)} sensors", worst, columns),
             ],
         ),
         plots.text_page(
@@ -206,8 +217,11 @@ def _render_pdf(subject: Subject) -> bytes:
     return plots.pdf(c, subject.heading, pages)
 
 
-SENSOR_COLUMNS = ["sensor", "from nominal (mm)", "from previous (mm)", "normal (deg)", "gain (%)",
-                  "position sd (mm)", "normal sd (mrad)", "gain sd (%)", "flags"]
+PREVIOUS_COLUMN = "from previous (mm)"
+SENSOR_COLUMNS = ["sensor", "from nominal (mm)", PREVIOUS_COLUMN, "normal (deg)", "gain (%)",
+                  "position sd (\u00b5m)", "normal sd (mrad)", "gain sd (%)", "flags"]
+# Adaptive units: the prefix that puts a value between 1 and 1000.
+_PREFIXES = ((1.0, ""), (1e-3, "m"), (1e-6, "\u00b5"), (1e-9, "n"), (1e-12, "p"), (1e-15, "f"))
 
 
 def _number(value: float | int | None, scale: float = 1.0, digits: int = 4) -> str:
@@ -218,11 +232,21 @@ def _number(value: float | int | None, scale: float = 1.0, digits: int = 4) -> s
     return f"{value * scale:.{digits}g}"
 
 
+def _quantity(value: float, unit: str) -> str:
+    """``value`` in SI ``unit`` with an adaptive prefix (``12.3 \u00b5m``, ``4.1 fT``); a fraction as a percentage."""
+    if unit == "fraction":
+        return f"{100 * value:.3g} %"
+    if not unit:
+        return _number(value)
+    scale, prefix = next(((f, p) for f, p in _PREFIXES if abs(value) >= f), _PREFIXES[-1])
+    return f"{value / scale:.3g} {prefix}{unit}"
+
+
 def _sensor_cells(s: SensorRow) -> list[str]:
     return [
         s.name, _number(s.displacement, 1e3, 3), _number(s.displacement_previous, 1e3, 3),
         _number(None if s.rotation is None else float(np.rad2deg(s.rotation)), 1, 3), _number(s.gain_change, 100, 3),
-        _number(s.position_sd, 1e3, 3), _number(s.normal_sd, 1e3, 3), _number(s.gain_sd, 100, 3),
+        _number(s.position_sd, 1e6, 3), _number(s.normal_sd, 1e3, 3), _number(s.gain_sd, 100, 3),
         "; ".join(f.split(":")[0] for f in s.flags),
     ]
 
@@ -267,7 +291,7 @@ def report(subject: Subject, c: Comparison | None = None) -> Report:
         n_channels=len(doc.channels),
         previous=subject.previous,
         fit=doc.fit.model_dump(),
-        gates=[GateOut(**g.model_dump()) for g in doc.gates],
+        gates=[_gate_out(g) for g in doc.gates],
         from_nominal=_movement(c.displacement),
         from_previous=_movement(c.displacement_previous),
         rotation=_movement(c.rotation),
@@ -280,8 +304,29 @@ def report(subject: Subject, c: Comparison | None = None) -> Report:
     )
 
 
+def _gate_out(gate) -> GateOut:
+    label, unit = GATE_LABELS.get(gate.name, (gate.name.replace("_", " ").capitalize(), ""))
+    return GateOut(**gate.model_dump(), label=label, unit=unit)
+
+
+def _calibrated_sessions():
+    """Per device, when its newest session with a calibration version was registered."""
+    return (
+        select(SessionRow.device_id, func.max(SessionRow.created_at).label("at"))
+        .join(CalibrationVersion, CalibrationVersion.session_id == SessionRow.id)
+        .group_by(SessionRow.device_id).subquery()
+    )
+
+
 def _last_cooldown(db: Session, device_id: str):
-    return db.scalar(select(func.max(SessionRow.created_at)).where(SessionRow.device_id == device_id))
+    """The newest calibrated cooldown, and whether a newer session is still uploading (not calibrated yet)."""
+    done = _calibrated_sessions()
+    at = db.scalar(select(done.c.at).where(done.c.device_id == device_id))
+    newer = select(SessionRow.id).where(SessionRow.device_id == device_id).outerjoin(
+        CalibrationVersion, CalibrationVersion.session_id == SessionRow.id).where(CalibrationVersion.version.is_(None))
+    if at is not None:
+        newer = newer.where(SessionRow.created_at > at)
+    return at, db.scalar(newer.limit(1)) is not None
 
 
 def history(db: Session, device_id: str) -> History:
@@ -315,9 +360,10 @@ def history(db: Session, device_id: str) -> History:
         ))
         before, before_version = document, row.version
     items.reverse()
+    last, uploading = _last_cooldown(db, device_id)
     return History(
         device=device_id, name=device_row.name, active_version=device_row.active_version,
-        last_cooldown=_last_cooldown(db, device_id), items=items,
+        last_cooldown=last, uploading=uploading, items=items,
     )
 
 
@@ -327,9 +373,7 @@ def overview(db: Session) -> Overview:
         select(CalibrationVersion.device_id, func.max(CalibrationVersion.version).label("version"))
         .group_by(CalibrationVersion.device_id).subquery()
     )
-    cooldowns = (
-        select(SessionRow.device_id, func.max(SessionRow.created_at).label("at")).group_by(SessionRow.device_id).subquery()
-    )
+    cooldowns = _calibrated_sessions()
     rows = db.execute(
         select(DeviceRow, newest.c.version, CalibrationVersion.passed, cooldowns.c.at)
         .outerjoin(newest, newest.c.device_id == DeviceRow.id)

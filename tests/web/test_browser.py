@@ -10,6 +10,7 @@ error; sign-in, upload and the rollback are driven with the keyboard.
 from __future__ import annotations
 
 import os
+import re
 from itertools import count
 from pathlib import Path
 from xml.etree import ElementTree
@@ -42,7 +43,8 @@ def sign_in(page, server, token: str, path: str = "/devices") -> None:
     """Sign in with the keyboard alone: the token field has the focus, Tab reaches the button, Enter submits."""
     page.goto(f"{server.url}{path}")
     page.wait_for_url(f"**/?next=*")  # a page without a token sends the user to sign in, and back after
-    assert _focused(page) == "token"
+    # autofocus lands once the page has loaded: wait for it (a timeout fails the test)
+    page.wait_for_function("document.activeElement && document.activeElement.id === 'token'", timeout=5_000)
     page.keyboard.type(token)
     page.keyboard.press("Tab")
     assert _focused(page) == "signin-submit"
@@ -104,6 +106,13 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     assert bars == [[1, "true"]] * len(coils)
     assert page.locator("#job-progress").evaluate("p => p.value") == 1
     assert page.locator("#job-stages li.done").count() >= 4  # queued, lock-in, init, solve, gates all passed
+    # The page ends with the outcome, in view, and the stage chip agrees with it.
+    outcome = page.locator("#job-outcome")
+    assert outcome.is_visible() and outcome.get_attribute("data-status") == "active"
+    assert outcome.inner_text().startswith("active Version 2 is active: every quality gate passed")
+    assert page.locator("#job-stages li[aria-current]").inner_text() == "done"
+    top, bottom, height = outcome.evaluate("o => [o.getBoundingClientRect().top, o.getBoundingClientRect().bottom, innerHeight]")
+    assert 0 <= top and bottom <= height, (top, bottom, height)
     page.get_by_role("link", name="Open the report of version 2").click()
 
     # The report: tables, and four figures that hold data.
@@ -114,6 +123,16 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     assert page.locator("#worst tbody tr").count() == 10
     assert page.locator("#gates tbody tr").count() >= 1
     assert page.locator("#fit tbody").inner_text().count("\n") >= 5
+    # Units: sd in micrometres (tens of them here, not "0.01"), gates and residual with their units, no snake_case.
+    headers = page.locator("#worst thead th").all_inner_texts()
+    sd = [float(t) for t in page.locator("#worst tbody tr td:nth-child(6)").all_inner_texts()]
+    assert headers[5] == "Position sd (\u00b5m)" and all(1 < v < 1000 for v in sd), (headers, sd)
+    gate_labels = page.locator("#gates tbody th").all_inner_texts()
+    assert gate_labels and not [g for g in gate_labels if "_" in g], gate_labels
+    assert page.locator("#gates tbody tr", has_text="Largest displacement").locator("td").nth(0).inner_text().endswith("m")
+    assert re.fullmatch(r"[\d.]+ [fpn]T", page.locator("#fit tbody tr", has_text="Residual RMS").locator("td").inner_text())
+    assert " UTC" in page.locator("#report-context").inner_text()
+    assert page.locator("#report-context a", has_text="version 1").get_attribute("href") == f"/devices/{device_id}/calibrations/1"
     figures = [_figure_contents(page, img) for img in page.locator("#plots img").element_handles()]
     assert [f["name"] for f in figures] == ["displacement", "orientation", "gain", "uncertainty"]
     for figure in figures:
@@ -129,6 +148,21 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     assert pdf.startswith(b"%PDF") and len(pdf) > 20_000
     assert download.value.suggested_filename == f"megcal-{device_id}-v2.pdf"
     page.screenshot(path=artifacts / "report.png", full_page=True)
+
+    # On a phone (390 px wide) the report does not scroll sideways: wide tables scroll inside themselves.
+    page.set_viewport_size({"width": 390, "height": 844})
+    page.reload()
+    page.locator("#plots img[data-loaded=true]").nth(N_PLOTS - 1).wait_for(timeout=30_000)
+    assert page.evaluate("document.documentElement.scrollWidth") <= 390
+    page.screenshot(path=artifacts / "report-390px.png", full_page=True)
+    page.set_viewport_size({"width": 1280, "height": 900})
+
+    # A version that does not exist: the error alone, no empty tables and no PDF button.
+    page.goto(f"{server.url}/devices/{device_id}/calibrations/99")
+    page.locator("#error").wait_for(state="visible")
+    assert "99" in page.locator("#error").inner_text()
+    assert not page.locator("#download-pdf").is_visible() and not page.locator("#worst").is_visible()
+    page.problems[:] = [p for p in page.problems if "404" not in p]  # the browser logs the refused fetch
 
     # A technician is not offered activation.
     page.goto(f"{server.url}/devices/{device_id}")
@@ -160,6 +194,8 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     assert "version 1 is active" in page.locator("#device-summary").inner_text()
     version_1 = page.locator("#timeline li.version", has_text="Version 1")
     assert "active" in version_1.locator(".badge").inner_text() and reason in version_1.inner_text()
+    assert "Not activated automatically" not in page.locator("#timeline").inner_text() or "needs review" in page.locator("#timeline").inner_text()
+    assert "last calibrated cooldown 20" in page.locator("#device-summary").inner_text()
     assert page.get_by_role("button", name="Activate version 2").is_visible()
     page.screenshot(path=artifacts / "device.png", full_page=True)
 

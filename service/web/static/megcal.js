@@ -31,8 +31,19 @@
   const deg = (rad) => (rad === null || rad === undefined ? dash : ((rad * 180) / Math.PI).toFixed(2));
   const milli = (x) => (x === null || x === undefined ? dash : (1e3 * x).toFixed(2));
   const pct = (x) => (x === null || x === undefined ? dash : (100 * x).toFixed(2));
+  const um = (m) => (m === null || m === undefined ? dash : (1e6 * m).toFixed(1));
   const num = (x) => (Number.isInteger(x) ? String(x) : Number(x).toPrecision(4));
-  const when = (iso) => (iso ? iso.replace("T", " ").replace(/\.\d+/, "").replace(/(\+00:00|Z)$/, "") : dash);
+  // The server keeps and sends UTC; say so on every timestamp.
+  const when = (iso) => (iso ? `${iso.replace("T", " ").replace(/\.\d+/, "").replace(/(\+00:00|Z)$/, "")} UTC` : dash);
+  // An SI value with the prefix that puts it between 1 and 1000: 12.3 µm, 4.1 fT.
+  const PREFIXES = [[1, ""], [1e-3, "m"], [1e-6, "\u00b5"], [1e-9, "n"], [1e-12, "p"], [1e-15, "f"]];
+  function si(x, unit) {
+    if (x === null || x === undefined) return dash;
+    const [scale, prefix] = PREFIXES.find(([f]) => Math.abs(x) >= f) || PREFIXES[PREFIXES.length - 1];
+    return `${Number((x / scale).toPrecision(3))} ${prefix}${unit}`;
+  }
+  const quantity = (x, unit) => (unit === "fraction" ? `${Number((100 * x).toPrecision(3))} %` : unit ? si(x, unit) : num(x));
+  const versionLink = (device, v, text = `v${v}`) => el("a", { href: `/devices/${encodeURIComponent(device)}/calibrations/${v}`, text });
   const bytes = (n) => (n < 1e6 ? `${(n / 1e3).toFixed(1)} kB` : `${(n / 1e6).toFixed(1)} MB`);
   const movement = (m) => (m ? `${mm(m.median)} (max ${mm(m.max)})` : dash);
 
@@ -148,12 +159,12 @@
     const tbody = $("#devices tbody");
     for (const d of overview.items) {
       const newest = d.newest_version === null ? dash
-        : el("span", {}, `v${d.newest_version} `, d.newest_status === "needs_review" ? badge("needs_review") : null);
+        : el("span", {}, versionLink(d.id, d.newest_version), " ", d.newest_status === "needs_review" ? badge("needs_review") : null);
       tbody.append(el("tr", {},
         el("th", { scope: "row" }, el("a", { href: `/devices/${encodeURIComponent(d.id)}`, text: d.id })),
         el("td", { text: d.name || dash }),
         el("td", { text: d.n_channels }),
-        el("td", { text: d.active_version === null ? "none" : `v${d.active_version}` }),
+        el("td", {}, d.active_version === null ? "none" : versionLink(d.id, d.active_version)),
         el("td", { text: when(d.last_cooldown) }),
         el("td", {}, newest)));
     }
@@ -173,9 +184,10 @@
     if (history.active_version !== null) {
       activeEtag = (await api(`${base}/calibrations/active`, { as: "response" })).headers.get("ETag");
     }
-    $("#device-summary").textContent = `${history.name || device}: `
-      + (history.active_version === null ? "no active version" : `version ${history.active_version} is active`)
-      + `; last cooldown ${when(history.last_cooldown)}.`;
+    $("#device-summary").replaceChildren(`${history.name || device}: `,
+      ...(history.active_version === null ? ["no active version"] : [versionLink(device, history.active_version, `version ${history.active_version}`), " is active"]),
+      `; last calibrated cooldown ${history.last_cooldown ? when(history.last_cooldown) : "none yet"}`,
+      history.uploading ? "; a newer cooldown is uploading (not calibrated yet)." : ".");
 
     const timeline = $("#timeline");
     for (const item of history.items) timeline.append(timelineItem(device, history, item));
@@ -240,12 +252,14 @@
       el("dt", { text: "Calibrated" }), el("dd", { text: when(item.created_at) }),
       el("dt", { text: "Session" }), el("dd", { class: "mono", text: item.session }),
       el("dt", { text: "Moved from nominal (mm)" }), el("dd", { text: movement(item.from_nominal) }),
-      el("dt", { text: item.before ? `Moved from v${item.before} (mm)` : "Moved from the one before" }),
+      el("dt", {}, ...(item.before ? ["Moved from ", versionLink(device, item.before), " (mm)"] : ["Moved from the one before"])),
       el("dd", { text: item.before ? movement(item.from_before) : "first version" }),
       el("dt", { text: "Flagged" }), el("dd", { text: flags }),
       el("dt", { text: "Activated" }), el("dd", {}, activations));
     if (item.reasons.length) {
-      details.append(el("dt", { text: "Not activated automatically" }), el("dd", { text: item.reasons.join("; ") }));
+      // Why it was held back when it was made; once someone activated it by hand, that is history, not its state.
+      const label = item.activations.length ? "Held back when calibrated (activated by hand since)" : "Not activated automatically";
+      details.append(el("dt", { text: label }), el("dd", { text: item.reasons.join("; ") }));
     }
     const actions = el("p", { class: "buttons" }, el("a", { href: report, text: `Open the report of version ${item.version}` }));
     if (me.allows("admin") && !item.active) {
@@ -256,7 +270,7 @@
       }));
     }
     return el("li", { class: `version${item.active ? " is-active" : ""}`, value: item.version },
-      el("h3", {}, `Version ${item.version} `, badge(item.status)), details, actions);
+      el("h3", {}, el("a", { href: report, text: `Version ${item.version}` }), " ", badge(item.status)), details, actions);
   }
 
   async function auditTable(base) {
@@ -274,7 +288,7 @@
   const SENSOR_COLUMNS = [
     ["Sensor", (s) => s.name], ["From nominal (mm)", (s) => mm(s.displacement)],
     ["From previous (mm)", (s) => mm(s.displacement_previous)], ["Normal change (deg)", (s) => deg(s.rotation)],
-    ["Gain change (%)", (s) => pct(s.gain_change)], ["Position sd (mm)", (s) => mm(s.position_sd)],
+    ["Gain change (%)", (s) => pct(s.gain_change)], ["Position sd (\u00b5m)", (s) => um(s.position_sd)],
     ["Normal sd (mrad)", (s) => milli(s.normal_sd)], ["Gain sd (%)", (s) => pct(s.gain_sd)],
     ["Flags", (s) => s.flags.join("; ") || dash],
   ];
@@ -285,29 +299,32 @@
     say("Loading the report\u2026");
     const report = await api(`/v1/devices/${encodeURIComponent(device)}/calibrations/${version}/report`);
     $("#report-status").append(badge(report.status));
-    $("#report-context").textContent = `${report.n_channels} channels, method ${report.method}, calibrated `
-      + `${when(report.created_at)} from session ${report.session}; compared with `
-      + (report.previous ? `version ${report.previous}, the previous active version.` : "nominal only: no earlier version was ever active.");
+    $("#report-context").replaceChildren(`${report.n_channels} channels, method ${report.method}, calibrated `
+      + `${when(report.created_at)} from session ${report.session}; compared with `,
+      ...(report.previous ? [versionLink(device, report.previous, `version ${report.previous}`), ", the previous active version."]
+        : ["nominal only: no earlier version was ever active."]));
+    const columns = report.previous ? SENSOR_COLUMNS : SENSOR_COLUMNS.filter(([label]) => !label.startsWith("From previous"));
 
     const fit = $("#fit tbody");
     const rows = [
-      ["Residual RMS", num(report.fit.residual_rms)], ["\u03c7\u00b2 per degree of freedom", num(report.fit.chi2_per_dof)],
-      ["Iterations", num(report.fit.iterations)], ["Solve time (s)", num(report.fit.seconds)],
+      ["Residual RMS", si(report.fit.residual_rms, "T")], ["\u03c7\u00b2 per degree of freedom", num(report.fit.chi2_per_dof)],
+      ["Iterations", num(report.fit.iterations)], ["Solve time", `${num(report.fit.seconds)} s`],
       ["Moved from nominal (mm)", movement(report.from_nominal)],
-      ["Moved from previous (mm)", report.previous ? movement(report.from_previous) : dash],
+      ...(report.previous ? [["Moved from previous (mm)", movement(report.from_previous)]] : []),
       ["Normal change from nominal (deg)", `${deg(report.rotation.median)} (max ${deg(report.rotation.max)})`],
     ];
     for (const [label, value] of rows) fit.append(el("tr", {}, el("th", { scope: "row", text: label }), el("td", { text: value })));
     const gates = $("#gates tbody");
     for (const g of report.gates) {
       gates.append(el("tr", { class: g.passed ? "" : "failed" },
-        el("th", { scope: "row", text: g.name }), el("td", { text: num(g.value) }), el("td", { text: num(g.limit) }),
+        el("th", { scope: "row", text: g.label }), el("td", { text: quantity(g.value, g.unit) }),
+        el("td", { text: quantity(g.limit, g.unit) }),
         el("td", { text: g.passed ? "pass" : "FAIL" }), el("td", { text: g.message })));
     }
-    $("#worst thead").append(el("tr", {}, ...SENSOR_COLUMNS.map(([label]) => el("th", { scope: "col", text: label }))));
+    $("#worst thead").append(el("tr", {}, ...columns.map(([label]) => el("th", { scope: "col", text: label }))));
     for (const s of report.worst) {
       $("#worst tbody").append(el("tr", { class: s.flags.length ? "failed" : "" },
-        ...SENSOR_COLUMNS.map(([, cell], i) => el(i === 0 ? "th" : "td", i === 0 ? { scope: "row", text: cell(s) } : { text: cell(s) }))));
+        ...columns.map(([, cell], i) => el(i === 0 ? "th" : "td", i === 0 ? { scope: "row", text: cell(s) } : { text: cell(s) }))));
     }
     const flagRows = (tbody, items, label) => {
       for (const item of items) tbody.append(el("tr", {}, el("th", { scope: "row", text: label(item) }), el("td", { text: item.flags.join("; ") })));
@@ -519,21 +536,46 @@
       $("#job-progress").value = job.progress;
       $("#job-percent").textContent = `${Math.round(100 * job.progress)}%`;
       mark(job.status === "queued" ? "queued" : job.status === "running" ? job.stage || "queued" : "done");
-      $("#job-status").textContent = `Job ${job.id}: ${job.status}${job.stage && job.status === "running" ? `, ${job.stage}` : ""}`;
+      $("#job-status").textContent = `Job ${job.id}: ${job.status}${job.stage && job.status === "running" ? ` (${job.stage})` : ""}`;
       section.dataset.status = job.status;
       if (!["queued", "running"].includes(job.status)) {
         if (job.status !== "succeeded") throw new Error(`the calibration ${job.status}: ${job.error || "no detail"}`);
         const v = job.calibration.version;
         const device = encodeURIComponent(deviceId);
+        const version = await api(`/v1/devices/${device}/calibrations/${v}`);
         $("#job-links").replaceChildren(
           el("a", { href: `/devices/${device}/calibrations/${v}`, id: "report-link", text: `Open the report of version ${v}` }),
           " \u00b7 ", el("a", { href: `/devices/${device}`, text: `Open device ${deviceId}` }));
-        say(`Calibrated: version ${v} of ${deviceId}.`);
+        showOutcome(version, v);
+        say(`Calibrated: version ${v} of ${deviceId}, ${version.status.replace("_", " ")}.`);
         $("#report-link").focus();
         return;
       }
       await new Promise((resolve) => setTimeout(resolve, 400));
     }
+  }
+
+  /** The page's last word: what became of the version, in view, with the gates that failed. */
+  function showOutcome(version, v) {
+    const failed = (version.gates || []).filter((g) => !g.passed).map((g) => g.message);
+    const text = {
+      active: `Version ${v} is active: every quality gate passed, and pipelines get it on their next read.`,
+      needs_review: `Version ${v} needs review, and is not active. Failed: ${failed.join("; ") || (version.reasons || []).join("; ")}.`,
+      candidate: `Version ${v} is a candidate: every quality gate passed, and it was not activated, as asked.`,
+    }[version.status] || `Version ${v}: ${version.status}.`;
+    const outcome = $("#job-outcome");
+    outcome.replaceChildren(badge(version.status), " ", text);
+    outcome.dataset.status = version.status;
+    outcome.hidden = false;
+    outcome.scrollIntoView({ block: "center" });
+  }
+
+  /** A page whose subject cannot be loaded shows the error alone: no empty tables, no buttons that cannot work. */
+  function failPage(error) {
+    fail(error);
+    let node = $("#error").nextElementSibling;
+    for (; node; node = node.nextElementSibling) node.hidden = true;
+    $("#report-status")?.replaceChildren();
   }
 
   // ---------------------------------------------------------------- start
@@ -547,6 +589,6 @@
     toSignIn();
   } else {
     showIdentity();
-    Promise.resolve(pages[page]()).catch(fail);
+    Promise.resolve(pages[page]()).catch(failPage);
   }
 })();
