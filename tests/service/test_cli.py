@@ -132,3 +132,16 @@ def test_a_refused_connection_names_the_url(server):
     r = subprocess.run([*MEGCAL, "jobs", "show", "job_1", "--server", "http://127.0.0.1:9"], env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "cannot reach the server at http://127.0.0.1:9" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_keys_create_names_its_database_and_warns_when_it_made_a_new_one(server, tmp_path):
+    # SQLite in another data dir, whatever database the server uses
+    own = {k: v for k, v in server.env.items() if k != "MEGCAL_DATABASE_URL"}
+    elsewhere = own | {"MEGCAL_DATA_DIR": str(tmp_path / "not-the-server")}
+    made = subprocess.run([*MEGCAL, "keys", "create", "--role", "pipeline", "--name", "lost"], env=elsewhere,
+                          capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0 and made.stdout.splitlines()[-1].startswith(TOKEN_PREFIX)
+    assert f"database: sqlite:///{tmp_path / 'not-the-server' / 'megcal.db'}" in made.stdout
+    assert "no database at" in made.stderr and "will answer 401" in made.stderr
+    again = server.megcal("keys", "create", "--role", "pipeline", "--name", "found")
+    assert "database: " in again.stdout and again.stderr == ""  # the server's own database: no warning

@@ -30,3 +30,12 @@ def test_activation_without_a_body_names_the_reason_it_needs(admin):
     for request in ({}, {"headers": {"Content-Type": "application/json"}}):
         body = assert_problem(admin.post("/v1/devices/nothing/calibrations/1/activate", **request), 422, "reason")
         assert body["errors"] == [{"field": "reason", "message": "is required but missing"}]
+
+
+def test_the_last_cooldown_counts_calibrated_sessions_and_says_when_one_is_uploading(tech, session_dir):
+    path = session_dir()
+    _session_with_coil_0(tech, path)
+    history = tech.get(f"/v1/devices/{device_of(path)}/history").json()
+    assert history["last_cooldown"] is None and history["uploading"] is True
+    overview = {d["id"]: d for d in tech.get("/v1/reports/devices").json()["items"]}
+    assert overview[device_of(path)]["last_cooldown"] is None  # an open session is not a cooldown yet
