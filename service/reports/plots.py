@@ -164,7 +164,7 @@ def _row(fig: Figure, axes: tuple[Axes, Axes], cax: Axes, q: Quantity, c: Compar
 
 # Where a flagged sensor's name may go, in points from the sensor: close first, then
 # further out on a leader line; each name takes the first place no other name holds.
-LABEL_OFFSETS = [(dx * r, dy * r) for r in (6, 16, 28, 42) for dx, dy in
+LABEL_OFFSETS = [(dx * r, dy * r) for r in (6, 16, 28, 42, 58, 76) for dx, dy in
                  ((1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1), (0, -1))]
 LABEL_POINTS = 5.8  # matplotlib's "x-small" at the default 10 pt
 
@@ -177,7 +177,7 @@ def _name_flagged(fig: Figure, ax: Axes, x: np.ndarray, y: np.ndarray, named: li
     scale = 72 * min(box.width * fig.get_figwidth() / (x1 - x0), box.height * fig.get_figheight() / (y1 - y0))
     taken: list[tuple[float, float, float, float]] = []
     for i, name in named:
-        w, h = 0.62 * LABEL_POINTS * len(name), 1.3 * LABEL_POINTS
+        w, h = 0.75 * LABEL_POINTS * len(name), 1.3 * LABEL_POINTS  # a little wider than DejaVu Sans's digits
         px, py = x[i] * scale, y[i] * scale
         for dx, dy in LABEL_OFFSETS:
             left = px + dx - (w if dx < 0 else 0 if dx > 0 else w / 2)

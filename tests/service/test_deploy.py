@@ -41,7 +41,7 @@ def test_nginx_streams_uploads_up_to_the_service_limit():
     assert limit == int(_env_example()["MEGCAL_MAX_UPLOAD_BYTES"])
 
 
-@pytest.mark.skipif(NGINX is None, reason="nginx is not installed (.ci/run installs Debian's nginx)")
+@pytest.mark.skipif(NGINX is None, reason="NOT RUN: nginx is not installed (make test and .ci/run install Debian's nginx when run as root)")
 def test_nginx_accepts_the_site(tmp_path):
     """nginx -t on a minimal main config that includes the site, with a throwaway certificate."""
     subprocess.run(
