@@ -306,7 +306,7 @@ def _add_calibrate_session(commands) -> None:
     p.add_argument("session", help="the session id")
     p.add_argument("--wait", action="store_true", help="follow the job to its end")
     _add_server_arguments(p)
-    p.set_defaults(func=lambda args: _with_client(args, lambda c: _queue_and_follow(c, args.session, args.wait)))
+    p.set_defaults(func=_online(lambda client, args: _queue_and_follow(client, args.session, args.wait), progress=True))
 
 
 def _add_jobs(commands) -> None:
@@ -315,11 +315,11 @@ def _add_jobs(commands) -> None:
     show = jobs.add_parser("show", help="a job's status, stage, progress and error")
     show.add_argument("job", help="the job id")
     _add_server_arguments(show)
-    show.set_defaults(func=lambda args: _with_client(args, lambda c: _jobs_show(c, args.job)))
+    show.set_defaults(func=_online(_jobs_show))
 
 
-def _jobs_show(client, job_id: str) -> int:
-    job = client.request("GET", f"/v1/jobs/{job_id}").json()
+def _jobs_show(client, args) -> int:
+    job = client.request("GET", f"/v1/jobs/{args.job}").json()
     ref = job["calibration"]
     rows = [("job", job["id"]), ("session", job["session"]), ("status", job["status"]),
             ("stage", job["stage"] or "-"), ("progress", f"{job['progress']:.0%}"), ("attempts", job["attempts"]),
@@ -334,13 +334,13 @@ def _add_versions(commands) -> None:
     p = commands.add_parser("versions", help="a device's calibration versions, newest first")
     p.add_argument("device", help="the device id")
     _add_server_arguments(p)
-    p.set_defaults(func=lambda args: _with_client(args, lambda c: _versions(c, args.device)))
+    p.set_defaults(func=_online(_versions))
 
 
-def _versions(client, device: str) -> int:
+def _versions(client, args) -> int:
     cursor = None
     while True:
-        page = client.request("GET", f"/v1/devices/{device}/calibrations", params={"cursor": cursor} if cursor else None).json()
+        page = client.request("GET", f"/v1/devices/{args.device}/calibrations", params={"cursor": cursor} if cursor else None).json()
         if cursor is None:
             print(f"{'VERSION':<8} {'STATUS':<13} {'ACTIVE':<7} {'CREATED':<33} SESSION")
         for item in page["items"]:
@@ -356,19 +356,25 @@ def _add_activate(commands) -> None:
     p.add_argument("version", type=int)
     p.add_argument("--reason", required=True, help="why; kept in the audit trail")
     _add_server_arguments(p)
-    p.set_defaults(func=lambda args: _with_client(args, lambda c: _activate(c, args.device, args.version, args.reason)))
+    p.set_defaults(func=_online(_activate))
 
 
-def _activate(client, device: str, version: int, reason: str) -> int:
-    r = client.request("POST", f"/v1/devices/{device}/calibrations/{version}/activate", json={"reason": reason}).json()
+def _activate(client, args) -> int:
+    path = f"/v1/devices/{args.device}/calibrations/{args.version}/activate"
+    r = client.request("POST", path, json={"reason": args.reason}).json()
     previous = f"version {r['previous']}" if r["previous"] is not None else "no version"
     print(f"device {r['device']}: version {r['version']} is active ({previous} was)")
     return 0
 
 
-def _with_client(args, run) -> int:
-    with _client(args, progress=False) as client:
-        return run(client)
+def _online(handler, progress: bool = False):
+    """A subcommand handler of ``(client, args)``, given a client of ``--server`` with ``--token``."""
+
+    def run(args) -> int:
+        with _client(args, progress=progress) as client:
+            return handler(client, args)
+
+    return run
 
 
 # --------------------------------------------------------------- device
