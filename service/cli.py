@@ -137,7 +137,7 @@ def _admin_token_once_up(server, settings, args) -> None:
         token = create_key(session, name=name, role=Role.admin)
     db.dispose()
     print(f"\nmegcal is up at http://{args.host}:{args.port}/ (database {_safe_url(settings.sqlalchemy_url)})\n"
-          f"admin key {name!r}; its token, shown once, is the next line:\n{token}", flush=True)
+          f"admin key {name!r}; its token (shown once) is the next line:\n{token}", flush=True)
 
 
 def _safe_url(url: str) -> str:

@@ -94,7 +94,10 @@ def kill_group(process: subprocess.Popen) -> None:
 
 
 def admin_token(server: Server) -> str:
-    """The token `megcal serve --print-admin-token` printed into the server's log."""
+    """The token `megcal serve --print-admin-token` printed into the server's log, just after it came up."""
+    deadline = time.monotonic() + 10
+    while "its token (shown once)" not in server.log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
     lines = server.log.read_text().splitlines()
     return lines[lines.index(next(line for line in lines if "its token (shown once)" in line)) + 1].strip()
 

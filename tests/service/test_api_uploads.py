@@ -154,7 +154,7 @@ def test_reupload_until_calibration_starts(server, tech, pipeline, fresh):
 
     # Calibrating with coils missing is refused, naming them.
     r = tech.post(f"/v1/sessions/{session_id}/calibrate")
-    body = assert_problem(r, 409, "coil(s) 1, 2")
+    body = assert_problem(r, 409, "coil(s) 1–30 (30 of 31)")
     assert body["missing"] == list(range(1, len(coils)))
 
     for k, coil in list(enumerate(coils))[1:]:
