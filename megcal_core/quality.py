@@ -15,7 +15,6 @@ Room of the house: the judge's rules. Pure functions of arrays and limits.
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
 from pydantic import BaseModel, ConfigDict, Field
 
 from .contract import Gate
@@ -175,7 +174,9 @@ def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: Quality
     """Channels the fitted model does not explain, by their chi2 over the coils."""
     dof = np.maximum(int(coil_mask.sum()) - np.asarray(n_params), 1)
     chi2 = np.sum(np.asarray(residual)[:, coil_mask] ** 2, axis=1)
-    limit = scipy.stats.chi2.isf(limits.misfit_probability, dof)
+    from scipy import stats  # here, not at the top: scipy.stats alone costs ~0.4 s of every start-up
+
+    limit = stats.chi2.isf(limits.misfit_probability, dof)
     return {
         int(i): f"poor_fit: chi2 {chi2[i]:.0f} over {dof[i]} degrees of freedom, above {limit[i]:.0f}"
         for i in np.flatnonzero(channel_mask & (chi2 > limit))
