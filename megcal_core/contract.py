@@ -260,15 +260,42 @@ class FitSummary(_Model):
     iterations: int
 
 
+class RemovedLine(_Model):
+    """A line projected out of the recordings: ``frequency`` (Hz), ``amplitude`` (T).
+
+    ``amplitude`` is the RMS over channels of each channel's fitted amplitude
+    (T/m for planar gradiometers), the median over the recordings that show
+    it. ``kind`` is ``line_harmonic`` for the mains and its harmonics,
+    ``narrowband`` for a stationary line found near a drive frequency.
+    """
+
+    frequency: PositiveFloat
+    amplitude: Annotated[FiniteFloat, Field(ge=0)]
+    kind: Literal["line_harmonic", "narrowband"]
+
+
 class LockInSummary(_Model):
     """What the lock-in stage measured about the lab, recorded in the document.
 
-    ``line_frequency`` (Hz) is the mains frequency whose harmonics were
-    projected out, and ``line_frequency_source`` says where it came from.
+    ``line_frequency`` (Hz) is the mains frequency of the lab and
+    ``line_frequency_source`` says where it came from: the session, the FIF
+    file's ``info["line_freq"]``, detected in the data, or ``none`` when no
+    line stood above the noise. The first harmonics of 50 Hz and of 60 Hz are
+    projected out in every case; ``lines_removed`` lists those that stood out
+    and every narrowband line found near the drive. ``drive_frequency`` (Hz)
+    is the fitted frequency of the drive generator, ``drive_clock_offset``
+    its relative offset from the session's nominal one, with its sd.
+    ``noise_band`` (Hz) is the half-width of the band about the drive
+    frequency whose residual spectrum gives every amplitude's sd.
     """
 
     line_frequency: PositiveFloat | None
     line_frequency_source: Literal["given", "fif", "detected", "none"]
+    lines_removed: list[RemovedLine] = Field(default_factory=list)
+    drive_frequency: PositiveFloat | None = None
+    drive_clock_offset: FiniteFloat | None = None
+    drive_clock_offset_sd: FiniteFloat | None = None
+    noise_band: PositiveFloat | None = None
 
 
 class Gate(_Model):

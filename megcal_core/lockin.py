@@ -1,36 +1,77 @@
-"""Streamed quadrature lock-in of one coil's recording (the paper's eq. 2, generalised).
+"""Lock-in room: one linear regression per recording, with the lab's lines found in the data.
 
-Every channel is regressed on the drive reference in quadrature,
-``sin(2 pi f t + phi0)`` and ``cos(2 pi f t + phi0)``, together with a DC
-offset, a linear drift and the mains frequency with its harmonics. Only the
-normal equations are accumulated, chunk by chunk, so a recording is never in
-memory whole and need not hold a whole number of drive cycles. When the drive
-phase is unknown, one common phase is estimated from all channels; the
-amplitude of each channel is its component along that phase.
+Every channel is regressed, in one streamed pass, on a design of column
+*families*: each family is ``tau**j * sin(2 pi f t + phi)`` and
+``tau**j * cos(2 pi f t + phi)`` for ``j = 0 .. degree``, with ``tau`` the
+time from the middle of the recording over half its length. The drive
+frequencies (a list, so that one recording may drive several coils) carry
+degree 3, which absorbs a drive clock offset to third order; DC and drift are
+the family at 0 Hz, degree 1; the 50 Hz and the 60 Hz mains with their
+harmonics, and any given line frequency, are families of degree 0.
 
-The residual gives each channel's white-noise level, hence the standard error
-of its amplitude, which weights the fit and sets the reported uncertainties.
-A second pass over the residual measures what a single noise figure cannot
-show: the largest sample-to-sample step (flux jumps) and a robust noise level.
+Every family is closed under a shift in time, so one precomputed design chunk
+serves the whole recording: a chunk's columns are the base chunk times a small
+mixing matrix, and the data meet only one GEMM in their own dtype (float32
+stays float32; no float64 copy of the data). Beside the normal equations the
+same pass sums each short segment of the data against ``exp(-2 pi i f t)``
+for each drive frequency: the residual spectrum on a fixed grid around the
+drive, from which
+
+- the noise AT the drive frequency gives every standard error (coloured
+  noise: a 1/f part below the drive does not enter);
+- stationary narrowband lines near the drive (rail traction at 16.7 Hz,
+  vibration, other HPI coils) are found; a recording that shows one is
+  accumulated once more with the line in its design, the one second pass the
+  statistics need (the line's frequency is not known before the data are).
+
+All of these statistics are linear in the data, so they can be summed as a
+recording streams in. The step statistics of the residual (flux jumps, a
+robust noise level) need the fitted model and take a last pass.
+
+The drive clock offset, one relative offset for every drive of one
+generator, is fitted jointly over a session's recordings from their normal
+equations alone.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from math import comb
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
+import scipy.stats
 
-from .contract import LockInSummary, Session
+from .contract import LockInSummary, RemovedLine, Session
 from .errors import SessionError
 
-CHUNK_SAMPLES = 16384
+CHUNK_SAMPLES = 8192
 STEP_BLOCK = 200  # samples per block of the robust noise estimate
 MIN_CYCLES = 2
 # Noise is never reported below this fraction of a channel's range: exact (simulated) data
 # would otherwise get zero noise, infinite weights and jump ratios of pure rounding.
 NOISE_FLOOR = 1e-9
+DRIVE_DEGREE = 3  # (eps w T/2)^4 / 24 < 1e-7 of the amplitude for offsets up to 3e-4
+MAX_CLOCK_OFFSET = 3e-4  # relative; drivers are specified to 1e-4
+LINE_FREQUENCIES = (50.0, 60.0)
+N_HARMONICS = 5
+SEGMENT_BAND = 10.0  # Hz: segments of sfreq / (2 * SEGMENT_BAND) samples see +-10 Hz about a drive
+NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise is measured
+EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
+DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
+
+
+@dataclass(frozen=True)
+class _Family:
+    frequency: float
+    phase: float
+    degree: int
+
+    @property
+    def n_columns(self) -> int:
+        return (self.degree + 1) * (1 if self.frequency == 0 else 2)
 
 
 @dataclass(frozen=True)
@@ -40,11 +81,12 @@ class LockIn:
     Attributes
     ----------
     amplitude : ndarray, shape (n_channels,)
-        Component along ``sin(2 pi f t + phase)`` (T).
+        Component along ``sin(2 pi f t + phase)`` (T), ``f`` the fitted drive frequency.
     sigma : ndarray, shape (n_channels,)
-        Standard error of ``amplitude`` (T).
+        Standard error of ``amplitude`` (T), from the noise at the drive frequency.
     noise : ndarray, shape (n_channels,)
-        White-noise level per sample from the residual (T).
+        Noise at the drive frequency as the white noise per sample that would
+        give the same spectral density (T).
     robust_noise : ndarray, shape (n_channels,)
         Noise per sample from the median over blocks of the RMS residual step
         (T), blind to rare jumps.
@@ -56,6 +98,10 @@ class LockIn:
         The drive phase used (rad), given or estimated.
     phase_estimated : bool
     n_times : int
+    frequency : float
+        The drive frequency fitted (Hz).
+    lines : list of RemovedLine
+        Line-frequency harmonics and narrowband lines that stood above the noise.
     """
 
     amplitude: np.ndarray
@@ -67,6 +113,8 @@ class LockIn:
     phase: float
     phase_estimated: bool
     n_times: int
+    frequency: float = 0.0
+    lines: tuple = ()
 
     def flipped(self) -> LockIn:
         """The same result referred to the drive phase plus pi."""
@@ -75,22 +123,393 @@ class LockIn:
         )
 
 
-def _mains_frequencies(sfreq, frequency, duration, mains, n_harmonics):
-    if mains is None:
+# --------------------------------------------------------------------------
+# The design: column families, one base chunk and its mixing matrices
+
+
+@dataclass(frozen=True)
+class _Design:
+    sfreq: float
+    n_times: int
+    chunk: int
+    segment: int
+    drives: tuple  # of _Family, degree DRIVE_DEGREE
+    families: tuple  # drives first, then DC/drift, then lines
+
+    @property
+    def n_columns(self) -> int:
+        return sum(f.n_columns for f in self.families)
+
+    @property
+    def duration(self) -> float:
+        return self.n_times / self.sfreq
+
+    def base(self, dtype) -> np.ndarray:
+        """Columns ``u**i sin(w t')``, ``u**i cos(w t')`` of one chunk, ``t'`` from its start, ``u = t' / chunk``."""
+        t = np.arange(self.chunk) / self.sfreq
+        u = np.arange(self.chunk) / self.chunk
+        cols = []
+        for fam in self.families:
+            w = 2 * np.pi * fam.frequency
+            for i in range(fam.degree + 1):
+                cols += [u**i] if fam.frequency == 0 else [u**i * np.sin(w * t), u**i * np.cos(w * t)]
+        return np.ascontiguousarray(np.stack(cols, axis=1), dtype=dtype)
+
+    def mixing(self, start: int) -> np.ndarray:
+        """``M`` with global columns = ``base @ M`` for the chunk starting at sample ``start``."""
+        half = max((self.n_times - 1) / 2, 1.0)
+        a, b = (start - (self.n_times - 1) / 2) / half, self.chunk / half  # tau = a + b u
+        blocks = []
+        for fam in self.families:
+            d = fam.degree
+            P = np.array([[comb(j, i) * a ** (j - i) * b**i if i <= j else 0.0 for j in range(d + 1)] for i in range(d + 1)])
+            if fam.frequency == 0:
+                blocks.append(P)
+                continue
+            psi = 2 * np.pi * fam.frequency * start / self.sfreq + fam.phase
+            R = np.array([[np.cos(psi), -np.sin(psi)], [np.sin(psi), np.cos(psi)]])  # rows: base sin, cos
+            blocks.append(np.kron(P, R))
+        return scipy.linalg.block_diag(*blocks)
+
+
+def _make_design(sfreq, n_times, drives, lines, chunk_samples) -> _Design:
+    segment = max(int(sfreq / (2 * SEGMENT_BAND)), 1)
+    chunk = max(segment, (min(chunk_samples, n_times) // segment) * segment)
+    fams = [_Family(f, p, DRIVE_DEGREE) for f, p in drives]
+    fams.append(_Family(0.0, 0.0, 1))
+    fams += [_Family(f, 0.0, 0) for f in lines]
+    return _Design(sfreq, n_times, chunk, segment, tuple(fams[: len(drives)]), tuple(fams))
+
+
+def _line_harmonics(sfreq, duration, drive_freqs, line_frequencies, n_harmonics=N_HARMONICS):
+    """Harmonics of each line frequency below Nyquist, clear of the drives and of each other."""
+    resolution = EXCLUDE_BINS / duration
+    out: list[float] = []
+    for base in line_frequencies:
+        for h in range(1, n_harmonics + 1):
+            f = h * base
+            clear = all(abs(f - g) > resolution for g in list(drive_freqs) + out)
+            if f < sfreq / 2 - resolution and clear:
+                out.append(f)
+    return out
+
+
+# --------------------------------------------------------------------------
+# One pass: normal equations, segment sums at each drive, range
+
+
+@dataclass(frozen=True)
+class _Stats:
+    design: _Design
+    XtX: np.ndarray  # (n_columns, n_columns)
+    XtY: np.ndarray  # (n_columns, n_channels)
+    Z: np.ndarray  # (n_drives + 1, n_segments, n_channels) complex: segment sums of the data
+    S: np.ndarray  # (n_drives + 1, n_segments, n_columns) complex: the design's columns likewise
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _segment_kernels(design: _Design):
+    """Kernels ``exp(-i w t')`` over one segment for each drive, then a plain sum (w = 0).
+
+    Returns the kernels, shape (L, n_drives + 1), and the design's columns
+    summed against them for each segment slot of a chunk, shape
+    (n_drives + 1, n_segments_per_chunk, n_columns); both referred to the
+    start of the chunk.
+    """
+    L, base = design.segment, design.base(np.float64)
+    t = np.arange(L) / design.sfreq
+    n_seg = design.chunk // L
+    kernels, design_sums = [], []
+    for f in [fam.frequency for fam in design.drives] + [0.0]:
+        e = np.exp(-2j * np.pi * f * t)
+        kernels.append(e)
+        rot = np.exp(-2j * np.pi * f * np.arange(n_seg) * L / design.sfreq)
+        design_sums.append(rot[:, None] * np.einsum("slc,l->sc", base.reshape(n_seg, L, -1), e))
+    return np.stack(kernels, axis=1), np.stack(design_sums)
+
+
+def _accumulate(data, design: _Design) -> _Stats:
+    """One pass: normal equations, segment sums, range. Linear in the data but for the range."""
+    n_ch, n = data.shape
+    dtype = np.float32 if data.dtype == np.float32 else np.float64
+    base = design.base(dtype)
+    G = base.astype(np.float64).T @ base.astype(np.float64)
+    kern, seg_sums = _segment_kernels(design)
+    kern_real = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
+    L, nk, nc = design.segment, kern.shape[1], design.n_columns
+    XtX, XtY = np.zeros((nc, nc)), np.zeros((nc, n_ch))
+    Z, S = np.zeros((nk, n // L, n_ch), complex), np.zeros((nk, n // L, nc), complex)
+    lo, hi = np.full(n_ch, np.inf), np.full(n_ch, -np.inf)
+    freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+    for start in range(0, n, design.chunk):
+        stop = min(start + design.chunk, n)
+        y = np.asarray(data[:, start:stop], dtype=dtype)
+        lo, hi = np.minimum(lo, y.min(axis=1)), np.maximum(hi, y.max(axis=1))
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
+            raise ValueError(f"non-finite samples in channel(s) {bad[:10].tolist()} near sample {start}")
+        m, M = stop - start, design.mixing(start)
+        Gm = G if m == design.chunk else base[:m].astype(np.float64).T @ base[:m].astype(np.float64)
+        XtX += M.T @ Gm @ M
+        XtY += M.T @ (y @ base[:m]).astype(np.float64).T
+        k, s0 = m // L, start // L
+        if k:
+            part = (y[:, : k * L].reshape(n_ch * k, L) @ kern_real).reshape(n_ch, k, 2, nk).astype(np.float64)
+            rot = np.exp(-2j * np.pi * freqs[:, None] * (start + np.arange(k) * L) / design.sfreq)  # (nk, k)
+            Z[:, s0 : s0 + k] = rot[..., None] * (part[:, :, 0] + 1j * part[:, :, 1]).transpose(2, 1, 0)
+            S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
+    return _Stats(design, XtX, XtY, Z, S, lo, hi)
+
+
+# --------------------------------------------------------------------------
+# Solving the normal equations for a clock offset and phases
+
+
+def _drive_transform(design: _Design, offset: float) -> np.ndarray:
+    """(n_columns, n_reduced): the drives' degree-3 blocks to (sin, cos) at ``f (1 + offset)``."""
+    blocks, half = [], max((design.n_times - 1) / 2, 1.0) / design.sfreq
+    for fam in design.drives:
+        x = offset * 2 * np.pi * fam.frequency * half  # phase drift over half the record (rad)
+        c = [1.0, 0.0, -(x**2) / 2, 0.0]  # sin(theta + x tau) = s (1 - x^2 tau^2/2) + c (x tau - x^3 tau^3/6)
+        s = [0.0, x, 0.0, -(x**3) / 6]
+        T = np.zeros((2 * (DRIVE_DEGREE + 1), 2))
+        T[0::2, 0], T[1::2, 0] = c, s  # the sin reference in (tau^j sin, tau^j cos)
+        T[0::2, 1], T[1::2, 1] = [-v for v in s], c  # the cos reference
+        blocks.append(T)
+    rest = design.n_columns - sum(f.n_columns for f in design.drives)
+    return scipy.linalg.block_diag(*blocks, np.eye(rest))
+
+
+def _reduced(stats: _Stats, offset: float):
+    T = _drive_transform(stats.design, offset)
+    A = T.T @ stats.XtX @ T
+    cho = scipy.linalg.cho_factor(A)
+    return T, cho, scipy.linalg.cho_solve(cho, T.T @ stats.XtY)
+
+
+def _explained(stats: _Stats, offset: float, weights: np.ndarray) -> float:
+    T, _, beta = _reduced(stats, offset)
+    return float(np.sum(np.einsum("rc,rc->c", beta, T.T @ stats.XtY) * weights))
+
+
+def _weights(stats: _Stats, coef) -> np.ndarray:
+    """1 / noise^2 at the first drive, the noise floored as reported; zero for a flat channel."""
+    floor = NOISE_FLOOR * (stats.hi - stats.lo)
+    return np.where(floor > 0, 1 / np.maximum(_noise_at_drive(stats, coef, 0), np.maximum(floor, 1e-150)) ** 2, 0.0)
+
+
+def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
+    """The relative drive clock offset that explains most of every recording, and its sd."""
+
+    def loss(e):
+        return -sum(_explained(s, e, w) for s, w in zip(all_stats, weights))
+
+    res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
+    h = 1e-6
+    curvature = (loss(res.x + h) - 2 * loss(res.x) + loss(res.x - h)) / h**2
+    # loss is minus twice the log-likelihood up to a constant: var = 2 / curvature
+    return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
+
+
+def _residual_segments(stats: _Stats, coef: np.ndarray, d: int) -> np.ndarray:
+    """(n_segments, n_channels): the residual's segment sums against kernel ``d`` (the last is the plain sum)."""
+    return stats.Z[d] - stats.S[d] @ coef
+
+
+def _residual_spectrum(stats: _Stats, coef, d: int, pad: int = 1):
+    """Offsets ``nu`` (Hz) from drive ``d`` and the residual's complex spectrum there, (n_channels, n_nu)."""
+    r = np.ascontiguousarray(_residual_segments(stats, coef, d).T)
+    n_fft = pad * r.shape[1]
+    return np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq), np.fft.fft(r, n=n_fft, axis=1)
+
+
+def _noise_at_drive(stats: _Stats, coef, d: int, lines=()) -> np.ndarray:
+    """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``."""
+    n_used = stats.Z.shape[1] * stats.design.segment
+    resolution = stats.design.sfreq / n_used
+    nu, R = _residual_spectrum(stats, coef, d)
+    keep = (np.abs(nu) >= (EXCLUDE_BINS - 0.5) * resolution) & (np.abs(nu) <= _noise_band(stats.design.duration))
+    f0 = stats.design.drives[d].frequency
+    for f in lines:
+        keep &= np.abs(nu - (f - f0)) >= (EXCLUDE_BINS - 0.5) * resolution
+    # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
+    # term of the sum has modulus one
+    return np.sqrt(np.mean(np.abs(R[:, keep]) ** 2, axis=1) / n_used)
+
+
+def _noise_band(duration: float) -> float:
+    """Half-width (Hz) of the noise band: NOISE_BAND, widened for short records to hold 8 bins a side."""
+    return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
+
+
+def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
+    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise."""
+    dur, f0 = stats.design.duration, stats.design.drives[d].frequency
+    band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
+    nu, R = _residual_spectrum(stats, coef, d, pad=4)
+    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+    if not np.any(keep):
         return []
-    resolution = 2.0 / duration
-    freqs = [h * mains for h in range(1, n_harmonics + 1)]
-    return [f for f in freqs if f < sfreq / 2 - resolution and abs(f - frequency) > resolution]
+    nu, P = nu[keep], np.abs(R[:, keep]) ** 2
+    level = np.median(P, axis=1) / np.log(2)  # the median of an exponential is ln 2 times its mean
+    power = np.sum(P / np.maximum(level, 1e-300)[:, None], axis=0)
+    n_ch, found = P.shape[0], []
+    for i in np.argsort(-power):
+        if (power[i] - n_ch) / np.sqrt(n_ch) < DETECT_Z:
+            break
+        if all(abs(nu[i] - g) > 2 * EXCLUDE_BINS / dur for g in found):
+            found.append(_refine_line(stats, coef, d, nu[i], level))
+    return [f0 + g for g in found]
 
 
-def _design(start, stop, n_times, sfreq, frequency, phase0, mains_freqs):
-    t = np.arange(start, stop) / sfreq
-    half = (n_times - 1) / 2
-    arg = 2 * np.pi * frequency * t + phase0
-    cols = [np.sin(arg), np.cos(arg), np.ones_like(t), (np.arange(start, stop) - half) / max(half, 1)]
-    for f in mains_freqs:
-        cols += [np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t)]
-    return np.stack(cols, axis=1)
+def _refine_line(stats: _Stats, coef, d: int, nu0: float, level) -> float:
+    """The offset (Hz) near ``nu0`` where the residual's power over channels peaks."""
+    r = _residual_segments(stats, coef, d)
+    L, sf, dur = stats.design.segment, stats.design.sfreq, stats.design.duration
+    tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
+
+    def minus_power(nu):
+        return -float(np.sum(np.abs(np.exp(-2j * np.pi * nu * tc) @ r) ** 2 / np.maximum(level, 1e-300)))
+
+    bounds = (nu0 - 0.5 / dur, nu0 + 0.5 / dur)
+    return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
+
+
+def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
+    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad)."""
+    n_red = beta.shape[0]
+    C = scipy.linalg.cho_solve(cho, np.eye(n_red))[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
+    ab = beta[2 * d : 2 * d + 2].T  # (n_ch, 2): sin and cos components
+    Cinv = np.linalg.inv(C)
+    delta = 0.0
+    if not phase_given:
+        # one common phase: the generalised eigenvector of the weighted scatter of (sin, cos)
+        w = 1.0 / np.maximum(noise, max(noise.max() * 1e-6, 1e-300)) ** 2
+        Zw = ab @ Cinv
+        _, vecs = scipy.linalg.eigh((Zw * w[:, None]).T @ Zw, Cinv)
+        delta = float(np.arctan2(vecs[1, -1], vecs[0, -1]))
+    u = np.array([np.cos(delta), np.sin(delta)])
+    info = u @ Cinv @ u
+    return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
+
+
+def _harmonic_statistics(stats: _Stats, cho, beta, noise) -> dict:
+    """Per line harmonic in the design: (chi2 over channels, n_channels, RMS amplitude in T)."""
+    design = stats.design
+    Ainv = np.diag(scipy.linalg.cho_solve(cho, np.eye(beta.shape[0])))
+    col = 2 * len(design.drives) + 2  # reduced drives, then DC and drift
+    out = {}
+    for fam in design.families[len(design.drives) + 1 :]:
+        b = beta[col : col + 2]
+        chi2 = np.sum(b**2 / (np.maximum(noise, 1e-150) ** 2 * Ainv[col : col + 2, None]))
+        out[fam.frequency] = (float(chi2), b.shape[1], float(np.sqrt(np.mean(np.sum(b**2, axis=0)))))
+        col += 2
+    return out
+
+
+def _steps(stats: _Stats, coef: np.ndarray):
+    """Largest step in the residual's segment means, and a robust noise, both per sample (T).
+
+    Second differences of the means of L-sample segments: they see a flux jump
+    J as a step of at least ``J / 2`` and are blind to the slow trend a jump
+    leaves after the drift is fitted, and to 1/f noise. For white noise of sd
+    sigma they have sd ``sigma sqrt(6 / L)``; scaled by ``sqrt(L / 3)`` they
+    compare with the robust noise as a sample step once did (a ratio of about
+    5 for noise alone). The robust noise is the median of their squares, blind
+    to the few a jump or a spike falls in. Computed from the segment sums,
+    without a pass over the data.
+    """
+    L = stats.design.segment
+    means = _residual_segments(stats, coef, -1).real / L
+    if means.shape[0] < 4:
+        return None, None
+    d2 = np.diff(means, n=2, axis=0)
+    robust = np.sqrt(np.median(d2**2, axis=0) / scipy.stats.chi2.median(1) * L / 6)
+    return np.abs(d2).max(axis=0) * np.sqrt(L / 3), robust
+
+
+# --------------------------------------------------------------------------
+# One recording
+
+
+def _check(data, sfreq, drives):
+    if data.ndim != 2:
+        raise ValueError(f"a recording must be (n_channels, n_times); got shape {data.shape}")
+    n_times = data.shape[1]
+    for f, _ in drives:
+        if not 0 < f < sfreq / 2:
+            raise ValueError(f"drive frequency {f} Hz must lie in (0, {sfreq / 2}) Hz")
+        cycles = n_times / sfreq * f
+        if cycles < MIN_CYCLES:
+            raise ValueError(
+                f"a recording of {n_times} samples at {sfreq} Hz holds {cycles:.3g} cycles of the {f} Hz drive; "
+                f"at least {MIN_CYCLES} are needed to tell the drive from offset and drift"
+            )
+    duration = n_times / sfreq
+    if duration * 0.8 * SEGMENT_BAND < EXCLUDE_BINS + 1:
+        raise ValueError(
+            f"a recording of {duration:.3g} s is too short to measure the noise about the drive; "
+            f"need at least {(EXCLUDE_BINS + 1) / (0.8 * SEGMENT_BAND):.2g} s"
+        )
+
+
+def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) -> _Stats:
+    """The linear statistics of one recording; accumulated again with any narrowband line found."""
+    _check(data, sfreq, drives)
+    n_times = data.shape[1]
+    lines = _line_harmonics(sfreq, n_times / sfreq, [f for f, _ in drives], line_frequencies)
+    design = _make_design(sfreq, n_times, drives, lines, chunk_samples)
+    if n_times < 2 * design.n_columns:
+        raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * design.n_columns}")
+    stats = _accumulate(data, design)
+    T, _, beta = _reduced(stats, 0.0)
+    found = [g for d in range(len(drives)) for g in _narrowband_lines(stats, T @ beta, d)]
+    found = [g for g in found if all(abs(g - f) > EXCLUDE_BINS / design.duration for f in lines)]
+    if not found:
+        return stats
+    return _accumulate(data, _make_design(sfreq, n_times, drives, lines + found, chunk_samples))
+
+
+def _solve_recording(data, stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:
+    """Per drive of one recording: amplitudes at ``offset``, noise pooled when given, steps."""
+    design = stats.design
+    T, cho, beta = _reduced(stats, offset)
+    floor = NOISE_FLOOR * (stats.hi - stats.lo)
+    max_step, robust = _steps(stats, T @ beta)
+    extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
+    out = []
+    for d, fam in enumerate(design.drives):
+        own = _noise_at_drive(stats, T @ beta, d, extra)
+        level = np.maximum(own if noise is None else noise[d], floor)
+        amplitude, unit_sd, delta = _drive_amplitude(cho, beta, level, d, phases[d] is not None)
+        out.append(
+            LockIn(
+                amplitude=amplitude,
+                sigma=level * unit_sd,
+                noise=level,
+                robust_noise=np.maximum(robust if robust is not None else level, floor),
+                max_step=max_step if max_step is not None else np.zeros_like(level),
+                peak_to_peak=stats.hi - stats.lo,
+                phase=float(np.mod(fam.phase + delta, 2 * np.pi)),
+                phase_estimated=phases[d] is None,
+                n_times=design.n_times,
+                frequency=fam.frequency * (1 + offset),
+                lines=tuple(_removed_lines(stats, cho, beta, level)),
+            )
+        )
+    return out
+
+
+def _removed_lines(stats, cho, beta, noise) -> list[RemovedLine]:
+    n_drives = len(stats.design.drives)
+    narrow = {f.frequency for f in stats.design.families[n_drives + 1 :]} - set(_line_harmonics(
+        stats.design.sfreq, stats.design.duration, [f.frequency for f in stats.design.drives], LINE_FREQUENCIES))
+    out = []
+    for f, (chi2, n_ch, amp) in _harmonic_statistics(stats, cho, beta, noise).items():
+        if f in narrow or (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
+            out.append(RemovedLine(frequency=f, amplitude=amp, kind="narrowband" if f in narrow else "line_harmonic"))
+    return out
 
 
 def lock_in(
@@ -99,8 +518,8 @@ def lock_in(
     frequency: float,
     phase: float | None = None,
     *,
-    mains: float | None = 50.0,
-    n_harmonics: int = 3,
+    line_frequencies: Sequence[float] = LINE_FREQUENCIES,
+    clock_offset: float | None = None,
     chunk_samples: int = CHUNK_SAMPLES,
 ) -> LockIn:
     """Demodulate one coil's recording.
@@ -108,118 +527,39 @@ def lock_in(
     Parameters
     ----------
     data : array-like, shape (n_channels, n_times)
-        Samples in tesla, float32 or float64; a memory map is read in chunks.
+        Samples in tesla (T/m for planar gradiometers), float32 or float64;
+        read in chunks, never copied whole.
     sfreq : float
         Sampling frequency (Hz).
     frequency : float
-        Drive frequency (Hz), below ``sfreq / 2``.
+        Nominal drive frequency (Hz), below ``sfreq / 2``.
     phase : float | None
         Drive phase (rad) of the reference ``sin(2 pi f t + phase)``; estimated
         when None, up to a sign that :func:`megcal_core.initial` resolves.
-    mains : float | None
-        Mains frequency (Hz) whose harmonics are projected out; None for none.
-    n_harmonics : int
-        How many mains harmonics (1 = the fundamental only).
+    line_frequencies : sequence of float
+        Line frequencies (Hz) whose first harmonics are always in the
+        regression; 50 and 60 Hz by default, both, since a lab may host an
+        instrument on either supply.
+    clock_offset : float | None
+        Relative offset of the drive clock, ``f_true / f - 1``; None to fit it
+        from this recording alone (a session fits one for all its recordings).
     chunk_samples : int
-        Samples per chunk.
+        Samples per chunk, rounded down to whole segments.
 
     Returns
     -------
     result : LockIn
     """
-    if data.ndim != 2:
-        raise ValueError(f"a recording must be (n_channels, n_times); got shape {data.shape}")
-    if not 0 < frequency < sfreq / 2:
-        raise ValueError(f"drive frequency {frequency} Hz must lie in (0, {sfreq / 2}) Hz")
-    n_ch, n_times = data.shape
-    mains_freqs = _mains_frequencies(sfreq, frequency, n_times / sfreq, mains, n_harmonics)
-    phase0 = 0.0 if phase is None else float(phase)
-    n_reg = 4 + 2 * len(mains_freqs)
-    cycles = n_times / sfreq * frequency
-    if cycles < MIN_CYCLES:
-        raise ValueError(
-            f"a recording of {n_times} samples at {sfreq} Hz holds {cycles:.3g} cycles of the {frequency} Hz drive; "
-            f"at least {MIN_CYCLES} are needed to tell the drive from offset and drift"
-        )
-    if n_times < 2 * n_reg:
-        raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * n_reg}")
+    drives = [(float(frequency), 0.0 if phase is None else float(phase))]
+    stats = _accumulate_recording(data, sfreq, drives, tuple(line_frequencies), chunk_samples)
+    if clock_offset is None:
+        T, _, beta = _reduced(stats, 0.0)
+        clock_offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
+    return _solve_recording(data, stats, clock_offset, [phase])[0]
 
-    def chunks():
-        for start in range(0, n_times, chunk_samples):
-            stop = min(start + chunk_samples, n_times)
-            y = np.array(data[:, start:stop], dtype=np.float64)  # a writable copy of one chunk
-            if not np.all(np.isfinite(y)):
-                bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
-                raise ValueError(f"non-finite samples in channel(s) {bad[:10].tolist()} near sample {start}")
-            yield start, stop, y, _design(start, stop, n_times, sfreq, frequency, phase0, mains_freqs)
 
-    # first pass: normal equations, with each channel shifted by its first sample so that
-    # nanotesla offsets do not cancel catastrophically against femtotesla signals
-    shift = np.asarray(data[:, 0], dtype=np.float64)
-    XtX = np.zeros((n_reg, n_reg))
-    XtY = np.zeros((n_reg, n_ch))
-    YtY = np.zeros(n_ch)
-    lo = np.full(n_ch, np.inf)
-    hi = np.full(n_ch, -np.inf)
-    for _, _, y, X in chunks():
-        y -= shift[:, None]
-        XtX += X.T @ X
-        XtY += (y @ X).T
-        YtY += np.einsum("ct,ct->c", y, y)
-        lo = np.minimum(lo, y.min(axis=1))
-        hi = np.maximum(hi, y.max(axis=1))
-    cho = scipy.linalg.cho_factor(XtX)
-    beta = scipy.linalg.cho_solve(cho, XtY)
-    rss = np.maximum(YtY - np.einsum("rc,rc->c", beta, XtY), 0.0)
-    noise = np.sqrt(rss / (n_times - n_reg))
-
-    # second pass: residual steps, for jumps and a robust noise level
-    max_step = np.zeros(n_ch)
-    block_rms = []
-    previous = None
-    for _, _, y, X in chunks():
-        resid = y - shift[:, None] - beta.T @ X.T
-        steps = np.diff(resid if previous is None else np.concatenate([previous, resid], axis=1), axis=1)
-        previous = resid[:, -1:]
-        if steps.shape[1]:
-            max_step = np.maximum(max_step, np.abs(steps).max(axis=1))
-            n_blocks = steps.shape[1] // STEP_BLOCK
-            if n_blocks:
-                blocks = steps[:, : n_blocks * STEP_BLOCK].reshape(n_ch, n_blocks, STEP_BLOCK)
-                block_rms.append(np.sqrt(np.mean(blocks**2, axis=2)))
-    # the median over blocks ignores the few blocks a jump or a spike falls in; a step of
-    # white noise has sd sqrt(2) sigma
-    robust_noise = (np.median(np.concatenate(block_rms, axis=1), axis=1) if block_rms else noise * np.sqrt(2)) / np.sqrt(2)
-    floor = NOISE_FLOOR * (hi - lo)
-    noise, robust_noise = np.maximum(noise, floor), np.maximum(robust_noise, floor)
-
-    C = scipy.linalg.cho_solve(cho, np.eye(n_reg))[:2, :2]  # covariance of (sin, cos) per unit noise^2
-    ab = beta[:2].T  # (n_ch, 2)
-    if phase is None:
-        Cinv = np.linalg.inv(C)
-        w = 1.0 / np.maximum(noise, max(noise.max() * 1e-6, 1e-300)) ** 2
-        Z = ab @ Cinv
-        A = (Z * w[:, None]).T @ Z
-        _, vecs = scipy.linalg.eigh(A, Cinv)
-        u = vecs[:, -1] / np.linalg.norm(vecs[:, -1])
-        delta = float(np.arctan2(u[1], u[0]))
-    else:
-        delta = 0.0
-    u = np.array([np.cos(delta), np.sin(delta)])
-    Cinv = np.linalg.inv(C)
-    info = u @ Cinv @ u
-    amplitude = (ab @ Cinv @ u) / info
-    return LockIn(
-        amplitude=amplitude,
-        sigma=noise / np.sqrt(info),
-        noise=noise,
-        robust_noise=robust_noise,
-        max_step=max_step,
-        peak_to_peak=hi - lo,
-        phase=float(np.mod(phase0 + delta, 2 * np.pi)),
-        phase_estimated=phase is None,
-        n_times=n_times,
-    )
+# --------------------------------------------------------------------------
+# One session
 
 
 @dataclass(frozen=True)
@@ -242,6 +582,50 @@ class SessionLockIn:
     summary: LockInSummary
 
 
+def _line_source(session: Session, recordings) -> tuple[float | None, str]:
+    if session.line_frequency is not None:
+        return float(session.line_frequency), "given"
+    from_files = {getattr(r, "line_frequency", None) for r in recordings} - {None}
+    if len(from_files) == 1:
+        return float(from_files.pop()), "fif"
+    return None, "none"
+
+
+def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> LockInSummary:
+    """The lines removed (merged over recordings) and, when none was given, the detected line frequency."""
+    merged: dict[float, list[RemovedLine]] = {}
+    resolution = EXCLUDE_BINS * session.sfreq / max(li.n_times for li in lockins)
+    for li in lockins:
+        for ln in li.lines:
+            key = next((k for k in merged if abs(k - ln.frequency) < resolution), ln.frequency)
+            merged.setdefault(key, []).append(ln)
+    lines = [
+        RemovedLine(frequency=float(np.median([x.frequency for x in group])), amplitude=float(np.median([x.amplitude for x in group])), kind=group[0].kind)
+        for group in merged.values()
+        if len(group) * 2 > len(lockins) or group[0].kind == "narrowband"
+    ]
+    lines.sort(key=lambda x: x.frequency)
+    if source == "none":
+        strength = {f: sum(x.amplitude for x in lines if x.kind == "line_harmonic" and _is_harmonic(x.frequency, f)) for f in LINE_FREQUENCIES}
+        best = max(strength, key=strength.get)
+        if strength[best] > 0:
+            line, source = best, "detected"
+    return LockInSummary(
+        line_frequency=line,
+        line_frequency_source=source,
+        lines_removed=lines,
+        drive_frequency=session.drive_frequency * (1 + offset),
+        drive_clock_offset=offset,
+        drive_clock_offset_sd=offset_sd if np.isfinite(offset_sd) else None,
+        noise_band=_noise_band(max(li.n_times for li in lockins) / session.sfreq),
+    )
+
+
+def _is_harmonic(f: float, base: float) -> bool:
+    h = round(f / base)
+    return h >= 1 and abs(f - h * base) < 1e-6 * f
+
+
 def lock_in_session(
     session: Session,
     recordings: Sequence,
@@ -249,35 +633,61 @@ def lock_in_session(
     n_channels: int,
     progress: Callable[[float], None] | None = None,
 ) -> SessionLockIn:
-    """Demodulate every recording of a session.
+    """Demodulate every recording of a session, with one drive clock offset for all.
 
     Parameters
     ----------
     session : Session
         Sampling and drive design; ``line_frequency`` when given.
     recordings : sequence of array-like, shape (n_channels, n_times)
-        One per coil, in tesla.
+        One per coil, in tesla. A recording with a ``line_frequency``
+        attribute (a FIF file's ``info["line_freq"]``) names the line
+        frequency when the session does not.
     n_channels : int
         Channels of the device, checked against every recording.
     progress : callable(fraction) | None
-        Called after each recording.
+        Called after each recording's pass and after each recording's solve.
 
     Returns
     -------
     result : SessionLockIn
     """
-    line_frequency = session.line_frequency if session.line_frequency is not None else 50.0
-    summary = LockInSummary(line_frequency=line_frequency, line_frequency_source="given")
-    lockins = []
+    line, source = _line_source(session, recordings)
+    line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
+    drives = [(session.drive_frequency, session.drive_phase or 0.0)]
+    all_stats, weights = [], []
+    report = progress or (lambda fraction: None)
     for k, data in enumerate(recordings):
         if data.ndim != 2 or data.shape[0] != n_channels:
             raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
         try:
-            lockins.append(lock_in(data, session.sfreq, session.drive_frequency, session.drive_phase, mains=line_frequency))
+            stats = _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
         except ValueError as exc:
             raise SessionError(f"coil {k}: {exc}") from None
-        if progress is not None:
-            progress((k + 1) / len(recordings))
+        T, _, beta = _reduced(stats, 0.0)
+        all_stats.append(stats)
+        weights.append(_weights(stats, T @ beta))
+        report(0.5 * (k + 1) / len(recordings))
+    offset, offset_sd = _fit_offset(all_stats, weights)
+    noise = _pooled_noise(all_stats, offset)
+    lockins = []
+    for k, (data, stats) in enumerate(zip(recordings, all_stats)):
+        lockins.append(_solve_recording(data, stats, offset, [session.drive_phase], noise)[0])
+        report(0.5 + 0.5 * (k + 1) / len(recordings))
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
-    return SessionLockIn(lockins, amplitudes, sigma, summary)
+    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, lockins, offset, offset_sd))
+
+
+def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[np.ndarray]:
+    """Per drive, each channel's noise at the drive frequency pooled over the recordings.
+
+    A channel's noise is a property of the channel, not of the coil driven; pooling gives
+    its sd from every recording's band instead of one's ~70 degrees of freedom.
+    """
+    per = []
+    for stats in all_stats:
+        T, _, beta = _reduced(stats, offset)
+        extra = [f.frequency for f in stats.design.families[len(stats.design.drives) + 1 :]]
+        per.append([_noise_at_drive(stats, T @ beta, d, extra) ** 2 for d in range(len(stats.design.drives))])
+    return [np.sqrt(np.mean([p[d] for p in per], axis=0)) for d in range(len(per[0]))]

@@ -38,25 +38,29 @@ def test_noiseless_amplitudes_are_exact_despite_offset_drift_mains_and_partial_c
 
 def test_noise_and_amplitude_sigma_are_honest(amplitudes):
     noise, n = 1.1e-13, 10030
-    errs = []
+    errs, variances = [], []
     for seed in range(20):
         x = _signal(amplitudes, n, noise=noise, seed=seed)
         r = lock_in(x, SFREQ, DRIVE, 0.9)
         errs.append((r.amplitude - amplitudes) / r.sigma)
-        # the residual sd estimates the per-sample noise; 40 channels x 10^4 samples give ~0.2% scatter
-        np.testing.assert_allclose(np.median(r.noise), noise, rtol=0.02)
+        variances.append(r.noise**2)
+        # the residual steps of 40 channels x 10^4 samples give the per-sample noise to ~0.5%
         np.testing.assert_allclose(np.median(r.robust_noise), noise, rtol=0.05)
+    # the noise at the drive comes from 36 bins of the +-2 Hz band, 72 degrees of freedom per
+    # channel: over 800 channel-records the mean variance is known to sqrt(2 / 57600) = 0.6%
+    np.testing.assert_allclose(np.mean(variances), noise**2, rtol=0.02)
     # 800 standardised errors: their sd is 1 within about 5% (3 sigma of a chi2 with 800 dof)
     assert 0.92 < np.std(errs) < 1.08
 
 
 def test_float32_and_chunking_do_not_change_the_result(amplitudes):
     x = _signal(amplitudes, 5000, noise=1e-13)
-    ref = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=100_000)
-    small_chunks = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=777)
+    # at a fixed clock offset the statistics are sums over chunks: only rounding differs
+    ref = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=100_000, clock_offset=0.0)
+    small_chunks = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=777, clock_offset=0.0)
     np.testing.assert_allclose(small_chunks.amplitude, ref.amplitude, rtol=1e-10)
     np.testing.assert_allclose(small_chunks.max_step, ref.max_step, rtol=1e-10)
-    single = lock_in(x.astype(np.float32), SFREQ, DRIVE, 0.9)
+    single = lock_in(x.astype(np.float32), SFREQ, DRIVE, 0.9, clock_offset=0.0)
     # float32 rounds 2 nT offsets to ~1e-16 T per sample, far below the 1e-13 T noise
     assert np.max(np.abs(single.amplitude - ref.amplitude) / ref.sigma) < 0.05
 
