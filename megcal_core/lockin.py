@@ -61,6 +61,7 @@ SEGMENT_BAND = 10.0  # Hz: segments of sfreq / (2 * SEGMENT_BAND) samples see +-
 NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise is measured
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
+MAX_LINES = 4  # narrowband lines sought about each drive
 
 
 @dataclass(frozen=True)
@@ -276,7 +277,9 @@ def _drive_transform(design: _Design, offset: float) -> np.ndarray:
         T = np.zeros((2 * (DRIVE_DEGREE + 1), 2))
         T[0::2, 0], T[1::2, 0] = c, s  # the sin reference in (tau^j sin, tau^j cos)
         T[0::2, 1], T[1::2, 1] = [-v for v in s], c  # the cos reference
-        blocks.append(T)
+        # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
+        # at t = 0 is what the session gives
+        blocks.append(T @ np.array([[np.cos(x), -np.sin(x)], [np.sin(x), np.cos(x)]]))
     rest = design.n_columns - sum(f.n_columns for f in design.drives)
     return scipy.linalg.block_diag(*blocks, np.eye(rest))
 
@@ -344,33 +347,44 @@ def _noise_band(duration: float) -> float:
 
 
 def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
-    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise."""
-    dur, f0 = stats.design.duration, stats.design.drives[d].frequency
+    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise.
+
+    The strongest peak is located, its line fitted and subtracted from the
+    segment sums, and the search repeated: a line's sidelobes stand above the
+    noise far from it and must not count as lines of their own.
+    """
+    dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
-    nu, R = _residual_spectrum(stats, coef, d, pad=4)
-    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
-    if not np.any(keep):
-        return []
-    nu, P = nu[keep], np.abs(R[:, keep]) ** 2
-    level = np.median(P, axis=1) / np.log(2)  # the median of an exponential is ln 2 times its mean
-    power = np.sum(P / np.maximum(level, 1e-300)[:, None], axis=0)
-    n_ch, found = P.shape[0], []
-    for i in np.argsort(-power):
-        if (power[i] - n_ch) / np.sqrt(n_ch) < DETECT_Z:
-            break
-        if all(abs(nu[i] - g) > 2 * EXCLUDE_BINS / dur for g in found):
-            found.append(_refine_line(stats, coef, d, nu[i], level))
-    return [f0 + g for g in found]
-
-
-def _refine_line(stats: _Stats, coef, d: int, nu0: float, level) -> float:
-    """The offset (Hz) near ``nu0`` where the residual's power over channels peaks."""
     r = _residual_segments(stats, coef, d)
-    L, sf, dur = stats.design.segment, stats.design.sfreq, stats.design.duration
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
+    found: list[float] = []
+    for _ in range(MAX_LINES):
+        nu = np.fft.fftfreq(4 * r.shape[0], L / sf)
+        keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+        for g in found:  # a line's own sidelobes are not lines
+            keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
+        if not np.any(keep):
+            break
+        P = np.abs(np.fft.fft(np.ascontiguousarray(r.T), n=nu.size, axis=1)[:, keep]) ** 2
+        level = np.maximum(np.median(P, axis=1) / np.log(2), 1e-300)  # median of an exponential: ln 2 x mean
+        power = np.sum(P / level[:, None], axis=0)
+        i = int(np.argmax(power))
+        if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
+            break
+        g = _refine_line(r, tc, nu[keep][i], level, dur)
+        # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
+        # segment sums alias into the band: subtract both
+        E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
+        r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
+        found.append(f0 + g)
+    return found
+
+
+def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
+    """The offset (Hz) near ``nu0`` where the power of the segment sums ``r`` over channels peaks."""
 
     def minus_power(nu):
-        return -float(np.sum(np.abs(np.exp(-2j * np.pi * nu * tc) @ r) ** 2 / np.maximum(level, 1e-300)))
+        return -float(np.sum(np.abs(np.exp(-2j * np.pi * nu * tc) @ r) ** 2 / level))
 
     bounds = (nu0 - 0.5 / dur, nu0 + 0.5 / dur)
     return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
@@ -506,8 +520,9 @@ def _removed_lines(stats, cho, beta, noise) -> list[RemovedLine]:
     narrow = {f.frequency for f in stats.design.families[n_drives + 1 :]} - set(_line_harmonics(
         stats.design.sfreq, stats.design.duration, [f.frequency for f in stats.design.drives], LINE_FREQUENCIES))
     out = []
+    # a candidate the segment search found is confirmed by the exact fit, as the harmonics are
     for f, (chi2, n_ch, amp) in _harmonic_statistics(stats, cho, beta, noise).items():
-        if f in narrow or (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
+        if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
             out.append(RemovedLine(frequency=f, amplitude=amp, kind="narrowband" if f in narrow else "line_harmonic"))
     return out
 

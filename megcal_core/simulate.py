@@ -6,8 +6,9 @@ truth: each sensor displaced uniformly within a cube of side ``displacement``,
 its normal's spherical angles moved uniformly within an interval of length
 ``angle_spread``, its gain ``1 + U(-gain_spread, gain_spread)``. Recordings
 are the drive sinusoid times the true amplitudes plus white noise, with the
-faults of real SQUID data available on request (offsets, drift, mains, a dead
-coil, flat, noisy or jumping channels).
+faults of real SQUID data and real labs available on request (offsets, drift,
+mains with harmonics, narrowband lines, 1/f noise, a drive clock offset, a
+dead coil, flat, noisy or jumping channels).
 """
 
 from __future__ import annotations
@@ -55,15 +56,26 @@ class Faults:
 
     ``offset`` (T) is the scale of per-channel DC offsets, ``drift`` (T) the
     scale of a linear drift over the record, ``mains`` (T) the amplitude at
-    ``mains_frequency`` (Hz). ``dead_coils`` produce no field; ``flat_channels``
-    read zero; ``noisy_channels`` maps a channel to a noise factor;
-    ``jump_channels`` get a flux jump of ``jump`` (T) mid-record.
+    ``mains_frequency`` (Hz), whose harmonics ``h = 1, 2, ...`` carry
+    ``mains_harmonics[h - 1]`` times it. ``lines`` are stationary narrowband
+    lines, ``(frequency Hz, amplitude T)``: rail traction, vibration, another
+    instrument's mains. Each channel sees a line at a random phase and at 0.5
+    to 1 times its amplitude. ``noise_corner`` (Hz) gives the noise a 1/f part:
+    its power spectral density is ``white * (1 + noise_corner / f)``.
+    ``clock_offset`` is the drive clock's relative error: the coils are driven
+    at ``drive_frequency * (1 + clock_offset)``. ``dead_coils`` produce no
+    field; ``flat_channels`` read zero; ``noisy_channels`` maps a channel to a
+    noise factor; ``jump_channels`` get a flux jump of ``jump`` (T) mid-record.
     """
 
     offset: float = 0.0
     drift: float = 0.0
     mains: float = 0.0
     mains_frequency: float = 50.0
+    mains_harmonics: tuple[float, ...] = (1.0,)
+    lines: tuple[tuple[float, float], ...] = ()
+    noise_corner: float = 0.0
+    clock_offset: float = 0.0
     dead_coils: tuple[int, ...] = ()
     flat_channels: tuple[int, ...] = ()
     noisy_channels: dict = field(default_factory=dict)
@@ -91,8 +103,9 @@ class SimulatedSession:
         return int(round(self.duration * self.session.sfreq))
 
     def amplitude_sigma(self) -> np.ndarray:
-        """Standard errors (n_sensors, n_coils) of lock-in amplitudes of white noise ``noise`` per sample."""
-        return np.broadcast_to((self.noise * np.sqrt(2.0 / self.n_times))[:, None], self.amplitudes.shape).copy()
+        """Standard errors (n_sensors, n_coils) of lock-in amplitudes of the noise at the drive frequency."""
+        colour = np.sqrt(1 + self.faults.noise_corner / self.session.drive_frequency)
+        return np.broadcast_to((colour * self.noise * np.sqrt(2.0 / self.n_times))[:, None], self.amplitudes.shape).copy()
 
     def noisy_amplitudes(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Amplitudes with the Gaussian error a lock-in of white noise leaves, and their sigma."""
@@ -106,19 +119,21 @@ class SimulatedSession:
         rng = np.random.default_rng([self.seed, k])
         n_ch, n = len(self.device.channels), self.n_times
         t = np.arange(n) / self.session.sfreq
-        ref = np.sin(2 * np.pi * self.session.drive_frequency * t + self.true_phase)
+        drive = self.session.drive_frequency * (1 + f.clock_offset)
+        ref = np.sin(2 * np.pi * drive * t + self.true_phase)
         amp = np.zeros(n_ch) if k in f.dead_coils else self.amplitudes[:, k]
         scale = self.noise.copy()
         for ch, factor in f.noisy_channels.items():
             scale[ch] *= factor
-        data = amp[:, None] * ref + scale[:, None] * rng.standard_normal((n_ch, n))
+        data = amp[:, None] * ref + scale[:, None] * _noise(rng, (n_ch, n), self.session.sfreq, f.noise_corner)
         if f.offset:
             data += f.offset * rng.uniform(-1, 1, n_ch)[:, None]
         if f.drift:
             data += f.drift * rng.uniform(-1, 1, n_ch)[:, None] * (t / t[-1])
-        if f.mains:
-            phases = rng.uniform(0, 2 * np.pi, n_ch)[:, None]
-            data += f.mains * np.sin(2 * np.pi * f.mains_frequency * t + phases)
+        lines = [(h * f.mains_frequency, f.mains * rel) for h, rel in enumerate(f.mains_harmonics, 1) if f.mains]
+        for frequency, amplitude in lines + list(f.lines):
+            gains = amplitude * (rng.uniform(0.5, 1, n_ch) if (frequency, amplitude) in f.lines else 1.0)
+            data += np.reshape(gains, (-1, 1)) * np.sin(2 * np.pi * frequency * t + rng.uniform(0, 2 * np.pi, (n_ch, 1)))
         for ch in f.jump_channels:
             data[ch, n // 2 :] += f.jump
         data[list(f.flat_channels)] = 0.0
@@ -140,6 +155,17 @@ class SimulatedSession:
             "noise": self.noise.tolist(),
             "drive_phase": self.true_phase,
         }
+
+
+def _noise(rng, shape, sfreq: float, corner: float) -> np.ndarray:
+    """Gaussian noise of unit white level; with a 1/f part of power ``corner / f`` when ``corner`` > 0."""
+    white = rng.standard_normal(shape)
+    if corner <= 0:
+        return white
+    n = shape[-1]
+    freqs = np.fft.rfftfreq(n, 1 / sfreq)
+    shaping = np.sqrt(1 + corner / np.maximum(freqs, sfreq / n))  # the 1/f part flattens below 1/T
+    return np.fft.irfft(np.fft.rfft(white, axis=-1) * shaping, n=n, axis=-1)
 
 
 def simulate_session(

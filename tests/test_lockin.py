@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from megcal_core.lockin import lock_in
+from megcal_core.lockin import lock_in, lock_in_session
+from megcal_core.simulate import Faults, simulate_session
 
 SFREQ, DRIVE = 1000.0, 12.5
 
@@ -83,3 +84,87 @@ def test_bad_input_is_refused_with_a_plain_message(amplitudes):
     x[2, 10] = np.nan
     with pytest.raises(ValueError, match="non-finite samples in channel"):
         lock_in(x, SFREQ, DRIVE, 0.0)
+
+
+# --------------------------------------------------------------------------
+# What real labs record: line frequency, narrowband lines, 1/f noise, clock offset
+
+
+def _session_lockin(n_coils=8, line_frequency=None, **faults):
+    """A 60-channel session of ``n_coils`` 10 s recordings with the given faults, demodulated."""
+    sim = simulate_session(60, n_coils=n_coils, seed=5, faults=Faults(**faults))
+    session = sim.session.model_copy(update={"line_frequency": line_frequency})
+    recordings = [sim.recording(k, np.float32) for k in range(n_coils)]
+    return sim, lock_in_session(session, recordings, n_channels=60)
+
+
+def _z(sim, result):
+    """Amplitude errors over their reported sd, for every channel and coil."""
+    return (result.amplitudes - sim.amplitudes) / result.sigma
+
+
+def _assert_honest(z):
+    # n_coils x 60 standardised errors: their RMS is 1 within ~4/sqrt(2 n) (4 sigma of a chi2)
+    bound = 4 / np.sqrt(2 * z.size)
+    assert abs(np.sqrt(np.mean(z**2)) - 1) < bound + 0.03, np.sqrt(np.mean(z**2))
+    assert abs(np.mean(z)) < 4 / np.sqrt(z.size)  # no bias
+
+
+def test_60_hz_mains_with_harmonics_is_detected_and_removed():
+    sim, r = _session_lockin(mains=1e-11, mains_frequency=60.0, mains_harmonics=(1.0, 0.3, 0.1))
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (60.0, "detected")
+    removed = {ln.frequency for ln in r.summary.lines_removed if ln.kind == "line_harmonic"}
+    assert {60.0, 120.0, 180.0} <= removed and not removed & {50.0, 100.0}
+    fundamental = next(ln for ln in r.summary.lines_removed if ln.frequency == 60.0)
+    # each channel carries 10 pT at a random phase: the fitted RMS amplitude is 10 pT to 1%
+    assert abs(fundamental.amplitude - 1e-11) < 1e-13
+    _assert_honest(_z(sim, r))
+
+
+def test_50_and_60_hz_together_are_both_removed():
+    sim, r = _session_lockin(mains=1e-11, mains_frequency=50.0, mains_harmonics=(1.0, 0.3), lines=((60.0, 5e-12), (120.0, 2e-12)))
+    removed = {ln.frequency for ln in r.summary.lines_removed}
+    assert {50.0, 100.0, 60.0, 120.0} <= removed
+    # the stronger supply is the lab's line frequency
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (50.0, "detected")
+    _assert_honest(_z(sim, r))
+
+
+def test_no_line_is_recorded_as_none_and_a_given_one_as_given():
+    _, r = _session_lockin(n_coils=3)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (None, "none")
+    assert r.summary.lines_removed == []
+    _, r = _session_lockin(n_coils=3, line_frequency=50.0)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (50.0, "given")
+
+
+def test_a_narrowband_line_near_the_drive_is_found_and_projected_out():
+    # 10 pT at 16.7 Hz, 4.2 Hz from the 12.5 Hz drive: unremoved it leaks ~1/(2 pi 4.2 Hz 10 s)
+    # of itself, tens of sigma, into every amplitude
+    sim, r = _session_lockin(lines=((16.7, 1e-11),), mains=1e-11)
+    narrow = [ln for ln in r.summary.lines_removed if ln.kind == "narrowband"]
+    assert len(narrow) == 1
+    # the frequency to 1e-3 Hz: a line that strong is located far better than the 0.1 Hz bins
+    assert abs(narrow[0].frequency - 16.7) < 1e-3
+    assert 0.5e-11 < narrow[0].amplitude < 1e-11  # each channel sees 0.5..1 x 10 pT
+    _assert_honest(_z(sim, r))
+
+
+def test_sd_comes_from_the_noise_at_the_drive_frequency():
+    # a 1/f corner at the drive frequency doubles the noise power there; the broadband
+    # residual would not see it (most of the band is white)
+    sim, r = _session_lockin(noise_corner=12.5)
+    ratio = r.sigma / sim.amplitude_sigma()
+    # the noise is pooled over 8 recordings of 72 degrees of freedom each: 3% per channel
+    assert abs(np.median(ratio) - 1) < 0.03
+    _assert_honest(_z(sim, r))
+
+
+def test_drive_clock_offset_is_fitted_jointly():
+    offset = 8e-5
+    sim, r = _session_lockin(clock_offset=offset)
+    s = r.summary
+    assert abs(s.drive_clock_offset - offset) < 4 * s.drive_clock_offset_sd
+    assert s.drive_clock_offset_sd < 2e-6  # 8 coils x 60 channels at SNR ~1e3
+    assert abs(s.drive_frequency - 12.5 * (1 + offset)) < 1e-4
+    _assert_honest(_z(sim, r))
