@@ -130,6 +130,12 @@ class FifRecording:
     def __len__(self) -> int:
         return self.shape[0]
 
+    @property
+    def line_frequency(self) -> float | None:
+        """The file's ``info["line_freq"]`` (Hz), which the lock-in uses when the session gives none."""
+        value = self.raw.info.get("line_freq")
+        return float(value) if value else None
+
     def __getitem__(self, key):
         rows, cols = key if isinstance(key, tuple) and len(key) == 2 else (key, slice(None))
         if not (isinstance(rows, slice) and rows == slice(None)):

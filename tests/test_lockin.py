@@ -168,3 +168,21 @@ def test_drive_clock_offset_is_fitted_jointly():
     assert s.drive_clock_offset_sd < 2e-6  # 8 coils x 60 channels at SNR ~1e3
     assert abs(s.drive_frequency - 12.5 * (1 + offset)) < 1e-4
     _assert_honest(_z(sim, r))
+
+
+def test_a_fif_files_line_frequency_is_used_when_the_session_gives_none(tmp_path):
+    import mne
+
+    from megcal_core.fif import open_fif_recording
+
+    sim = simulate_session(12, n_coils=3, seed=2, duration=2.0)
+    info = mne.create_info([c.name for c in sim.device.channels], SFREQ, "mag")
+    info["line_freq"] = 60.0
+    recordings = []
+    for k in range(3):
+        mne.io.RawArray(sim.recording(k), info, verbose="error").save(tmp_path / f"c{k}_raw.fif", verbose="error")
+        recordings.append(open_fif_recording(tmp_path / f"c{k}_raw.fif", sim.device, sfreq=SFREQ))
+    r = lock_in_session(sim.session, recordings, n_channels=12)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (60.0, "fif")
+    given = sim.session.model_copy(update={"line_frequency": 50.0})
+    assert lock_in_session(given, recordings, n_channels=12).summary.line_frequency_source == "given"
