@@ -36,10 +36,12 @@ equations alone.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+import functools
 from dataclasses import dataclass, replace
 from math import comb
 
 import numpy as np
+import scipy.fft
 import scipy.linalg
 import scipy.optimize
 import scipy.stats
@@ -57,7 +59,7 @@ DRIVE_DEGREE = 3  # (eps w T/2)^4 / 24 < 1e-7 of the amplitude for offsets up to
 MAX_CLOCK_OFFSET = 3e-4  # relative; drivers are specified to 1e-4
 LINE_FREQUENCIES = (50.0, 60.0)
 N_HARMONICS = 5
-SEGMENT_BAND = 10.0  # Hz: segments of sfreq / (2 * SEGMENT_BAND) samples see +-10 Hz about a drive
+SEGMENT_BAND = 10.0  # Hz: the segment sums see +-10 Hz about each drive, clear of aliases
 NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise is measured
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
@@ -147,6 +149,9 @@ class _Design:
 
     def base(self, dtype) -> np.ndarray:
         """Columns ``u**i sin(w t')``, ``u**i cos(w t')`` of one chunk, ``t'`` from its start, ``u = t' / chunk``."""
+        return _base(self, np.dtype(dtype))
+
+    def _base(self, dtype) -> np.ndarray:
         t = np.arange(self.chunk) / self.sfreq
         u = np.arange(self.chunk) / self.chunk
         cols = []
@@ -173,8 +178,18 @@ class _Design:
         return scipy.linalg.block_diag(*blocks)
 
 
+@functools.lru_cache(maxsize=8)
+def _base(design: _Design, dtype) -> np.ndarray:
+    """The base chunk, computed once for every recording of the same design (read-only)."""
+    base = design._base(dtype)
+    base.flags.writeable = False
+    return base
+
+
 def _make_design(sfreq, n_times, drives, lines, chunk_samples) -> _Design:
-    segment = max(int(sfreq / (2 * SEGMENT_BAND)), 1)
+    # segment sums sample the spectrum about each drive at sfreq / segment: fast enough that
+    # the images of DC (at -f) and of the drive's own mirror (at -2 f) alias outside the band
+    segment = max(int(sfreq / (2 * max(f for f, _ in drives) + 2 * SEGMENT_BAND)), 1)
     chunk = max(segment, (min(chunk_samples, n_times) // segment) * segment)
     fams = [_Family(f, p, DRIVE_DEGREE) for f, p in drives]
     fams.append(_Family(0.0, 0.0, 1))
@@ -210,6 +225,7 @@ class _Stats:
     hi: np.ndarray
 
 
+@functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
     """Kernels ``exp(-i w t')`` over one segment for each drive, then a plain sum (w = 0).
 
@@ -291,9 +307,15 @@ def _reduced(stats: _Stats, offset: float):
     return T, cho, scipy.linalg.cho_solve(cho, T.T @ stats.XtY)
 
 
-def _explained(stats: _Stats, offset: float, weights: np.ndarray) -> float:
-    T, _, beta = _reduced(stats, offset)
-    return float(np.sum(np.einsum("rc,rc->c", beta, T.T @ stats.XtY) * weights))
+def _explained(stats: _Stats, Q: np.ndarray, offset: float) -> float:
+    """Weighted energy the design at ``offset`` explains, ``sum_c w_c b_c' A^-1 b_c``.
+
+    With ``Q = XtY W XtY'`` computed once it is ``tr(A^-1 T' Q T)``: a function of
+    n_columns-sized matrices only.
+    """
+    T = _drive_transform(stats.design, offset)
+    A = T.T @ stats.XtX @ T
+    return float(np.trace(scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), T.T @ Q @ T)))
 
 
 def _weights(stats: _Stats, coef) -> np.ndarray:
@@ -305,8 +327,10 @@ def _weights(stats: _Stats, coef) -> np.ndarray:
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
     """The relative drive clock offset that explains most of every recording, and its sd."""
 
+    Qs = [(s.XtY * w) @ s.XtY.T for s, w in zip(all_stats, weights)]
+
     def loss(e):
-        return -sum(_explained(s, e, w) for s, w in zip(all_stats, weights))
+        return -sum(_explained(s, Q, e) for s, Q in zip(all_stats, Qs))
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
     h = 1e-6
@@ -323,7 +347,7 @@ def _residual_segments(stats: _Stats, coef: np.ndarray, d: int) -> np.ndarray:
 def _residual_spectrum(stats: _Stats, coef, d: int, pad: int = 1):
     """Offsets ``nu`` (Hz) from drive ``d`` and the residual's complex spectrum there, (n_channels, n_nu)."""
     r = np.ascontiguousarray(_residual_segments(stats, coef, d).T)
-    n_fft = pad * r.shape[1]
+    n_fft = scipy.fft.next_fast_len(pad * r.shape[1])  # a length of small primes: segment counts need not be
     return np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq), np.fft.fft(r, n=n_fft, axis=1)
 
 
@@ -359,25 +383,41 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
     for _ in range(MAX_LINES):
-        nu = np.fft.fftfreq(4 * r.shape[0], L / sf)
+        nu = np.fft.fftfreq(scipy.fft.next_fast_len(4 * r.shape[0]), L / sf)
         keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
         for g in found:  # a line's own sidelobes are not lines
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
         P = np.abs(np.fft.fft(np.ascontiguousarray(r.T), n=nu.size, axis=1)[:, keep]) ** 2
-        level = np.maximum(np.median(P, axis=1) / np.log(2), 1e-300)  # median of an exponential: ln 2 x mean
-        power = np.sum(P / level[:, None], axis=0)
+        level = _local_level(P, 4 * int(np.ceil(dur)))
+        power = np.sum(P / level, axis=0)
         i = int(np.argmax(power))
         if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
             break
-        g = _refine_line(r, tc, nu[keep][i], level, dur)
+        g = _refine_line(r, tc, nu[keep][i], level[:, i], dur)
         # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
         # segment sums alias into the band: subtract both
         E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
         found.append(f0 + g)
     return found
+
+
+def _local_level(P: np.ndarray, width: int) -> np.ndarray:
+    """Each channel's noise power about each frequency: the median over blocks of ``width`` bins.
+
+    Local, so that 1/f noise rising towards low frequencies is not taken for
+    lines; the median of an exponential is ln 2 times its mean.
+    """
+    n = P.shape[1]
+    level = np.empty_like(P)
+    for a in range(0, n, width):
+        b = n if n - a < 2 * width else a + width
+        level[:, a:b] = np.median(P[:, a:b], axis=1, keepdims=True) / np.log(2)
+        if b == n:
+            break
+    return np.maximum(level, 1e-300)
 
 
 def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
@@ -477,8 +517,10 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
     if n_times < 2 * design.n_columns:
         raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * design.n_columns}")
     stats = _accumulate(data, design)
-    T, _, beta = _reduced(stats, 0.0)
-    found = [g for d in range(len(drives)) for g in _narrowband_lines(stats, T @ beta, d)]
+    # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
+    # leaves near the drive is not taken for a line
+    coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
+    found = [g for d in range(len(drives)) for g in _narrowband_lines(stats, coef, d)]
     found = [g for g in found if all(abs(g - f) > EXCLUDE_BINS / design.duration for f in lines)]
     if not found:
         return stats
