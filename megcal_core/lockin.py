@@ -383,14 +383,14 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
     for _ in range(MAX_LINES):
-        nu = np.fft.fftfreq(scipy.fft.next_fast_len(4 * r.shape[0]), L / sf)
+        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
         keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
         for g in found:  # a line's own sidelobes are not lines
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
         P = np.abs(np.fft.fft(np.ascontiguousarray(r.T), n=nu.size, axis=1)[:, keep]) ** 2
-        level = _local_level(P, 4 * int(np.ceil(dur)))
+        level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
         power = np.sum(P / level, axis=0)
         i = int(np.argmax(power))
         if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
@@ -536,8 +536,7 @@ def _solve_recording(data, stats: _Stats, offset: float, phases, noise=None) -> 
     extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
     out = []
     for d, fam in enumerate(design.drives):
-        own = _noise_at_drive(stats, T @ beta, d, extra)
-        level = np.maximum(own if noise is None else noise[d], floor)
+        level = np.maximum(_noise_at_drive(stats, T @ beta, d, extra) if noise is None else noise[d], floor)
         amplitude, unit_sd, delta = _drive_amplitude(cho, beta, level, d, phases[d] is not None)
         out.append(
             LockIn(
