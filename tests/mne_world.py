@@ -1,0 +1,172 @@
+"""Test room: an independent world, calibration sessions simulated with MNE's own physics.
+
+The fields share no code with megcal_core's forward path. Sensors are MNE's
+coil definitions at their true (perturbed) ``loc``, integrated by MNE, and
+the calibrator coils are magnetic dipoles whose field MNE computes. Two
+private MNE functions do it, as MNE's own forward modelling does:
+``mne.forward._make_forward._create_meg_coils`` (integration points of each
+channel's coil type, ``accurate``) and
+``mne.forward._compute_forward._magnetic_dipole_field_vec`` (the dipole
+field, mu0 / 4 pi included, along each integration point's direction).
+
+The disorder is what a real cooldown brings: positions off by up to 5 mm in
+each coordinate, frames turned by up to 4 degrees about a random axis
+(twist included), gains within 3%, the calibrator where a head sits (MNE's
+default head origin, (0, 0, 40) mm in device coordinates), mains with
+harmonics, 1/f noise, a drive clock offset and no line frequency given. The
+recordings are synthesised here too, not by ``megcal_core.simulate``.
+
+megcal_core is used only for what a lab hands megcal, the nominal
+:class:`Device` (from MNE's canonical layout) and the :class:`Calibrator`
+definition, and for the truth as a ``Geometry`` that the metrics compare
+against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mne
+import numpy as np
+from mne.forward._compute_forward import _magnetic_dipole_field_vec
+from mne.forward._make_forward import _create_meg_coils
+from scipy.spatial.transform import Rotation
+
+from megcal_core.contract import Calibrator, Coil, Session
+from megcal_core.fif import canonical_device
+from megcal_core.model import Geometry, Pose
+from megcal_core.sensors import SensorArray
+
+HEAD_ORIGIN = np.array([0.0, 0.0, 0.04])  # m, device frame: MNE's default head origin
+
+
+@dataclass(frozen=True)
+class Lab:
+    """What the lab's recordings carry besides the calibrator's field.
+
+    ``mains`` (T) at ``line_frequency`` (Hz) with relative ``harmonics``;
+    ``lines`` of ``(frequency Hz, amplitude T)``; ``noise_corner`` (Hz) of the
+    1/f noise; ``clock_offset`` relative, of the drive generator.
+    """
+
+    line_frequency: float = 60.0
+    mains: float = 1e-11
+    harmonics: tuple[float, ...] = (1.0, 0.3, 0.1)
+    lines: tuple[tuple[float, float], ...] = ()
+    noise_corner: float = 2.0
+    clock_offset: float = 7e-5
+
+
+@dataclass(frozen=True)
+class World:
+    """A session in the independent world: what megcal is given, and the truth."""
+
+    system: str
+    info: mne.Info  # nominal geometry, as a lab's files carry it
+    true_info: mne.Info
+    device: object
+    calibrator: Calibrator
+    session: Session
+    truth: Geometry
+    amplitudes: np.ndarray  # (n_channels, n_coils) noiseless, along the drive reference
+    noise: np.ndarray  # (n_channels,) white noise per sample (T or T/m)
+    lab: Lab
+    duration: float
+    seed: int
+    phase: float = field(default=0.4)
+
+    def recording(self, k: int) -> np.ndarray:
+        """Coil ``k``'s recording, float32, shape (n_channels, n_times)."""
+        rng = np.random.default_rng([self.seed, 1000 + k])
+        sfreq, lab = self.session.sfreq, self.lab
+        n_ch, n = self.amplitudes.shape[0], int(round(self.duration * sfreq))
+        t = np.arange(n) / sfreq
+        f = self.session.drive_frequency * (1 + lab.clock_offset)
+        data = self.amplitudes[:, k, None] * np.sin(2 * np.pi * f * t + self.phase)
+        white = rng.standard_normal((n_ch, n))
+        freqs = np.fft.rfftfreq(n, 1 / sfreq)
+        shaping = np.sqrt(1 + lab.noise_corner / np.maximum(freqs, sfreq / n))
+        data += self.noise[:, None] * np.fft.irfft(np.fft.rfft(white, axis=1) * shaping, n=n, axis=1)
+        scale = 1.0  # distant sources: a gradiometer sees about the field over a metre, in T/m
+        tones = [(h * lab.line_frequency, lab.mains * a) for h, a in enumerate(lab.harmonics, 1) if lab.mains]
+        for freq, amp in tones + list(lab.lines):
+            data += scale * amp * rng.uniform(0.5, 1, (n_ch, 1)) * np.sin(2 * np.pi * freq * t + rng.uniform(0, 2 * np.pi, (n_ch, 1)))
+        data += 2e-9 * rng.uniform(-1, 1, (n_ch, 1)) * scale  # SQUID offsets
+        return data.astype(np.float32)
+
+    def recordings(self) -> list[np.ndarray]:
+        return [self.recording(k) for k in range(len(self.calibrator.coils))]
+
+    def kinds(self) -> np.ndarray:
+        return np.array(self.truth.sensors.kinds)
+
+
+def _calibrator(n_coils: int = 31, radius: float = 0.055, moment: float = 1e-7) -> Calibrator:
+    """Coils on the vertices of an icosahedron and its dual dodecahedron, normals outward."""
+    g = (1 + np.sqrt(5)) / 2
+    ico = [(0, a, b * g) for a in (-1, 1) for b in (-1, 1)]
+    ico = [p for c in ico for p in (c, (c[1], c[2], c[0]), (c[2], c[0], c[1]))]
+    dod = [(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]
+    dod += [p for a in (-1, 1) for b in (-1, 1) for p in ((0, a / g, b * g), (a / g, b * g, 0), (b * g, 0, a / g))]
+    pts = np.array(ico + dod, float)
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    pts = pts[np.argsort(-pts[:, 2], kind="stable")][:n_coils] * radius  # the lowest on the stand
+    return Calibrator(id="cal-world", coils=[Coil(position=tuple(p), normal=tuple(p / radius), moment=moment) for p in pts])
+
+
+def _perturb(info: mne.Info, picks, rng, displacement: float, angle: float):
+    """A copy of ``info`` with each picked channel moved, turned and its frame kept orthonormal."""
+    true_info = info.copy()
+    for i in picks:
+        loc = true_info["chs"][i]["loc"]
+        frame = np.stack([loc[3:6], loc[6:9], loc[9:12]], axis=1)
+        axis = rng.standard_normal(3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * rng.uniform(0, angle)).as_matrix()
+        frame = rot @ frame
+        loc[:3] = loc[:3] + rng.uniform(-displacement, displacement, 3)
+        loc[3:6], loc[6:9], loc[9:12] = frame[:, 0], frame[:, 1], frame[:, 2]
+    return true_info
+
+
+def make_world(
+    system: str = "neuromag",
+    *,
+    seed: int = 0,
+    lab: Lab | None = None,
+    duration: float = 10.0,
+    sfreq: float = 1000.0,
+    drive_frequency: float = 12.5,
+    noise: float = 1.1e-13,
+    gradiometer_noise: float = 6.6e-12,
+    n_coils: int = 31,
+) -> World:
+    """One session of ``system`` (``neuromag`` or ``ctf275``) in the independent world.
+
+    ``noise`` (T) and ``gradiometer_noise`` (T/m) are white noise per sample:
+    5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz.
+    """
+    rng = np.random.default_rng(seed)
+    lab = lab or Lab()
+    device = canonical_device(system, f"world-{system}")
+    info = mne.channels.read_meg_canonical_info(system, verbose="error")
+    picks = [info.ch_names.index(c.name) for c in device.channels]
+    true_info = _perturb(info, picks, rng, 0.005, np.deg2rad(4.0))
+    gains = 1 + rng.uniform(-0.03, 0.03, len(picks))
+    calibrator = _calibrator(n_coils)
+    pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN + rng.uniform(-0.003, 0.003, 3))
+    centres = pose.apply(np.array([c.position for c in calibrator.coils]))
+    moments = (pose.rotation @ np.array([c.normal for c in calibrator.coils]).T).T * np.array([c.moment for c in calibrator.coils])[:, None]
+    coils = _create_meg_coils([true_info["chs"][i] for i in picks], "accurate")
+    fields = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(picks))
+    amplitudes = gains[:, None] * np.einsum("kdc,kd->ck", fields, moments)
+    truth = _truth(device, true_info, picks, gains, pose, n_coils)
+    noise_level = np.where([c.resolved_kind == "planar_gradiometer" for c in device.channels], gradiometer_noise, noise)
+    session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, drive_frequency=drive_frequency, drive_phase=0.4)
+    return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed)
+
+
+def _truth(device, true_info, picks, gains, pose, n_coils) -> Geometry:
+    nominal = SensorArray.from_device(device)
+    locs = np.array([true_info["chs"][i]["loc"] for i in picks])
+    rotations = np.stack([locs[:, 3:6], locs[:, 6:9], locs[:, 9:12]], axis=2)
+    return Geometry(nominal.replace(positions=locs[:, :3], rotations=rotations, gains=nominal.gains * gains), pose, np.ones(n_coils))

@@ -1,0 +1,162 @@
+"""Acceptance for issue 11: calibrate what real labs record, in a world megcal did not write.
+
+Every session comes from :mod:`mne_world`: MNE's coil definitions and dipole
+field at a perturbed truth (5 mm, 4 degrees with twist, 3% gains), the
+calibrator at MNE's head origin, 60 Hz mains with harmonics, 1/f noise, a
+drive clock offset and no line frequency given. ``calibrate`` runs the whole
+engine on the raw recordings, lock-in included.
+"""
+
+import mne
+import numpy as np
+import pytest
+from mne.forward._compute_forward import _magnetic_dipole_field_vec
+from mne.forward._make_forward import _create_meg_coils
+from mne_world import Lab, make_world
+
+from megcal_core.calibrate import calibrate
+from megcal_core.fif import write_fine_calibration
+from megcal_core.lockin import lock_in_session
+from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.model import CalibratorModel
+
+pytestmark = pytest.mark.slow
+
+
+def _calibrated(world):
+    return calibrate(world.device, world.calibrator, world.session, world.recordings())
+
+
+def _true_sigma(world):
+    """Amplitude sd the noise at the drive frequency gives: white level, its 1/f part, 2 / n."""
+    n = int(round(world.duration * world.session.sfreq))
+    colour = np.sqrt(1 + world.lab.noise_corner / world.session.drive_frequency)
+    return np.broadcast_to((world.noise * colour * np.sqrt(2 / n))[:, None], world.amplitudes.shape)
+
+
+@pytest.fixture(scope="module")
+def vectorview():
+    world = make_world("neuromag", seed=1)
+    return world, _calibrated(world)
+
+
+def _problems(world, result) -> list[str]:
+    """Every way the issue's acceptance fails, so that one failure does not hide the others."""
+    doc, problems = result.document, []
+    problems += [f"gate {g.name}: {g.message}" for g in doc.gates if not g.passed]
+    problems += [f"flagged {c.name}: {c.flags}" for c in doc.channels if c.flags]
+    err = sensor_errors(result.fitted, world.truth)
+    crb = cramer_rao(world.truth, CalibratorModel.from_contract(world.calibrator), _true_sigma(world))
+    kinds = world.kinds()
+    for kind in sorted(set(kinds)):
+        m = kinds == kind
+        ratio = np.sqrt(np.mean(err.position[m] ** 2)) / crb.rms_position(m)
+        # 102..275 sensors: the RMS of their errors scatters by ~5-7%; 1.2 is the issue's bound
+        if ratio > 1.2:
+            problems.append(f"{kind}: position RMS error {ratio:.2f} x the Cramer-Rao bound")
+    for name, sd in (("position", "position_sd"), ("normal", "normal_sd"), ("gain", "gain_sd")):
+        z = getattr(err, name) / np.array([getattr(c, sd) or np.nan for c in doc.channels])
+        rms = np.sqrt(np.nanmean(z**2))
+        # the issue's band; an honest sd gives ~1, scattering by a few % over 300 channels
+        if not 0.7 <= rms <= 1.4:
+            problems.append(f"{name}: RMS of error / sd is {rms:.2f}")
+    return problems
+
+
+def _only(problems, prefix):
+    return [p for p in problems if p.startswith(prefix)]
+
+
+def test_vectorview_version_passes_every_gate(vectorview):
+    assert not _only(_problems(*vectorview), "gate"), _problems(*vectorview)
+
+
+def test_vectorview_no_good_channel_is_flagged(vectorview):
+    assert not _only(_problems(*vectorview), "flagged")
+
+
+def test_vectorview_positions_reach_the_cramer_rao_bound(vectorview):
+    problems = _only(_problems(*vectorview), "magnetometer") + _only(_problems(*vectorview), "planar")
+    assert not problems, problems
+
+
+def test_vectorview_sd_are_honest(vectorview):
+    problems = [p for p in _problems(*vectorview) if "error / sd" in p]
+    assert not problems, problems
+
+
+def test_vectorview_lockin_found_the_lab(vectorview):
+    world, result = vectorview
+    s = result.document.lockin
+    assert (s.line_frequency, s.line_frequency_source) == (60.0, "detected")
+    removed = {ln.frequency for ln in s.lines_removed}
+    assert {60.0, 120.0, 180.0} <= removed
+    assert abs(s.drive_clock_offset - world.lab.clock_offset) < 4 * s.drive_clock_offset_sd
+    # 31 coils x 306 channels pin the offset far below the 1e-4 drivers are specified to
+    assert s.drive_clock_offset_sd < 1e-6
+
+
+def _far_field(world, info, n_samples=200, seed=0):
+    """Interference from six dipoles 2-5 m away, seen by the true sensors (MNE's physics)."""
+    rng = np.random.default_rng(seed)
+    direction = rng.standard_normal((6, 3))
+    centres = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(2, 5, (6, 1))
+    picks = [world.true_info.ch_names.index(c.name) for c in world.device.channels]
+    coils = _create_meg_coils([world.true_info["chs"][i] for i in picks], "accurate")
+    lead = _magnetic_dipole_field_vec(centres, coils) * world.truth.sensors.gains  # (18, n_channels)
+    data = lead.T @ rng.standard_normal((18, n_samples))
+    return mne.io.RawArray(data, info, verbose="error")
+
+
+def _shielding(raw, calibration):
+    out = mne.preprocessing.maxwell_filter(
+        raw, origin=(0.0, 0.0, 0.04), coord_frame="meg", calibration=calibration, regularize=None, verbose="error"
+    ).get_data()
+    y = raw.get_data()
+    return {k: np.linalg.norm(y[p]) / np.linalg.norm(out[p]) for k in ("mag", "grad") for p in [mne.pick_types(raw.info, meg=k)]}
+
+
+def test_vectorview_fine_calibration_shields_as_well_as_the_truth(vectorview, tmp_path):
+    world, result = vectorview
+    doc = result.document
+    s = world.truth.sensors
+    truth_doc = doc.model_copy(update={"channels": [
+        c.model_copy(update={"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)})
+        for c, p, R, g in zip(doc.channels, s.positions, s.rotations, s.gains)
+    ]})
+    raw = _far_field(world, world.info)  # the nominal geometry in the file, as a lab's
+    megcal = _shielding(raw, write_fine_calibration(tmp_path / "megcal.dat", doc))
+    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_doc))
+    for kind in ("mag", "grad"):
+        assert megcal[kind] >= 0.9 * truth[kind], (kind, megcal, truth)
+
+
+def test_ctf275_version_passes_and_reaches_the_bound():
+    world = make_world("ctf275", seed=2, duration=5.0)
+    problems = _problems(world, _calibrated(world))
+    assert not problems, problems
+
+
+def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive():
+    world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)), duration=5.0)
+    result = _calibrated(world)
+    s = result.document.lockin
+    assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
+    narrow = [ln for ln in s.lines_removed if ln.kind == "narrowband"]
+    assert len(narrow) == 1 and abs(narrow[0].frequency - 16.7) < 1e-3, narrow
+    problems = _problems(world, result)
+    assert not problems, problems
+
+
+def test_noise_corner_at_the_drive_frequency():
+    world = make_world("neuromag", seed=4, lab=Lab(noise_corner=12.5), duration=5.0)
+    problems = _problems(world, _calibrated(world))
+    assert not problems, problems
+
+
+def test_50_and_60_hz_both_present_are_both_detected_and_removed():
+    lab = Lab(line_frequency=50.0, harmonics=(1.0, 0.3), lines=((60.0, 5e-12), (120.0, 2e-12)))
+    world = make_world("neuromag", seed=5, lab=lab, n_coils=6, duration=5.0)
+    s = lock_in_session(world.session, world.recordings(), n_channels=len(world.device.channels)).summary
+    assert {50.0, 100.0, 60.0, 120.0} <= {ln.frequency for ln in s.lines_removed}
+    assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
