@@ -91,10 +91,12 @@ class LockIn:
         Noise at the drive frequency as the white noise per sample that would
         give the same spectral density (T).
     robust_noise : ndarray, shape (n_channels,)
-        Noise per sample from the median over blocks of the RMS residual step
-        (T), blind to rare jumps.
+        Noise per sample (T) from the median of the squared second differences
+        of the residual's segment means, blind to rare jumps.
     max_step : ndarray, shape (n_channels,)
-        Largest absolute step between consecutive residual samples (T).
+        The largest of those second differences, on the same per-sample scale
+        (T): about 5x ``robust_noise`` for noise alone, ``J sqrt(L / 3) / 2``
+        or more for a flux jump of J (L samples per segment).
     peak_to_peak : ndarray, shape (n_channels,)
         Range of the raw samples (T); zero for a flat channel.
     phase : float
@@ -351,15 +353,21 @@ def _residual_spectrum(stats: _Stats, coef, d: int, pad: int = 1):
     return np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq), np.fft.fft(r, n=n_fft, axis=1)
 
 
-def _noise_at_drive(stats: _Stats, coef, d: int, lines=()) -> np.ndarray:
-    """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``."""
+def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None) -> np.ndarray:
+    """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``.
+
+    From the residual spectrum within ``half_width`` (Hz; the noise band by
+    default) of ``centre`` (Hz from the drive), leaving out the drive and
+    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins.
+    """
     n_used = stats.Z.shape[1] * stats.design.segment
-    resolution = stats.design.sfreq / n_used
+    gap = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used
     nu, R = _residual_spectrum(stats, coef, d)
-    keep = (np.abs(nu) >= (EXCLUDE_BINS - 0.5) * resolution) & (np.abs(nu) <= _noise_band(stats.design.duration))
+    half_width = _noise_band(stats.design.duration) if half_width is None else half_width
+    keep = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
     f0 = stats.design.drives[d].frequency
     for f in lines:
-        keep &= np.abs(nu - (f - f0)) >= (EXCLUDE_BINS - 0.5) * resolution
+        keep &= np.abs(nu - (f - f0)) >= gap
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
     # term of the sum has modulus one
     return np.sqrt(np.mean(np.abs(R[:, keep]) ** 2, axis=1) / n_used)
@@ -448,16 +456,14 @@ def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
     return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
 
 
-def _harmonic_statistics(stats: _Stats, cho, beta, noise) -> dict:
-    """Per line harmonic in the design: (chi2 over channels, n_channels, RMS amplitude in T)."""
+def _line_coefficients(stats: _Stats, cho, beta) -> dict:
+    """Per line of the design: its (sin, cos) coefficients (2, n_channels) and their variance per unit noise^2."""
     design = stats.design
     Ainv = np.diag(scipy.linalg.cho_solve(cho, np.eye(beta.shape[0])))
     col = 2 * len(design.drives) + 2  # reduced drives, then DC and drift
     out = {}
     for fam in design.families[len(design.drives) + 1 :]:
-        b = beta[col : col + 2]
-        chi2 = np.sum(b**2 / (np.maximum(noise, 1e-150) ** 2 * Ainv[col : col + 2, None]))
-        out[fam.frequency] = (float(chi2), b.shape[1], float(np.sqrt(np.mean(np.sum(b**2, axis=0)))))
+        out[fam.frequency] = (beta[col : col + 2], Ainv[col : col + 2])
         col += 2
     return out
 
@@ -550,21 +556,32 @@ def _solve_recording(data, stats: _Stats, offset: float, phases, noise=None) -> 
                 phase_estimated=phases[d] is None,
                 n_times=design.n_times,
                 frequency=fam.frequency * (1 + offset),
-                lines=tuple(_removed_lines(stats, cho, beta, level)),
+                lines=tuple(_removed_lines(stats, cho, beta, level, T @ beta)),
             )
         )
     return out
 
 
-def _removed_lines(stats, cho, beta, noise) -> list[RemovedLine]:
-    n_drives = len(stats.design.drives)
-    narrow = {f.frequency for f in stats.design.families[n_drives + 1 :]} - set(_line_harmonics(
-        stats.design.sfreq, stats.design.duration, [f.frequency for f in stats.design.drives], LINE_FREQUENCIES))
+def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
+    """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
+
+    A harmonic is judged against the noise at the drive; a narrowband line,
+    which the segment search proposed, against the noise within 1 Hz of
+    itself, so that a 1/f slope below the drive is not taken for a line.
+    """
+    design = stats.design
+    f0 = design.drives[0].frequency
+    extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
+    harmonics = set(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
+    floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
-    # a candidate the segment search found is confirmed by the exact fit, as the harmonics are
-    for f, (chi2, n_ch, amp) in _harmonic_statistics(stats, cho, beta, noise).items():
+    for f, (b, var) in _line_coefficients(stats, cho, beta).items():
+        narrow = f not in harmonics
+        level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
+        chi2, n_ch = float(np.sum(b**2 / (level**2 * var[:, None]))), b.shape[1]
         if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
-            out.append(RemovedLine(frequency=f, amplitude=amp, kind="narrowband" if f in narrow else "line_harmonic"))
+            amplitude = float(np.sqrt(np.mean(np.sum(b**2, axis=0))))
+            out.append(RemovedLine(frequency=f, amplitude=amplitude, kind="narrowband" if narrow else "line_harmonic"))
     return out
 
 

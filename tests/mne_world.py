@@ -11,15 +11,15 @@ field, mu0 / 4 pi included, along each integration point's direction).
 
 The disorder is what a real cooldown brings: positions off by up to 5 mm in
 each coordinate, frames turned by up to 4 degrees about a random axis
-(twist included), gains within 3%, the calibrator where a head sits (MNE's
-default head origin, (0, 0, 40) mm in device coordinates), mains with
+(twist included), gains within 3%, the calibrator where a head sits (for a
+Vectorview MNE's default head origin, (0, 0, 40) mm in device coordinates), mains with
 harmonics, 1/f noise, a drive clock offset and no line frequency given. The
 recordings are synthesised here too, not by ``megcal_core.simulate``.
 
 megcal_core is used only for what a lab hands megcal, the nominal
 :class:`Device` (from MNE's canonical layout) and the :class:`Calibrator`
-definition, and for the truth as a ``Geometry`` that the metrics compare
-against.
+definition (the coil layout of ``megcal_core.simulate``), and for the truth
+as a ``Geometry`` that the metrics compare against.
 """
 
 from __future__ import annotations
@@ -36,8 +36,11 @@ from megcal_core.contract import Calibrator, Coil, Session
 from megcal_core.fif import canonical_device
 from megcal_core.model import Geometry, Pose
 from megcal_core.sensors import SensorArray
+from megcal_core.simulate import calibrator_positions
 
-HEAD_ORIGIN = np.array([0.0, 0.0, 0.04])  # m, device frame: MNE's default head origin
+# m, device frame: where a head sits. For a Vectorview MNE's default head origin; a CTF helmet
+# sits lower on the head in its device frame, and at (0, 0, 40) mm the calibrator would touch it
+HEAD_ORIGIN = {"neuromag": np.array([0.0, 0.0, 0.04]), "ctf275": np.array([0.0, 0.0, 0.02])}
 
 
 @dataclass(frozen=True)
@@ -102,15 +105,8 @@ class World:
 
 
 def _calibrator(n_coils: int = 31, radius: float = 0.055, moment: float = 1e-7) -> Calibrator:
-    """Coils on the vertices of an icosahedron and its dual dodecahedron, normals outward."""
-    g = (1 + np.sqrt(5)) / 2
-    ico = [(0, a, b * g) for a in (-1, 1) for b in (-1, 1)]
-    ico = [p for c in ico for p in (c, (c[1], c[2], c[0]), (c[2], c[0], c[1]))]
-    dod = [(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]
-    dod += [p for a in (-1, 1) for b in (-1, 1) for p in ((0, a / g, b * g), (a / g, b * g, 0), (b * g, 0, a / g))]
-    pts = np.array(ico + dod, float)
-    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
-    pts = pts[np.argsort(-pts[:, 2], kind="stable")][:n_coils] * radius  # the lowest on the stand
+    """The calibrator a lab would define: coils on polyhedron vertices, normals outward."""
+    pts = calibrator_positions(radius, n_coils)
     return Calibrator(id="cal-world", coils=[Coil(position=tuple(p), normal=tuple(p / radius), moment=moment) for p in pts])
 
 
@@ -153,7 +149,7 @@ def make_world(
     true_info = _perturb(info, picks, rng, 0.005, np.deg2rad(4.0))
     gains = 1 + rng.uniform(-0.03, 0.03, len(picks))
     calibrator = _calibrator(n_coils)
-    pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN + rng.uniform(-0.003, 0.003, 3))
+    pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN[system] + rng.uniform(-0.003, 0.003, 3))
     centres = pose.apply(np.array([c.position for c in calibrator.coils]))
     moments = (pose.rotation @ np.array([c.normal for c in calibrator.coils]).T).T * np.array([c.moment for c in calibrator.coils])[:, None]
     coils = _create_meg_coils([true_info["chs"][i] for i in picks], "accurate")

@@ -156,6 +156,7 @@ def test_sd_comes_from_the_noise_at_the_drive_frequency():
     # a 1/f corner at the drive frequency doubles the noise power there; the broadband
     # residual would not see it (most of the band is white)
     sim, r = _session_lockin(noise_corner=12.5)
+    assert r.summary.lines_removed == []  # a 1/f slope is not a line
     ratio = r.sigma / sim.amplitude_sigma()
     # the noise is pooled over 8 recordings of 72 degrees of freedom each: 3% per channel
     assert abs(np.median(ratio) - 1) < 0.03

@@ -138,7 +138,7 @@ def test_ctf275_version_passes_and_reaches_the_bound():
 
 
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive():
-    world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)), duration=5.0)
+    world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)
     s = result.document.lockin
     assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
@@ -149,8 +149,10 @@ def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive():
 
 
 def test_noise_corner_at_the_drive_frequency():
-    world = make_world("neuromag", seed=4, lab=Lab(noise_corner=12.5), duration=5.0)
-    problems = _problems(world, _calibrated(world))
+    world = make_world("neuromag", seed=4, lab=Lab(noise_corner=12.5))
+    result = _calibrated(world)
+    assert not [ln for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
+    problems = _problems(world, result)
     assert not problems, problems
 
 
