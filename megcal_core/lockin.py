@@ -11,32 +11,35 @@ harmonics, and any given line frequency, are families of degree 0.
 
 Every family is closed under a shift in time, so one precomputed design chunk
 serves the whole recording: a chunk's columns are the base chunk times a small
-mixing matrix, and the data meet only one GEMM in their own dtype (float32
-stays float32; no float64 copy of the data). Beside the normal equations the
-same pass sums each short segment of the data against ``exp(-2 pi i f t)``
-for each drive frequency: the residual spectrum on a fixed grid around the
-drive, from which
+mixing matrix, and the data meet only GEMMs in their own dtype (float32 stays
+float32; no float64 copy of the data). Beside the normal equations the same
+pass sums each short segment of L samples against ``exp(-2 pi i f t)`` for
+each drive frequency, and plainly. The segment rate keeps the images of DC
+and of the drive's mirror outside a +-10 Hz band about each drive, in which
+the residual's spectrum, on the fixed grid of 1/T, gives
 
-- the noise AT the drive frequency gives every standard error (coloured
-  noise: a 1/f part below the drive does not enter);
+- the noise AT the drive frequency, hence every standard error (coloured
+  noise: a 1/f part below the drive does not enter), pooled over a session's
+  recordings since it belongs to the channel;
 - stationary narrowband lines near the drive (rail traction at 16.7 Hz,
-  vibration, other HPI coils) are found; a recording that shows one is
-  accumulated once more with the line in its design, the one second pass the
-  statistics need (the line's frequency is not known before the data are).
+  vibration, other HPI coils); a recording that shows one is accumulated once
+  more with the line in its design, the one second pass (a line's frequency
+  is not known before the data are), and the exact fit confirms it;
+- from the plain segment means, the step statistics that flag flux jumps.
 
-All of these statistics are linear in the data, so they can be summed as a
-recording streams in. The step statistics of the residual (flux jumps, a
-robust noise level) need the fitted model and take a last pass.
-
-The drive clock offset, one relative offset for every drive of one
-generator, is fitted jointly over a session's recordings from their normal
-equations alone.
+All of these statistics are linear in the data (the range aside, a running
+min and max), so they can be summed as a recording streams in, and nothing
+after the pass needs the samples. The drive clock offset, one relative offset
+for every drive of one generator, is fitted jointly over a session's
+recordings from their normal equations alone. The 50 and 60 Hz families are
+in every design, so a lab on either supply, or with an instrument on the
+other, needs no setting; those that stand out are reported.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from math import comb
 
@@ -533,8 +536,8 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
     return _accumulate(data, _make_design(sfreq, n_times, drives, lines + found, chunk_samples))
 
 
-def _solve_recording(data, stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:
-    """Per drive of one recording: amplitudes at ``offset``, noise pooled when given, steps."""
+def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:
+    """Per drive of one recording, from its statistics alone: amplitudes at ``offset``, noise, steps."""
     design = stats.design
     T, cho, beta = _reduced(stats, offset)
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
@@ -578,7 +581,8 @@ def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
     for f, (b, var) in _line_coefficients(stats, cho, beta).items():
         narrow = f not in harmonics
         level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
-        chi2, n_ch = float(np.sum(b**2 / (level**2 * var[:, None]))), b.shape[1]
+        ok = level > 0  # a flat channel says nothing about a line
+        chi2, n_ch = float(np.sum(b[:, ok] ** 2 / (level[ok] ** 2 * var[:, None]))), max(int(ok.sum()), 1)
         if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
             amplitude = float(np.sqrt(np.mean(np.sum(b**2, axis=0))))
             out.append(RemovedLine(frequency=f, amplitude=amplitude, kind="narrowband" if narrow else "line_harmonic"))
@@ -628,7 +632,7 @@ def lock_in(
     if clock_offset is None:
         T, _, beta = _reduced(stats, 0.0)
         clock_offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
-    return _solve_recording(data, stats, clock_offset, [phase])[0]
+    return _solve_recording(stats, clock_offset, [phase])[0]
 
 
 # --------------------------------------------------------------------------
@@ -675,7 +679,7 @@ def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> Lo
     lines = [
         RemovedLine(frequency=float(np.median([x.frequency for x in group])), amplitude=float(np.median([x.amplitude for x in group])), kind=group[0].kind)
         for group in merged.values()
-        if len(group) * 2 > len(lockins) or group[0].kind == "narrowband"
+        if len(group) * 2 > len(lockins)  # stationary: seen in most recordings, not in one by chance
     ]
     lines.sort(key=lambda x: x.frequency)
     if source == "none":
@@ -744,8 +748,8 @@ def lock_in_session(
     offset, offset_sd = _fit_offset(all_stats, weights)
     noise = _pooled_noise(all_stats, offset)
     lockins = []
-    for k, (data, stats) in enumerate(zip(recordings, all_stats)):
-        lockins.append(_solve_recording(data, stats, offset, [session.drive_phase], noise)[0])
+    for k, stats in enumerate(all_stats):
+        lockins.append(_solve_recording(stats, offset, [session.drive_phase], noise)[0])
         report(0.5 + 0.5 * (k + 1) / len(recordings))
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
