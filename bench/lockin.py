@@ -10,11 +10,12 @@ cache, in the same run:
   segment spectrum, the narrowband search and the joint clock-offset fit.
 
 The recordings carry 60 Hz mains with harmonics, 1/f noise and a drive clock
-offset, so that nothing is skipped. The goal is 300 M samples/s on one core:
-run it with ``OPENBLAS_NUM_THREADS=1`` (the figures say which BLAS and which
-``OPENBLAS_CORETYPE`` were in force).
+offset, so that nothing is skipped. The goal is 300 M samples/s on one core;
+the lock-in limits BLAS to one thread itself. The figures say which
+``OPENBLAS_NUM_THREADS`` and ``OPENBLAS_CORETYPE`` were in force (the
+memory read is numpy's own loop, not BLAS).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/lockin.py [--repeat 3]
+    .venv/bin/python bench/lockin.py [--repeat 3]
 """
 
 from __future__ import annotations

@@ -48,6 +48,7 @@ import scipy.fft
 import scipy.linalg
 import scipy.optimize
 import scipy.stats
+from threadpoolctl import threadpool_limits
 
 from .contract import LockInSummary, RemovedLine, Session
 from .errors import SessionError
@@ -67,6 +68,18 @@ NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise 
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
 MAX_LINES = 4  # narrowband lines sought about each drive
+
+
+def _one_blas_thread(func):
+    """Run ``func`` with BLAS on one thread: its products are small or tall and thin, and
+    threads cost more than they give (measured on 2 busy cores: 25 s against 1.7 s a session)."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return func(*args, **kwargs)
+
+    return wrapper
 
 
 @dataclass(frozen=True)
@@ -589,6 +602,7 @@ def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
     return out
 
 
+@_one_blas_thread
 def lock_in(
     data,
     sfreq: float,
@@ -703,6 +717,7 @@ def _is_harmonic(f: float, base: float) -> bool:
     return h >= 1 and abs(f - h * base) < 1e-6 * f
 
 
+@_one_blas_thread
 def lock_in_session(
     session: Session,
     recordings: Sequence,
