@@ -1,4 +1,4 @@
-"""The lock-in stage against the memory-read rate of the same bytes (issue 11).
+"""Bench room: the lock-in stage against the memory-read rate of the same bytes (issue 11).
 
 A 306-channel Vectorview session of 31 coils x 10 s at 1 kHz, float32 (95 M
 samples, 379 MB), written as ``coil_<k>.npy`` and opened as memory maps, the

@@ -1,4 +1,4 @@
-"""Synthetic calibration sessions after the seed paper's section 4.1.
+"""Simulation room: synthetic calibration sessions after the seed paper's section 4.1.
 
 A helmet of point magnetometers on a spherical cap, a calibrator of 31 coils
 on the vertices of a dodecahedron and its dual icosahedron, and a "cryogenic"

@@ -1,4 +1,5 @@
-"""Lock-in: exactness on synthetic sinusoids, phase estimation, nuisance terms, streaming."""
+"""Test room for the lock-in: exactness, phase, nuisance terms, streaming, and what real labs record
+(line frequency, narrowband lines, 1/f noise, drive clock offset)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Acceptance for issue 11: calibrate what real labs record, in a world megcal did not write.
+"""Test room, acceptance for issue 11: calibrate what real labs record, in a world megcal did not write.
 
 Every session comes from :mod:`mne_world`: MNE's coil definitions and dipole
 field at a perturbed truth (5 mm, 4 degrees with twist, 3% gains), the
