@@ -204,6 +204,13 @@ def _base(design: _Design, dtype) -> np.ndarray:
     return base
 
 
+@functools.lru_cache(maxsize=8)
+def _gram(design: _Design, dtype) -> np.ndarray:
+    """``base' base`` in float64, of the base chunk as the data's dtype rounds it."""
+    base = design.base(dtype).astype(np.float64)
+    return base.T @ base
+
+
 def _make_design(sfreq, n_times, drives, lines, chunk_samples) -> _Design:
     # segment sums sample the spectrum about each drive at sfreq / segment: fast enough that
     # the images of DC (at -f) and of the drive's own mirror (at -2 f) alias outside the band
@@ -268,8 +275,7 @@ def _accumulate(data, design: _Design) -> _Stats:
     """One pass: normal equations, segment sums, range. Linear in the data but for the range."""
     n_ch, n = data.shape
     dtype = np.float32 if data.dtype == np.float32 else np.float64
-    base = design.base(dtype)
-    G = base.astype(np.float64).T @ base.astype(np.float64)
+    base, G = design.base(dtype), _gram(design, np.dtype(dtype))
     kern, seg_sums = _segment_kernels(design)
     kern_real = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
     L, nk, nc = design.segment, kern.shape[1], design.n_columns
