@@ -1,9 +1,11 @@
-"""Lock-in: exactness on synthetic sinusoids, phase estimation, nuisance terms, streaming."""
+"""Test room for the lock-in: exactness, phase, nuisance terms, streaming, and what real labs record
+(line frequency, narrowband lines, 1/f noise, drive clock offset)."""
 
 import numpy as np
 import pytest
 
-from megcal_core.lockin import lock_in
+from megcal_core.lockin import lock_in, lock_in_session
+from megcal_core.simulate import Faults, simulate_session
 
 SFREQ, DRIVE = 1000.0, 12.5
 
@@ -38,25 +40,29 @@ def test_noiseless_amplitudes_are_exact_despite_offset_drift_mains_and_partial_c
 
 def test_noise_and_amplitude_sigma_are_honest(amplitudes):
     noise, n = 1.1e-13, 10030
-    errs = []
+    errs, variances = [], []
     for seed in range(20):
         x = _signal(amplitudes, n, noise=noise, seed=seed)
         r = lock_in(x, SFREQ, DRIVE, 0.9)
         errs.append((r.amplitude - amplitudes) / r.sigma)
-        # the residual sd estimates the per-sample noise; 40 channels x 10^4 samples give ~0.2% scatter
-        np.testing.assert_allclose(np.median(r.noise), noise, rtol=0.02)
+        variances.append(r.noise**2)
+        # the residual steps of 40 channels x 10^4 samples give the per-sample noise to ~0.5%
         np.testing.assert_allclose(np.median(r.robust_noise), noise, rtol=0.05)
+    # the noise at the drive comes from 36 bins of the +-2 Hz band, 72 degrees of freedom per
+    # channel: over 800 channel-records the mean variance is known to sqrt(2 / 57600) = 0.6%
+    np.testing.assert_allclose(np.mean(variances), noise**2, rtol=0.02)
     # 800 standardised errors: their sd is 1 within about 5% (3 sigma of a chi2 with 800 dof)
     assert 0.92 < np.std(errs) < 1.08
 
 
 def test_float32_and_chunking_do_not_change_the_result(amplitudes):
     x = _signal(amplitudes, 5000, noise=1e-13)
-    ref = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=100_000)
-    small_chunks = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=777)
+    # at a fixed clock offset the statistics are sums over chunks: only rounding differs
+    ref = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=100_000, clock_offset=0.0)
+    small_chunks = lock_in(x, SFREQ, DRIVE, 0.9, chunk_samples=777, clock_offset=0.0)
     np.testing.assert_allclose(small_chunks.amplitude, ref.amplitude, rtol=1e-10)
     np.testing.assert_allclose(small_chunks.max_step, ref.max_step, rtol=1e-10)
-    single = lock_in(x.astype(np.float32), SFREQ, DRIVE, 0.9)
+    single = lock_in(x.astype(np.float32), SFREQ, DRIVE, 0.9, clock_offset=0.0)
     # float32 rounds 2 nT offsets to ~1e-16 T per sample, far below the 1e-13 T noise
     assert np.max(np.abs(single.amplitude - ref.amplitude) / ref.sigma) < 0.05
 
@@ -67,7 +73,9 @@ def test_flat_and_jumping_channels_show_in_the_diagnostics(amplitudes):
     x[5, 2500:] += 1e-10
     r = lock_in(x, SFREQ, DRIVE, 0.9)
     assert r.peak_to_peak[3] == 0
-    assert r.max_step[5] / r.robust_noise[5] > 100
+    # a 1e-10 T jump over 1e-13 T noise: the unmodelled step leaks into the fitted sinusoids,
+    # which lifts this channel's robust noise ~20x, and still stands out 80x
+    assert r.max_step[5] / r.robust_noise[5] > 50
     others = np.delete(np.arange(40), [3, 5])
     assert np.all(r.max_step[others] / r.robust_noise[others] < 12)
 
@@ -79,3 +87,106 @@ def test_bad_input_is_refused_with_a_plain_message(amplitudes):
     x[2, 10] = np.nan
     with pytest.raises(ValueError, match="non-finite samples in channel"):
         lock_in(x, SFREQ, DRIVE, 0.0)
+
+
+# --------------------------------------------------------------------------
+# What real labs record: line frequency, narrowband lines, 1/f noise, clock offset
+
+
+def _session_lockin(n_coils=8, line_frequency=None, **faults):
+    """A 60-channel session of ``n_coils`` 10 s recordings with the given faults, demodulated."""
+    sim = simulate_session(60, n_coils=n_coils, seed=5, faults=Faults(**faults))
+    session = sim.session.model_copy(update={"line_frequency": line_frequency})
+    recordings = [sim.recording(k, np.float32) for k in range(n_coils)]
+    return sim, lock_in_session(session, recordings, n_channels=60)
+
+
+def _z(sim, result):
+    """Amplitude errors over their reported sd, for every channel and coil."""
+    return (result.amplitudes - sim.amplitudes) / result.sigma
+
+
+def _assert_honest(z):
+    # n_coils x 60 standardised errors: their RMS is 1 within ~4/sqrt(2 n) (4 sigma of a chi2)
+    bound = 4 / np.sqrt(2 * z.size)
+    assert abs(np.sqrt(np.mean(z**2)) - 1) < bound + 0.03, np.sqrt(np.mean(z**2))
+    assert abs(np.mean(z)) < 4 / np.sqrt(z.size)  # no bias
+
+
+def test_60_hz_mains_with_harmonics_is_detected_and_removed():
+    sim, r = _session_lockin(mains=1e-11, mains_frequency=60.0, mains_harmonics=(1.0, 0.3, 0.1))
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (60.0, "detected")
+    removed = {ln.frequency for ln in r.summary.lines_removed if ln.kind == "line_harmonic"}
+    assert {60.0, 120.0, 180.0} <= removed and not removed & {50.0, 100.0}
+    fundamental = next(ln for ln in r.summary.lines_removed if ln.frequency == 60.0)
+    # each channel carries 10 pT at a random phase: the fitted RMS amplitude is 10 pT to 1%
+    assert abs(fundamental.amplitude - 1e-11) < 1e-13
+    _assert_honest(_z(sim, r))
+
+
+def test_50_and_60_hz_together_are_both_removed():
+    sim, r = _session_lockin(mains=1e-11, mains_frequency=50.0, mains_harmonics=(1.0, 0.3), lines=((60.0, 5e-12), (120.0, 2e-12)))
+    removed = {ln.frequency for ln in r.summary.lines_removed}
+    assert {50.0, 100.0, 60.0, 120.0} <= removed
+    # the stronger supply is the lab's line frequency
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (50.0, "detected")
+    _assert_honest(_z(sim, r))
+
+
+def test_no_line_is_recorded_as_none_and_a_given_one_as_given():
+    _, r = _session_lockin(n_coils=3)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (None, "none")
+    assert r.summary.lines_removed == []
+    _, r = _session_lockin(n_coils=3, line_frequency=50.0)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (50.0, "given")
+
+
+def test_a_narrowband_line_near_the_drive_is_found_and_projected_out():
+    # 10 pT at 16.7 Hz, 4.2 Hz from the 12.5 Hz drive: unremoved it leaks ~1/(2 pi 4.2 Hz 10 s)
+    # of itself, tens of sigma, into every amplitude
+    sim, r = _session_lockin(lines=((16.7, 1e-11),), mains=1e-11)
+    narrow = [ln for ln in r.summary.lines_removed if ln.kind == "narrowband"]
+    assert len(narrow) == 1
+    # the frequency to 1e-3 Hz: a line that strong is located far better than the 0.1 Hz bins
+    assert abs(narrow[0].frequency - 16.7) < 1e-3
+    assert 0.5e-11 < narrow[0].amplitude < 1e-11  # each channel sees 0.5..1 x 10 pT
+    _assert_honest(_z(sim, r))
+
+
+def test_sd_comes_from_the_noise_at_the_drive_frequency():
+    # a 1/f corner at the drive frequency doubles the noise power there; the broadband
+    # residual would not see it (most of the band is white)
+    sim, r = _session_lockin(noise_corner=12.5)
+    assert r.summary.lines_removed == []  # a 1/f slope is not a line
+    ratio = r.sigma / sim.amplitude_sigma()
+    # the noise is pooled over 8 recordings of 72 degrees of freedom each: 3% per channel
+    assert abs(np.median(ratio) - 1) < 0.03
+    _assert_honest(_z(sim, r))
+
+
+def test_drive_clock_offset_is_fitted_jointly():
+    offset = 8e-5
+    sim, r = _session_lockin(clock_offset=offset)
+    s = r.summary
+    assert abs(s.drive_clock_offset - offset) < 4 * s.drive_clock_offset_sd
+    assert s.drive_clock_offset_sd < 2e-6  # 8 coils x 60 channels at SNR ~1e3
+    assert abs(s.drive_frequency - 12.5 * (1 + offset)) < 1e-4
+    _assert_honest(_z(sim, r))
+
+
+def test_a_fif_files_line_frequency_is_used_when_the_session_gives_none(tmp_path):
+    import mne
+
+    from megcal_core.fif import open_fif_recording
+
+    sim = simulate_session(12, n_coils=3, seed=2, duration=2.0)
+    info = mne.create_info([c.name for c in sim.device.channels], SFREQ, "mag")
+    info["line_freq"] = 60.0
+    recordings = []
+    for k in range(3):
+        mne.io.RawArray(sim.recording(k), info, verbose="error").save(tmp_path / f"c{k}_raw.fif", verbose="error")
+        recordings.append(open_fif_recording(tmp_path / f"c{k}_raw.fif", sim.device, sfreq=SFREQ))
+    r = lock_in_session(sim.session, recordings, n_channels=12)
+    assert (r.summary.line_frequency, r.summary.line_frequency_source) == (60.0, "fif")
+    given = sim.session.model_copy(update={"line_frequency": 50.0})
+    assert lock_in_session(given, recordings, n_channels=12).summary.line_frequency_source == "given"
