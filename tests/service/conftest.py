@@ -12,14 +12,11 @@ from pathlib import Path
 
 import pytest
 from databases import fresh_database
-from http_helpers import Server, start_server, stop_server
+from http_helpers import DURATION, N_SENSORS, Server, start_server, stop_server
 
 from megcal_core.contract import Device, Session
 from megcal_core.io import write_json
 from megcal_core.simulate import Faults, simulate_session, write_simulated
-
-N_SENSORS = 40
-DURATION = 1.0  # s: the whole service suite stays fast
 
 
 @pytest.fixture(scope="session")

@@ -17,6 +17,8 @@ from megcal_core.contract import Device, Session
 
 
 MEGCAL = [sys.executable, "-m", "service.cli"]
+N_SENSORS = 40  # the sessions the service tests simulate
+DURATION = 1.0  # s per coil: the whole service suite stays fast
 
 
 @dataclass

@@ -9,9 +9,7 @@ import os
 import mne
 import numpy as np
 import pytest
-from http_helpers import assert_problem, calibrate, coil_paths, device_of, register, upload, upload_all
-
-from conftest import DURATION, N_SENSORS
+from http_helpers import DURATION, N_SENSORS, assert_problem, calibrate, coil_paths, device_of, register, upload, upload_all
 
 from megcal_core.contract import Device, Session
 from megcal_core.fif import canonical_device
