@@ -249,41 +249,54 @@ def pdf(comparison: Comparison, heading: str, summary_pages: list[Figure]) -> by
 # page's height; CHARS about how many characters fit across a table, with room
 # for each cell's padding (PAD_CHARS).
 LINE, CHARS, PAD_CHARS = 0.0115, 118, 3
+BOTTOM = 0.04  # the page's bottom margin, as a share of its height
 
 
-def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) -> Figure:
-    """An A4 page of tables: each block is (heading, rows, column labels).
+def text_pages(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) -> list[Figure]:
+    """A4 pages of tables: each block is (heading, rows, column labels).
 
     Columns get widths by their longest text, and text wider than its column
-    wraps (rows grow), so that nothing runs off the page or over a neighbour.
+    wraps (rows grow), so that nothing runs off the page or over a neighbour;
+    a block that would run past the bottom starts a new page.
     """
-    fig = Figure(figsize=(8.27, 11.69))
-    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top")
-    y = 0.93
+    pages: list[Figure] = []
+    y = 0.0
     for heading, rows, columns in blocks:
+        layout = _table_layout(rows, columns) if rows else None
+        needed = 0.02 + (sum(layout[2]) if layout else 0.02)
+        if not pages or y - needed < BOTTOM:
+            fig = Figure(figsize=(8.27, 11.69))
+            fig.text(0.06, 0.965, title if not pages else f"{title} (continued)", fontsize=14, weight="bold", va="top")
+            pages.append(fig)
+            y = 0.93
         fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top")
         y -= 0.02
-        if rows:
-            y -= _table(fig, y, rows, columns)
+        if layout:
+            y -= _table(fig, y, layout)
         else:
             fig.text(0.08, y, "none", fontsize=9, va="top")
             y -= 0.02
         y -= 0.035
-    return fig
+    return pages
 
 
-def _table(fig: Figure, top: float, rows: list[list[str]], columns: list[str]) -> float:
-    """Draw one wrapped table with its top at ``top``; returns its height (share of the page)."""
+def _table_layout(rows: list[list[str]], columns: list[str]):
+    """Wrapped cell texts, column widths (characters) and row heights (shares of the page) of one table."""
     texts = [columns, *rows] if columns else rows
     widths = _column_widths([max(len(str(r[j])) for r in texts) for j in range(len(texts[0]))], CHARS - PAD_CHARS * len(texts[0]))
     wrapped = [["\n".join(textwrap.wrap(str(cell), w, break_long_words=True) or [""]) for cell, w in zip(r, widths)]
                for r in texts]
-    widths = [w + PAD_CHARS for w in widths]
     heights = [LINE * (0.6 + max(cell.count("\n") + 1 for cell in r)) for r in wrapped]
+    return wrapped, [w + PAD_CHARS for w in widths], heights, bool(columns)
+
+
+def _table(fig: Figure, top: float, layout) -> float:
+    """Draw one laid-out table with its top at ``top``; returns its height (share of the page)."""
+    wrapped, widths, heights, has_labels = layout
     height = sum(heights)
     ax = fig.add_axes((0.06, top - height, 0.88, height))
     ax.axis("off")
-    table = ax.table(cellText=wrapped[1:] if columns else wrapped, colLabels=wrapped[0] if columns else None,
+    table = ax.table(cellText=wrapped[1:] if has_labels else wrapped, colLabels=wrapped[0] if has_labels else None,
                      colWidths=[w / sum(widths) for w in widths], loc="upper left", cellLoc="left")
     table.auto_set_font_size(False)
     table.set_fontsize(7)

@@ -59,7 +59,7 @@ class Report(BaseModel):
     frame: str
     n_channels: int
     previous: int | None = Field(description="The newest older version that has been active, compared against.")
-    fit: dict[str, float | int]
+    fit: dict[str, float | int | bool | str]
     gates: list[GateOut]
     from_nominal: Movement
     from_previous: Movement | None

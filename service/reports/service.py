@@ -50,7 +50,7 @@ GATE_LABELS = {
     "flagged_fraction": ("Flagged channels", "fraction"),
     "chi2_per_dof": ("\u03c7\u00b2 per degree of freedom", ""),
     "max_displacement": ("Largest displacement from nominal", "m"),
-    "calibrator_inside": ("Calibrator coils outside the helmet", "coils"),
+    "calibrator_inside": ("Calibrator coils outside the helmet", ""),
     "calibrator_clearance": ("Smallest coil-to-sensor distance", "m"),
     "calibrator_pose_sd": ("Calibrator pose uncertainty (largest coil sd)", "m"),
     "calibrator_fit": ("Calibrator rigidity (RMS coil distance)", "m"),
@@ -182,6 +182,8 @@ def _render_pdf(subject: Subject) -> bytes:
     doc = subject.document
     fit = [["residual RMS", _quantity(doc.fit.residual_rms, "T")], ["\u03c7\u00b2 per degree of freedom", _number(doc.fit.chi2_per_dof)],
            ["iterations", str(doc.fit.iterations)], ["solve time", f"{doc.fit.seconds:.3g} s"]]
+    if doc.fit.message:
+        fit.append(["solver stopped", doc.fit.message])
     gates = [[g.label, _quantity(g.value, g.unit), _quantity(g.limit, g.unit), "pass" if g.passed else "FAIL", g.message]
              for g in summary.gates]
     columns = SENSOR_COLUMNS if subject.previous else [c for c in SENSOR_COLUMNS if c != PREVIOUS_COLUMN]
@@ -195,7 +197,7 @@ def _render_pdf(subject: Subject) -> bytes:
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
     pages = [
-        plots.text_page(
+        *plots.text_pages(
             f"Calibration report: {subject.heading}",
             [
                 ("Version", overview, []),
@@ -204,7 +206,7 @@ def _render_pdf(subject: Subject) -> bytes:
                 (f"Worst {len(worst)} sensors", worst, columns),
             ],
         ),
-        plots.text_page(
+        *plots.text_pages(
             f"Flags: {subject.heading}",
             [(f"Flagged sensors ({len(flagged)})", flagged[:45], ["sensor", "reasons"]),
              (f"Flagged coils ({len(coils)})", coils, ["coil", "reasons"])],

@@ -309,6 +309,7 @@
     const rows = [
       ["Residual RMS", si(report.fit.residual_rms, "T")], ["\u03c7\u00b2 per degree of freedom", num(report.fit.chi2_per_dof)],
       ["Iterations", num(report.fit.iterations)], ["Solve time", `${num(report.fit.seconds)} s`],
+      ...(report.fit.message ? [["Solver stopped", report.fit.message]] : []),
       ["Moved from nominal (mm)", movement(report.from_nominal)],
       ...(report.previous ? [["Moved from previous (mm)", movement(report.from_previous)]] : []),
       ["Normal change from nominal (deg)", `${deg(report.rotation.median)} (max ${deg(report.rotation.max)})`],
