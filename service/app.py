@@ -20,6 +20,7 @@ from .dependencies import ReadDB
 from .devices.router import router as devices_router
 from .bodies import JsonBodyLimit
 from .errors import PROBLEM_RESPONSES, install_error_handlers
+from .fif_cage import sweep_spools
 from .jobs.router import router as jobs_router
 from .reports.router import router as reports_router
 from .sessions.router import router as sessions_router
@@ -44,6 +45,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.store.sweep_partial()  # uploads cut off by a kill of this server
+        sweep_spools(app.state.store)  # and FIF spools
         yield
         app.state.db.dispose()
 

@@ -38,6 +38,18 @@ class Settings(BaseSettings):
         default=10.0, ge=0, description="At most one audit record of failed authentication per client address per this."
     )
     access_log: bool = False
+    fif_parse_seconds: float = Field(
+        default=10.0, gt=0, description="Wall-clock limit of reading one uploaded FIF file, plus its size at 8 MiB/s."
+    )
+    fif_parse_bytes: int = Field(
+        default=2 * 2**30, ge=256 * 2**20, description="Address space (RLIMIT_AS) of the child that reads an uploaded FIF file."
+    )
+    max_body_bytes: int = Field(
+        default=16 * 2**20, gt=0, description="The largest body of any route that is not an upload, whatever its Content-Type."
+    )
+    forwarded_allow_ips: str = Field(
+        default="", description="Proxies (comma-separated addresses) whose X-Forwarded-* headers are trusted; none when empty."
+    )
 
     @model_validator(mode="after")
     def _heartbeat_inside_the_lease(self) -> Settings:

@@ -124,6 +124,11 @@ class BlobStore:
             raise ValueError(f"not a blob key: {key!r}")
         return self.blob_dir / f"{key}.npy"
 
+    def adopt(self, path: Path, blob: StoredBlob) -> None:
+        """Land a blob another writer made durable at ``path`` (on this file system) under its key."""
+        os.replace(path, self.path(blob.key))
+        _fsync_dir(self.blob_dir)
+
     def delete(self, key: str) -> None:
         self.path(key).unlink(missing_ok=True)
 
@@ -139,7 +144,7 @@ class BlobStore:
             parts = path.name.removesuffix(PARTIAL_SUFFIX).split(".")
             writer_host, pid = ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""
             try:
-                stale = (writer_host == host and pid.isdigit() and not _alive(int(pid))) or (
+                stale = (writer_host == host and pid.isdigit() and not alive(int(pid))) or (
                     time.time() - path.stat().st_mtime > PARTIAL_MAX_AGE
                 )
             except FileNotFoundError:
@@ -152,7 +157,8 @@ class BlobStore:
         return removed
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host is alive."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

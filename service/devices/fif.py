@@ -15,6 +15,7 @@ from pydantic import ValidationError
 from megcal_core.contract import Device
 from megcal_core.fif import device_from_info
 
+from .. import fif_cage
 from ..errors import Unprocessable
 from ..sessions import fif as fif_uploads
 from ..storage import BlobStore
@@ -28,6 +29,7 @@ async def receive_device(
     name: str,
     max_bytes: int,
     content_length: int | None,
+    limits: fif_cage.CageLimits,
 ) -> Device:
     """Spool a FIF body and build the nominal device of its MEG channels."""
     path, _, _ = await fif_uploads.spool(
@@ -36,7 +38,7 @@ async def receive_device(
     try:
         from starlette.concurrency import run_in_threadpool
 
-        return await run_in_threadpool(_device, path, device_id, name)
+        return await run_in_threadpool(fif_cage.run, limits, "the device file", _device, path, device_id, name)
     finally:
         fif_uploads.discard(path)
 

@@ -9,6 +9,7 @@ from starlette.concurrency import run_in_threadpool
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
+from ..fif_cage import CageLimits
 from ..errors import BadRequest, ContentTooLarge, invalid_body
 from ..sessions.fif import is_fif_body, sniff
 from . import service
@@ -54,7 +55,7 @@ async def register_device(
             raise BadRequest("a device from a FIF file needs its id: POST /v1/devices?id=<device id>")
         device = await receive_device(
             body, store, device_id=id, name=name, max_bytes=settings.max_upload_bytes,
-            content_length=_content_length(request),
+            content_length=_content_length(request), limits=CageLimits.from_settings(settings),
         )
     else:
         if id is not None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import base64
 import shutil
-import tempfile
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from megcal_core.contract import Device
 from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
 from megcal_core.errors import SessionError
 
+from .. import fif_cage
 from ..calibrators.service import get_row as get_calibrator_row
 from ..devices.service import get_row as get_device_row
 from ..errors import BadRequest, ContentTooLarge, Problem, Unprocessable
@@ -116,7 +116,7 @@ async def spool(
     if content_length is not None and content_length > max_bytes:
         raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
     expected = service.parse_repr_digest(repr_digest)
-    directory = Path(tempfile.mkdtemp(dir=store.tmp_dir, prefix="fif-"))
+    directory = fif_cage.spool_directory(store)
     path = directory / "upload_raw.fif"
     sha, size = hashlib.sha256(), 0
     try:
@@ -145,7 +145,7 @@ def discard(path: Path) -> None:
     shutil.rmtree(path.parent, ignore_errors=True)
 
 
-def convert_one(path: Path, target: FifTarget, coil: int, store: BlobStore) -> StoredBlob:
+def convert_one(path: Path, target: FifTarget, coil: int, store: BlobStore, *, max_bytes: int) -> StoredBlob:
     """Check one coil's FIF file and store the device's channels as an ``.npy`` blob."""
     name = f"coil {coil}"
     try:
@@ -154,10 +154,10 @@ def convert_one(path: Path, target: FifTarget, coil: int, store: BlobStore) -> S
         raise Unprocessable(str(exc), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", name)) from None
-    return _store(recording, store, name)
+    return _store(recording, store, name, max_bytes)
 
 
-def convert_split(path: Path, target: FifTarget, trigger: str, store: BlobStore) -> list[StoredBlob]:
+def convert_split(path: Path, target: FifTarget, trigger: str, store: BlobStore, *, max_bytes: int) -> list[StoredBlob]:
     """Split one continuous FIF file by its trigger channel into one ``.npy`` blob per coil."""
     try:
         recordings = split_fif_session(path, target.device, target.n_coils, trigger, sfreq=target.sfreq)
@@ -168,7 +168,7 @@ def convert_split(path: Path, target: FifTarget, trigger: str, store: BlobStore)
     blobs: list[StoredBlob] = []
     try:
         for k, recording in enumerate(recordings):
-            blobs.append(_store(recording, store, f"coil {k}"))
+            blobs.append(_store(recording, store, f"coil {k}", max_bytes))
     except BaseException:
         for blob in blobs:
             store.delete(blob.key)
@@ -176,12 +176,13 @@ def convert_split(path: Path, target: FifTarget, trigger: str, store: BlobStore)
     return blobs
 
 
-def _store(recording, store: BlobStore, name: str) -> StoredBlob:
+def _store(recording, store: BlobStore, name: str, max_bytes: int) -> StoredBlob:
     n_ch, n_times = recording.shape
     with store.writer() as writer:
         np.lib.format.write_array_header_1_0(
             writer, {"descr": np.lib.format.dtype_to_descr(np.dtype("<f8")), "fortran_order": True, "shape": (n_ch, n_times)}
         )
+        fif_cage.check_converted_size(writer.size + n_ch * n_times * 8, (n_ch, n_times), name, max_bytes)
         for start in range(0, n_times, CONVERT_CHUNK_SAMPLES):
             block = recording[:, start : min(start + CONVERT_CHUNK_SAMPLES, n_times)]
             if not np.isfinite(block).all():

@@ -11,6 +11,7 @@ from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
+from .. import fif_cage
 from ..errors import BadRequest
 from . import fif, service
 from .schemas import RecordingReceipt, SessionCreate, SessionOut
@@ -90,7 +91,10 @@ async def _put_fif(target, body, request, read_db, db, store, settings, caller) 
         repr_digest=request.headers.get("repr-digest"), name=target.name,
     )
     try:
-        blob = await run_in_threadpool(fif.convert_one, path, fif_target, target.coil, store)
+        blob = await run_in_threadpool(
+            fif_cage.convert, store, fif_cage.CageLimits.from_settings(settings), target.name, fif.convert_one, path,
+            fif_target, target.coil, max_bytes=settings.max_upload_bytes,
+        )
     finally:
         fif.discard(path)
     receipt, first = await _record(db, target, blob, store, caller)
@@ -131,7 +135,10 @@ async def post_session_recording(
         repr_digest=request.headers.get("repr-digest"), name="the session file",
     )
     try:
-        blobs = await run_in_threadpool(fif.convert_split, path, fif_target, trigger, store)
+        blobs = await run_in_threadpool(
+            fif_cage.convert, store, fif_cage.CageLimits.from_settings(settings), "the session file", fif.convert_split,
+            path, fif_target, trigger, max_bytes=settings.max_upload_bytes,
+        )
     finally:
         fif.discard(path)
     targets = [
