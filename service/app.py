@@ -18,7 +18,7 @@ from .calibrators.router import router as calibrators_router
 from .db import Database
 from .dependencies import ReadDB
 from .devices.router import router as devices_router
-from .bodies import JsonBodyLimit
+from .bodies import BodyGuard
 from .errors import PROBLEM_RESPONSES, install_error_handlers
 from .fif_cage import sweep_spools
 from .jobs.router import router as jobs_router
@@ -70,6 +70,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ):
         app.include_router(router, dependencies=[Depends(authorize)], responses=PROBLEM_RESPONSES)
     install_error_handlers(app)
-    app.add_middleware(JsonBodyLimit)
+    app.add_middleware(BodyGuard, max_bytes=settings.max_body_bytes)
     check_route_table(app)
     return app

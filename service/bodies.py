@@ -1,12 +1,12 @@
-"""What a JSON request body must be: labelled as JSON, and small.
+"""Request bodies at the edge: read only from a known sender, small unless an upload, JSON when JSON.
 
 FastAPI parses a body as JSON only when its Content-Type says so; anything
 else would reach validation as raw bytes and come back as a puzzling
 "input should be an object". A route that takes JSON depends on
-:func:`require_json` instead, which names the header and what it must be,
-and :class:`JsonBodyLimit` caps every JSON body before any of it is read
-into memory (a 413 on the Content-Length alone, or as soon as the count
-passes the cap).
+:func:`require_json` instead, which names the header and what it must be.
+:class:`BodyGuard` authenticates a request before any of its body is read,
+and caps every body but an upload's (``MEGCAL_MAX_BODY_BYTES``), whatever
+its Content-Type.
 """
 
 from __future__ import annotations
@@ -16,13 +16,12 @@ import email.message
 from fastapi import Depends, Request
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .errors import UnsupportedMediaType, problem_response
-
-# The largest JSON body any route takes: a device document of 4096 channels
-# is a few MB; sessions, calibrators and activations are far smaller.
-MAX_JSON_BYTES = 16 * 2**20
+from .auth.dependencies import authorize_route
+from .auth.permissions import route_of
+from .errors import Problem, UnsupportedMediaType, problem_response
 
 
 def _is_json(content_type: str) -> bool:
@@ -32,11 +31,14 @@ def _is_json(content_type: str) -> bool:
     return message.get_content_maintype() == "application" and (subtype == "json" or subtype.endswith("+json"))
 
 
+def _has_body(headers: Headers) -> bool:
+    return headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
+
+
 async def require_json(request: Request) -> None:
     """Refuse a body that is not labelled ``application/json`` with a 415 that says so."""
-    has_body = request.headers.get("content-length", "0") != "0" or "transfer-encoding" in request.headers
     content_type = request.headers.get("content-type")
-    if has_body and not (content_type and _is_json(content_type)):
+    if _has_body(request.headers) and not (content_type and _is_json(content_type)):
         got = f"Content-Type is {content_type!r}" if content_type else "there is no Content-Type"
         raise UnsupportedMediaType(f"this route takes a JSON body: send 'Content-Type: application/json' ({got})")
 
@@ -44,24 +46,48 @@ async def require_json(request: Request) -> None:
 JSON_BODY = {"dependencies": [Depends(require_json)]}
 
 
+# The routes that stream a body of their own (recordings, session files,
+# devices from FIF), each under its own cap; every other body is capped here.
+UPLOAD_ROUTES = frozenset(
+    {
+        ("PUT", "/v1/sessions/{session_id}/recordings/{coil}"),
+        ("POST", "/v1/sessions/{session_id}/recordings"),
+        ("POST", "/v1/devices"),
+    }
+)
+
+
 def _too_large(max_bytes: int) -> str:
-    return f"a JSON body may be at most {max_bytes} bytes; this one is larger"
+    return f"a request body may be at most {max_bytes} bytes here (MEGCAL_MAX_BODY_BYTES; uploads excepted); this one is larger"
 
 
-class JsonBodyLimit:
-    """ASGI middleware: refuse a JSON-labelled body over ``max_bytes`` without reading it all."""
+class BodyGuard:
+    """ASGI middleware: no body is read before its sender is known, and no body but an upload is large.
 
-    def __init__(self, app: ASGIApp, max_bytes: int = MAX_JSON_BYTES) -> None:
+    FastAPI reads a route's body before it runs the route's dependencies, so
+    authentication (:func:`~service.auth.dependencies.authorize`) runs here
+    first for any request that carries a body: a 401 or 403 goes out before
+    a byte of it is read. Then every body of a route that is not in
+    :data:`UPLOAD_ROUTES` is capped at ``max_bytes``, whatever its
+    Content-Type: a 413 on the Content-Length alone, or as soon as the
+    running count of a chunked body passes the cap.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
         self.max_bytes = max_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
+        if scope["type"] != "http" or not _has_body(Headers(scope=scope)):
             return await self.app(scope, receive, send)
-        headers = Headers(scope=scope)
-        if not _is_json(headers.get("content-type", "")):
-            return await self.app(scope, receive, send)
-        length = headers.get("content-length", "")
+        route = route_of(scope["method"], scope["path"])
+        if route is not None:
+            refused = await _authorize(scope, receive, *route)
+            if refused is not None:
+                return await refused(scope, receive, send)
+            if (scope["method"], route[0]) in UPLOAD_ROUTES:
+                return await self.app(scope, receive, send)
+        length = Headers(scope=scope).get("content-length", "")
         if length.isdigit() and int(length) > self.max_bytes:
             response = problem_response(413, _too_large(self.max_bytes), instance=scope["path"])
             return await response(scope, receive, send)
@@ -78,3 +104,13 @@ class JsonBodyLimit:
             return message
 
         await self.app(scope, limited, send)
+
+
+async def _authorize(scope: Scope, receive: Receive, route_path: str, path_params: dict[str, str]) -> Response | None:
+    """The route's own authorisation, run before its body is read; the refusal, or None."""
+    request = Request({**scope, "path_params": path_params}, receive)
+    try:
+        await authorize_route(request, request.app.state.db, route_path)
+    except Problem as exc:
+        return problem_response(exc.status, exc.detail, instance=scope["path"], headers=exc.headers)
+    return None

@@ -8,6 +8,7 @@ from fastapi import Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from ..audit import service as audit
+from ..db import Database
 from ..dependencies import Db
 from ..errors import Forbidden, Unauthorized
 from .permissions import ROUTE_ROLES
@@ -16,8 +17,12 @@ from .service import Principal, authenticate
 
 async def authorize(request: Request, db: Db) -> Principal | None:
     """Authenticate the bearer token (one indexed read, on the loop) and check the route table."""
-    route = request.scope["route"]
-    permission = ROUTE_ROLES[(request.method, route.path)]
+    return await authorize_route(request, db, request.scope["route"].path)
+
+
+async def authorize_route(request: Request, db: Database, route_path: str) -> Principal | None:
+    """:func:`authorize` for the route whose path template is ``route_path`` (before FastAPI has routed)."""
+    permission = ROUTE_ROLES[(request.method, route_path)]
     if permission.role is None:
         return None
     try:
@@ -25,12 +30,12 @@ async def authorize(request: Request, db: Db) -> Principal | None:
             principal = authenticate(connection, request.headers.get("authorization"))
     except Unauthorized as exc:
         if request.app.state.failed_auth.admit(_client(request)):
-            await run_in_threadpool(_record_failed_auth, request, exc.detail)
+            await run_in_threadpool(_record_failed_auth, request, route_path, exc.detail)
         raise
     if not principal.role.allows(permission.role):
         detail = (
             f"key {principal.name!r} has role {principal.role}; "
-            f"{request.method} {route.path} needs role {permission.role}"
+            f"{request.method} {route_path} needs role {permission.role}"
         )
         if permission.refusal_action:
             await run_in_threadpool(_record_refusal, request, principal, permission.refusal_action, detail)
@@ -42,14 +47,14 @@ def _client(request: Request) -> str:
     return request.client.host if request.client else "unknown"
 
 
-def _record_failed_auth(request: Request, detail: str) -> None:
+def _record_failed_auth(request: Request, route_path: str, detail: str) -> None:
     """A refused token has no key and no device: recorded under the client's address, read at GET /v1/audit."""
     client = _client(request)
     details = {"path": request.url.path[:200], "suppressed": request.app.state.failed_auth.take_suppressed(client)}
     with request.app.state.db.write() as db:
         audit.record(
             db, actor=f"unauthenticated@{client}"[:100], action="auth.failed",
-            subject=f"{request.method} {request.scope['route'].path}"[:100], reason=detail, details=details,
+            subject=f"{request.method} {route_path}"[:100], reason=detail, details=details,
         )
         db.commit()
 

@@ -92,6 +92,15 @@ def _templates() -> list[tuple[str, object]]:
     return [(method, compile_path(path)[0]) for method, path in ROUTE_ROLES]
 
 
+def route_of(method: str, path: str) -> tuple[str, dict[str, str]] | None:
+    """The table's path template for a concrete request, and its path parameters; None if it has none."""
+    for (table_method, template), regex in zip(ROUTE_ROLES, (regex for _, regex in _templates())):
+        match = regex.match(path) if table_method == method else None
+        if match:
+            return template, match.groupdict()
+    return None
+
+
 def allowed_methods(path: str) -> list[str]:
     """The methods the table has for a concrete path, for a 405's Allow header."""
     return sorted({method for method, regex in _templates() if regex.match(path)})
