@@ -1,0 +1,285 @@
+"""Hardening against inputs that would exhaust the host: FIF files that loop or expand, bodies before a token.
+
+The FIF files are written by MNE (:class:`mne.io.RawArray`) and then
+damaged byte by byte where the FIF format says a pointer or a count lives,
+so that the damage is what a hostile client can send. The fault tests run
+against a real ``megcal serve`` of their own and measure its resident
+memory (``VmRSS`` of the serving process) around each attack.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import struct
+import time
+from pathlib import Path
+
+import mne
+import numpy as np
+import pytest
+from fault_helpers import children_of
+from http_helpers import assert_problem, coil_paths, register
+
+from megcal_core.contract import Device, Session
+from megcal_core.errors import SessionError
+from megcal_core.fif_check import check_tag_chain
+from megcal_core.simulate import simulate_session, write_simulated
+from service import fif_cage
+from service.errors import Unprocessable
+from service.storage import BlobStore
+
+DATA_BUFFER, DATA_SKIP = 300, 301  # FIFF_DATA_BUFFER, FIFF_DATA_SKIP
+TAG = struct.Struct(">iIii")
+
+
+def tags(data: bytes) -> list[tuple[int, int, int, int, int]]:
+    """(position, kind, type, size, next) of each tag of an undamaged, sequential FIF file."""
+    out, pos = [], 0
+    while pos < len(data):
+        kind, type_, size, next_ = TAG.unpack_from(data, pos)
+        out.append((pos, kind, type_, size, next_))
+        if next_ == -1:
+            break
+        pos = pos + 16 + size if next_ == 0 else next_
+    return out
+
+
+def fif_of(directory: Path, coil: int = 0) -> bytes:
+    """Coil ``coil``'s simulated samples as a FIF raw file written by MNE, channels named as the device's."""
+    device = Device.model_validate_json((directory / "device.json").read_bytes())
+    sfreq = Session.model_validate_json((directory / "session.json").read_bytes()).sfreq
+    info = mne.create_info([c.name for c in device.channels], sfreq, "mag")
+    path = directory / f"coil_{coil}_raw.fif"
+    raw = mne.io.RawArray(np.load(coil_paths(directory)[coil]), info, verbose="error")
+    raw.save(path, buffer_size_sec=0.1, overwrite=True, verbose="error")  # several data buffers
+    return path.read_bytes()
+
+
+def with_next(data: bytes, position: int, next_: int) -> bytes:
+    out = bytearray(data)
+    struct.pack_into(">i", out, position + 12, next_)
+    return bytes(out)
+
+
+def looping(data: bytes) -> bytes:
+    """The first data buffer's ``next`` pointing at itself: MNE's reader loops on it forever."""
+    first = next(t for t in tags(data) if t[1] == DATA_BUFFER)
+    return with_next(data, first[0], first[0])
+
+
+def with_skip(data: bytes, nskip: int) -> bytes:
+    """A FIFF_DATA_SKIP of ``nskip`` buffers before the second data buffer (the file has no directory)."""
+    second = [t for t in tags(data) if t[1] == DATA_BUFFER][1][0]
+    return data[:second] + TAG.pack(DATA_SKIP, 3, 4, 0) + struct.pack(">i", nskip) + data[second:]
+
+
+def rss(pid: int) -> int:
+    """Resident memory of a process, bytes."""
+    for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def spools(data_dir: Path) -> list[Path]:
+    return sorted((data_dir / "tmp").glob("fif-*"))
+
+
+# ---------------------------------------------------------------- the tag chain, without a server
+
+
+@pytest.fixture(scope="module")
+def small_fif(tmp_path_factory) -> bytes:
+    path = tmp_path_factory.mktemp("fif") / "small_raw.fif"
+    info = mne.create_info(["MEG 0111", "MEG 0121"], 1000.0, "mag")
+    mne.io.RawArray(np.zeros((2, 3000)), info, verbose="error").save(path, verbose="error")
+    return path.read_bytes()
+
+
+def _check(tmp_path, data: bytes) -> int:
+    path = tmp_path / "x_raw.fif"
+    path.write_bytes(data)
+    return check_tag_chain(path, name="the file")
+
+
+def test_an_mne_file_passes_the_tag_chain_check(tmp_path, small_fif):
+    assert _check(tmp_path, small_fif) == len(tags(small_fif))
+
+
+@pytest.mark.parametrize("where", ["itself", "back"])
+def test_a_next_pointer_that_repeats_or_goes_back_is_refused(tmp_path, small_fif, where):
+    buffers = [t for t in tags(small_fif) if t[1] == DATA_BUFFER]
+    target = buffers[1][0] if where == "itself" else buffers[0][0]
+    with pytest.raises(SessionError, match="repeats or goes back"):
+        _check(tmp_path, with_next(small_fif, buffers[1][0], target))
+
+
+def test_a_truncated_file_and_a_tag_size_near_2_31_are_refused(tmp_path, small_fif):
+    with pytest.raises(SessionError, match="truncated"):
+        _check(tmp_path, small_fif[: len(small_fif) // 2])
+    buffer = next(t for t in tags(small_fif) if t[1] == DATA_BUFFER)[0]
+    huge = bytearray(small_fif)
+    struct.pack_into(">i", huge, buffer + 8, 2**31 - 16)
+    with pytest.raises(SessionError, match="claims 2147483632 bytes"):
+        _check(tmp_path, bytes(huge))
+
+
+# ---------------------------------------------------------------- the cage, without a server
+
+
+def _forever(path: Path) -> None:
+    while True:
+        time.sleep(0.05)
+
+
+def _hog(path: Path) -> None:
+    hoard = []
+    while True:
+        hoard.append(bytearray(64 * 2**20))
+
+
+def test_the_cage_kills_a_child_at_its_time_and_memory_limits(tmp_path, small_fif):
+    path = tmp_path / "upload_raw.fif"
+    path.write_bytes(small_fif)
+    limits = fif_cage.CageLimits(seconds=1.0, address_space_bytes=1024 * 2**20)
+    for function in (_forever, _hog):
+        start = time.monotonic()
+        with pytest.raises(Unprocessable, match=r"could not be read within 1 s / 1024 MB"):
+            fif_cage.run(limits, "coil 0", function, path)
+        # 1 s of limit, plus a fork-server start (about 1 s) on a loaded host
+        assert time.monotonic() - start < 10
+    # the fork server stays; no child of it may outlive its limit
+    assert all(not children_of(pid) for pid in children_of(os.getpid())), "a caged child outlived its limit"
+
+
+def test_a_killed_servers_spools_are_swept_and_a_live_ones_kept(tmp_path):
+    store = BlobStore(tmp_path)
+    live = fif_cage.spool_directory(store)
+    dead = store.tmp_dir / f"fif-{socket.gethostname()}.{2**22 + 7}.abc"  # above pid_max: no such process
+    (dead / "blobs").mkdir(parents=True)
+    (dead / "upload_raw.fif").write_bytes(b"x")
+    assert fif_cage.sweep_spools(store) == 1
+    assert spools(tmp_path) == [live]
+
+
+# ---------------------------------------------------------------- against a real server
+
+
+N_SENSORS = 12
+# bytes: MEGCAL_MAX_UPLOAD_BYTES of this module's server, the size of an .npy
+# of (12, 20834) float64 (128 bytes of header), so that a file can sit exactly at it
+MAX_UPLOAD = 128 + 8 * N_SENSORS * 20834
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """A `megcal serve` of this module's own (SQLite or PostgreSQL), a technician token and a session for FIFs."""
+    from databases import fresh_database
+    from fault_helpers import Service
+
+    with fresh_database("hardening") as url:
+        base = tmp_path_factory.mktemp("hardening")
+        service = Service(base, url, max_upload_bytes=str(MAX_UPLOAD), fif_parse_seconds="5", workers="0")
+        service.start()
+        try:
+            sim = simulate_session(N_SENSORS, seed=1, duration=1.0)
+            directory = write_simulated(base / "session", sim)
+            client = service.client()
+            session_id = register(client, directory, activate=False)
+            yield service, client, directory, session_id
+        finally:
+            service.close()
+
+
+def test_a_looping_fif_is_refused_quickly_everywhere_and_leaves_no_spool(served):
+    service, client, directory, session_id = served
+    bad = looping(fif_of(directory))
+    before = rss(service.process.pid)
+    for method, url, params in (
+        ("PUT", f"/v1/sessions/{session_id}/recordings/0", {}),
+        ("POST", f"/v1/sessions/{session_id}/recordings", {"trigger": "STI101"}),
+        ("POST", "/v1/devices", {"id": "from-a-looping-fif"}),
+    ):
+        start = time.monotonic()
+        r = client.request(method, url, params=params, content=bad, timeout=60)
+        assert time.monotonic() - start <= 15, (url, time.monotonic() - start)
+        assert_problem(r, 422, "repeats or goes back")
+    assert rss(service.process.pid) - before < 200 * 2**20
+    assert spools(service.server.data_dir) == []
+    assert client.get(f"/v1/sessions/{session_id}").json()["recordings"] == {}
+    assert client.get("/v1/devices/from-a-looping-fif").status_code == 404
+
+
+def _raw_post(url: str, path: str, body_bytes: int, *, chunked: bool, token: str | None = None) -> tuple[int, float]:
+    """POST ``body_bytes`` of text over a plain socket until the server answers; (status, seconds)."""
+    host, port = url.removeprefix("http://").split(":")
+    framing = "Transfer-Encoding: chunked" if chunked else f"Content-Length: {body_bytes}"
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    head = f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: text/plain\r\n{auth}{framing}\r\n\r\n"
+    chunk = b"x" * 2**20
+    start = time.monotonic()
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(head.encode())
+        sent = 0
+        # Send until the server answers (or stops reading and closes): a sane server answers long before the end.
+        while sent < body_bytes and not select.select([s], [], [], 0)[0]:
+            try:
+                s.sendall(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n" if chunked else chunk)
+            except (BrokenPipeError, ConnectionResetError):
+                break
+            sent += len(chunk)
+        answer = b""
+        while b"\r\n" not in answer:
+            answer += s.recv(65536)
+    return int(answer.split()[1]), time.monotonic() - start
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
+def test_a_large_body_is_refused_before_it_is_read(served, chunked):
+    service, _, _, _ = served
+    before = rss(service.process.pid)
+    status, seconds = _raw_post(service.server.url, "/v1/calibrators", 200 * 2**20, chunked=chunked)
+    assert status == 401 and seconds <= 5, (status, seconds)
+    status, seconds = _raw_post(service.server.url, "/v1/calibrators", 200 * 2**20, chunked=chunked, token=service.token)
+    assert status == 413 and seconds <= 5, (status, seconds)
+    assert rss(service.process.pid) - before < 100 * 2**20
+
+
+def test_a_fif_whose_data_skip_expands_past_the_cap_is_refused(served):
+    service, client, directory, session_id = served
+    good = fif_of(directory)
+    n_ch, n_times = np.load(coil_paths(directory)[0], mmap_mode="r").shape
+    buffer_samples = next(t for t in tags(good) if t[1] == DATA_BUFFER)[3] // (4 * n_ch)
+    nskip = MAX_UPLOAD // (n_ch * buffer_samples * 8) + 1  # just enough buffers of zeros to pass the cap
+    bad = with_skip(good, nskip)
+    assert len(bad) < MAX_UPLOAD
+    r = client.put(f"/v1/sessions/{session_id}/recordings/0", content=bad)
+    assert_problem(r, 413, "MEGCAL_MAX_UPLOAD_BYTES", "data skips")
+    assert spools(service.server.data_dir) == []
+    r = client.put(f"/v1/sessions/{session_id}/recordings/0", content=with_skip(good, 1))
+    assert r.status_code == 201, r.text
+    # one skipped buffer is stored as zeros: one more buffer of samples, float64
+    assert r.json()["bytes"] == 128 + 8 * n_ch * (n_times + buffer_samples) <= MAX_UPLOAD
+
+
+def _npy_of_size(size: int, n_ch: int) -> bytes:
+    """An .npy of float64 (n_ch, n) whose file is exactly ``size`` bytes (the header padded to fit)."""
+    import io
+
+    n = (size - 128) // (8 * n_ch)
+    f = io.BytesIO()
+    np.save(f, np.zeros((n_ch, n)))
+    data = f.getvalue()
+    assert len(data) == 128 + 8 * n_ch * n
+    return data
+
+
+def test_the_npy_cap_is_exact(served):
+    service, client, directory, session_id = served
+    n_ch = np.load(coil_paths(directory)[0], mmap_mode="r").shape[0]
+    at_cap, over = _npy_of_size(MAX_UPLOAD, n_ch), _npy_of_size(MAX_UPLOAD + 8 * n_ch, n_ch)
+    assert len(at_cap) == MAX_UPLOAD and len(over) == MAX_UPLOAD + 8 * n_ch
+    assert client.put(f"/v1/sessions/{session_id}/recordings/1", content=at_cap).status_code in (200, 201)
+    assert_problem(client.put(f"/v1/sessions/{session_id}/recordings/1", content=over), 413, "at most")
