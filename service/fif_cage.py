@@ -47,8 +47,9 @@ log = logging.getLogger("megcal.fif_cage")
 MIN_READ_BYTES_PER_SECOND = 8 * 2**20
 
 SPOOL_PREFIX = "fif-"
-# What the fork server imports once, so that each child starts warm.
-_PRELOAD = ["mne", "mne.io", "megcal_core.fif", "service.sessions.fif", "service.devices.fif"]
+# What the fork server imports once, so that each child starts warm: MNE's own
+# modules by name, since its lazy attributes would import them in every child.
+_PRELOAD = ["mne.io.fiff.raw", "mne._fiff.meas_info", "megcal_core.fif", "service.sessions.fif", "service.devices.fif"]
 _context = multiprocessing.get_context("forkserver")
 _context.set_forkserver_preload(_PRELOAD)
 

@@ -20,6 +20,7 @@ import mne
 import numpy as np
 import pytest
 from fault_helpers import children_of
+from fif_mutations import fif_bytes, mutants
 from http_helpers import assert_problem, coil_paths, register
 
 from megcal_core.contract import Device, Session
@@ -50,11 +51,8 @@ def fif_of(directory: Path, coil: int = 0) -> bytes:
     """Coil ``coil``'s simulated samples as a FIF raw file written by MNE, channels named as the device's."""
     device = Device.model_validate_json((directory / "device.json").read_bytes())
     sfreq = Session.model_validate_json((directory / "session.json").read_bytes()).sfreq
-    info = mne.create_info([c.name for c in device.channels], sfreq, "mag")
-    path = directory / f"coil_{coil}_raw.fif"
-    raw = mne.io.RawArray(np.load(coil_paths(directory)[coil]), info, verbose="error")
-    raw.save(path, buffer_size_sec=0.1, overwrite=True, verbose="error")  # several data buffers
-    return path.read_bytes()
+    samples = np.load(coil_paths(directory)[coil])
+    return fif_bytes(samples, [c.name for c in device.channels], sfreq, directory / f"coil_{coil}_raw.fif")
 
 
 def with_next(data: bytes, position: int, next_: int) -> bytes:
@@ -283,3 +281,24 @@ def test_the_npy_cap_is_exact(served):
     assert len(at_cap) == MAX_UPLOAD and len(over) == MAX_UPLOAD + 8 * n_ch
     assert client.put(f"/v1/sessions/{session_id}/recordings/1", content=at_cap).status_code in (200, 201)
     assert_problem(client.put(f"/v1/sessions/{session_id}/recordings/1", content=over), 413, "at most")
+
+
+FUZZ_SEED, FUZZ_COUNT = 17, 40  # bench/fuzz_fif.py runs thousands
+
+
+def test_mutated_fifs_get_no_5xx_and_no_hang(served):
+    """A seeded few dozen mutants through the recording PUT: each a 2xx or a 4xx problem, in bounded time and memory."""
+    service, client, directory, session_id = served
+    good = fif_of(directory)
+    before = rss(service.process.pid)
+    for description, data in mutants(good, FUZZ_SEED, FUZZ_COUNT):
+        start = time.monotonic()
+        r = client.put(f"/v1/sessions/{session_id}/recordings/0", content=data, timeout=60)
+        # the cage's 5 s plus the file at 8 MiB/s, and a margin for a loaded host
+        assert time.monotonic() - start < 15, description
+        assert r.status_code < 500, (description, r.text)
+        if r.status_code >= 400:
+            assert r.headers["content-type"].startswith("application/problem+json"), description
+    assert rss(service.process.pid) - before < 200 * 2**20
+    assert spools(service.server.data_dir) == []
+    assert "Traceback" not in service.server.log.read_text()
