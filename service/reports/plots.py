@@ -148,7 +148,7 @@ def _row(fig: Figure, axes: tuple[Axes, Axes], cax: Axes, q: Quantity, c: Compar
             if ax is axes[0]:
                 for i in np.flatnonzero(flagged)[:MAX_NAMED_FLAGS]:
                     ax.annotate(c.names[i], (x[i], y[i]), xytext=(4, 4), textcoords="offset points",
-                                fontsize="x-small", color=FLAG_COLOUR)
+                                fontsize="x-small", color=FLAG_COLOUR, parse_math=False)
         if q.show_coils and len(c.coil_positions):
             _coils(ax, c, flat_view=ax is axes[0], gid=gid)
         if ax.get_legend_handles_labels()[0]:
@@ -183,7 +183,7 @@ def figure(name: str, comparison: Comparison, heading: str) -> Figure:
     n = len(quantities)
     height = ROW_INCHES * n + 0.7
     fig = Figure(figsize=(11.0, height))
-    fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large")
+    fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large", parse_math=False)
     grid = fig.add_gridspec(
         n, 3, width_ratios=(1, 1, 0.045), left=0.07, right=0.92, wspace=0.3, hspace=0.55,
         top=1 - 0.95 / height, bottom=0.45 / height,
@@ -214,16 +214,19 @@ def pdf(comparison: Comparison, heading: str, summary_pages: list[Figure]) -> by
 def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) -> Figure:
     """An A4 page of tables: each block is (heading, rows, column labels)."""
     fig = Figure(figsize=(8.27, 11.69))
-    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top")
+    # Names, ids, reasons and messages are user text: a "$" in one is not mathtext
+    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top", parse_math=False)
     y = 0.93
     for heading, rows, columns in blocks:
-        fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top")
+        fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top", parse_math=False)
         y -= 0.02
         height = 0.018 * (len(rows) + 1)
         if rows:
             ax = fig.add_axes((0.06, y - height, 0.88, height))
             ax.axis("off")
             table = ax.table(cellText=rows, colLabels=columns or None, loc="upper left", cellLoc="left")
+            for cell in table.get_celld().values():
+                cell.get_text().set_parse_math(False)
             table.auto_set_font_size(False)
             table.set_fontsize(7)
             table.scale(1, 1.0)

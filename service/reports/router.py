@@ -9,8 +9,10 @@ import hashlib
 from enum import StrEnum
 
 from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
 
 from ..auth.permissions import V1
+from ..calibrations.schemas import VersionNumber
 from ..dependencies import ReadDB
 from . import service
 from .plots import PLOTS
@@ -26,12 +28,20 @@ VERSION = "/devices/{device_id}/calibrations/{version}"
 CACHE_CONTROL = "private, no-cache"
 
 
-def _rendered(request: Request, key: tuple, media_type: str, render, **headers: str) -> Response:
+async def _rendered(request: Request, key: tuple, media_type: str, render, **headers: str) -> Response:
     etag = '"' + hashlib.sha256(repr(key).encode()).hexdigest()[:32] + '"'
     headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL, **headers}
     if etag in {t.strip().removeprefix("W/") for t in request.headers.get("if-none-match", "").split(",")}:
         return Response(status_code=304, headers=headers)
-    return Response(render(), media_type=media_type, headers=headers)
+    return Response(await render(), media_type=media_type, headers=headers)
+
+
+async def _load(db, device_id: str, version: int) -> service.Subject:
+    """The version's report subject; the database session is closed before any render is awaited."""
+    try:
+        return await run_in_threadpool(service.load, db, device_id, version)
+    finally:
+        await run_in_threadpool(db.close)
 
 
 @router.get("/reports/devices")
@@ -47,7 +57,7 @@ def device_history(device_id: str, db: ReadDB) -> History:
 
 
 @router.get(f"{VERSION}/report")
-def calibration_report(device_id: str, version: int, db: ReadDB) -> Report:
+def calibration_report(device_id: str, version: VersionNumber, db: ReadDB) -> Report:
     """The report's tables (SI units), and where its figures and PDF are."""
     return service.report(service.load(db, device_id, version))
 
@@ -57,9 +67,9 @@ def calibration_report(device_id: str, version: int, db: ReadDB) -> Report:
     response_class=Response,
     responses={200: {"content": {"image/svg+xml": {}}, "description": "The figure, with axes, units and colour bars"}},
 )
-def calibration_plot(device_id: str, version: int, name: PlotName, request: Request, db: ReadDB) -> Response:
-    subject = service.load(db, device_id, version)
-    return _rendered(request, (*subject.key, name.value), "image/svg+xml", lambda: service.plot_svg(subject, name.value))
+async def calibration_plot(device_id: str, version: VersionNumber, name: PlotName, request: Request, db: ReadDB) -> Response:
+    subject = await _load(db, device_id, version)
+    return await _rendered(request, (*subject.key, name.value), "image/svg+xml", lambda: service.plot_svg(subject, name.value))
 
 
 @router.get(
@@ -67,10 +77,10 @@ def calibration_plot(device_id: str, version: int, name: PlotName, request: Requ
     response_class=Response,
     responses={200: {"content": {"application/pdf": {}}, "description": "The whole report, for the quality records"}},
 )
-def calibration_report_pdf(device_id: str, version: int, request: Request, db: ReadDB) -> Response:
-    subject = service.load(db, device_id, version)
+async def calibration_report_pdf(device_id: str, version: VersionNumber, request: Request, db: ReadDB) -> Response:
+    subject = await _load(db, device_id, version)
     filename = f"megcal-{device_id}-v{version}.pdf"
-    return _rendered(
+    return await _rendered(
         request, (*subject.key, "pdf"), "application/pdf", lambda: service.report_pdf(subject),
         **{"Content-Disposition": f'attachment; filename="{filename}"'},
     )

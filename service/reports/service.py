@@ -2,8 +2,11 @@
 
 A version is immutable, and so is the version it is compared against once
 chosen, so a rendered figure is cached under (device, version, previous,
-name) and rendered once per process. matplotlib is not thread-safe; renders
-take one lock.
+name) and rendered once per process; so is a render that failed, which is
+logged once and answered as a cached 500 after. matplotlib is not
+thread-safe: renders run one at a time on a thread of their own, awaited
+by the request, so that requests waiting for a figure hold no thread of the
+request pool and no database connection that health and API reads need.
 
 "The previous active version" of version v is the newest version older than
 v that the audit trail shows was ever activated: what the helmet was
@@ -12,8 +15,12 @@ calibrated as before this cooldown.
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import threading
+import uuid
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +34,7 @@ from ..calibrations.models import CalibrationVersion
 from ..calibrations.service import status_of
 from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
-from ..errors import NotFound
+from ..errors import NotFound, Problem
 from ..sessions.models import SessionRow
 from . import plots
 from .compare import Comparison, compare, movement_summary, worst_first
@@ -48,6 +55,21 @@ from .schemas import (
 ACTIVATED = "calibration.activated"
 WORST_ROWS = 10
 CACHE_ENTRIES = 256
+
+log = logging.getLogger("megcal.reports")
+# One render at a time (matplotlib is not thread-safe), off the request thread pool.
+_renderer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="megcal-render")
+
+
+class RenderFailed(Problem):
+    """A figure or PDF that could not be drawn; cached, so asking again costs nothing."""
+
+    status = 500
+
+
+@dataclass(frozen=True)
+class _Failure:
+    reference: str
 
 
 @dataclass(frozen=True)
@@ -76,18 +98,17 @@ class _Cache:
 
     def __init__(self, size: int) -> None:
         self._size = size
-        self._items: OrderedDict[tuple, bytes] = OrderedDict()
+        self._items: OrderedDict[tuple, bytes | _Failure] = OrderedDict()
         self._lock = threading.Lock()
-        self.render_lock = threading.Lock()
 
-    def get(self, key: tuple) -> bytes | None:
+    def get(self, key: tuple) -> bytes | _Failure | None:
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
                 return self._items[key]
             return None
 
-    def put(self, key: tuple, value: bytes) -> None:
+    def put(self, key: tuple, value: bytes | _Failure) -> None:
         with self._lock:
             self._items[key] = value
             self._items.move_to_end(key)
@@ -150,26 +171,36 @@ def comparison(subject: Subject) -> Comparison:
     return compare(subject.document, subject.device, subject.previous_document)
 
 
-def _cached(key: tuple, make) -> bytes:
+async def rendered(key: tuple, make) -> bytes:
+    """``make()``'s bytes, cached under ``key``; rendered (or failed) once, on the render thread."""
     hit = cache.get(key)
-    if hit is not None:
-        return hit
-    with cache.render_lock:
-        hit = cache.get(key)  # another request may have rendered it meanwhile
-        if hit is None:
-            hit = make()
-            cache.put(key, hit)
+    if hit is None:
+        hit = await asyncio.get_running_loop().run_in_executor(_renderer, _render_once, key, make)
+    if isinstance(hit, _Failure):
+        raise RenderFailed(f"this report could not be drawn; quote reference {hit.reference} to the operator")
     return hit
 
 
-def plot_svg(subject: Subject, name: str) -> bytes:
+def _render_once(key: tuple, make) -> bytes | _Failure:
+    hit = cache.get(key)  # rendered while this request waited its turn
+    if hit is None:
+        try:
+            hit = make()
+        except Exception:
+            hit = _Failure(uuid.uuid4().hex[:12])
+            log.exception("render of %s failed (reference %s); the failure is cached", key, hit.reference)
+        cache.put(key, hit)
+    return hit
+
+
+async def plot_svg(subject: Subject, name: str) -> bytes:
     """One figure of the report as SVG."""
-    return _cached((*subject.key, name), lambda: plots.svg(name, comparison(subject), subject.heading))
+    return await rendered((*subject.key, name), lambda: plots.svg(name, comparison(subject), subject.heading))
 
 
-def report_pdf(subject: Subject) -> bytes:
+async def report_pdf(subject: Subject) -> bytes:
     """The whole report, tables and figures, as one PDF."""
-    return _cached((*subject.key, "pdf"), lambda: _render_pdf(subject))
+    return await rendered((*subject.key, "pdf"), lambda: _render_pdf(subject))
 
 
 def _render_pdf(subject: Subject) -> bytes:

@@ -117,9 +117,13 @@
 
   // ---------------------------------------------------------------- sign in
 
+  // Only a path of this origin: resolved as the browser will resolve it, so that
+  // "/\\host" and "/%09/host" (read as "//host") are refused.
   function safeNext() {
     const next = new URLSearchParams(location.search).get("next") || "";
-    return next.startsWith("/") && !next.startsWith("//") ? next : "/devices";
+    if (!next.startsWith("/")) return "/devices";
+    const url = new URL(next, location.origin);
+    return url.origin === location.origin ? url.pathname + url.search + url.hash : "/devices";
   }
 
   function signInPage() {
@@ -138,6 +142,10 @@
         $("#token").focus();
       }
     });
+    // bound: the form may be used now (autofocus skipped the field while it was disabled)
+    $("#signin-submit").disabled = false;
+    $("#token").disabled = false;
+    $("#token").focus();
   }
 
   // ---------------------------------------------------------------- devices
