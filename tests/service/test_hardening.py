@@ -302,3 +302,56 @@ def test_mutated_fifs_get_no_5xx_and_no_hang(served):
     assert rss(service.process.pid) - before < 200 * 2**20
     assert spools(service.server.data_dir) == []
     assert "Traceback" not in service.server.log.read_text()
+
+
+# ---------------------------------------------------------------- reports
+
+
+def test_mathtext_in_channel_names_draws_as_text(tech, session_dir):
+    """Channel names that are invalid or empty mathtext: every figure and the PDF still render."""
+    import json
+
+    from http_helpers import cooldown, device_of
+
+    from service.reports.plots import PLOTS
+
+    directory = session_dir()
+    device = json.loads((directory / "device.json").read_text())
+    # every channel, so that the PDF's table of the worst sensors shows some of them
+    for i, channel in enumerate(device["channels"]):
+        channel["name"] = ["$\\undefinedmacro$ {}", "$$ {}", "a$b$c$ {}"][i % 3].format(i)
+    (directory / "device.json").write_text(json.dumps(device))
+    job = cooldown(tech, directory, activate=False)
+    base = f"/v1/devices/{device_of(directory)}/calibrations/{job['calibration']['version']}"
+    for name in PLOTS:
+        r = tech.get(f"{base}/plots/{name}.svg")
+        assert r.status_code == 200, (name, r.text)
+    r = tech.get(f"{base}/report.pdf")
+    assert r.status_code == 200 and r.content.startswith(b"%PDF"), r.text[:200]
+
+
+def test_a_failed_render_is_cached_and_waiting_blocks_nothing():
+    import asyncio
+    import threading
+
+    from service.reports import service as reports
+
+    calls = []
+
+    def failing() -> bytes:
+        calls.append(threading.current_thread().name)
+        time.sleep(0.2)
+        raise ValueError("a figure that cannot be drawn")
+
+    async def attack() -> tuple[list, float]:
+        key = ("test-device", 1, None, f"failing-{os.getpid()}")
+        renders = [asyncio.ensure_future(reports.rendered(key, failing)) for _ in range(48)]
+        start = time.monotonic()
+        await asyncio.sleep(0.01)  # the loop still turns while 48 requests wait for one render
+        loop_latency = time.monotonic() - start
+        return await asyncio.gather(*renders, return_exceptions=True), loop_latency
+
+    results, loop_latency = asyncio.run(attack())
+    assert len(calls) == 1 and calls[0].startswith("megcal-render")
+    assert all(isinstance(r, reports.RenderFailed) for r in results)
+    assert loop_latency < 0.1
