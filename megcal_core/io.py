@@ -12,6 +12,7 @@ is ever executed, and no recording has to fit in memory.
 from __future__ import annotations
 
 import json
+import tokenize
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,7 +87,7 @@ def read_npy_header(fileobj, *, name: str = "recording") -> NpyHeader:
             shape, fortran, dtype = fmt.read_array_header_2_0(fileobj, max_header_size=MAX_HEADER_BYTES)
         else:
             raise ValueError(f"unsupported .npy version {version}")
-    except (ValueError, OSError, SyntaxError, EOFError) as exc:
+    except (ValueError, OSError, SyntaxError, EOFError, tokenize.TokenError) as exc:  # TokenError: a header that does not tokenize
         raise SessionError(f"{name} is not a valid .npy file: {exc}") from None
     if dtype.hasobject:
         raise SessionError(f"{name} holds Python objects; expected float32 or float64 samples")

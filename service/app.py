@@ -6,6 +6,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, Depends, FastAPI
+from starlette.requests import ClientDisconnect
 
 from . import __doc__ as description
 from .audit.router import router as audit_router
@@ -18,13 +19,14 @@ from .calibrators.router import router as calibrators_router
 from .db import Database
 from .dependencies import ReadDB
 from .devices.router import router as devices_router
-from .bodies import BodyGuard
+from .bodies import BodyGuard, client_gone
 from .errors import PROBLEM_RESPONSES, install_error_handlers
 from .fif_cage import sweep_spools
 from .jobs.router import router as jobs_router
 from .reports.router import router as reports_router
 from .sessions.router import router as sessions_router
 from .settings import Settings
+from .slashes import RelativeSlashRedirect
 from .storage import BlobStore
 from .web.router import router as web_router
 
@@ -49,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         app.state.db.dispose()
 
-    app = FastAPI(title="megcal", version="0.1.0", description=description, lifespan=lifespan)
+    app = FastAPI(title="megcal", version="0.1.0", description=description, lifespan=lifespan, redirect_slashes=False)
     app.state.settings = settings
     app.state.db = Database(settings.sqlalchemy_url)
     app.state.store = BlobStore(settings.data_dir)
@@ -70,6 +72,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ):
         app.include_router(router, dependencies=[Depends(authorize)], responses=PROBLEM_RESPONSES)
     install_error_handlers(app)
+    app.add_exception_handler(ClientDisconnect, client_gone)
     app.add_middleware(BodyGuard, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RelativeSlashRedirect)
     check_route_table(app)
     return app

@@ -12,16 +12,20 @@ its Content-Type.
 from __future__ import annotations
 
 import email.message
+import logging
 
 from fastapi import Depends, Request
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .auth.dependencies import authorize_route
 from .auth.permissions import route_of
 from .errors import Problem, UnsupportedMediaType, problem_response
+
+log = logging.getLogger("megcal.bodies")
 
 
 def _is_json(content_type: str) -> bool:
@@ -114,3 +118,9 @@ async def _authorize(scope: Scope, receive: Receive, route_path: str, path_param
     except Problem as exc:
         return problem_response(exc.status, exc.detail, instance=scope["path"], headers=exc.headers)
     return None
+
+
+async def client_gone(request: Request, exc: ClientDisconnect) -> Response:
+    """A client that hung up mid-body: one info line, no traceback; the answer goes nowhere."""
+    log.info("client disconnected during %s %s; nothing was kept", request.method, request.url.path)
+    return problem_response(400, "the client disconnected before the body was complete", instance=request.url.path)

@@ -83,7 +83,9 @@ def _serve(args) -> int:
     signal.signal(signal.SIGTERM, _raise_system_exit)
     try:
         uvicorn.run(
-            create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"
+            create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info",
+            # X-Forwarded-* only from the proxies named in MEGCAL_FORWARDED_ALLOW_IPS (none by default)
+            proxy_headers=bool(settings.forwarded_allow_ips), forwarded_allow_ips=settings.forwarded_allow_ips or None,
         )
     finally:
         for worker in workers:

@@ -20,6 +20,7 @@ def decode_cursor(cursor: str | None) -> int | None:
         value = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))["before"]
     except (ValueError, KeyError, TypeError):
         value = None
-    if not isinstance(value, int):
+    # a bool is an int to Python, and the database's keys are signed 64-bit
+    if type(value) is not int or not 0 <= value < 2**63:
         raise BadRequest("cursor is not one this API issued; pass the 'next' value of the previous page unchanged")
     return value

@@ -27,7 +27,7 @@ from .ids import new_id
 
 log = logging.getLogger("megcal.storage")
 
-BLOB_KEY = re.compile(r"^blob_[0-9a-f]{32}$")
+BLOB_KEY = re.compile(r"blob_[0-9a-f]{32}")
 
 # upload.<host>.<pid>.<random>.part: which writer a temporary file belongs to.
 PARTIAL_SUFFIX = ".part"
@@ -113,14 +113,14 @@ class BlobStore:
     def __init__(self, root: Path) -> None:
         self.blob_dir = root / "blobs"
         self.tmp_dir = root / "tmp"
-        self.blob_dir.mkdir(parents=True, exist_ok=True)
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        for directory in (root, self.blob_dir, self.tmp_dir):  # 0700 when created: recordings are private
+            directory.mkdir(mode=0o700, parents=True, exist_ok=True)
 
     def writer(self) -> BlobWriter:
         return BlobWriter(self)
 
     def path(self, key: str) -> Path:
-        if not BLOB_KEY.match(key):
+        if not BLOB_KEY.fullmatch(key):
             raise ValueError(f"not a blob key: {key!r}")
         return self.blob_dir / f"{key}.npy"
 

@@ -23,8 +23,27 @@ def record(
     reason: str | None = None,
     details: dict | None = None,
 ) -> None:
-    """Add a record to the caller's transaction; it lands when the caller commits."""
-    db.add(AuditRecord(actor=actor, action=action, device=device, subject=subject, reason=reason, details=details))
+    """Add a record to the caller's transaction; it lands when the caller commits.
+
+    A string longer than its column (a refused request's 300-character id)
+    is cut to fit, ending in :data:`TRUNCATED`: PostgreSQL would refuse it.
+    """
+    db.add(
+        AuditRecord(
+            actor=_fit("actor", actor), action=_fit("action", action), device=_fit("device", device),
+            subject=_fit("subject", subject), reason=reason, details=details,
+        )
+    )
+
+
+TRUNCATED = "\u2026"  # what ends a value cut to fit its column
+
+
+def _fit(column: str, value: str | None) -> str | None:
+    length = AuditRecord.__table__.c[column].type.length
+    if value is None or len(value) <= length:
+        return value
+    return value[: length - len(TRUNCATED)] + TRUNCATED
 
 
 class FailedAuthThrottle:

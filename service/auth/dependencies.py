@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -44,7 +45,12 @@ async def authorize_route(request: Request, db: Database, route_path: str) -> Pr
 
 
 def _client(request: Request) -> str:
-    return request.client.host if request.client else "unknown"
+    """The client's address, as an IP address or "unknown": it keys the throttle and lands in the audit."""
+    host = request.client.host if request.client else ""
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:  # a trusted proxy passing on whatever X-Forwarded-For held
+        return "unknown"
 
 
 def _record_failed_auth(request: Request, route_path: str, detail: str) -> None:

@@ -18,7 +18,7 @@ from .models import ApiKey
 from .permissions import Role
 
 TOKEN_PREFIX = "mgc_"
-KEY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._@-]{0,63}$")
+KEY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._@-]{0,63}")  # fullmatch: "$" would let a final newline in
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ def hash_token(token: str) -> str:
 
 def create_key(db: Session, *, name: str, role: Role) -> str:
     """Create a key and return its token; the token cannot be recovered later."""
-    if not KEY_NAME.match(name):
+    if not KEY_NAME.fullmatch(name):
         raise Unprocessable(f"key name {name!r} must be 1-64 letters, digits or . _ @ -, starting with a letter or digit")
     if db.scalar(select(ApiKey.id).where(ApiKey.name == name)) is not None:
         raise Conflict(f"a key named {name!r} exists already (names stay taken after revocation); choose another name")

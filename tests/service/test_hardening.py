@@ -16,6 +16,7 @@ import struct
 import time
 from pathlib import Path
 
+import httpx
 import mne
 import numpy as np
 import pytest
@@ -169,6 +170,7 @@ N_SENSORS = 12
 # bytes: MEGCAL_MAX_UPLOAD_BYTES of this module's server, the size of an .npy
 # of (12, 20834) float64 (128 bytes of header), so that a file can sit exactly at it
 MAX_UPLOAD = 128 + 8 * N_SENSORS * 20834
+FAILED_AUTH_WINDOW = 2.0  # s: MEGCAL_FAILED_AUTH_AUDIT_SECONDS of this module's server
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +181,10 @@ def served(tmp_path_factory):
 
     with fresh_database("hardening") as url:
         base = tmp_path_factory.mktemp("hardening")
-        service = Service(base, url, max_upload_bytes=str(MAX_UPLOAD), fif_parse_seconds="5", workers="0")
+        service = Service(
+            base, url, max_upload_bytes=str(MAX_UPLOAD), fif_parse_seconds="5", workers="0",
+            failed_auth_audit_seconds=str(FAILED_AUTH_WINDOW),
+        )
         service.start()
         try:
             sim = simulate_session(N_SENSORS, seed=1, duration=1.0)
@@ -355,3 +360,115 @@ def test_a_failed_render_is_cached_and_waiting_blocks_nothing():
     assert len(calls) == 1 and calls[0].startswith("megcal-render")
     assert all(isinstance(r, reports.RenderFailed) for r in results)
     assert loop_latency < 0.1
+
+
+# ---------------------------------------------------------------- the last 500s, headers, names, files
+
+
+def _cursor(value) -> str:
+    import base64
+    import json
+
+    return base64.urlsafe_b64encode(json.dumps({"before": value}).encode()).decode().rstrip("=")
+
+
+@pytest.mark.parametrize("value", [2**64, -1, True, 1.5], ids=["beyond-64-bits", "negative", "boolean", "float"])
+def test_a_cursor_the_api_never_issued_is_a_400(served, value):
+    service, client, directory, _ = served
+    device = Device.model_validate_json((directory / "device.json").read_bytes()).id
+    for url in ("/v1/audit", f"/v1/devices/{device}/calibrations", f"/v1/devices/{device}/audit"):
+        assert_problem(client.get(url, params={"cursor": _cursor(value)}), 400, "cursor")
+
+
+@pytest.mark.parametrize("tail", ["report", "report.pdf", "plots/displacement.svg"])
+def test_a_version_beyond_64_bits_is_a_422(served, tail):
+    _, client, directory, _ = served
+    device = Device.model_validate_json((directory / "device.json").read_bytes()).id
+    assert_problem(client.get(f"/v1/devices/{device}/calibrations/{2**64}/{tail}"), 422, "version")
+
+
+def test_an_npy_header_that_does_not_tokenize_is_a_422(served):
+    _, client, _, session_id = served
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (12, 4), 'x': '''"
+    header += b" " * (118 - len(header) - 1) + b"\n"
+    body = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(8 * 48)
+    assert_problem(client.put(f"/v1/sessions/{session_id}/recordings/2", content=body), 422, "not a valid .npy")
+
+
+def test_a_fif_truncated_or_with_a_tag_near_2_31_is_a_422(served):
+    _, client, directory, session_id = served
+    good = fif_of(directory)
+    huge = bytearray(good)
+    struct.pack_into(">i", huge, next(t for t in tags(good) if t[1] == DATA_BUFFER)[0] + 8, 2**31 - 16)
+    for bad in (good[: len(good) // 2], bytes(huge)):
+        assert_problem(client.put(f"/v1/sessions/{session_id}/recordings/2", content=bad), 422, "truncated")
+
+
+def test_a_client_that_hangs_up_mid_upload_is_one_info_line(served):
+    service, _, _, session_id = served
+    host, port = service.server.url.removeprefix("http://").split(":")
+    log_before = service.server.log.read_text()
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(
+            f"PUT /v1/sessions/{session_id}/recordings/3 HTTP/1.1\r\nHost: {host}\r\n"
+            f"Authorization: Bearer {service.token}\r\nContent-Length: 1000000\r\n\r\n".encode() + b"\x93NUMPY" + bytes(5000)
+        )
+        time.sleep(0.3)
+    time.sleep(1.0)
+    logged = service.server.log.read_text()[len(log_before):]
+    assert "client disconnected during PUT" in logged, logged
+    assert "Traceback" not in logged and "ERROR" not in logged, logged
+    assert spools(service.server.data_dir) == [] and not list((service.server.data_dir / "tmp").glob("*.part"))
+
+
+def test_forwarded_headers_are_not_trusted_by_default(served):
+    service, client, _, _ = served
+
+    def failed_auth() -> list[dict]:
+        return client.get("/v1/audit", params={"action": "auth.failed", "limit": 1000}).json()["items"]
+
+    seen = {r["id"] for r in failed_auth()}
+    time.sleep(FAILED_AUTH_WINDOW + 0.2)  # the throttle's window passes: the next failure is recorded
+    with httpx.Client(base_url=service.server.url, timeout=10) as anonymous:
+        for i in range(20):
+            r = anonymous.get("/v1/me", headers={"Authorization": "Bearer mgc_wrong", "X-Forwarded-For": f"10.0.0.{i}, <script>"})
+            assert r.status_code == 401
+    records = [r for r in failed_auth() if r["id"] not in seen]
+    # one client, so one record (the throttle counts the other 19 into the next)
+    assert [r["actor"] for r in records] == ["unauthenticated@127.0.0.1"], records
+
+
+def test_an_audit_value_longer_than_its_column_is_cut_with_a_marker(served):
+    service, client, _, _ = served
+    name = f"tech-{os.getpid()}"
+    token = service.server.megcal("keys", "create", "--role", "technician", "--name", name).stdout.strip().splitlines()[-1]
+    long_device = "d" * 300
+    with service.server.client(token) as tech:
+        r = tech.post(f"/v1/devices/{long_device}/calibrations/1/activate", json={"reason": "not mine"})
+        assert_problem(r, 403, "needs role admin")
+    records = client.get("/v1/audit", params={"action": "calibration.activation_refused", "limit": 10}).json()["items"]
+    [record] = [r for r in records if r["actor"] == name]
+    assert record["device"] == "d" * 63 + "\u2026"  # VARCHAR(64): 63 characters and the marker
+
+
+def test_key_names_are_matched_whole(served):
+    service, _, _, _ = served
+    r = service.server.megcal("keys", "create", "--role", "pipeline", "--name", "trailing-newline\n", check=False)
+    assert r.returncode != 0 and "key name" in r.stderr
+
+
+def test_the_trailing_slash_redirect_is_relative(served):
+    _, client, _, _ = served
+    r = client.get("/v1/devices/", params={"limit": 1}, headers={"Host": "evil.example"}, follow_redirects=False)
+    assert r.status_code == 307 and r.headers["location"] == "/v1/devices?limit=1"
+    assert client.get("/v1/devices/", follow_redirects=True).status_code == 200
+
+
+def test_the_data_dir_and_database_are_private(served):
+    service, _, _, _ = served
+    data_dir = service.server.data_dir
+    for directory in (data_dir / "blobs", data_dir / "tmp"):
+        assert directory.stat().st_mode & 0o777 == 0o700, directory
+    database = data_dir / "megcal.db"
+    if "database_url" not in service.settings:  # SQLite: the file in the data dir
+        assert database.stat().st_mode & 0o777 == 0o600
