@@ -29,7 +29,6 @@ import shutil
 import os
 import socket
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +37,7 @@ from megcal_core.fif_check import check_tag_chain
 
 from .errors import ContentTooLarge, Problem, Unprocessable
 from .settings import Settings
-from .storage import PARTIAL_MAX_AGE, BlobStore, alive
+from .storage import BlobStore, left_by_dead_writer
 
 log = logging.getLogger("megcal.fif_cage")
 
@@ -83,17 +82,10 @@ def spool_directory(store: BlobStore) -> Path:
 
 def sweep_spools(store: BlobStore) -> int:
     """Remove the spool directories of servers that were killed (this host, pid gone) or older than a day."""
-    host, removed = socket.gethostname(), 0
+    removed = 0
     for path in store.tmp_dir.glob(f"{SPOOL_PREFIX}*"):
         parts = path.name.removeprefix(SPOOL_PREFIX).split(".")
-        owner_host, pid = ".".join(parts[:-2]), parts[-2] if len(parts) >= 3 else ""
-        try:
-            stale = (owner_host == host and pid.isdigit() and not alive(int(pid))) or (
-                time.time() - path.stat().st_mtime > PARTIAL_MAX_AGE
-            )
-        except FileNotFoundError:
-            continue
-        if stale:
+        if left_by_dead_writer(path, ".".join(parts[:-2]), parts[-2] if len(parts) >= 3 else ""):
             shutil.rmtree(path, ignore_errors=True)
             removed += 1
     if removed:

@@ -139,17 +139,10 @@ class BlobStore:
         if it is older than a day. A live writer's file, here or on another
         host sharing the data directory, is left alone.
         """
-        host, removed = socket.gethostname(), 0
+        removed = 0
         for path in self.tmp_dir.glob(f"upload.*{PARTIAL_SUFFIX}"):
             parts = path.name.removesuffix(PARTIAL_SUFFIX).split(".")
-            writer_host, pid = ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""
-            try:
-                stale = (writer_host == host and pid.isdigit() and not alive(int(pid))) or (
-                    time.time() - path.stat().st_mtime > PARTIAL_MAX_AGE
-                )
-            except FileNotFoundError:
-                continue
-            if stale:
+            if left_by_dead_writer(path, ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""):
                 path.unlink(missing_ok=True)
                 removed += 1
         if removed:
@@ -157,8 +150,17 @@ class BlobStore:
         return removed
 
 
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` of this host is alive."""
+def left_by_dead_writer(path: Path, writer_host: str, pid: str) -> bool:
+    """Whether a temporary file or directory named after its writer may go: this host's and the writer
+    gone, or older than :data:`PARTIAL_MAX_AGE` whoever wrote it. False if it is gone already."""
+    try:
+        age = time.time() - path.stat().st_mtime
+    except FileNotFoundError:
+        return False
+    return (writer_host == socket.gethostname() and pid.isdigit() and not _alive(int(pid))) or age > PARTIAL_MAX_AGE
+
+
+def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
