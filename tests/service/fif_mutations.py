@@ -1,4 +1,4 @@
-"""A seeded FIF mutator for fuzzing the upload path: damage where the FIF format keeps its pointers and counts.
+"""FIF damage for the tests: a seeded mutator for fuzzing the upload path, and the named attacks of issue 17.
 
 Each mutant is one valid FIF file (as MNE writes it) with one damage drawn
 from a seeded generator: bytes flipped, a tag header field (kind, type,
@@ -14,7 +14,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-TAG_HEADER = struct.Struct(">iIii")
+TAG_HEADER = struct.Struct(">iIii")  # kind, type, size, next
+DATA_BUFFER, DATA_SKIP = 300, 301  # FIFF_DATA_BUFFER, FIFF_DATA_SKIP
 _FIELDS = ("kind", "type", "size", "next")
 
 
@@ -27,16 +28,34 @@ def fif_bytes(samples: np.ndarray, names: list[str], sfreq: float, path) -> byte
     return path.read_bytes()
 
 
-def tag_positions(data: bytes) -> list[int]:
-    """Where each tag of an undamaged, sequential FIF file starts."""
-    positions, pos = [], 0
+def tags(data: bytes) -> list[tuple[int, int, int, int, int]]:
+    """(position, kind, type, size, next) of each tag of an undamaged, sequential FIF file."""
+    out, pos = [], 0
     while pos + 16 <= len(data):
-        positions.append(pos)
-        _, _, size, next_ = TAG_HEADER.unpack_from(data, pos)
+        kind, type_, size, next_ = TAG_HEADER.unpack_from(data, pos)
+        out.append((pos, kind, type_, size, next_))
         if next_ == -1:
             break
         pos = pos + 16 + size if next_ == 0 else next_
-    return positions
+    return out
+
+
+def with_next(data: bytes, position: int, next_: int) -> bytes:
+    out = bytearray(data)
+    struct.pack_into(">i", out, position + 12, next_)
+    return bytes(out)
+
+
+def looping(data: bytes) -> bytes:
+    """The first data buffer's ``next`` pointing at itself: MNE's reader loops on it forever."""
+    first = next(t for t in tags(data) if t[1] == DATA_BUFFER)
+    return with_next(data, first[0], first[0])
+
+
+def with_skip(data: bytes, nskip: int) -> bytes:
+    """A FIFF_DATA_SKIP of ``nskip`` buffers before the second data buffer (the file has no directory)."""
+    second = [t for t in tags(data) if t[1] == DATA_BUFFER][1][0]
+    return data[:second] + TAG_HEADER.pack(DATA_SKIP, 3, 4, 0) + struct.pack(">i", nskip) + data[second:]
 
 
 def _field_value(rng: np.random.Generator, pos: int, size: int) -> int:
@@ -46,7 +65,7 @@ def _field_value(rng: np.random.Generator, pos: int, size: int) -> int:
 def mutate(data: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
     """One mutant of ``data`` and a short description of its damage."""
     out = bytearray(data)
-    positions = tag_positions(data)
+    positions = [t[0] for t in tags(data)]
     kind = rng.integers(4)
     if kind == 0:
         n = int(rng.integers(1, 9))

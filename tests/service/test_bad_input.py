@@ -338,13 +338,59 @@ def _other_cases(w: World) -> list[Case]:
     ]
 
 
+# ------------------------------------------------------- issue 17: inputs that would exhaust the host, the last 500s
+
+
+def _zeros_fif(w: World) -> bytes:
+    """Zeros for the world's device channels, as MNE writes a FIF raw file (0.1 s data buffers)."""
+    import tempfile
+
+    from fif_mutations import fif_bytes
+
+    names = [c["name"] for c in w.device["channels"]]
+    with tempfile.TemporaryDirectory() as tmp:
+        return fif_bytes(np.zeros((len(names), 500)), names, w.session["sfreq"], Path(tmp) / "zeros_raw.fif")
+
+
+def _hardening_cases(w: World) -> list[Case]:
+    import struct
+
+    from fif_mutations import DATA_BUFFER, looping, tags, with_skip
+
+    fif = _zeros_fif(w)
+    huge_tag = bytearray(fif)
+    struct.pack_into(">i", huge_tag, next(t for t in tags(fif) if t[1] == DATA_BUFFER)[0] + 8, 2**31 - 16)
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (%d, 4), 'x': '''" % N_CHANNELS  # never closes
+    header += b" " * (118 - len(header) - 1) + b"\n"
+    untokenizable = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(8 * 4 * N_CHANNELS)
+    cursor = {k: base64.urlsafe_b64encode(json.dumps({"before": v}).encode()).decode() for k, v in (("big", 2**64), ("bool", True))}
+    version = "/v1/devices/other-helmet/calibrations/" + str(2**64)
+    return [
+        Case("fif-looping", "PUT", UPLOAD, 422, ("repeats or goes back",), content=looping(fif)),
+        Case("fif-looping-session", "POST", "/v1/sessions/{session_id}/recordings?trigger=STI101", 422,
+             ("repeats or goes back",), content=looping(fif)),
+        Case("fif-looping-device", "POST", "/v1/devices?id=looping-device", 422, ("repeats or goes back",), content=looping(fif)),
+        Case("fif-truncated-half", "PUT", UPLOAD, 422, ("truncated",), content=fif[: len(fif) // 2]),
+        Case("fif-tag-size-near-2-31", "PUT", UPLOAD, 422, ("claims 2147483632 bytes",), content=bytes(huge_tag)),
+        Case("fif-skip-over-cap", "PUT", UPLOAD, 413, ("data skips", "MEGCAL_MAX_UPLOAD_BYTES"), content=with_skip(fif, 1000)),
+        Case("npy-header-does-not-tokenize", "PUT", UPLOAD, 422, ("not a valid .npy",), content=untokenizable),
+        Case("cursor-beyond-64-bits", "GET", f"/v1/devices/other-helmet/calibrations?cursor={cursor['big']}", 400, ("cursor",)),
+        Case("cursor-boolean", "GET", f"/v1/audit?cursor={cursor['bool']}", 400, ("cursor",), role="admin"),
+        Case("report-version-beyond-64-bits", "GET", f"{version}/report", 422, ("version", "less than")),
+        Case("pdf-version-beyond-64-bits", "GET", f"{version}/report.pdf", 422, ("version", "less than")),
+        Case("figure-version-beyond-64-bits", "GET", f"{version}/plots/displacement.svg", 422, ("version", "less than")),
+        Case("text-body-over-the-cap", "POST", "/v1/calibrators", 413, ("MEGCAL_MAX_BODY_BYTES",),
+             content=b"x" * (16 * 2**20 + 1), headers={"Content-Type": "text/plain"}),
+    ]
+
+
 def _all_case_names() -> list[str]:
     # Case lists are built from the live world; their names are fixed, so they can be listed without it.
     stub = World(
         "", Path(), {}, {"id": "x", "channels": [{"name": n, "position": [0.0, 0, 0]} for n in "abcd"]},
         {"id": "c", "coils": [{"position": [0.0, 0, 0], "normal": [0, 0, 1]}] * 3}, {"sfreq": 1000.0, "calibrator": "c"}, "", 3, "", b"\x93NUMPY",
     )
-    return [c.name for c in (*_json_cases(stub), *_upload_cases(stub), *_other_cases(stub))]
+    return [c.name for c in (*_json_cases(stub), *_upload_cases(stub), *_other_cases(stub), *_hardening_cases(stub))]
 
 
 CASE_NAMES = _all_case_names()
@@ -352,7 +398,7 @@ CASE_NAMES = _all_case_names()
 
 @pytest.fixture(scope="module")
 def cases(world) -> dict[str, Case]:
-    built = (*_json_cases(world), *_upload_cases(world), *_other_cases(world))
+    built = (*_json_cases(world), *_upload_cases(world), *_other_cases(world), *_hardening_cases(world))
     return {c.name: c for c in built}
 
 
@@ -535,3 +581,4 @@ def test_an_oversized_streaming_upload_is_cut_off_early(world):
 
 def test_nothing_ran_from_any_pickle():
     assert not MARKER.exists()
+

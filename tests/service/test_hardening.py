@@ -21,7 +21,7 @@ import mne
 import numpy as np
 import pytest
 from fault_helpers import children_of
-from fif_mutations import fif_bytes, mutants
+from fif_mutations import DATA_BUFFER, fif_bytes, looping, mutants, tags, with_next, with_skip
 from http_helpers import assert_problem, coil_paths, register
 
 from megcal_core.contract import Device, Session
@@ -32,46 +32,12 @@ from service import fif_cage
 from service.errors import Unprocessable
 from service.storage import BlobStore
 
-DATA_BUFFER, DATA_SKIP = 300, 301  # FIFF_DATA_BUFFER, FIFF_DATA_SKIP
-TAG = struct.Struct(">iIii")
-
-
-def tags(data: bytes) -> list[tuple[int, int, int, int, int]]:
-    """(position, kind, type, size, next) of each tag of an undamaged, sequential FIF file."""
-    out, pos = [], 0
-    while pos < len(data):
-        kind, type_, size, next_ = TAG.unpack_from(data, pos)
-        out.append((pos, kind, type_, size, next_))
-        if next_ == -1:
-            break
-        pos = pos + 16 + size if next_ == 0 else next_
-    return out
-
-
 def fif_of(directory: Path, coil: int = 0) -> bytes:
     """Coil ``coil``'s simulated samples as a FIF raw file written by MNE, channels named as the device's."""
     device = Device.model_validate_json((directory / "device.json").read_bytes())
     sfreq = Session.model_validate_json((directory / "session.json").read_bytes()).sfreq
     samples = np.load(coil_paths(directory)[coil])
     return fif_bytes(samples, [c.name for c in device.channels], sfreq, directory / f"coil_{coil}_raw.fif")
-
-
-def with_next(data: bytes, position: int, next_: int) -> bytes:
-    out = bytearray(data)
-    struct.pack_into(">i", out, position + 12, next_)
-    return bytes(out)
-
-
-def looping(data: bytes) -> bytes:
-    """The first data buffer's ``next`` pointing at itself: MNE's reader loops on it forever."""
-    first = next(t for t in tags(data) if t[1] == DATA_BUFFER)
-    return with_next(data, first[0], first[0])
-
-
-def with_skip(data: bytes, nskip: int) -> bytes:
-    """A FIFF_DATA_SKIP of ``nskip`` buffers before the second data buffer (the file has no directory)."""
-    second = [t for t in tags(data) if t[1] == DATA_BUFFER][1][0]
-    return data[:second] + TAG.pack(DATA_SKIP, 3, 4, 0) + struct.pack(">i", nskip) + data[second:]
 
 
 def rss(pid: int) -> int:
