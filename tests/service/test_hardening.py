@@ -438,3 +438,26 @@ def test_the_data_dir_and_database_are_private(served):
     database = data_dir / "megcal.db"
     if "database_url" not in service.settings:  # SQLite: the file in the data dir
         assert database.stat().st_mode & 0o777 == 0o600
+
+
+def test_a_named_proxy_is_believed_and_what_it_passes_on_is_checked(make_service):
+    service = make_service(forwarded_allow_ips="127.0.0.1", failed_auth_audit_seconds="0", workers="0")
+    with httpx.Client(base_url=service.server.url, timeout=10) as anonymous:
+        for forwarded in ("10.1.2.3", "<script>alert(1)</script>"):
+            r = anonymous.get("/v1/me", headers={"Authorization": "Bearer mgc_wrong", "X-Forwarded-For": forwarded})
+            assert r.status_code == 401
+    with service.client() as admin:
+        records = admin.get("/v1/audit", params={"action": "auth.failed", "limit": 10}).json()["items"]
+    assert sorted(r["actor"] for r in records) == ["unauthenticated@10.1.2.3", "unauthenticated@unknown"]
+
+
+def test_deploy_trusts_forwarding_from_its_nginx_alone():
+    root = Path(__file__).resolve().parents[2] / "deploy"
+    env = dict(
+        line.split("=", 1) for line in (root / "megcal.env.example").read_text().splitlines() if line and not line.startswith("#")
+    )
+    site = (root / "nginx" / "megcal.conf").read_text()
+    upstream = site.split("upstream megcal {", 1)[1].split("server ", 1)[1].split(":", 1)[0]
+    assert env["MEGCAL_FORWARDED_ALLOW_IPS"] == upstream == "127.0.0.1"
+    # nginx overwrites the header with the peer's address: a client cannot add entries of its own
+    assert "proxy_set_header X-Forwarded-For $remote_addr;" in site and "$proxy_add_x_forwarded_for" not in site
