@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import resource
 import shutil
-import os
 import socket
 import tempfile
 from dataclasses import dataclass
@@ -135,8 +135,15 @@ def convert(store: BlobStore, limits: CageLimits, what: str, function, path: Pat
     """
     spool = BlobStore(path.parent)
     result = run(limits, what, function, path, *args, spool, **kwargs)
-    for blob in result if isinstance(result, list) else [result]:
-        store.adopt(spool.path(blob.key), blob)
+    adopted = []
+    try:
+        for blob in result if isinstance(result, list) else [result]:
+            store.adopt(spool.path(blob.key), blob)
+            adopted.append(blob)
+    except BaseException:  # all of a session file's recordings land, or none
+        for blob in adopted:
+            store.delete(blob.key)
+        raise
     return result
 
 
