@@ -461,3 +461,17 @@ def test_deploy_trusts_forwarding_from_its_nginx_alone():
     assert env["MEGCAL_FORWARDED_ALLOW_IPS"] == upstream == "127.0.0.1"
     # nginx overwrites the header with the peer's address: a client cannot add entries of its own
     assert "proxy_set_header X-Forwarded-For $remote_addr;" in site and "$proxy_add_x_forwarded_for" not in site
+
+
+def test_megcal_serve_sweeps_a_killed_servers_fif_spools_at_startup(tmp_path):
+    from fault_helpers import Service
+
+    service = Service(tmp_path, None, workers="0")
+    stale = tmp_path / "data" / "tmp" / f"fif-{socket.gethostname()}.{2**22 + 7}.abc"  # above pid_max: no such process
+    stale.mkdir(parents=True)
+    (stale / "upload_raw.fif").write_bytes(b"left by a server that was killed")
+    service.start()
+    try:
+        assert not stale.exists()
+    finally:
+        service.close()
