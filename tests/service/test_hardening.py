@@ -1,10 +1,13 @@
-"""Hardening against inputs that would exhaust the host: FIF files that loop or expand, bodies before a token.
+"""Hardening (issue 17): inputs that would exhaust the host, the last 500s, header tricks, names and files.
 
 The FIF files are written by MNE (:class:`mne.io.RawArray`) and then
-damaged byte by byte where the FIF format says a pointer or a count lives,
-so that the damage is what a hostile client can send. The fault tests run
-against a real ``megcal serve`` of their own and measure its resident
-memory (``VmRSS`` of the serving process) around each attack.
+damaged byte by byte where the FIF format says a pointer or a count lives
+(``fif_mutations.py``), so that the damage is what a hostile client can
+send. The fault tests run against a real ``megcal serve`` of this module's
+own (SQLite, or PostgreSQL when MEGCAL_TEST_DATABASE_URL is set) and
+measure its resident memory (``VmRSS`` of the serving process) around each
+attack. Sections: the tag chain and the cage without a server; the high
+items against the server; a seeded FIF fuzz; reports; the low items.
 """
 
 from __future__ import annotations
