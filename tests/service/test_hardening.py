@@ -119,7 +119,8 @@ def test_the_cage_kills_a_child_at_its_time_and_memory_limits(tmp_path, small_fi
         # 1 s of limit, plus a fork-server start (about 1 s) on a loaded host
         assert time.monotonic() - start < 10
     # the fork server stays; no child of it may outlive its limit
-    assert all(not children_of(pid) for pid in children_of(os.getpid())), "a caged child outlived its limit"
+    forkservers = [pid for pid in children_of(os.getpid()) if b"forkserver" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    assert forkservers and all(not children_of(pid) for pid in forkservers), "a caged child outlived its limit"
 
 
 def test_a_killed_servers_spools_are_swept_and_a_live_ones_kept(tmp_path):
