@@ -98,7 +98,10 @@ def _serve(args) -> int:
         return 1
     run_migrations(settings.sqlalchemy_url)
     server = uvicorn.Server(uvicorn.Config(
-        create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info"))
+        create_app(settings), host=args.host, port=args.port, access_log=settings.access_log, log_level="info",
+        # X-Forwarded-* only from the proxies named in MEGCAL_FORWARDED_ALLOW_IPS (none by default)
+        proxy_headers=bool(settings.forwarded_allow_ips), forwarded_allow_ips=settings.forwarded_allow_ips or None,
+    ))
     if args.print_admin_token:
         threading.Thread(target=_admin_token_once_up, args=(server, settings, args), daemon=True).start()
     workers = [

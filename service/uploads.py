@@ -6,8 +6,11 @@ one FIF file of a whole session, a device's FIF file) goes the same way::
     receive  -> the body streams in, bounded by MEGCAL_MAX_UPLOAD_BYTES, hashed,
                 checked against Content-Length and Repr-Digest
     validate -> .npy: header and every sample as they stream; FIF: spooled to a
-                private directory, then opened with MNE (open_fif, one call)
-    land     -> a blob in the store (storage.py: fsynced, atomically renamed)
+                private directory, then opened with MNE in the FIF cage
+                (service/fif_cage.py: a child under a memory and time limit)
+    land     -> a blob in the store (storage.py: fsynced, atomically renamed);
+                a FIF's blobs are written by the caged child into the spool and
+                adopted into the store by this process once the child succeeded
     record   -> one write transaction in the sessions room: the re-upload rules
                 below, the recording row, the audit record
     clean up -> on any failure every blob this upload landed is deleted; on
@@ -29,8 +32,11 @@ MEG channels are matched to the device by name and its sampling frequency
 to the session's; the device's channels are copied, chunk by chunk and in
 device order, into an ``.npy`` blob (float64, Fortran order so that chunks of
 time are written in sequence): the worker reads one kind of file for every
-upload, and MNE never runs in the worker. Gzip-compressed FIF is refused
-with a 415: decompressing it would be unbounded work for a few bytes sent.
+upload, and MNE never runs in the worker, nor in the API's own process. A
+conversion whose ``.npy`` would pass MEGCAL_MAX_UPLOAD_BYTES (data skips make
+a few bytes stand for 10^12 samples) is refused before a sample is copied.
+Gzip-compressed FIF is refused with a 415: decompressing it would be
+unbounded work for a few bytes sent.
 """
 
 from __future__ import annotations
@@ -41,7 +47,6 @@ import binascii
 import hashlib
 import io
 import shutil
-import tempfile
 from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -56,6 +61,7 @@ from megcal_core.errors import SessionError
 from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
 from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
 
+from . import fif_cage
 from .calibrators.service import get_row as get_calibrator_row
 from .devices import fif as device_fif
 from .devices.service import get_row as get_device_row
@@ -398,7 +404,7 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
     if content_length is not None and content_length > max_bytes:
         raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
     expected = parse_repr_digest(body.repr_digest)
-    directory = Path(tempfile.mkdtemp(dir=store.tmp_dir, prefix="fif-"))
+    directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
     path = directory / "upload_raw.fif"
     sha, size = hashlib.sha256(), 0
     try:
@@ -422,8 +428,8 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
     return path, size, sha.hexdigest()
 
 
-def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore) -> StoredBlob:
-    """Check one coil's FIF file and store the device's channels as an ``.npy`` blob."""
+def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore, *, max_bytes: int) -> StoredBlob:
+    """Check one coil's FIF file and store the device's channels as an ``.npy`` blob (run caged)."""
     name = f"coil {coil}"
     try:
         recording = open_fif_recording(path, target.device, sfreq=target.sfreq, name=name)
@@ -431,27 +437,30 @@ def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore) 
         raise Unprocessable(str(exc), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", name)) from None
-    return _store_npy(recording, store, name)
+    return _store_npy(recording, store, name, max_bytes)
 
 
-def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobStore, blobs: list[StoredBlob]) -> None:
-    """Split one continuous FIF file by its trigger channel into one ``.npy`` blob per coil, appended to ``blobs``."""
+def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobStore, *, max_bytes: int) -> list[StoredBlob]:
+    """Split one continuous FIF file by its trigger channel into one ``.npy`` blob per coil (run caged).
+
+    ``store`` is the upload's spool: what a failure leaves there goes with it.
+    """
     try:
         recordings = split_fif_session(path, target.device, target.n_coils, trigger, sfreq=target.sfreq)
     except MissingChannelsError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file"), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file")) from None
-    for k, recording in enumerate(recordings):
-        blobs.append(_store_npy(recording, store, f"coil {k}"))
+    return [_store_npy(recording, store, f"coil {k}", max_bytes) for k, recording in enumerate(recordings)]
 
 
-def _store_npy(recording, store: BlobStore, name: str) -> StoredBlob:
+def _store_npy(recording, store: BlobStore, name: str, max_bytes: int) -> StoredBlob:
     n_ch, n_times = recording.shape
     with store.writer() as writer:
         np.lib.format.write_array_header_1_0(
             writer, {"descr": np.lib.format.dtype_to_descr(np.dtype("<f8")), "fortran_order": True, "shape": (n_ch, n_times)}
         )
+        fif_cage.check_converted_size(writer.size + n_ch * n_times * 8, (n_ch, n_times), name, max_bytes)
         for start in range(0, n_times, CONVERT_CHUNK_SAMPLES):
             block = recording[:, start : min(start + CONVERT_CHUNK_SAMPLES, n_times)]
             if not np.isfinite(block).all():
@@ -533,6 +542,23 @@ def _delete_replaced(store: BlobStore, landed: list[Landed]) -> None:
             store.delete(outcome.replaced)
 
 
+def _land_caged(
+    cage: fif_cage.CageLimits, what: str, convert, path: Path, store: BlobStore, blobs: list[StoredBlob], *args,
+    max_bytes: int,
+) -> None:
+    """Land a FIF's conversion: run caged, it writes into the spool beside ``path``; its blobs are adopted here.
+
+    Each adopted blob joins ``blobs`` (_landed's list) at once, so that a
+    failure part way through, or in the record step, removes every one: a
+    session file's recordings land all or none.
+    """
+    spool = BlobStore(path.parent)
+    result = fif_cage.run(cage, what, convert, path, *args, spool, max_bytes=max_bytes)
+    for blob in result if isinstance(result, list) else [result]:
+        store.adopt(spool.path(blob.key), blob)
+        blobs.append(blob)
+
+
 @contextmanager
 def _spooled(path: Path) -> Iterator[Path]:
     try:
@@ -547,7 +573,7 @@ def _spooled(path: Path) -> Iterator[Path]:
 
 async def put_recording(
     read_db: Session, db: Session, store: BlobStore, session_id: str, coil: int, body: Body,
-    rule: Replacement, *, max_bytes: int, actor: str,
+    rule: Replacement, *, max_bytes: int, cage: fif_cage.CageLimits, actor: str,
 ) -> tuple[Landed, dict | None]:
     """One coil's recording, ``.npy`` or FIF: returns how it landed and, for FIF, the source body's size and hash."""
     target = await run_in_threadpool(upload_target, read_db, session_id, coil)
@@ -565,7 +591,9 @@ async def put_recording(
         else:
             path, size, sha256 = await spool(body, store, max_bytes=max_bytes, name=target.name)
             with _spooled(path):
-                blobs.append(await run_in_threadpool(convert_one, path, fif_target, coil, store))
+                await run_in_threadpool(
+                    _land_caged, cage, target.name, convert_one, path, store, blobs, fif_target, coil, max_bytes=max_bytes
+                )
             source = {"format": "fif", "source_bytes": size, "source_sha256": sha256}
         landed = await run_in_threadpool(record, db, [target], blobs, rule, actor=actor)
     _delete_replaced(store, landed)
@@ -574,7 +602,7 @@ async def put_recording(
 
 async def put_session_file(
     read_db: Session, db: Session, store: BlobStore, session_id: str, trigger: str, body: Body,
-    rule: Replacement, *, max_bytes: int, actor: str,
+    rule: Replacement, *, max_bytes: int, cage: fif_cage.CageLimits, actor: str,
 ) -> dict:
     """One FIF file of a whole session, split by its trigger channel into every coil's recording."""
     target = await run_in_threadpool(session_target, read_db, session_id)
@@ -588,7 +616,10 @@ async def put_session_file(
     )
     with _landed(store) as blobs:
         with _spooled(path):
-            await run_in_threadpool(convert_split, path, target, trigger, store, blobs)
+            await run_in_threadpool(
+                _land_caged, cage, "the session file", convert_split, path, store, blobs, target, trigger,
+                max_bytes=max_bytes,
+            )
         targets = [UploadTarget(session_id, target.device.id, k, len(target.device.channels)) for k in range(len(blobs))]
         landed = await run_in_threadpool(record, db, targets, blobs, rule, actor=actor)
     _delete_replaced(store, landed)
@@ -602,8 +633,9 @@ async def put_session_file(
 
 
 async def device_from_fif(store: BlobStore, chunks: AsyncIterator[bytes], *, device_id: str, name: str,
-                          max_bytes: int, content_length: int | None) -> Device:
-    """A device's FIF file: spooled, its measurement info read (never its samples); nothing is landed."""
-    path, _, _ = await spool(Body(chunks, content_length), store, max_bytes=max_bytes, name="the device file")
+                          max_bytes: int, content_length: int | None, cage: fif_cage.CageLimits) -> Device:
+    """A device's FIF file: spooled, its measurement info read caged (never its samples); nothing is landed."""
+    what = "the device file"
+    path, _, _ = await spool(Body(chunks, content_length), store, max_bytes=max_bytes, name=what)
     with _spooled(path):
-        return await run_in_threadpool(device_fif.device_from_file, path, device_id, name)
+        return await run_in_threadpool(fif_cage.run, cage, what, device_fif.device_from_file, path, device_id, name)

@@ -14,6 +14,7 @@ from ..auth.dependencies import Caller
 from ..auth.permissions import V1
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
 from ..errors import BadRequest, ContentTooLarge, invalid_body
+from ..fif_cage import CageLimits
 from ..uploads import device_from_fif, is_fif_body, sniff
 from . import service
 from .schemas import Device, DeviceList
@@ -57,7 +58,7 @@ async def register_device(
             raise BadRequest("a device from a FIF file needs its id: POST /v1/devices?id=<device id>")
         device = await device_from_fif(
             store, body, device_id=id, name=name, max_bytes=settings.max_upload_bytes,
-            content_length=_content_length(request),
+            content_length=_content_length(request), cage=CageLimits.from_settings(settings),
         )
     else:
         if id is not None:

@@ -187,7 +187,7 @@ def _name_flagged(fig: Figure, ax: Axes, x: np.ndarray, y: np.ndarray, named: li
                 break
         taken.append(rect)
         ax.annotate(name, (x[i], y[i]), xytext=(dx, dy), textcoords="offset points", fontsize=LABEL_POINTS,
-                    color=FLAG_COLOUR, ha="right" if dx < 0 else "left" if dx > 0 else "center",
+                    color=FLAG_COLOUR, parse_math=False, ha="right" if dx < 0 else "left" if dx > 0 else "center",
                     va="top" if dy < 0 else "bottom" if dy > 0 else "center",
                     arrowprops=None if abs(dx) + abs(dy) <= 12 else {"arrowstyle": "-", "color": FLAG_COLOUR, "lw": 0.5})
 
@@ -215,7 +215,7 @@ def figure(name: str, comparison: Comparison, heading: str) -> Figure:
     n = len(quantities)
     height = ROW_INCHES * n + 0.7 + 0.25 * len(missing)
     fig = Figure(figsize=(11.0, height))
-    fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large")
+    fig.suptitle(f"{spec.title}: {heading}", y=1 - 0.18 / height, fontsize="x-large", parse_math=False)
     for k, line in enumerate(missing):
         fig.text(0.07, 1 - (0.55 + 0.25 * k) / height, line, color="#555d66", va="top", gid=f"{name}-missing-{k}")
     grid = fig.add_gridspec(
@@ -258,10 +258,11 @@ def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) 
     wraps (rows grow), so that nothing runs off the page or over a neighbour.
     """
     fig = Figure(figsize=(8.27, 11.69))
-    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top")
+    # Names, ids, reasons and messages are user text: a "$" in one is not mathtext
+    fig.text(0.06, 0.965, title, fontsize=14, weight="bold", va="top", parse_math=False)
     y = 0.93
     for heading, rows, columns in blocks:
-        fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top")
+        fig.text(0.06, y, heading, fontsize=11, weight="bold", va="top", parse_math=False)
         y -= 0.02
         if rows:
             y -= _table(fig, y, rows, columns)
@@ -290,6 +291,7 @@ def _table(fig: Figure, top: float, rows: list[list[str]], columns: list[str]) -
     for (r, _), cell in table.get_celld().items():
         cell.set_height(heights[r] / height)
         cell.get_text().set_verticalalignment("center")
+        cell.get_text().set_parse_math(False)  # names, ids, reasons: user text, where "$" is not mathtext
     return height
 
 

@@ -13,6 +13,7 @@ from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, ReadDB, Store, WriteDB
 from ..errors import BadRequest
+from ..fif_cage import CageLimits
 from .. import uploads
 from . import service
 from .schemas import RecordingReceipt, SessionCreate, SessionOut
@@ -68,7 +69,7 @@ async def put_recording(
     """
     landed, source = await uploads.put_recording(
         read_db, db, store, session_id, coil, _body(request), uploads.Replacement(replace, if_match),
-        max_bytes=settings.max_upload_bytes, actor=caller.name,
+        max_bytes=settings.max_upload_bytes, cage=CageLimits.from_settings(settings), actor=caller.name,
     )
     receipt = landed.receipt
     headers = {"ETag": f'"{receipt.sha256}"'}
@@ -106,7 +107,7 @@ async def post_session_recording(
     """
     content = await uploads.put_session_file(
         read_db, db, store, session_id, trigger, _body(request), uploads.Replacement(replace),
-        max_bytes=settings.max_upload_bytes, actor=caller.name,
+        max_bytes=settings.max_upload_bytes, cage=CageLimits.from_settings(settings), actor=caller.name,
     )
     return JSONResponse(content, status_code=201)
 
