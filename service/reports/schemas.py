@@ -59,7 +59,9 @@ class Report(BaseModel):
     frame: str
     n_channels: int
     previous: int | None = Field(description="The newest older version that has been active, compared against.")
-    fit: dict[str, float | int]
+    fit: dict[str, float | int | str] = Field(
+        description="The fit's summary: residual RMS (T), chi2 per dof, iterations, seconds, and the solver's status and message."
+    )
     gates: list[GateOut]
     from_nominal: Movement
     from_previous: Movement | None

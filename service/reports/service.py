@@ -57,7 +57,7 @@ GATE_LABELS = {
     "flagged_fraction": ("Flagged channels", "fraction"),
     "chi2_per_dof": ("\u03c7\u00b2 per degree of freedom", ""),
     "max_displacement": ("Largest displacement from nominal", "m"),
-    "calibrator_inside": ("Calibrator coils outside the helmet", "coils"),
+    "calibrator_inside": ("Calibrator coils outside the helmet", ""),  # a count: a plain number, no SI prefix
     "calibrator_clearance": ("Smallest coil-to-sensor distance", "m"),
     "calibrator_pose_sd": ("Calibrator pose uncertainty (largest coil sd)", "m"),
     "calibrator_fit": ("Calibrator rigidity (RMS coil distance)", "m"),
