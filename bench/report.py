@@ -11,6 +11,7 @@ render cache is emptied before each repeat, so every figure is drawn anew.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import time
 from datetime import UTC, datetime
 
@@ -49,10 +50,10 @@ def main(argv=None) -> int:
         service.cache.clear()
         start = time.perf_counter()
         service.report(subject)
-        sizes = [len(service.plot_svg(subject, name)) for name in plots.PLOTS]
+        sizes = [len(asyncio.run(service.plot_svg(subject, name))) for name in plots.PLOTS]
         svg_times.append(time.perf_counter() - start)
         start = time.perf_counter()
-        pdf_size = len(service.report_pdf(subject))
+        pdf_size = len(asyncio.run(service.report_pdf(subject)))
         pdf_times.append(time.perf_counter() - start)
     svg_best, pdf_best = min(svg_times), min(pdf_times)
     print(f"{'report: tables + ' + str(len(sizes)) + ' SVG figures':<36}{svg_best:>10.3f}   ({sum(sizes) / 1e3:.0f} kB)")
