@@ -269,7 +269,7 @@ def text_page(title: str, blocks: list[tuple[str, list[list[str]], list[str]]]) 
         else:
             fig.text(0.08, y, "none", fontsize=9, va="top")
             y -= 0.02
-        y -= 0.035
+        y -= 0.02
     return fig
 
 
