@@ -30,6 +30,7 @@ from .exceptions import (  # re-exported: the edge and its callers name them fro
     NotFound,
     PreconditionFailed,
     Problem,
+    RenderFailed,
     ServiceUnavailable,
     Unauthorized,
     Unprocessable,
@@ -41,9 +42,9 @@ from .exceptions import (  # re-exported: the edge and its callers name them fro
 
 __all__ = [
     "BadRequest", "Conflict", "ContentTooLarge", "Forbidden", "InsufficientStorage", "NotFound", "PreconditionFailed",
-    "Problem", "ServiceUnavailable", "Unauthorized", "Unprocessable", "UnsupportedMediaType", "invalid_body",
+    "Problem", "RenderFailed", "ServiceUnavailable", "Unauthorized", "Unprocessable", "UnsupportedMediaType", "invalid_body",
     "unprocessable", "validation_errors", "STATUS", "PROBLEM_JSON", "PROBLEM_RESPONSES", "install_error_handlers",
-    "problem_response", "status_of",
+    "problem_response", "response_of", "status_of",
 ]
 
 log = logging.getLogger("megcal.errors")
@@ -91,6 +92,7 @@ STATUS: dict[type[Problem], int] = {
     ContentTooLarge: 413,
     UnsupportedMediaType: 415,
     Unprocessable: 422,
+    RenderFailed: 500,
     ServiceUnavailable: 503,
     InsufficientStorage: 507,
 }
@@ -134,10 +136,15 @@ def _name_missing_body_fields(request: Request, errors: list[dict]) -> list[dict
     return out
 
 
+def response_of(problem: Problem, instance: str) -> JSONResponse:
+    """A domain error as the response it becomes (for middleware, which runs outside the handlers too)."""
+    return problem_response(status_of(problem), problem.detail, instance=instance, headers=_headers(problem), **problem.extra)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
-        return problem_response(status_of(exc), exc.detail, instance=request.url.path, headers=_headers(exc), **exc.extra)
+        return response_of(exc, request.url.path)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -68,6 +68,10 @@ class InsufficientStorage(Problem):
     """The data directory's file system is full."""
 
 
+class RenderFailed(Problem):
+    """A report's figure or PDF could not be drawn (the server's fault); cached, so asking again costs nothing."""
+
+
 def _field(loc: tuple) -> str:
     # ("body", "channels", 3, "normal") -> "channels[3].normal"; the body prefix says nothing.
     parts = list(loc[1:] if loc and loc[0] == "body" and len(loc) > 1 else loc)

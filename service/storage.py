@@ -27,7 +27,7 @@ from .ids import new_id
 
 log = logging.getLogger("megcal.storage")
 
-BLOB_KEY = re.compile(r"^blob_[0-9a-f]{32}$")
+BLOB_KEY = re.compile(r"blob_[0-9a-f]{32}")
 
 # upload.<host>.<pid>.<random>.part: which writer a temporary file belongs to.
 PARTIAL_SUFFIX = ".part"
@@ -113,16 +113,21 @@ class BlobStore:
     def __init__(self, root: Path) -> None:
         self.blob_dir = root / "blobs"
         self.tmp_dir = root / "tmp"
-        self.blob_dir.mkdir(parents=True, exist_ok=True)
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        for directory in (root, self.blob_dir, self.tmp_dir):  # 0700 when created: recordings are private
+            directory.mkdir(mode=0o700, parents=True, exist_ok=True)
 
     def writer(self) -> BlobWriter:
         return BlobWriter(self)
 
     def path(self, key: str) -> Path:
-        if not BLOB_KEY.match(key):
+        if not BLOB_KEY.fullmatch(key):
             raise ValueError(f"not a blob key: {key!r}")
         return self.blob_dir / f"{key}.npy"
+
+    def adopt(self, path: Path, blob: StoredBlob) -> None:
+        """Land a blob another writer made durable at ``path`` (on this file system) under its key."""
+        os.replace(path, self.path(blob.key))
+        _fsync_dir(self.blob_dir)
 
     def delete(self, key: str) -> None:
         self.path(key).unlink(missing_ok=True)
@@ -134,22 +139,25 @@ class BlobStore:
         if it is older than a day. A live writer's file, here or on another
         host sharing the data directory, is left alone.
         """
-        host, removed = socket.gethostname(), 0
+        removed = 0
         for path in self.tmp_dir.glob(f"upload.*{PARTIAL_SUFFIX}"):
             parts = path.name.removesuffix(PARTIAL_SUFFIX).split(".")
-            writer_host, pid = ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""
-            try:
-                stale = (writer_host == host and pid.isdigit() and not _alive(int(pid))) or (
-                    time.time() - path.stat().st_mtime > PARTIAL_MAX_AGE
-                )
-            except FileNotFoundError:
-                continue
-            if stale:
+            if left_by_dead_writer(path, ".".join(parts[1:-2]), parts[-2] if len(parts) >= 4 else ""):
                 path.unlink(missing_ok=True)
                 removed += 1
         if removed:
             log.info("removed %d partial upload(s) left by killed writers", removed)
         return removed
+
+
+def left_by_dead_writer(path: Path, writer_host: str, pid: str) -> bool:
+    """Whether a temporary file or directory named after its writer may go: this host's and the writer
+    gone, or older than :data:`PARTIAL_MAX_AGE` whoever wrote it. False if it is gone already."""
+    try:
+        age = time.time() - path.stat().st_mtime
+    except FileNotFoundError:
+        return False
+    return (writer_host == socket.gethostname() and pid.isdigit() and not _alive(int(pid))) or age > PARTIAL_MAX_AGE
 
 
 def _alive(pid: int) -> bool:

@@ -2,7 +2,8 @@
 
 The body is spooled by the uploads room (service/uploads.py) like a FIF
 recording, and only its measurement info is read (:func:`mne.io.read_info`),
-never its samples.
+never its samples: in the FIF cage's child (service/fif_cage.py), like every
+uploaded FIF.
 """
 
 from __future__ import annotations
