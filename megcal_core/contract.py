@@ -57,22 +57,51 @@ class _Model(BaseModel):
 # Inputs
 
 
-# MNE-Python coil types that megcal models, and what each one is.
+# Every MEG coil type MNE-Python's coil_def.dat defines, and what each one is
+# (its coil class: 1 magnetometer, 2 axial or off-diagonal gradiometer, 3 planar).
 COIL_TYPES = {
+    2: "planar_gradiometer",  # Neuromag-122 planar gradiometer
+    2000: "magnetometer",  # point magnetometer
     3012: "planar_gradiometer",  # Vectorview planar gradiometer T1
     3013: "planar_gradiometer",  # Vectorview planar gradiometer T2
     3014: "planar_gradiometer",  # Vectorview planar gradiometer T3
+    3015: "planar_gradiometer",  # Vectorview planar gradiometer T4 (MEG-MRI)
     3022: "magnetometer",  # Vectorview magnetometer T1
     3023: "magnetometer",  # Vectorview magnetometer T2
     3024: "magnetometer",  # Vectorview magnetometer T3
+    3025: "magnetometer",  # Vectorview magnetometer T4 (MEG-MRI)
     4001: "magnetometer",  # Magnes WH2500 magnetometer
+    4002: "axial_gradiometer",  # Magnes WH3600 gradiometer
+    4003: "magnetometer",  # Magnes reference magnetometer
+    4004: "axial_gradiometer",  # Magnes reference gradiometer (diagonal)
+    4005: "offdiagonal_gradiometer",  # Magnes reference gradiometer (off-diagonal)
     5001: "axial_gradiometer",  # CTF axial gradiometer
+    5002: "magnetometer",  # CTF reference magnetometer
+    5003: "axial_gradiometer",  # CTF reference gradiometer (diagonal)
+    5004: "offdiagonal_gradiometer",  # CTF reference gradiometer (off-diagonal)
     6001: "axial_gradiometer",  # MIT KIT gradiometer
+    6002: "magnetometer",  # MIT KIT reference magnetometer
     7001: "axial_gradiometer",  # BabySQUID gradiometer
+    7002: "magnetometer",  # BabyMEG magnetometer
+    7003: "magnetometer",  # BabyMEG compensation magnetometer
+    7004: "magnetometer",  # BabyMEG reference magnetometer
+    7501: "axial_gradiometer",  # Artemis gradiometer
+    7502: "magnetometer",  # Artemis reference magnetometer
+    7503: "axial_gradiometer",  # Artemis reference gradiometer
     8001: "magnetometer",  # QuSpin OPM Gen1
+    8002: "magnetometer",  # QuSpin OPM Gen2
     8101: "magnetometer",  # FieldLine OPM Gen1
+    8201: "magnetometer",  # Kernel OPM Gen1
+    9001: "axial_gradiometer",  # KRISS gradiometer
+    9101: "axial_gradiometer",  # Compumedics adult gradiometer
+    9102: "axial_gradiometer",  # Compumedics pediatric gradiometer
 }
-SensorKind = Literal["magnetometer", "planar_gradiometer", "axial_gradiometer"]
+# The coil types of reference channels: sensors far from the head, for synthetic
+# gradiometry and noise compensation (MNE's FIFFV_REF_MEG_CH kind).
+REFERENCE_COIL_TYPES = frozenset({4003, 4004, 4005, 5002, 5003, 5004, 6002, 7003, 7004, 7502, 7503})
+# Shapes that are not symmetric about their normal: their full frame is needed.
+FRAMED_KINDS = ("planar_gradiometer", "offdiagonal_gradiometer")
+SensorKind = Literal["magnetometer", "planar_gradiometer", "axial_gradiometer", "offdiagonal_gradiometer"]
 
 
 class Channel(_Model):
@@ -85,7 +114,10 @@ class Channel(_Model):
     normalised on input. ``coil_type`` is MNE's code and fixes the integration
     points; without it a channel is a point magnetometer. ``gain`` is the
     nominal sensitivity, dimensionless. A magnetometer reads tesla, a planar
-    gradiometer T/m, an axial gradiometer tesla.
+    gradiometer T/m, an axial or off-diagonal gradiometer tesla.
+    ``reference`` marks a reference channel (far from the head, for noise
+    compensation); by default a channel is one when its coil type is a
+    reference type (:data:`REFERENCE_COIL_TYPES`).
     """
 
     name: ChannelName
@@ -97,6 +129,7 @@ class Channel(_Model):
     coil_type: int | None = None
     kind: SensorKind | None = None
     gain: PositiveFloat = 1.0
+    reference: bool | None = None
 
     @model_validator(mode="after")
     def _orientation(self) -> Channel:
@@ -113,14 +146,13 @@ class Channel(_Model):
             raise ValueError("give the orientation: a normal, or the frame ex, ey, ez")
         if self.coil_type is not None:
             if self.coil_type not in COIL_TYPES:
-                known = ", ".join(map(str, sorted(COIL_TYPES)))
-                raise ValueError(f"coil_type {self.coil_type} is not one megcal models; known: {known}")
+                raise ValueError(f"coil_type {self.coil_type} has no definition in MNE's coil_def.dat; known: {_known_types()}")
             if self.kind is not None and self.kind != COIL_TYPES[self.coil_type]:
                 raise ValueError(f"kind {self.kind!r} contradicts coil_type {self.coil_type}, a {COIL_TYPES[self.coil_type]}")
         elif self.kind not in (None, "magnetometer"):
             raise ValueError(f"a {self.kind} needs its coil_type, which fixes its integration points")
-        if self.resolved_kind == "planar_gradiometer" and self.ex is None:
-            raise ValueError("a planar gradiometer needs its full frame ex, ey, ez: it is not symmetric about its normal")
+        if self.resolved_kind in FRAMED_KINDS and self.ex is None:
+            raise ValueError(f"a {self.resolved_kind} needs its full frame ex, ey, ez: it is not symmetric about its normal")
         return self
 
     @property
@@ -134,6 +166,17 @@ class Channel(_Model):
         if self.coil_type is not None:
             return COIL_TYPES[self.coil_type]
         return self.kind or "magnetometer"
+
+    @property
+    def is_reference(self) -> bool:
+        """Whether this is a reference channel: as marked, else by its coil type."""
+        if self.reference is not None:
+            return self.reference
+        return self.coil_type in REFERENCE_COIL_TYPES
+
+
+def _known_types() -> str:
+    return ", ".join(map(str, sorted(COIL_TYPES)))
 
 
 class Device(_Model):
@@ -233,6 +276,7 @@ class ChannelGeometry(_Model):
     ex: Vector3 | None = None
     ey: Vector3 | None = None
     coil_type: int | None = None
+    reference: bool = False
     gain: FiniteFloat
     position_sd: FiniteFloat | None
     normal_sd: FiniteFloat | None

@@ -19,6 +19,7 @@ from .errors import SessionError
 from .frames import tangent_basis
 
 CANONICAL_SYSTEMS = ("neuromag", "ctf151", "ctf275")
+_REF_MEG_CH = 301  # FIFFV_REF_MEG_CH: the kind of a reference channel
 
 
 def device_from_info(info, device_id: str, name: str = "") -> Device:
@@ -34,26 +35,39 @@ def device_from_info(info, device_id: str, name: str = "") -> Device:
     Returns
     -------
     device : Device
-        One channel per MEG channel, in ``info`` order, with MNE's coil type
-        and the full frame from ``loc``. Reference channels and channels
-        whose coil type megcal does not model are left out.
+        One channel per MEG channel, reference channels among them (marked
+        ``reference``: MNE needs them for CTF compensation), in ``info``
+        order, with MNE's coil type and the full frame from ``loc``.
+
+    Raises
+    ------
+    ValueError
+        When a MEG channel's coil type has no definition in MNE's
+        ``coil_def.dat``, naming the channel and its type.
     """
     import mne
 
-    picks = mne.pick_types(info, meg=True, ref_meg=False, exclude=())
+    picks = mne.pick_types(info, meg=True, ref_meg=True, exclude=())
+    undefined = [
+        f"{info['chs'][i]['ch_name']} ({int(info['chs'][i]['coil_type'])})"
+        for i in picks
+        if int(info["chs"][i]["coil_type"]) not in COIL_TYPES
+    ]
+    if undefined:
+        raise ValueError(f"MEG channels of a coil type without a definition in MNE's coil_def.dat: {', '.join(undefined)}")
     channels = []
     for i in picks:
         ch = info["chs"][i]
-        coil_type = int(ch["coil_type"])
-        if coil_type not in COIL_TYPES:
-            continue
         loc = np.asarray(ch["loc"], float)
         ex, ey, ez = _orthonormal([loc[3:6], loc[6:9], loc[9:12]])
         channels.append(
-            Channel(name=ch["ch_name"], position=tuple(loc[:3]), ex=tuple(ex), ey=tuple(ey), ez=tuple(ez), coil_type=coil_type)
+            Channel(
+                name=ch["ch_name"], position=tuple(loc[:3]), ex=tuple(ex), ey=tuple(ey), ez=tuple(ez),
+                coil_type=int(ch["coil_type"]), reference=int(ch["kind"]) == _REF_MEG_CH,
+            )
         )
     if not channels:
-        raise ValueError("the file holds no MEG channels of a coil type megcal models")
+        raise ValueError("the file holds no MEG channels")
     return Device(id=device_id, name=name, channels=channels)
 
 

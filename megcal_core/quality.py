@@ -44,6 +44,12 @@ class QualityLimits(BaseModel):
         so this is loose; the fit's outlier test judges coils finely.
     position_sd : float
         A sensor whose position sd (m) exceeds this is flagged ``uncertain``.
+    reference_position_sd : float
+        A reference channel is calibrated when its position sd (m) is at most
+        this, and otherwise kept nominal and marked not fitted. References sit
+        8-12 cm above the helmet, where a calibrator inside it determines
+        them to 0.2-0.75 mm; 1 mm keeps such estimates and drops the ones a
+        linearised sd no longer describes.
     outlier_sigma : float
         A whitened residual beyond this is an outlier (5: p ~ 6e-7 each).
     coil_outlier_fraction : float
@@ -86,6 +92,7 @@ class QualityLimits(BaseModel):
     dead_coil_snr: float = Field(5.0, gt=0)
     dipole_residual: float = Field(0.9, gt=0)
     position_sd: float = Field(5e-4, gt=0)
+    reference_position_sd: float = Field(1e-3, gt=0)
     outlier_sigma: float = Field(5.0, gt=0)
     coil_outlier_fraction: float = Field(0.05, gt=0, le=1)
     misfit_probability: float = Field(1e-6, gt=0, lt=1)

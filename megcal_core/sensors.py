@@ -29,7 +29,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from ._validate import _check_option
-from .contract import COIL_TYPES, Device
+from .contract import COIL_TYPES, FRAMED_KINDS, Device
 from .frames import frame_from_normal
 
 ACCURACIES = {"point": 0, "normal": 1, "accurate": 2}
@@ -40,7 +40,7 @@ class SensorShape:
     """The integration points of one kind of sensor, in its local frame.
 
     ``twist`` says whether the shape is built to see a rotation about its own
-    normal to first order (a planar gradiometer); whether a session's data
+    normal to first order (a planar or off-diagonal gradiometer); whether a session's data
     determine it is decided from the data.
     """
 
@@ -79,7 +79,7 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     shape : SensorShape
     """
     if coil_type not in COIL_TYPES:
-        raise ValueError(f"coil_type {coil_type} is not one megcal models; known: {sorted(COIL_TYPES)}")
+        raise ValueError(f"coil_type {coil_type} has no definition in MNE's coil_def.dat; known: {sorted(COIL_TYPES)}")
     _check_option("accuracy", accuracy, tuple(ACCURACIES))
     # MNE reads its coil_def.dat only through this private helper; there is no public one
     from mne.forward._make_forward import _read_coil_defs
@@ -96,7 +96,7 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
         points=np.array(d["rmag"], float),
         directions=np.array(d["cosmag"], float),
         weights=np.array(d["w"], float),
-        twist=kind == "planar_gradiometer",
+        twist=kind in FRAMED_KINDS,
     )
 
 

@@ -75,6 +75,7 @@ def _channel(i: int, name: str, prepared: Prepared, fit: Fit, framed: InHelmetFr
         ex=tuple(sensors.rotations[i, :, 0]),
         ey=tuple(sensors.rotations[i, :, 1]),
         coil_type=prepared.nominal.coil_types[i],
+        reference=bool(prepared.reference[i]),
         gain=float(sensors.gains[i]),
         position_sd=_finite_or_none(fit.position_sd[i]) if calibrated else None,
         normal_sd=_finite_or_none(fit.normal_sd[i]) if calibrated else None,

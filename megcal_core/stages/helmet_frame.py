@@ -4,7 +4,7 @@ Room of the house: the engine's frame keeper.
 
 The output frame is the helmet frame realised by the nominal geometry: the
 rigid motion that best maps the calibrated positions of the trusted sensors
-onto their nominal positions is the identity. Gains are relative to the
+(never reference channels) onto their nominal positions is the identity. Gains are relative to the
 calibrator's nominal coil moments: the geometric mean of the fitted coil
 intensities is 1. Both choices are needed because no data can see a rigid
 motion of everything, or a trade of every gain against every coil moment.
@@ -37,7 +37,8 @@ class InHelmetFrame:
     gain_sd : ndarray, shape (n_channels,)
         In the gain gauge of ``fitted``.
     calibrated : ndarray of bool
-        Channels that carry their fitted geometry.
+        Channels that carry their fitted geometry; a reference channel only
+        where its position sd is within ``limits.reference_position_sd``.
     channel_flags : tuple of tuple of str
         The data checks' flags plus the result's.
     """
@@ -64,7 +65,8 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     poor = np.zeros(len(mask), bool)
     poor[list(fit.misfit_channels)] = True
     # a solver that estimates uncertainty and leaves a channel's undetermined (NaN) calls it uncertain
-    uncertain = mask & ~(fit.position_sd <= limits.position_sd) & fit.gives_sd
+    determined = fit.position_sd <= limits.position_sd
+    uncertain = mask & ~determined & fit.gives_sd & ~prepared.reference
     flags = [list(f) for f in prepared.channel_flags]
     for i in np.flatnonzero(reversed_):
         flags[i].append("reversed: the fitted normal points into the helmet, or the gain is not positive")
@@ -73,11 +75,15 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     for i in np.flatnonzero(uncertain & ~reversed_ & ~poor):
         flags[i].append(f"uncertain: position sd {fit.position_sd[i] * 1e3:.2f} mm above {limits.position_sd * 1e3:.2f} mm")
     # reversed and poorly fitted channels keep their nominal geometry, like bad data;
-    # uncertain ones keep their estimate, which their sd qualifies
+    # uncertain ones keep their estimate, which their sd qualifies; a reference the data
+    # do not determine keeps its nominal geometry unflagged: far from the calibrator, that is no fault
     calibrated = mask & ~reversed_ & ~poor
-    trusted = calibrated & ~uncertain
+    calibrated &= ~prepared.reference | (fit.position_sd <= limits.reference_position_sd)
+    # the frame is the helmet's: references never enter it
+    helmet = calibrated & ~prepared.reference
+    trusted = helmet & ~uncertain
     if trusted.sum() < 3:
-        trusted = calibrated if calibrated.sum() >= 3 else mask
+        trusted = helmet if helmet.sum() >= 3 else prepared.helmet_mask
     motion = Pose(*kabsch(fitted.sensors.positions[trusted], nominal.positions[trusted]))
     out = fitted.transformed(motion)
     out = replace(out, sensors=out.sensors.where(calibrated, nominal))

@@ -36,7 +36,8 @@ def initialise(prepared: Prepared) -> Initialised:
     """Fit each coil's dipole on a grid, flag dead coils, pose the calibrator by Kabsch."""
     p = prepared
     M, S, mask = p.amplitudes, p.sigma, p.channel_mask
-    dipoles = fit_dipoles(p.scan, M, mask)
+    # references sit 8-12 cm above the helmet: out of the helmet's sphere, where the grid is laid
+    dipoles = fit_dipoles(p.scan, M, p.helmet_mask)
     flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits))
     coil_mask = np.array([not f for f in flags])
     if coil_mask.sum() < 3:

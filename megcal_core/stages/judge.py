@@ -50,13 +50,15 @@ def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelm
     dipole_gap = np.linalg.norm(free_centers - out.coil_centers(cal), axis=1)[fit.coil_mask]
     centers = out.coil_centers(cal)
     pose_sd = pose_uncertainty(out, cal, S, fit_mask)
-    flagged = np.array([bool(f) for f in framed.channel_flags])
+    # the gates on the helmet and the calibrator inside it leave the reference channels out
+    helmet = ~p.reference
+    flagged = np.array([bool(f) for f in framed.channel_flags])[helmet]
     doc_gates = gates(
         flagged_fraction=float(flagged.mean()),
         chi2_per_dof=chi2_per_dof,
         max_displacement=float(np.max(displacement[framed.calibrated], initial=0.0)),
-        coils_outside=int(coils_outside_helmet(centers, nominal.positions, nominal.normals).sum()),
-        coil_clearance=coil_clearance(centers, nominal.positions),
+        coils_outside=int(coils_outside_helmet(centers, nominal.positions[helmet], nominal.normals[helmet]).sum()),
+        coil_clearance=coil_clearance(centers, nominal.positions[helmet]),
         pose_sd=pose_sd,
         pose_residual=float(np.sqrt(np.mean(dipole_gap**2))),
         converged=fit.success,

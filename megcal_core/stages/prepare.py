@@ -19,6 +19,13 @@ from ..sensors import ACCURACIES, SensorArray
 from ..solvers.lm import LOSSES
 
 METHODS = ("lm", "simplex")
+# The accuracy the model attains, relative to a channel's RMS amplitude over the coils.
+# The solver stops at sensor steps of 1e-10 m (``solve_lm``'s xtol), which change a
+# reading 5 cm from a coil by ~1e-8 of itself; MNE's and megcal's sums of the same
+# integration points agree to ~1e-15. Below a tenth of a sigma at 1e-7, the solver's
+# end point then explains noise-free data, while the lock-in of real recordings
+# (signal-to-noise at most ~1e5) keeps sigma within 1e-4 of its own.
+MODEL_ACCURACY = 1e-7
 
 
 @dataclass(frozen=True)
@@ -37,7 +44,12 @@ class Prepared:
     """Checked data and what every later stage needs from the inputs.
 
     ``sigma`` is ``inf`` on channels flagged by the data checks, so that they
-    carry no weight anywhere; ``channel_flags`` holds their reasons.
+    carry no weight anywhere; ``channel_flags`` holds their reasons. On the
+    other channels it is the lock-in's standard error combined with the
+    model's attainable accuracy (:data:`MODEL_ACCURACY`), so that noise-free
+    data are judged against what the model can reach, not against zero.
+    ``reference`` marks the device's reference channels: they take part in
+    the fit but not in what describes the helmet (:attr:`helmet_mask`).
     """
 
     device: Device
@@ -49,10 +61,16 @@ class Prepared:
     sigma: np.ndarray
     channel_mask: np.ndarray
     channel_flags: tuple
+    reference: np.ndarray
     phase_known: bool
     lockins: tuple
     options: Options
     started: float
+
+    @property
+    def helmet_mask(self) -> np.ndarray:
+        """Usable channels of the helmet proper: its sphere, its frame and the calibrator's room inside it."""
+        return self.channel_mask & ~self.reference
 
 
 def check_options(device, calibrator, *, method, loss, accuracy, limits, session_id) -> Options:
@@ -84,8 +102,11 @@ def prepare(
     S = np.where(mask[:, None], S, np.inf)  # a flagged channel carries no weight anywhere
     if not (np.all(np.isfinite(M[mask])) and np.all(np.isfinite(S[mask]) & (S[mask] > 0))):
         raise SessionError("amplitudes must be finite and their standard errors finite and positive on usable channels")
-    if mask.sum() < 10:
-        raise SessionError(f"only {int(mask.sum())} usable channels; at least 10 are needed")
+    floor = MODEL_ACCURACY * np.sqrt(np.mean(np.where(mask[:, None], M, 0.0) ** 2, axis=1, keepdims=True))
+    S = np.where(mask[:, None], np.hypot(S, floor), np.inf)
+    reference = np.array([c.is_reference for c in device.channels])
+    if (mask & ~reference).sum() < 10:
+        raise SessionError(f"only {int((mask & ~reference).sum())} usable helmet channels (not references); at least 10 are needed")
     nominal = SensorArray.from_device(device, options.accuracy)
     return Prepared(
         device=device,
@@ -97,6 +118,7 @@ def prepare(
         sigma=S,
         channel_mask=mask,
         channel_flags=flags,
+        reference=reference,
         phase_known=bool(phase_known),
         lockins=tuple(lockins or ()),
         options=options,
