@@ -13,7 +13,7 @@ import pytest
 
 from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.contract import COIL_TYPES, REFERENCE_COIL_TYPES, Channel, Device
-from megcal_core.fif import canonical_device, device_from_info
+from megcal_core.fif import canonical_device, device_from_info, write_fine_calibration
 from megcal_core.frames import frame_from_normal
 from megcal_core.initial import fit_sphere
 from megcal_core.lockin import NOISE_FLOOR
@@ -148,7 +148,7 @@ def ctf_with_references():
 
 
 @pytest.mark.slow
-def test_ctf275_with_references_reaches_the_bound_and_keeps_the_gates(ctf_with_references):
+def test_ctf275_with_references_reaches_the_bound_and_keeps_the_gates(ctf_with_references, tmp_path):
     device, reference, truth, cal, S, result = ctf_with_references
     doc = result.document
     assert sum(ch.reference for ch in doc.channels) == 29
@@ -168,6 +168,11 @@ def test_ctf275_with_references_reaches_the_bound_and_keeps_the_gates(ctf_with_r
         # 29 references at most: the z-rms of so few scatters by ~15%, inside the issue's [0.7, 1.4]
         assert 0.7 <= _z_rms(err.position[calibrated], sd) <= 1.4
         assert np.all(sd <= 1e-3)
+    # the fine-calibration file keeps them too: maxwell_filter wants references when it does not ignore them
+    import mne
+
+    fine = mne.preprocessing.read_fine_calibration(write_fine_calibration(tmp_path / "sss_cal.dat", doc))
+    assert {device.channels[i].name for i in np.flatnonzero(reference)} <= set(fine["ch_names"])
 
 
 def test_a_fif_of_a_device_with_references_imports_them(tmp_path):
@@ -219,6 +224,7 @@ def test_a_quspin_gen2_helmet_reaches_the_bound():
     assert result.document.passed, [g.message for g in result.document.gates if not g.passed]
 
 
+@pytest.mark.slow  # ~50 s: the huber fit of noise-free data spends its first fits at their iteration limit
 def test_noise_free_vectorview_data_calibrate_to_the_bounds_limit():
     device = canonical_device("neuromag", "vectorview")
     sim = simulate_session(device=device, seed=9)

@@ -19,7 +19,8 @@ from .prepare import Prepared
 
 FRAME = (
     "Helmet frame of the device, in metres: the rigid motion that best maps the calibrated "
-    "positions of the unflagged sensors onto their nominal positions is the identity. Gains are "
+    "positions of the unflagged sensors of the helmet (reference channels left out) onto their "
+    "nominal positions is the identity. Gains are "
     "relative to the calibrator's nominal coil moments: the geometric mean of the fitted coil "
     "intensities is 1. Normals point out of the helmet and gains are positive."
 )

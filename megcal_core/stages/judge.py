@@ -34,7 +34,12 @@ class Judgement:
 
 
 def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelmetFrame) -> Judgement:
-    """Chi2 of the final fit, free dipoles against the posed calibrator, the pose's physics, every gate."""
+    """Chi2 of the final fit, free dipoles against the posed calibrator, the pose's physics, every gate.
+
+    Reference channels count in the chi2 and the dipole check like any
+    channel, but not in the flagged fraction, nor in the helmet surface
+    that the calibrator must sit inside and keep clear of.
+    """
     p, M, S = prepared, initialised.amplitudes, prepared.sigma
     cal, nominal, out = p.model, p.nominal, framed.geometry
     fit_mask = fit.in_fit[:, None] & fit.coil_mask[None, :]
