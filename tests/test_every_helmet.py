@@ -110,6 +110,11 @@ def test_every_coil_type_registers_and_simulates(coil_type):
 # CTF275 with its 29 reference channels
 
 
+def _framed(name: str, position, normal, coil_type: int) -> Channel:
+    R = frame_from_normal(np.asarray(normal, float)[None] / np.linalg.norm(normal))[0]
+    return Channel(name=name, position=tuple(position), ex=tuple(R[:, 0]), ey=tuple(R[:, 1]), ez=tuple(R[:, 2]), coil_type=coil_type)
+
+
 def _ctf275_with_references() -> Device:
     """MNE's canonical CTF275 helmet plus 29 references 8-12 cm above its top, as a CTF system carries them.
 
@@ -122,15 +127,10 @@ def _ctf275_with_references() -> Device:
     refs = []
     for t in range(3):
         centre = top + [0.03 * np.cos(2 * np.pi * t / 3), 0.03 * np.sin(2 * np.pi * t / 3), 0.08]
-        for axis, name in zip(np.eye(3), "XYZ"):
-            R = frame_from_normal(axis[None])[0]
-            refs.append(Channel(name=f"BR{t + 1}{name}", position=tuple(centre), ex=tuple(R[:, 0]), ey=tuple(R[:, 1]), ez=tuple(R[:, 2]), coil_type=5002))
+        refs += [_framed(f"BR{t + 1}{name}", centre, axis, 5002) for axis, name in zip(np.eye(3), "XYZ")]
     for j in range(20):
-        angle = 2 * np.pi * j / 20
-        pos = top + [0.06 * np.cos(angle), 0.06 * np.sin(angle), 0.09 + 0.03 * rng.uniform()]
-        normal = np.array([np.cos(angle), np.sin(angle), 1.0 + j % 3]) / np.linalg.norm([np.cos(angle), np.sin(angle), 1.0 + j % 3])
-        R = frame_from_normal(normal[None])[0]
-        refs.append(Channel(name=f"G{j + 1:02d}", position=tuple(pos), ex=tuple(R[:, 0]), ey=tuple(R[:, 1]), ez=tuple(R[:, 2]), coil_type=5003))
+        c, s = np.cos(2 * np.pi * j / 20), np.sin(2 * np.pi * j / 20)
+        refs.append(_framed(f"G{j + 1:02d}", top + [0.06 * c, 0.06 * s, 0.09 + 0.03 * rng.uniform()], [c, s, 1.0 + j % 3], 5003))
     return Device(id="ctf275-refs", name="CTF275 with references", channels=list(helmet) + refs)
 
 
