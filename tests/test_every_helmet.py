@@ -237,3 +237,15 @@ def test_noise_free_vectorview_data_calibrate_to_the_bounds_limit():
     # the bound: the model's own accuracy, far below any noise, leaves errors under 1 um
     assert np.max(err.position) < 1e-6, np.max(err.position)
     assert result.document.passed, [g.message for g in result.document.gates if not g.passed]
+
+
+def test_a_fif_channel_of_an_undefined_coil_type_is_refused_by_name():
+    import mne
+
+    info = mne.create_info(["MEG 001", "MEG 002"], 1000.0, "mag")
+    with info._unlock():
+        for ch in info["chs"]:
+            ch["loc"] = np.r_[0.0, 0.0, 0.1, np.eye(3).ravel()]
+        info["chs"][1]["coil_type"] = 9999
+    with pytest.raises(ValueError, match=r"MEG 002 \(9999\)"):
+        device_from_info(info, "bad")
