@@ -19,7 +19,8 @@ from .prepare import Prepared
 
 FRAME = (
     "Helmet frame of the device, in metres: the rigid motion that best maps the calibrated "
-    "positions of the unflagged sensors onto their nominal positions is the identity. Gains are "
+    "positions of the unflagged sensors of the helmet (reference channels left out) onto their "
+    "nominal positions is the identity. Gains are "
     "relative to the calibrator's nominal coil moments: the geometric mean of the fitted coil "
     "intensities is 1. Normals point out of the helmet and gains are positive."
 )
@@ -75,6 +76,7 @@ def _channel(i: int, name: str, prepared: Prepared, fit: Fit, framed: InHelmetFr
         ex=tuple(sensors.rotations[i, :, 0]),
         ey=tuple(sensors.rotations[i, :, 1]),
         coil_type=prepared.nominal.coil_types[i],
+        reference=bool(prepared.reference[i]),
         gain=float(sensors.gains[i]),
         position_sd=_finite_or_none(fit.position_sd[i]) if calibrated else None,
         normal_sd=_finite_or_none(fit.normal_sd[i]) if calibrated else None,

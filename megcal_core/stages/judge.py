@@ -34,7 +34,12 @@ class Judgement:
 
 
 def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelmetFrame) -> Judgement:
-    """Chi2 of the final fit, free dipoles against the posed calibrator, the pose's physics, every gate."""
+    """Chi2 of the final fit, free dipoles against the posed calibrator, the pose's physics, every gate.
+
+    Reference channels count in the chi2 and the dipole check like any
+    channel, but not in the flagged fraction, nor in the helmet surface
+    that the calibrator must sit inside and keep clear of.
+    """
     p, M, S = prepared, initialised.amplitudes, prepared.sigma
     cal, nominal, out = p.model, p.nominal, framed.geometry
     fit_mask = fit.in_fit[:, None] & fit.coil_mask[None, :]
@@ -50,13 +55,15 @@ def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelm
     dipole_gap = np.linalg.norm(free_centers - out.coil_centers(cal), axis=1)[fit.coil_mask]
     centers = out.coil_centers(cal)
     pose_sd = pose_uncertainty(out, cal, S, fit_mask)
-    flagged = np.array([bool(f) for f in framed.channel_flags])
+    # the gates on the helmet and the calibrator inside it leave the reference channels out
+    helmet = ~p.reference
+    flagged = np.array([bool(f) for f in framed.channel_flags])[helmet]
     doc_gates = gates(
         flagged_fraction=float(flagged.mean()),
         chi2_per_dof=chi2_per_dof,
         max_displacement=float(np.max(displacement[framed.calibrated], initial=0.0)),
-        coils_outside=int(coils_outside_helmet(centers, nominal.positions, nominal.normals).sum()),
-        coil_clearance=coil_clearance(centers, nominal.positions),
+        coils_outside=int(coils_outside_helmet(centers, nominal.positions[helmet], nominal.normals[helmet]).sum()),
+        coil_clearance=coil_clearance(centers, nominal.positions[helmet]),
         pose_sd=pose_sd,
         pose_residual=float(np.sqrt(np.mean(dipole_gap**2))),
         converged=fit.success,
