@@ -243,7 +243,7 @@ def simulate_session(
     if device is None:
         nominal_pos = helmet_positions(n_sensors, helmet_radius)
         nominal_nrm = nominal_pos / np.linalg.norm(nominal_pos, axis=1, keepdims=True)
-        names = tuple(f"MEG{i + 1:04d}" for i in range(n_sensors))
+        names = tuple(f"PMAG{i + 1:03d}" for i in range(n_sensors))  # never a Neuromag name (MEG 0113, MEG0113)
         device = Device(
             id=f"sim-{n_sensors}",
             name=f"simulated {n_sensors}-channel helmet",

@@ -46,9 +46,9 @@ def test_missing_channels_and_bad_files_are_named(sim, tmp_path):
     data = sim.recording(0)
     keep = [c.name for c in sim.device.channels][2:]
     mne.io.RawArray(data[2:], mne.create_info(keep, SFREQ, "mag"), verbose="error").save(tmp_path / "s_raw.fif", verbose="error")
-    with pytest.raises(MissingChannelsError, match="MEG0001, MEG0002") as info:
+    with pytest.raises(MissingChannelsError, match="PMAG001, PMAG002") as info:
         open_fif_recording(tmp_path / "s_raw.fif", sim.device)
-    assert info.value.missing == ["MEG0001", "MEG0002"]
+    assert info.value.missing == ["PMAG001", "PMAG002"]
     with pytest.raises(SessionError, match="sampled at 1000.0 Hz; the session's sfreq is 500.0"):
         open_fif_recording(tmp_path / "s_raw.fif", sim.device.model_copy(update={"channels": sim.device.channels[2:]}), sfreq=500.0)
     (tmp_path / "z_raw.fif").write_bytes(gzip.compress((tmp_path / "s_raw.fif").read_bytes()))

@@ -138,11 +138,11 @@ def test_missing_channels_are_listed_in_a_422(session_dir, tech, tmp_path):
     device = Device.model_validate_json((directory / "device.json").read_bytes())
     sid = register(tech, directory)
     data = np.load(coil_paths(directory)[0])
-    keep = [c.name for c in device.channels if c.name not in ("MEG0003", "MEG0017")]
+    keep = [c.name for c in device.channels if c.name not in ("PMAG003", "PMAG017")]
     idx = [i for i, c in enumerate(device.channels) if c.name in keep]
     path = _save(tmp_path / "short_raw.fif", data[idx], mne.create_info(keep, SFREQ, "mag"), "single")
-    body = assert_problem(upload(tech, sid, 0, path.read_bytes()), 422, "MEG0003", "MEG0017", "lacks 2")
-    assert body["missing"] == ["MEG0003", "MEG0017"]
+    body = assert_problem(upload(tech, sid, 0, path.read_bytes()), 422, "PMAG003", "PMAG017", "lacks 2")
+    assert body["missing"] == ["PMAG003", "PMAG017"]
     # the sampling frequency must be the session's
     wrong = _save(tmp_path / "fast_raw.fif", data, mne.create_info([c.name for c in device.channels], 2000.0, "mag"), "single")
     assert_problem(upload(tech, sid, 0, wrong.read_bytes()), 422, "2000.0 Hz", "session's sfreq is 1000.0")
