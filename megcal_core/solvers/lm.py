@@ -33,6 +33,7 @@ from functools import partial
 import numpy as np
 
 from .._validate import _check_option
+from ..forward import CoilFields
 from ..frames import rotation_between, rotvec_to_matrix
 from ..initial import sensor_starts
 from ..model import CalibratorModel, Geometry, predict
@@ -110,14 +111,19 @@ def _robust_weights(e, loss, f_scale):
     return 1.0 / (1.0 + a**2)  # cauchy
 
 
-def _robust_cost(e, loss, f_scale):
+def _robust_cost_rows(e, loss, f_scale):
+    """Each sensor's robust cost: the sum over its row of whitened residuals."""
     if loss == "linear":
-        return float(np.sum(e**2))
+        return np.sum(e**2, axis=-1)
     a2 = (e / f_scale) ** 2
     if loss == "huber":
         a = np.sqrt(a2)
-        return float(f_scale**2 * np.sum(np.where(a <= 1, a2, 2 * a - 1)))
-    return float(f_scale**2 * np.sum(np.log1p(a2)))
+        return f_scale**2 * np.sum(np.where(a <= 1, a2, 2 * a - 1), axis=-1)
+    return f_scale**2 * np.sum(np.log1p(a2), axis=-1)
+
+
+def _robust_cost(e, loss, f_scale):
+    return float(np.sum(_robust_cost_rows(e, loss, f_scale)))
 
 
 LOSSES = ("linear", "huber", "cauchy")
@@ -228,6 +234,7 @@ def solve_lm(
     max_iterations: int = 100,
     xtol: float = 1e-10,
     ftol: float = 1e-12,
+    stol: float = 1e-3,
     max_translation: float = 5e-3,
     max_rotation: float = 0.1,
 ) -> LMResult:
@@ -257,6 +264,12 @@ def solve_lm(
         Stop when no sensor moves more than this (m) in a step.
     ftol : float
         Stop when the relative cost decrease falls below this.
+    stol : float
+        Stop when no sensor moves by more than this many of its standard
+        deviations in a step (the step's length in the metric of the sensor's
+        Fisher information). Robust reweighting of channels the model cannot
+        explain converges only linearly, by ever smaller steps that change
+        nothing the data can tell; this ends that crawl.
     max_translation, max_rotation : float
         Largest position (m) and rotation (rad) change of one sensor in one
         step; bounds the step where the model is far from linear.
@@ -280,6 +293,15 @@ def solve_lm(
         e = (M - fields.value) * inv_sigma
         return fields, e
 
+    limits = (max_translation, max_rotation)
+    if basis.shape[1] == 0:  # nothing shared: every sensor is its own problem
+        geometry, fields, e, stop = _solve_separately(
+            M, inv_sigma, calibrator, init, sensor_mask, twist, (loss, f_scale), limits, (xtol, ftol, stol), max_iterations
+        )
+        return _lm_result(
+            geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale,
+            (sensor_mask, coil_mask, fit_intensities), stop,
+        )
     geometry = init
     fields, e = evaluate(geometry, True)
     nfev = 1
@@ -293,7 +315,7 @@ def solve_lm(
         J = _jacobian_columns(fields, twist)
         U, W, V, g_s, g_z = _normal_blocks(J, fields.value, M - fields.value, sw, basis)
         U = _regularise(U, sensor_mask, twist)
-        step_of = partial(_step, geometry, (U, W, V, g_s, g_z), basis, sensor_mask, (max_translation, max_rotation))
+        step_of = partial(_step, geometry, (U, W, V, g_s, g_z), basis, sensor_mask, limits)
         while True:  # raise the damping until a step decreases the cost, or give up
             ds, trial = step_of(lam)
             trial_fields, trial_e = evaluate(trial, True)
@@ -312,6 +334,9 @@ def solve_lm(
         if step < xtol:
             status, message = FitStatus.STEP, "converged: sensor steps below xtol"
             break
+        if np.max(_step_in_sd(ds, U), initial=0.0) < stol:
+            status, message = FitStatus.STEP, "converged: sensor steps below stol standard deviations"
+            break
         if cost - trial_cost <= ftol * cost:
             status, message = FitStatus.COST, "converged: relative cost decrease below ftol"
             break
@@ -322,11 +347,94 @@ def solve_lm(
     )
 
 
+def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, twist, robust, limits, tolerances, max_iterations):
+    """Levenberg-Marquardt for sensors that share no parameter, each with its own damping.
+
+    With the intensities held, a sensor's residuals depend on its own
+    parameters alone, so each sensor accepts or rejects its own step and
+    keeps its own damping: a few sensors far from their minimum (a nonlinear
+    start) no longer keep the damping high, and the step short, for all the
+    others. A sensor that has converged is no longer evaluated.
+
+    Returns the geometry, the model with its Jacobian and the whitened
+    residuals there (every sensor), and ``(nit, nfev, status, message)``.
+    """
+    loss, f_scale = robust
+    xtol, ftol, stol = tolerances
+    geometry, N = init, len(init.sensors)
+    fields, e = _evaluate_rows(geometry, calibrator, M, inv_sigma)
+    lam, active, stalled = np.full(N, 1e-3), sensor_mask.copy(), np.zeros(N, bool)
+    nit, nfev = 0, 1
+    for _ in range(max_iterations):
+        if not active.any():
+            break
+        sub = active
+        J = _jacobian_columns(_rows(fields, sub), twist[sub])
+        sw = _robust_weights(e[sub], loss, f_scale) * inv_sigma[sub] ** 2
+        Jw = J * sw[..., None]
+        U = _regularise(Jw.transpose(0, 2, 1) @ J, np.ones(sub.sum(), bool), twist[sub])
+        Ul = U + lam[sub, None, None] * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
+        g = np.sum(Jw * (M[sub] - fields.value[sub])[..., None], axis=1)
+        ds = _limit_step(np.linalg.solve(Ul, g[..., None])[..., 0], *limits)
+        trial = geometry.sensors.subset(sub)
+        trial = trial.replace(
+            positions=trial.positions + ds[:, :3],
+            rotations=trial.rotations @ rotvec_to_matrix(ds[:, 3:6]),
+            gains=trial.gains * np.exp(ds[:, 6]),
+        )
+        trial_fields, trial_e = _evaluate_rows(replace(geometry, sensors=trial), calibrator, M[sub], inv_sigma[sub])
+        nfev += 1
+        cost, trial_cost = _robust_cost_rows(e[sub], loss, f_scale), _robust_cost_rows(trial_e, loss, f_scale)
+        better = trial_cost <= cost
+        idx = np.flatnonzero(sub)
+        geometry, fields, e = _accept_rows(geometry, fields, e, idx[better], trial, trial_fields, trial_e, better)
+        nit += int(better.any())
+        lam[idx] = np.where(better, np.maximum(lam[idx] / 3.0, 1e-12), lam[idx] * 4.0)
+        small = (np.linalg.norm(ds[:, :3], axis=1) < xtol) | (cost - trial_cost <= ftol * cost) | (_step_in_sd(ds, U) < stol)
+        stalled[idx] = ~better & (lam[idx] > 1e12)
+        active[idx] = ~((better & small) | stalled[idx])
+    if active.any():
+        return geometry, fields, e, (nit, nfev, FitStatus.ITERATION_LIMIT, f"iteration limit ({max_iterations}) reached")
+    if stalled.any():
+        return geometry, fields, e, (nit, nfev, FitStatus.STALLED, f"{int(stalled.sum())} sensors: no step decreases the cost")
+    return geometry, fields, e, (nit, nfev, FitStatus.STEP, "converged: every sensor's step or cost decrease below tolerance")
+
+
+def _step_in_sd(ds, U):
+    """Each sensor's step in units of its standard deviation: ``sqrt(ds^T U ds)`` with ``U`` its Fisher block."""
+    return np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", ds, U, ds), 0.0))
+
+
+def _evaluate_rows(geometry, calibrator, M, inv_sigma):
+    """The model with its Jacobian and the whitened residuals of ``geometry``'s sensors."""
+    fields = predict(geometry, calibrator, jacobian=True)
+    return fields, (M - fields.value) * inv_sigma
+
+
+def _rows(fields, rows):
+    return CoilFields(fields.value[rows], fields.d_position[rows], fields.d_rotation[rows])
+
+
+def _accept_rows(geometry, fields, e, idx, trial, trial_fields, trial_e, better):
+    """``geometry``, ``fields`` and ``e`` with the rows ``idx`` taken from the trial's rows ``better``."""
+    sensors = geometry.sensors
+    positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
+    positions[idx], rotations[idx], gains[idx] = trial.positions[better], trial.rotations[better], trial.gains[better]
+    value, d_position, d_rotation, e = fields.value.copy(), fields.d_position.copy(), fields.d_rotation.copy(), e.copy()
+    value[idx], d_position[idx], d_rotation[idx] = (
+        trial_fields.value[better], trial_fields.d_position[better], trial_fields.d_rotation[better]
+    )
+    e[idx] = trial_e[better]
+    sensors = sensors.replace(positions=positions, rotations=rotations, gains=gains)
+    return replace(geometry, sensors=sensors), CoilFields(value, d_position, d_rotation), e
+
+
 def _step(geometry, blocks, basis, sensor_mask, limits, lam):
     """The Levenberg-Marquardt step at damping ``lam``: the tangent step and the geometry it leads to."""
     U, W, V, g_s, g_z = blocks
-    Ul = U + lam * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
-    Vl = V + lam * np.diag(np.diag(V))
+    lam_s, lam_z = np.broadcast_to(lam, len(U)), np.max(lam)  # per-sensor damping, or one for all
+    Ul = U + lam_s[:, None, None] * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
+    Vl = V + lam_z * np.diag(np.diag(V))
     ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
     ds = _limit_step(ds, *limits)
     return ds, _apply_step(geometry, ds, dz, basis, sensor_mask)
@@ -502,6 +610,8 @@ def fit_lm(problem: Problem) -> Fit:
     starts = _nominal_twist(starts, nominal, ~nominal.twist)
     first_guess = replace(p.start, sensors=starts.where(channel_mask, nominal))
     solve = partial(solve_lm, M, S, cal, twist=nominal.twist, loss=p.loss)
+    first_guess, twist = _refine_alone(problem, first_guess, coil_mask)
+    solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
     result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
     bad_coils = misfit_coils(result.residual, channel_mask, coil_mask, limits)
     if bad_coils:  # leave them out and fit again, once
@@ -523,6 +633,31 @@ def fit_lm(problem: Problem) -> Fit:
         in_fit[list(misfit)] = False
         result = solve(result.geometry, sensor_mask=in_fit, coil_mask=coil_mask)
     return _as_fit(result, cal, in_fit, coil_mask, misfit, bad_coils)
+
+
+def _refine_alone(problem: Problem, start: Geometry, coil_mask):
+    """Each sensor fitted alone at the start's intensities, then with the twists its data see.
+
+    Alone, each sensor has its own damping, so a far start comes home in a
+    few steps; near home the Fisher information says which twists the data
+    determine, and those sensors are refitted with the twist free. The joint
+    fit then starts near its minimum with every channel explained: a channel
+    held at a twist its data contradict would make the joint fit crawl by
+    robust reweighting towards a minimum that explains nothing.
+
+    Returns the refined geometry and the twists to fit.
+    """
+    p = problem
+    nominal, mask = p.start.sensors, p.channel_mask
+    solve = partial(solve_lm, p.amplitudes, p.sigma, p.calibrator, loss=p.loss, sensor_mask=mask, coil_mask=coil_mask)
+    # near home is enough here: a channel held at a twist its data see only crawls on
+    alone = solve(start, twist=nominal.twist, fit_intensities=False, max_iterations=30)
+    twist, _ = observable_twist(
+        alone.geometry, p.calibrator, p.sigma, sensor_mask=mask, coil_mask=coil_mask, max_sd=p.limits.max_twist_sd
+    )
+    if np.any(twist != alone.twist):
+        alone = solve(alone.geometry, twist=twist, fit_intensities=False)
+    return alone.geometry, twist
 
 
 def _nominal_twist(sensors, nominal, mask):
