@@ -7,14 +7,18 @@ For each helmet size and noise level (multiples of 5 fT/sqrt(Hz) at 1 kHz over
 so that the machine's load falls on both alike. Times are the best of
 ``--repeat`` runs of :func:`megcal_core.calibrate.calibrate_amplitudes`
 (initialisation, solve and gates). Errors are after the paper's
-roto-translation. A last section runs the hostile session of issue 4 from
-raw recordings through :func:`megcal_core.calibrate.calibrate`.
+roto-translation. A section runs the hostile session of issue 4 from
+raw recordings through :func:`megcal_core.calibrate.calibrate`; the last one
+a 306-channel Vectorview with the calibrator at the head position (issue 11's
+disorder), the scenario of ``tests/test_head_position_vectorview.py``.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -83,6 +87,26 @@ def bench_hostile(n_sensors=306, seed=3):
     print(f"  gates passed: {doc.passed}")
 
 
+def bench_head_position(repeat, seed=0):
+    # the scenario lives beside its test, so that bench and test fit the same session
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_head_position_vectorview import head_position_vectorview
+
+    device, calibrator, truth, M, S = head_position_vectorview(seed)
+    seconds, result = _timed(lambda: calibrate_amplitudes(device, calibrator, M, S), repeat)
+    crb = cramer_rao(truth, CalibratorModel.from_contract(calibrator), S)
+    err = sensor_errors(result.fitted, truth)
+    doc = result.document
+    kinds = np.array(truth.sensors.kinds)
+    print("306-channel Vectorview, calibrator at the head origin (0, 0, 40) mm: +-5 mm, frames <= 4 deg, gains +-3 %")
+    print(f"  lm {seconds * 1e3:9.1f} ms (best of {repeat}); final fit {doc.fit.status} after {doc.fit.iterations} iterations")
+    for kind in ("magnetometer", "planar_gradiometer"):
+        mine = kinds == kind
+        rms = float(np.sqrt(np.mean(err.position[mine] ** 2)))
+        print(f"  {kind:18s} position RMS {rms * 1e6:7.2f} um   RMS/CRB {rms / crb.rms_position(mine):5.2f}")
+    print(f"  gates passed: {doc.passed}   flagged channels: {[i for i, c in enumerate(doc.channels) if c.flags]}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sensors", type=int, nargs="+", default=[160, 306])
@@ -94,6 +118,7 @@ def main(argv=None):
         bench_clean(n, args.noise, args.repeat)
     if not args.no_hostile:
         bench_hostile()
+    bench_head_position(args.repeat)
 
 
 if __name__ == "__main__":

@@ -645,6 +645,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     held at a twist its data contradict would make the joint fit crawl by
     robust reweighting towards a minimum that explains nothing.
 
+    Channels still unexplained get a second start (:func:`_restart_misfits`).
     Returns the refined geometry and the twists to fit.
     """
     p = problem
@@ -655,9 +656,12 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     twist, _ = observable_twist(
         alone.geometry, p.calibrator, p.sigma, sensor_mask=mask, coil_mask=coil_mask, max_sd=p.limits.max_twist_sd
     )
+    solve = partial(solve, twist=twist, fit_intensities=False)
     if np.any(twist != alone.twist):
-        alone = solve(alone.geometry, twist=twist, fit_intensities=False)
-    return alone.geometry, twist
+        alone = solve(alone.geometry)
+    # a start in another basin (the scan judges extended coils as points) gets its second start here,
+    # where a fit costs one sensor, rather than after a joint fit that it holds back
+    return _restart_misfits(problem, alone, solve, coil_mask).geometry, twist
 
 
 def _nominal_twist(sensors, nominal, mask):
