@@ -29,6 +29,7 @@ from .model import CalibratorModel, Pose
 from .sensors import SensorArray
 
 GRID_SPACING = 0.02  # m
+CANDIDATES_PER_CHUNK = 256  # sensor-candidate pairs scanned at once
 
 
 @dataclass(frozen=True)
@@ -223,10 +224,14 @@ def sensor_starts(
         sub = sensors.subset(point)
         x, R, g = _point_starts(sub, M[point], w[point], centers, moments, offsets, n_coils)
         positions[point], rotations[point], gains[point] = x, R, g
-    if (~point).any():
-        sub = sensors.subset(~point)
-        x, R, g = _frame_starts(sub, M[~point], w[~point], centers, moments, offsets)
-        positions[~point], rotations[~point], gains[~point] = x, R, g
+    # frame sensors in chunks: the candidates' fields and derivatives of all of them at once
+    # outgrow the cache and cost several times more per candidate
+    chunk = max(1, CANDIDATES_PER_CHUNK // len(offsets))
+    frame = np.flatnonzero(~point)
+    for rows in np.array_split(frame, -(-len(frame) // chunk)) if len(frame) else []:
+        sub = sensors.subset(np.isin(np.arange(len(sensors)), rows))
+        x, R, g = _frame_starts(sub, M[rows], w[rows], centers, moments, offsets)
+        positions[rows], rotations[rows], gains[rows] = x, R, g
     return sensors.replace(positions=positions, rotations=rotations, gains=gains)
 
 

@@ -652,7 +652,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     nominal, mask = p.start.sensors, p.channel_mask
     solve = partial(solve_lm, p.amplitudes, p.sigma, p.calibrator, loss=p.loss, sensor_mask=mask, coil_mask=coil_mask)
     # near home is enough here: a channel held at a twist its data see only crawls on
-    alone = solve(start, twist=nominal.twist, fit_intensities=False, max_iterations=30)
+    alone = solve(start, twist=nominal.twist, fit_intensities=False, max_iterations=10)
     twist, _ = observable_twist(
         alone.geometry, p.calibrator, p.sigma, sensor_mask=mask, coil_mask=coil_mask, max_sd=p.limits.max_twist_sd
     )
