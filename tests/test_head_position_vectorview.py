@@ -54,7 +54,7 @@ def test_head_position_vectorview_converges_in_few_iterations_at_the_cramer_rao_
 
     def counted(*args, **kwargs):
         result = solve_lm(*args, **kwargs)
-        solves.append((kwargs.get("fit_intensities", True), result.nit, result.status))
+        solves.append((kwargs.get("fit_intensities", True), result.nit, result.nfev, result.status))
         return result
 
     solve_lm = lm.solve_lm
@@ -63,12 +63,13 @@ def test_head_position_vectorview_converges_in_few_iterations_at_the_cramer_rao_
     doc = result.document
     assert doc.passed, [g.message for g in doc.gates if not g.passed]
     assert not [i for i, c in enumerate(doc.channels) if c.flags]
-    joint = [(nit, status) for shared, nit, status in solves if shared]
+    joint = [(nit, nfev, status) for shared, nit, nfev, status in solves if shared]
     # before the per-sensor refine the first joint fit hit its 100-step limit; from a refined
     # start each joint fit converges in under 20 steps (17 and 8 measured), 25 leaves margin
-    assert joint and all(status.success and nit <= 25 for nit, status in joint), solves
-    # the whole fit, alone and joint passes together, within 100 accepted steps (55 measured)
-    assert sum(nit for _, nit, _ in solves) <= 100, solves
+    assert joint and all(status.success and nit <= 25 for nit, _, status in joint), solves
+    # a joint evaluation models every channel; the per-sensor passes only those still moving.
+    # 28 joint evaluations measured (100+ before)
+    assert sum(nfev for _, nfev, _ in joint) <= 40, solves
     crb = cramer_rao(truth, CalibratorModel.from_contract(calibrator), S)
     err = sensor_errors(result.fitted, truth)
     kinds = np.array(truth.sensors.kinds)

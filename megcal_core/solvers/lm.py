@@ -12,6 +12,8 @@ and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
 shaped: one small block per sensor and one dense block for the intensities.
 Each step eliminates the sensor blocks (Schur complement) and solves only the
 intensity system, so a step costs O(n_sensors) rather than O(n_sensors^3).
+With the intensities held the sensors share nothing, and each one takes or
+refuses its own step with its own damping (:func:`_solve_separately`).
 
 Gauge. Readings are unchanged by a rigid motion of sensors and calibrator
 together, and by scaling every gain by ``s`` and every intensity by ``1/s``.
@@ -288,11 +290,6 @@ def solve_lm(
     twist = init.sensors.twist if twist is None else np.asarray(twist, bool)
     basis = _intensity_basis(coil_mask, fit_intensities)
 
-    def evaluate(geometry, jacobian):
-        fields = predict(geometry, calibrator, jacobian=jacobian)
-        e = (M - fields.value) * inv_sigma
-        return fields, e
-
     limits = (max_translation, max_rotation)
     if basis.shape[1] == 0:  # nothing shared: every sensor is its own problem
         geometry, fields, e, stop = _solve_separately(
@@ -303,7 +300,7 @@ def solve_lm(
             (sensor_mask, coil_mask, fit_intensities), stop,
         )
     geometry = init
-    fields, e = evaluate(geometry, True)
+    fields, e = _evaluate_rows(geometry, calibrator, M, inv_sigma)
     nfev = 1
     lam = 1e-3
     nit = 0
@@ -318,7 +315,7 @@ def solve_lm(
         step_of = partial(_step, geometry, (U, W, V, g_s, g_z), basis, sensor_mask, limits)
         while True:  # raise the damping until a step decreases the cost, or give up
             ds, trial = step_of(lam)
-            trial_fields, trial_e = evaluate(trial, True)
+            trial_fields, trial_e = _evaluate_rows(trial, calibrator, M, inv_sigma)
             nfev += 1
             trial_cost = _robust_cost(trial_e, loss, f_scale)
             if trial_cost <= cost or lam > 1e12:
@@ -331,11 +328,8 @@ def solve_lm(
         nit += 1
         lam = max(lam / 3.0, 1e-12)
         step = float(np.max(np.linalg.norm(ds[:, :3], axis=1), initial=0.0))
-        if step < xtol:
-            status, message = FitStatus.STEP, "converged: sensor steps below xtol"
-            break
-        if np.max(_step_in_sd(ds, U), initial=0.0) < stol:
-            status, message = FitStatus.STEP, "converged: sensor steps below stol standard deviations"
+        if step < xtol or np.max(_step_in_sd(ds, U), initial=0.0) < stol:
+            status, message = FitStatus.STEP, "converged: sensor steps below xtol, or below stol standard deviations"
             break
         if cost - trial_cost <= ftol * cost:
             status, message = FitStatus.COST, "converged: relative cost decrease below ftol"
@@ -368,7 +362,7 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, twist, robust
     for _ in range(max_iterations):
         if not active.any():
             break
-        sub = active
+        sub = active.copy()  # the sensors still moving; ``active`` is updated below
         J = _jacobian_columns(_rows(fields, sub), twist[sub])
         sw = _robust_weights(e[sub], loss, f_scale) * inv_sigma[sub] ** 2
         Jw = J * sw[..., None]
@@ -432,9 +426,8 @@ def _accept_rows(geometry, fields, e, idx, trial, trial_fields, trial_e, better)
 def _step(geometry, blocks, basis, sensor_mask, limits, lam):
     """The Levenberg-Marquardt step at damping ``lam``: the tangent step and the geometry it leads to."""
     U, W, V, g_s, g_z = blocks
-    lam_s, lam_z = np.broadcast_to(lam, len(U)), np.max(lam)  # per-sensor damping, or one for all
-    Ul = U + lam_s[:, None, None] * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
-    Vl = V + lam_z * np.diag(np.diag(V))
+    Ul = U + lam * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
+    Vl = V + lam * np.diag(np.diag(V))
     ds, dz = _schur_solve(Ul, W, Vl, g_s, g_z)
     ds = _limit_step(ds, *limits)
     return ds, _apply_step(geometry, ds, dz, basis, sensor_mask)
@@ -585,13 +578,16 @@ def fit_lm(problem: Problem) -> Fit:
     """The joint fit as a :class:`~.fit.Solver`: starts, misfits, restarts, and the twists the data see.
 
     1. each sensor starts at the best candidate of a scan around its nominal
-       geometry (:func:`megcal_core.initial.sensor_starts`);
-    2. a first joint fit frees the twists of the shapes built to see them
-       (planar gradiometers); coils whose outliers spread over many channels
-       are left out and the fit is done again, once; channels the fit cannot
-       explain get a second start (:func:`_restart_misfits`);
-    3. at that solution the Fisher information decides, channel by channel,
-       which twists the data determine (:func:`observable_twist`, limit
+       geometry (:func:`megcal_core.initial.sensor_starts`), and is fitted
+       alone at the start's intensities, with its own damping; there the
+       Fisher information frees the twists the data see, and channels still
+       unexplained get a second start (:func:`_refine_alone`);
+    2. a first joint fit with those twists free; coils whose outliers
+       spread over many channels are left out and the fit is done again,
+       once; channels the fit cannot explain get a second start
+       (:func:`_restart_misfits`);
+    3. at the joint solution the Fisher information decides again which
+       twists the data determine (:func:`observable_twist`, limit
        ``problem.limits.max_twist_sd``); if that differs, the fit goes on from
        there with those twists free and the others nominal. Freeing a twist
        only near the solution keeps a weakly coupled angle from absorbing the
@@ -650,7 +646,9 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     """
     p = problem
     nominal, mask = p.start.sensors, p.channel_mask
-    solve = partial(solve_lm, p.amplitudes, p.sigma, p.calibrator, loss=p.loss, sensor_mask=mask, coil_mask=coil_mask)
+    # least squares, not the robust loss: at the start's pose and intensities every residual may lie
+    # far out in the robust loss's linear part, whose reweighting stalls; the joint fit is robust
+    solve = partial(solve_lm, p.amplitudes, p.sigma, p.calibrator, sensor_mask=mask, coil_mask=coil_mask)
     # near home is enough here: a channel held at a twist its data see only crawls on
     alone = solve(start, twist=nominal.twist, fit_intensities=False, max_iterations=10)
     twist, _ = observable_twist(
@@ -659,9 +657,16 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     solve = partial(solve, twist=twist, fit_intensities=False)
     if np.any(twist != alone.twist):
         alone = solve(alone.geometry)
+    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist), p.limits)
+    if len(misfit) > mask.sum() / 3:  # misfits at most channels accuse the start's pose and intensities
+        return alone.geometry, twist
     # a start in another basin (the scan judges extended coils as points) gets its second start here,
-    # where a fit costs one sensor, rather than after a joint fit that it holds back
-    return _restart_misfits(problem, alone, solve, coil_mask).geometry, twist
+    # where a fit costs one sensor, rather than after a joint fit that it holds back; by least squares
+    # (which the start's systematic error cannot stall), then robustly (a channel far from home may
+    # have coils it cannot explain yet); each second start is kept only where it fits better
+    for loss in dict.fromkeys(("linear", p.loss)):
+        alone = _restart_misfits(problem, alone, partial(solve, loss=loss), coil_mask)
+    return alone.geometry, twist
 
 
 def _nominal_twist(sensors, nominal, mask):
