@@ -132,7 +132,8 @@ def calibrate(
         raise SessionError(f"{len(recordings)} recordings for a calibrator of {n_coils} coils")
     report("lock-in", 0.0)
     measured = lock_in_session(
-        session, recordings, n_channels=len(device.channels), progress=lambda f: report("lock-in", f)
+        session, recordings, n_channels=len(device.channels), channel_names=[c.name for c in device.channels],
+        progress=lambda f: report("lock-in", f),
     )
     flags = channel_flags(measured.lockins, [c.position for c in device.channels], options.limits)
     prepared = prepare(

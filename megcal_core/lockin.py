@@ -271,36 +271,92 @@ def _segment_kernels(design: _Design):
     return np.stack(kernels, axis=1), np.stack(design_sums)
 
 
+@functools.lru_cache(maxsize=8)
+def _mixings(design: _Design) -> tuple:
+    """The mixing matrix of every chunk, computed once per design (the data never enter)."""
+    return tuple(design.mixing(start) for start in range(0, design.n_times, design.chunk))
+
+
+@functools.lru_cache(maxsize=8)
+def _design_gram(design: _Design, dtype) -> np.ndarray:
+    """``X'X`` of the whole recording (float64) as the data's dtype rounds the base chunk."""
+    base, G = design.base(dtype), _gram(design, dtype)
+    XtX = np.zeros((design.n_columns, design.n_columns))
+    for start, M in zip(range(0, design.n_times, design.chunk), _mixings(design)):
+        b = base[: design.n_times - start].astype(np.float64)  # the last chunk may be short
+        XtX += M.T @ (G if b.shape[0] == design.chunk else b.T @ b) @ M
+    XtX.flags.writeable = False
+    return XtX
+
+
+@functools.lru_cache(maxsize=8)
+def _design_segments(design: _Design):
+    """The design's segment sums ``S``, (n_drives + 1, n_segments, n_columns) complex, and the
+    same as stacked real and imaginary parts (2, ...), for real products."""
+    _, seg_sums = _segment_kernels(design)
+    L, n = design.segment, design.n_times
+    freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+    S = np.zeros((len(freqs), n // L, design.n_columns), complex)
+    for start, M in zip(range(0, n, design.chunk), _mixings(design)):
+        k, s0 = min(design.chunk, n - start) // L, start // L
+        S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
+    parts = np.stack([S.real, S.imag])
+    for a in (S, parts):
+        a.flags.writeable = False
+    return S, parts
+
+
 def _accumulate(data, design: _Design) -> _Stats:
     """One pass: normal equations, segment sums, range. Linear in the data but for the range."""
     n_ch, n = data.shape
-    dtype = np.float32 if data.dtype == np.float32 else np.float64
-    base, G = design.base(dtype), _gram(design, np.dtype(dtype))
-    kern, seg_sums = _segment_kernels(design)
-    kern_real = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
+    dtype = np.dtype(np.float32 if data.dtype == np.float32 else np.float64)
+    base = design.base(dtype)
+    mixings, XtX, (S, _) = _mixings(design), _design_gram(design, dtype), _design_segments(design)
+    kern, _ = _segment_kernels(design)
+    kern_real = _real_kernels(design, dtype)
     L, nk, nc = design.segment, kern.shape[1], design.n_columns
-    XtX, XtY = np.zeros((nc, nc)), np.zeros((nc, n_ch))
-    Z, S = np.zeros((nk, n // L, n_ch), complex), np.zeros((nk, n // L, nc), complex)
+    XtY = np.zeros((nc, n_ch))
+    Z = np.zeros((nk, n // L, n_ch), complex)
     lo, hi = np.full(n_ch, np.inf), np.full(n_ch, -np.inf)
     freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
-    for start in range(0, n, design.chunk):
+    for start, M in zip(range(0, n, design.chunk), mixings):
         stop = min(start + design.chunk, n)
         y = np.asarray(data[:, start:stop], dtype=dtype)
         lo, hi = np.minimum(lo, y.min(axis=1)), np.maximum(hi, y.max(axis=1))
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
-            raise ValueError(f"non-finite samples in channel(s) {bad[:10].tolist()} near sample {start}")
-        m, M = stop - start, design.mixing(start)
-        Gm = G if m == design.chunk else base[:m].astype(np.float64).T @ base[:m].astype(np.float64)
-        XtX += M.T @ Gm @ M
-        XtY += M.T @ (y @ base[:m]).astype(np.float64).T
-        k, s0 = m // L, start // L
+            _raise_non_finite(y, start)
+        XtY += M.T @ (y @ base[: stop - start]).astype(np.float64).T
+        k, s0 = (stop - start) // L, start // L
         if k:
             part = (y[:, : k * L].reshape(n_ch * k, L) @ kern_real).reshape(n_ch, k, 2, nk).astype(np.float64)
             rot = np.exp(-2j * np.pi * freqs[:, None] * (start + np.arange(k) * L) / design.sfreq)  # (nk, k)
             Z[:, s0 : s0 + k] = rot[..., None] * (part[:, :, 0] + 1j * part[:, :, 1]).transpose(2, 1, 0)
-            S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
     return _Stats(design, XtX, XtY, Z, S, lo, hi)
+
+
+@functools.lru_cache(maxsize=8)
+def _real_kernels(design: _Design, dtype) -> np.ndarray:
+    """The segment kernels' real parts, then their imaginary parts, in the data's dtype: (L, 2 (n_drives + 1))."""
+    kern, _ = _segment_kernels(design)
+    out = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
+    out.flags.writeable = False
+    return out
+
+
+class NonFiniteSample(ValueError):
+    """A recording holds a NaN or an infinity; ``channel`` and ``sample`` say where first."""
+
+    def __init__(self, channel: int, sample: int):
+        super().__init__(f"non-finite sample in channel index {channel} at sample {sample}")
+        self.channel, self.sample = channel, sample
+
+
+def _raise_non_finite(y: np.ndarray, start: int):
+    """Raise for the first non-finite sample of the chunk ``y`` starting at sample ``start``: the
+    earliest in time, the lowest channel among those."""
+    bad = ~np.isfinite(y)
+    sample = int(np.flatnonzero(bad.any(axis=0))[0])
+    raise NonFiniteSample(int(np.flatnonzero(bad[:, sample])[0]), start + sample)
 
 
 # --------------------------------------------------------------------------
@@ -351,10 +407,14 @@ def _weights(stats: _Stats, coef) -> np.ndarray:
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
     """The relative drive clock offset that explains most of every recording, and its sd."""
 
-    Qs = [(s.XtY * w) @ s.XtY.T for s, w in zip(all_stats, weights)]
+    # the explained energy is linear in Q: recordings of one design (one cached X'X) share one term
+    groups: dict[int, list] = {}
+    for s, w in zip(all_stats, weights):
+        group = groups.setdefault(id(s.XtX), [s, 0.0])
+        group[1] = group[1] + (s.XtY * w) @ s.XtY.T
 
     def loss(e):
-        return -sum(_explained(s, Q, e) for s, Q in zip(all_stats, Qs))
+        return -sum(_explained(s, Q, e) for s, Q in groups.values())
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
     h = 1e-6
@@ -365,14 +425,24 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
 
 def _residual_segments(stats: _Stats, coef: np.ndarray, d: int) -> np.ndarray:
     """(n_segments, n_channels): the residual's segment sums against kernel ``d`` (the last is the plain sum)."""
-    return stats.Z[d] - stats.S[d] @ coef
+    _, S_parts = _design_segments(stats.design)
+    fitted = S_parts[0, d] @ coef + 1j * (S_parts[1, d] @ coef)  # real GEMMs: a quarter of a complex one
+    return stats.Z[d] - fitted
 
 
-def _residual_spectrum(stats: _Stats, coef, d: int, pad: int = 1):
-    """Offsets ``nu`` (Hz) from drive ``d`` and the residual's complex spectrum there, (n_channels, n_nu)."""
-    r = np.ascontiguousarray(_residual_segments(stats, coef, d).T)
-    n_fft = scipy.fft.next_fast_len(pad * r.shape[1])  # a length of small primes: segment counts need not be
-    return np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq), np.fft.fft(r, n=n_fft, axis=1)
+def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
+    """The residual's complex spectrum about drive ``d`` at the offsets ``nu`` (Hz) that ``keep`` selects.
+
+    The grid is the FFT's of the segment sums; only the few bins wanted are
+    computed, as one product with their DFT kernel. Returns ``nu`` kept and
+    the spectrum there, (n_channels, n_nu).
+    """
+    r = _residual_segments(stats, coef, d)
+    n_fft = scipy.fft.next_fast_len(r.shape[0])  # a length of small primes: segment counts need not be
+    nu = np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq)
+    bins = np.flatnonzero(keep(nu))
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft)
+    return nu[bins], r.T @ kernel
 
 
 def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None) -> np.ndarray:
@@ -384,15 +454,19 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
     """
     n_used = stats.Z.shape[1] * stats.design.segment
     gap = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used
-    nu, R = _residual_spectrum(stats, coef, d)
     half_width = _noise_band(stats.design.duration) if half_width is None else half_width
-    keep = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
     f0 = stats.design.drives[d].frequency
-    for f in lines:
-        keep &= np.abs(nu - (f - f0)) >= gap
+
+    def keep(nu):
+        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
+        for f in lines:
+            ok &= np.abs(nu - (f - f0)) >= gap
+        return ok
+
+    _, R = _residual_spectrum(stats, coef, d, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
     # term of the sum has modulus one
-    return np.sqrt(np.mean(np.abs(R[:, keep]) ** 2, axis=1) / n_used)
+    return np.sqrt(np.mean(R.real**2 + R.imag**2, axis=1) / n_used)
 
 
 def _noise_band(duration: float) -> float:
@@ -441,13 +515,13 @@ def _local_level(P: np.ndarray, width: int) -> np.ndarray:
     lines; the median of an exponential is ln 2 times its mean.
     """
     n = P.shape[1]
+    whole = max(n // width, 1) - 1  # blocks of exactly ``width``; the last takes the remainder
     level = np.empty_like(P)
-    for a in range(0, n, width):
-        b = n if n - a < 2 * width else a + width
-        level[:, a:b] = np.median(P[:, a:b], axis=1, keepdims=True) / np.log(2)
-        if b == n:
-            break
-    return np.maximum(level, 1e-300)
+    if whole:
+        blocks = P[:, : whole * width].reshape(P.shape[0], whole, width)
+        level[:, : whole * width] = np.repeat(np.median(blocks, axis=2), width, axis=1)
+    level[:, whole * width :] = np.median(P[:, whole * width :], axis=1, keepdims=True)
+    return np.maximum(level / np.log(2), 1e-300)
 
 
 def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
@@ -729,6 +803,7 @@ def lock_in_session(
     recordings: Sequence,
     *,
     n_channels: int,
+    channel_names: Sequence[str] | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> SessionLockIn:
     """Demodulate every recording of a session, with one drive clock offset for all.
@@ -743,6 +818,9 @@ def lock_in_session(
         frequency when the session does not.
     n_channels : int
         Channels of the device, checked against every recording.
+    channel_names : sequence of str | None
+        The device's channel names in recording order, to name a channel in
+        an error; None to name it by index alone.
     progress : callable(fraction) | None
         Called after each recording's pass and after each recording's solve.
 
@@ -750,6 +828,8 @@ def lock_in_session(
     -------
     result : SessionLockIn
     """
+    if channel_names is not None and len(channel_names) != n_channels:
+        raise ValueError(f"{len(channel_names)} channel names for {n_channels} channels")
     line, source = _line_source(session, recordings)
     line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
     drives = [(session.drive_frequency, session.drive_phase or 0.0)]
@@ -760,6 +840,9 @@ def lock_in_session(
             raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
         try:
             stats = _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
+        except NonFiniteSample as exc:
+            name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
+            raise SessionError(f"coil {k}: non-finite sample in channel {name} at sample {exc.sample}") from None
         except ValueError as exc:
             raise SessionError(f"coil {k}: {exc}") from None
         T, _, beta = _reduced(stats, 0.0)

@@ -1,10 +1,13 @@
 """Test room for the lock-in: exactness, phase, nuisance terms, streaming, and what real labs record
 (line frequency, narrowband lines, 1/f noise, drive clock offset)."""
 
+import re
+
 import numpy as np
 import pytest
 
-from megcal_core.lockin import lock_in, lock_in_session
+from megcal_core.errors import SessionError
+from megcal_core.lockin import CHUNK_SAMPLES, lock_in, lock_in_session
 from megcal_core.simulate import Faults, simulate_session
 
 SFREQ, DRIVE = 1000.0, 12.5
@@ -85,8 +88,23 @@ def test_bad_input_is_refused_with_a_plain_message(amplitudes):
     with pytest.raises(ValueError, match="Nyquist|must lie in"):
         lock_in(x, SFREQ, 600.0)
     x[2, 10] = np.nan
-    with pytest.raises(ValueError, match="non-finite samples in channel"):
+    x[1, 700] = np.inf
+    with pytest.raises(ValueError, match="non-finite sample in channel index 2 at sample 10$"):
         lock_in(x, SFREQ, DRIVE, 0.0)
+
+
+def test_a_non_finite_sample_is_named_by_channel_and_sample():
+    sim = simulate_session(n_coils=4, seed=1)
+    names = [c.name for c in sim.device.channels]
+    recordings = [sim.recording(k, np.float32) for k in range(4)]
+    # in the second chunk, so that the sample is counted from the recording's start, not the chunk's
+    bad = CHUNK_SAMPLES + 1000
+    recordings[3][12, bad] = np.nan
+    recordings[3][40, bad + 1] = np.inf  # later: the first bad sample is the one reported
+    with pytest.raises(SessionError, match=rf"^coil 3: non-finite sample in channel {re.escape(names[12])} \(index 12\) at sample {bad}$"):
+        lock_in_session(sim.session, recordings, n_channels=len(names), channel_names=names)
+    with pytest.raises(SessionError, match=rf"^coil 3: non-finite sample in channel index 12 at sample {bad}$"):
+        lock_in_session(sim.session, recordings, n_channels=len(names))
 
 
 # --------------------------------------------------------------------------
