@@ -248,6 +248,7 @@ class _Stats:
     S: np.ndarray  # (n_drives + 1, n_segments, n_columns) complex: the design's columns likewise
     lo: np.ndarray
     hi: np.ndarray
+    ZF: tuple = ()  # per drive, (n_bins, n_channels) complex: Z's spectrum on the noise band's bins
 
 
 @functools.lru_cache(maxsize=8)
@@ -316,7 +317,7 @@ def _accumulate(data, design: _Design) -> _Stats:
     kern_real = _real_kernels(design, dtype)
     L, nk, nc = design.segment, kern.shape[1], design.n_columns
     XtY = np.zeros((nc, n_ch))
-    Z = np.zeros((nk, n // L, n_ch), complex)
+    parts = np.zeros((n_ch, n // L, 2, nk))  # per segment: real and imaginary sums, referred to its own start
     lo, hi = np.full(n_ch, np.inf), np.full(n_ch, -np.inf)
     freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
     for start, M in zip(range(0, n, design.chunk), mixings):
@@ -328,10 +329,43 @@ def _accumulate(data, design: _Design) -> _Stats:
         XtY += M.T @ (y @ base[: stop - start]).astype(np.float64).T
         k, s0 = (stop - start) // L, start // L
         if k:
-            part = (y[:, : k * L].reshape(n_ch * k, L) @ kern_real).reshape(n_ch, k, 2, nk).astype(np.float64)
-            rot = np.exp(-2j * np.pi * freqs[:, None] * (start + np.arange(k) * L) / design.sfreq)  # (nk, k)
-            Z[:, s0 : s0 + k] = rot[..., None] * (part[:, :, 0] + 1j * part[:, :, 1]).transpose(2, 1, 0)
-    return _Stats(design, XtX, XtY, Z, S, lo, hi)
+            parts[:, s0 : s0 + k] = (_segments_view(y, k, L) @ kern_real).reshape(n_ch, k, 2, nk)
+    # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
+    rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
+    Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
+    Z.real, Z.imag = parts[:, :, 0].transpose(2, 1, 0), parts[:, :, 1].transpose(2, 1, 0)
+    Z *= rot[..., None]
+    ZF = tuple(kernel.T @ Z[d] for d, (_, kernel, _) in enumerate(_noise_bins(design)))
+    return _Stats(design, XtX, XtY, Z, S, lo, hi, ZF)
+
+
+@functools.lru_cache(maxsize=8)
+def _noise_bins(design: _Design) -> tuple:
+    """Per drive, the noise band's bins of the segment spectrum: offsets ``nu`` (Hz), their DFT
+    kernel (n_segments, n_bins) and the design's segment sums transformed, (n_bins, n_columns).
+
+    The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
+    noise for any coefficients costs no pass over the segment sums.
+    """
+    S, _ = _design_segments(design)
+    n_seg = S.shape[1]
+    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
+    nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
+    gap = (EXCLUDE_BINS - 0.5) * design.sfreq / (n_seg * design.segment)
+    bins = np.flatnonzero((np.abs(nu) <= _noise_band(design.duration)) & (np.abs(nu) >= gap))
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_seg), bins) / n_fft)
+    out = []
+    for d in range(len(design.drives)):
+        SF = kernel.T @ S[d]
+        out.append((nu[bins], kernel, np.stack([SF.real, SF.imag])))
+    return tuple(out)
+
+
+def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
+    """``y``'s first ``k`` segments of ``L`` samples as (n_channels, k, L), a view: a chunk of a
+    memory map is not contiguous, and reshaping it would copy the chunk."""
+    row, col = y.strides
+    return np.lib.stride_tricks.as_strided(y, shape=(y.shape[0], k, L), strides=(row, L * col, col), writeable=False)
 
 
 @functools.lru_cache(maxsize=8)
@@ -454,8 +488,16 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
     """
     n_used = stats.Z.shape[1] * stats.design.segment
     gap = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used
-    half_width = _noise_band(stats.design.duration) if half_width is None else half_width
     f0 = stats.design.drives[d].frequency
+    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
+        nu, _, SF = _noise_bins(stats.design)[d]
+        ZF = stats.ZF[d]
+        ok = np.ones(nu.size, bool)
+        for f in lines:
+            ok &= np.abs(nu - (f - f0)) >= gap
+        R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
+        return np.sqrt(np.mean(R_re**2 + R_im**2, axis=0) / n_used)
+    half_width = _noise_band(stats.design.duration) if half_width is None else half_width
 
     def keep(nu):
         ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
@@ -493,7 +535,8 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
-        P = np.abs(np.fft.fft(np.ascontiguousarray(r.T), n=nu.size, axis=1)[:, keep]) ** 2
+        R = scipy.fft.fft(r, n=nu.size, axis=0)[keep]  # along the segments: no transposed copy of r
+        P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
         level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
         power = np.sum(P / level, axis=0)
         i = int(np.argmax(power))
@@ -577,12 +620,13 @@ def _steps(stats: _Stats, coef: np.ndarray):
     without a pass over the data.
     """
     L = stats.design.segment
-    means = _residual_segments(stats, coef, -1).real / L
+    _, S_parts = _design_segments(stats.design)
+    means = (stats.Z[-1].real - S_parts[0, -1] @ coef) / L  # the plain sums are real
     if means.shape[0] < 4:
         return None, None
-    d2 = np.diff(means, n=2, axis=0)
-    robust = np.sqrt(np.median(d2**2, axis=0) / scipy.stats.chi2.median(1) * L / 6)
-    return np.abs(d2).max(axis=0) * np.sqrt(L / 3), robust
+    d2 = np.ascontiguousarray(np.diff(means, n=2, axis=0).T)  # channel-major: the median partitions rows
+    robust = np.sqrt(np.median(d2**2, axis=1) / scipy.stats.chi2.median(1) * L / 6)
+    return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
 
 
 # --------------------------------------------------------------------------
