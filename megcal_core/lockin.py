@@ -535,7 +535,9 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
-        R = scipy.fft.fft(r, n=nu.size, axis=0)[keep]  # along the segments: no transposed copy of r
+        # along the segments (no transposed copy), in single precision: the residual is already
+        # formed in double, and a peak 12 sd above the noise does not need 16 digits
+        R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
         P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
         level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
         power = np.sum(P / level, axis=0)
