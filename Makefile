@@ -26,23 +26,30 @@ system-packages:
 run: install
 	$(VENV)/bin/megcal serve --host $(HOST) --port $(PORT) --print-admin-token
 
-# The whole suite on SQLite, then the service suite again on PostgreSQL when
-# MEGCAL_TEST_DATABASE_URL is set or a server answers at 127.0.0.1:5432 (each
-# test server gets a fresh database there, dropped after; see tests/service/databases.py).
+# The whole suite on SQLite and, beside it in a second process, the service suite again on
+# PostgreSQL when MEGCAL_TEST_DATABASE_URL is set or a server answers at 127.0.0.1:5432 (each test
+# server gets a fresh database there, dropped after; see tests/service/databases.py). The two passes
+# share nothing but the machine, and most of their time is spent waiting on servers and workers,
+# so they run at once; the PostgreSQL pass's output follows the SQLite pass's.
 PG_TEST_URL := postgresql+psycopg://postgres@127.0.0.1:5432/postgres
+PG_LOG := $(VENV)/postgres-pass.log
 
 test: install system-packages
-	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"
 	@url="$${MEGCAL_TEST_DATABASE_URL:-}"; \
 	if [ -z "$$url" ] && $(PY) -c "import socket; socket.create_connection(('127.0.0.1', 5432), 1)" 2>/dev/null; then \
 		url="$(PG_TEST_URL)"; \
 	fi; \
-	if [ -n "$$url" ]; then \
-		echo "== the service suite again, on PostgreSQL ($$url)"; \
-		MEGCAL_TEST_DATABASE_URL="$$url" $(PY) -m pytest tests/service; \
-	else \
+	if [ -z "$$url" ]; then \
 		echo "== no PostgreSQL (MEGCAL_TEST_DATABASE_URL unset, nothing at 127.0.0.1:5432): SQLite only"; \
-	fi
+		MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"; \
+		exit $$?; \
+	fi; \
+	echo "== the whole suite on SQLite; the service suite on PostgreSQL ($$url) runs beside it"; \
+	MEGCAL_TEST_DATABASE_URL="$$url" $(PY) -m pytest -p no:cacheprovider tests/service > $(PG_LOG) 2>&1 & pg=$$!; \
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"; sqlite=$$?; \
+	wait $$pg; postgres=$$?; \
+	echo "== the service suite again, on PostgreSQL ($$url)"; cat $(PG_LOG); \
+	[ $$sqlite -eq 0 ] && [ $$postgres -eq 0 ]
 
 # The edit loop: the engine's tests but the slow ones, and the service tests that
 # need no server process (the app in-process over ASGI, the migrations, the house rules).
