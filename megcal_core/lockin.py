@@ -47,12 +47,12 @@ import numpy as np
 import scipy.fft
 import scipy.linalg
 import scipy.optimize
-import scipy.stats
 from threadpoolctl import threadpool_limits
 
 from .contract import LockInSummary, RemovedLine, Session
 from .errors import SessionError
 
+CHI2_1_MEDIAN = 0.454936423119572  # scipy.stats.chi2.median(1), spelled out: scipy.stats costs 0.3 s of every start-up
 CHUNK_SAMPLES = 8192
 STEP_BLOCK = 200  # samples per block of the robust noise estimate
 MIN_CYCLES = 2
@@ -627,7 +627,7 @@ def _steps(stats: _Stats, coef: np.ndarray):
     if means.shape[0] < 4:
         return None, None
     d2 = np.ascontiguousarray(np.diff(means, n=2, axis=0).T)  # channel-major: the median partitions rows
-    robust = np.sqrt(np.median(d2**2, axis=1) / scipy.stats.chi2.median(1) * L / 6)
+    robust = np.sqrt(np.median(d2**2, axis=1) / CHI2_1_MEDIAN * L / 6)
     return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
 
 
