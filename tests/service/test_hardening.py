@@ -315,7 +315,7 @@ def test_a_failed_render_is_cached_and_waiting_blocks_nothing():
 
     def failing() -> bytes:
         calls.append(threading.current_thread().name)
-        time.sleep(0.2)
+        time.sleep(1.0)
         raise ValueError("a figure that cannot be drawn")
 
     async def attack() -> tuple[list, float]:
@@ -329,7 +329,8 @@ def test_a_failed_render_is_cached_and_waiting_blocks_nothing():
     results, loop_latency = asyncio.run(attack())
     assert len(calls) == 1 and calls[0].startswith("megcal-render")
     assert all(isinstance(r, reports.RenderFailed) for r in results)
-    assert loop_latency < 0.1
+    # A loop blocked by the 1 s render would wait >= 1 s; 0.5 s leaves room for a loaded machine.
+    assert loop_latency < 0.5
 
 
 # ---------------------------------------------------------------- the last 500s, headers, names, files
