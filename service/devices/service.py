@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from sqlalchemy import Connection, select
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import Device
 
 from ..audit import service as audit
 from ..exceptions import Conflict, NotFound
+from . import repository
 from .models import DeviceRow
 from .schemas import DeviceList, DeviceSummary
 
@@ -16,7 +17,7 @@ from .schemas import DeviceList, DeviceSummary
 def register(db: Session, device: Device, *, actor: str) -> bool:
     """Register a device; True if new, False if the same one was registered before."""
     document = device.model_dump_json()
-    existing = db.get(DeviceRow, device.id)
+    existing = repository.get(db, device.id)
     if existing is not None:
         if existing.document != document:
             raise Conflict(
@@ -36,8 +37,7 @@ def register(db: Session, device: Device, *, actor: str) -> bool:
 
 def get_row(db: Session, device_id: str, *, for_update: bool = False) -> DeviceRow:
     """The device's row; ``for_update`` locks it on PostgreSQL (SQLite's write lock is already held)."""
-    query = select(DeviceRow).where(DeviceRow.id == device_id)
-    row = db.scalar(query.with_for_update() if for_update else query)
+    row = repository.get(db, device_id, for_update=for_update)
     if row is None:
         raise NotFound(f"no device {device_id!r} is registered")
     return row
@@ -45,10 +45,10 @@ def get_row(db: Session, device_id: str, *, for_update: bool = False) -> DeviceR
 
 def require(db: Session | Connection, device_id: str) -> None:
     """Raise NotFound unless the device is registered (one indexed read; works on a bare connection too)."""
-    if db.scalar(select(DeviceRow.id).where(DeviceRow.id == device_id)) is None:
+    if not repository.exists(db, device_id):
         raise NotFound(f"no device {device_id!r} is registered")
 
 
 def list_devices(db: Session) -> DeviceList:
-    rows = db.scalars(select(DeviceRow).order_by(DeviceRow.id))
+    rows = repository.all_by_id(db)
     return DeviceList(items=[DeviceSummary.model_validate(r, from_attributes=True) for r in rows])
