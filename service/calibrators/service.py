@@ -1,4 +1,4 @@
-"""Registering and reading calibrators."""
+"""The calibrators room's service: registering and reading calibrators."""
 
 from __future__ import annotations
 
@@ -8,13 +8,14 @@ from megcal_core.contract import Calibrator
 
 from ..audit import service as audit
 from ..exceptions import Conflict, NotFound
+from . import repository
 from .models import CalibratorRow
 
 
 def register(db: Session, calibrator: Calibrator, *, actor: str) -> bool:
     """Register a calibrator; True if new, False if the same one was registered before."""
     document = calibrator.model_dump_json()
-    existing = db.get(CalibratorRow, calibrator.id)
+    existing = repository.get(db, calibrator.id)
     if existing is not None:
         if existing.document != document:
             raise Conflict(
@@ -29,7 +30,7 @@ def register(db: Session, calibrator: Calibrator, *, actor: str) -> bool:
 
 
 def get_row(db: Session, calibrator_id: str) -> CalibratorRow:
-    row = db.get(CalibratorRow, calibrator_id)
+    row = repository.get(db, calibrator_id)
     if row is None:
         raise NotFound(f"no calibrator {calibrator_id!r} is registered")
     return row
