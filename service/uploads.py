@@ -67,6 +67,7 @@ from .devices import fif as device_fif
 from .devices.service import get_row as get_device_row
 from .exceptions import BadRequest, Conflict, ContentTooLarge, NotFound, PreconditionFailed, Unprocessable, UnsupportedMediaType
 from .jobs import service as jobs
+from .sessions import repository as session_recordings
 from .sessions import service as sessions
 from .sessions.schemas import RecordingReceipt
 from .storage import BlobStore, StoredBlob
@@ -499,7 +500,7 @@ def _check_replacement(target: UploadTarget, current: str | None, new: str, rule
 
 def _record_coil(db: Session, target: UploadTarget, blob: StoredBlob, rule: Replacement, *, actor: str) -> Landed:
     receipt = RecordingReceipt(coil=target.coil, bytes=blob.size, sha256=blob.sha256)
-    current = sessions.recording_row(db, target.session_id, target.coil)
+    current = session_recordings.recording(db, target.session_id, target.coil)
     if current is not None and current.sha256 == blob.sha256:
         return Landed(receipt, first=False, replaced=blob.key, unchanged=True)  # the new copy is the one to delete
     _check_replacement(target, current.sha256 if current else None, blob.sha256, rule)

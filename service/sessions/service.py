@@ -8,7 +8,6 @@ into the rows here.
 from __future__ import annotations
 
 from pydantic import ValidationError
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import Session as ContractSession
@@ -20,6 +19,7 @@ from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound, invalid_body
 from ..ids import new_id
 from ..storage import StoredBlob
+from . import repository
 from .models import RecordingRow, SessionRow
 from .schemas import RecordingOut, SessionCreate, SessionOut
 
@@ -50,7 +50,7 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
 
 
 def get_row(db: Session, session_id: str) -> SessionRow:
-    row = db.get(SessionRow, session_id)
+    row = repository.get(db, session_id)
     if row is None:
         raise NotFound(f"no session {session_id!r}")
     return row
@@ -58,7 +58,7 @@ def get_row(db: Session, session_id: str) -> SessionRow:
 
 def lock(db: Session, session_id: str) -> SessionRow:
     """The session's row, locked until the transaction ends (PostgreSQL; SQLite's write lock is held already)."""
-    row = db.get(SessionRow, session_id, with_for_update=True, populate_existing=True)
+    row = repository.get(db, session_id, for_update=True)
     if row is None:
         raise NotFound(f"no session {session_id!r}")
     return row
@@ -69,8 +69,7 @@ def contract_session(row: SessionRow) -> ContractSession:
 
 
 def recordings(db: Session, session_id: str) -> dict[int, RecordingRow]:
-    rows = db.scalars(select(RecordingRow).where(RecordingRow.session_id == session_id))
-    return {r.coil: r for r in rows}
+    return {r.coil: r for r in repository.recordings(db, session_id)}
 
 
 def describe(db: Session, session_id: str) -> SessionOut:
@@ -93,16 +92,12 @@ def _out(row: SessionRow, received: dict[int, RecordingRow]) -> SessionOut:
     )
 
 
-def recording_row(db: Session, session_id: str, coil: int) -> RecordingRow | None:
-    return db.scalar(select(RecordingRow).where(RecordingRow.session_id == session_id, RecordingRow.coil == coil))
-
-
 def save_recording(db: Session, session_id: str, device_id: str, coil: int, blob: StoredBlob, *, actor: str) -> str | None:
     """Make a landed blob the coil's recording, with its audit record; returns the blob it replaces, if any.
 
     The audit keeps the replaced recording's sha256. The caller commits.
     """
-    row = recording_row(db, session_id, coil)
+    row = repository.recording(db, session_id, coil)
     replaced = None if row is None else (row.blob, row.sha256)
     if row is None:
         row = RecordingRow(session_id=session_id, coil=coil)
