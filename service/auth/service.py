@@ -1,4 +1,4 @@
-"""Creating, listing, revoking and checking API keys."""
+"""The auth room's service: creating, listing, revoking and checking API keys."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ import secrets
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import Connection, bindparam, select
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from ..db import utcnow
 from ..exceptions import Conflict, NotFound, Unauthorized, Unprocessable
+from . import repository
 from .models import ApiKey
 from .permissions import Role
 
@@ -45,7 +46,7 @@ def create_key(db: Session, *, name: str, role: Role) -> str:
     """Create a key and return its token; the token cannot be recovered later."""
     if not KEY_NAME.fullmatch(name):
         raise Unprocessable(f"key name {name!r} must be 1-64 letters, digits or . _ @ -, starting with a letter or digit")
-    if db.scalar(select(ApiKey.id).where(ApiKey.name == name)) is not None:
+    if repository.name_taken(db, name):
         raise Conflict(f"a key named {name!r} exists already (names stay taken after revocation); choose another name")
     token = TOKEN_PREFIX + secrets.token_urlsafe(32)
     db.add(ApiKey(name=name, role=role.value, token_sha256=hash_token(token)))
@@ -54,24 +55,17 @@ def create_key(db: Session, *, name: str, role: Role) -> str:
 
 
 def list_keys(db: Session) -> list[KeyInfo]:
-    keys = db.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id))
+    keys = repository.all_by_age(db)
     return [KeyInfo(k.name, Role(k.role), k.created_at, k.revoked_at) for k in keys]
 
 
 def revoke_key(db: Session, name: str) -> None:
-    key = db.scalar(select(ApiKey).where(ApiKey.name == name))
+    key = repository.by_name(db, name)
     if key is None:
         raise NotFound(f"no key named {name!r}")
     if key.revoked_at is None:
         key.revoked_at = utcnow()
         db.commit()
-
-
-# Built once: every authenticated request runs it, and building a statement
-# costs as much as executing it.
-_KEY_BY_DIGEST = select(ApiKey.name, ApiKey.role, ApiKey.token_sha256).where(
-    ApiKey.token_sha256 == bindparam("digest"), ApiKey.revoked_at.is_(None)
-)
 
 
 def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
@@ -83,7 +77,7 @@ def authenticate(db: Session | Connection, authorization: str | None) -> Princip
     if scheme.lower() != "bearer" or not token:
         raise Unauthorized("the Authorization header must be 'Bearer <token>'")
     digest = hash_token(token)
-    row = db.execute(_KEY_BY_DIGEST, {"digest": digest}).first()
+    row = repository.live_by_digest(db, digest)
     # The lookup is by hash already; the constant-time compare keeps it that way
     # should the query ever change to a prefix or name lookup.
     if row is None or not hmac.compare_digest(row.token_sha256, digest):
