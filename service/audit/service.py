@@ -1,14 +1,14 @@
-"""Writing and reading the audit trail."""
+"""The audit room's service: writing and reading the audit trail."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..pagination import decode_cursor, encode_cursor
+from . import repository
 from .models import AuditRecord
 from .schemas import AuditPage, AuditRecordOut
 
@@ -79,21 +79,16 @@ class FailedAuthThrottle:
 
 def trail(db: Session, *, action: str | None, cursor: str | None, limit: int) -> AuditPage:
     """Every record, newest first, optionally of one action (e.g. ``auth.failed``)."""
-    query = select(AuditRecord)
-    if action is not None:
-        query = query.where(AuditRecord.action == action)
-    return _page(db, query, cursor=cursor, limit=limit)
+    return _page(db, cursor=cursor, limit=limit, action=action)
 
 
 def device_trail(db: Session, device: str, *, cursor: str | None, limit: int) -> AuditPage:
-    return _page(db, select(AuditRecord).where(AuditRecord.device == device), cursor=cursor, limit=limit)
+    return _page(db, cursor=cursor, limit=limit, device=device)
 
 
-def _page(db: Session, query, *, cursor: str | None, limit: int) -> AuditPage:
-    before = decode_cursor(cursor)
-    if before is not None:
-        query = query.where(AuditRecord.id < before)
-    rows = list(db.scalars(query.order_by(AuditRecord.id.desc()).limit(limit + 1)))
+def _page(db: Session, *, cursor: str | None, limit: int, action: str | None = None, device: str | None = None) -> AuditPage:
+    # One record more than the page: whether it exists says whether there is a next page.
+    rows = repository.newest_first(db, action=action, device=device, before=decode_cursor(cursor), limit=limit + 1)
     page = rows[:limit]
     return AuditPage(
         items=[AuditRecordOut.model_validate(r, from_attributes=True) for r in page],
