@@ -74,6 +74,13 @@ def version_of_session(db: Session, device_id: str, session_id: str) -> int | No
     )
 
 
+def made_from_session(db: Session, session_id: str):
+    """The device and version made from the session (its device and version columns), or None."""
+    return db.execute(
+        select(CalibrationVersion.device_id, CalibrationVersion.version).where(CalibrationVersion.session_id == session_id)
+    ).first()
+
+
 def document_sha256(db: Session, device_id: str, version: int) -> str | None:
     return db.scalar(
         select(CalibrationVersion.document_sha256).where(

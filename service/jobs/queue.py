@@ -33,7 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import timedelta
 
-from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import GeometryDocument
@@ -43,7 +42,7 @@ from ..calibrations import service as calibrations
 from ..db import database_now, utcnow
 from ..exceptions import Conflict, NotFound
 from ..sessions import service as sessions
-from ..sessions.models import SessionRow
+from . import repository
 from .models import JobRow, JobStatus
 
 
@@ -58,24 +57,6 @@ class Claim:
     worker: str
 
 
-def _claimable(db: Session, now, *, skip_locked: bool):
-    query = (
-        select(JobRow, SessionRow.device_id)
-        .join(SessionRow, SessionRow.id == JobRow.session_id)
-        .where(
-            or_(
-                JobRow.status == JobStatus.queued,
-                and_(JobRow.status == JobStatus.running, JobRow.lease_expires_at < now),
-            )
-        )
-        .order_by(JobRow.created_at)
-        .limit(1)
-    )
-    if skip_locked:
-        query = query.with_for_update(of=JobRow, skip_locked=True)
-    return db.execute(query).first()
-
-
 def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) -> Claim | None:
     """queued (or running with its lease run out) -> running: the oldest claimable job, or None.
 
@@ -84,11 +65,11 @@ def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) 
     """
     while True:
         now = database_now(db)
-        row = _claimable(db, now, skip_locked=db.get_bind().dialect.name == "postgresql")
-        if row is None:
+        job = repository.oldest_claimable(db, now, skip_locked=db.get_bind().dialect.name == "postgresql")
+        if job is None:
             db.rollback()
             return None
-        job, device_id = row
+        device_id = sessions.get_row(db, job.session_id).device_id
         if job.attempts >= max_attempts:
             _to_failed(
                 db, job, device_id, worker,
@@ -109,34 +90,29 @@ def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) 
         return Claim(job.id, job.session_id, device_id, job.attempts, worker)
 
 
-def _held(claim: Claim):
-    """The guard of every worker transition: the job is running under this very claim."""
-    return and_(
-        JobRow.id == claim.job_id,
-        JobRow.status == JobStatus.running,
-        JobRow.worker == claim.worker,
-        JobRow.attempts == claim.attempt,
-    )
-
-
 def progress(db: Session, claim: Claim, *, stage: str, value: float) -> bool:
     """running -> running: the stage and the progress (0..1) of the job."""
-    changed = db.execute(update(JobRow).where(_held(claim)).values(stage=stage, progress=value)).rowcount
+    changed = _update_if_held(db, claim, stage=stage, progress=value)
     db.commit()
-    return bool(changed)
+    return changed
 
 
 def renew(db: Session, claim: Claim, *, lease_seconds: float) -> bool:
     """running -> running: the lease, extended from now by the database's clock; False if the job is not ours."""
     until = database_now(db) + timedelta(seconds=lease_seconds)
-    changed = db.execute(update(JobRow).where(_held(claim)).values(lease_expires_at=until)).rowcount
+    changed = _update_if_held(db, claim, lease_expires_at=until)
     db.commit()
-    return bool(changed)
+    return changed
+
+
+def _update_if_held(db: Session, claim: Claim, **values) -> bool:
+    """The guard of every worker transition: the job is running under this very claim."""
+    return repository.update_if_held(db, claim.job_id, worker=claim.worker, attempt=claim.attempt, **values)
 
 
 def _held_row(db: Session, claim: Claim) -> JobRow | None:
     # Locked (PostgreSQL): no other worker can reclaim the job, nor anyone cancel it, before the commit.
-    job = db.get(JobRow, claim.job_id, with_for_update=True, populate_existing=True)
+    job = repository.get(db, claim.job_id, for_update=True)
     held = job is not None and job.status == JobStatus.running and job.worker == claim.worker
     return job if held and job.attempts == claim.attempt else None
 
@@ -198,7 +174,7 @@ def cancel(db: Session, job_id: str, *, actor: str) -> None:
     session takes uploads and a new calibrate at once.
     """
     # Locked (PostgreSQL): a worker finishing the job waits for this, or this waits for it.
-    job = db.get(JobRow, job_id, with_for_update=True)
+    job = repository.get(db, job_id, for_update=True)
     if job is None:
         raise NotFound(f"no job {job_id!r}")
     if job.status not in (JobStatus.queued, JobStatus.running):
@@ -215,4 +191,4 @@ def cancel(db: Session, job_id: str, *, actor: str) -> None:
 
 
 def is_cancelled(db: Session, job_id: str) -> bool:
-    return db.scalar(select(JobRow.status).where(JobRow.id == job_id)) == JobStatus.cancelled
+    return repository.status(db, job_id) == JobStatus.cancelled

@@ -5,17 +5,16 @@ Every change of a job's state after it is queued is a transition in queue.py.
 
 from __future__ import annotations
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..audit import service as audit
-from ..calibrations.models import CalibrationVersion
+from ..calibrations import repository as calibrations
 from ..calibrators.service import get_row as get_calibrator_row
 from ..exceptions import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
-from . import queue
-from .models import LOCKING_STATUSES, JobRow, JobStatus
+from . import queue, repository
+from .models import JobRow, JobStatus
 from .schemas import CalibrationRef, JobOut
 
 
@@ -30,7 +29,7 @@ def enqueue(db: Session, session_id: str, *, actor: str) -> str:
             f"({len(missing)} of {n_coils}); upload each with PUT /v1/sessions/{session_id}/recordings/<coil> first",
             missing=missing,
         )
-    for job in db.scalars(select(JobRow).where(JobRow.session_id == session_id)):
+    for job in repository.of_session(db, session_id):
         if job.status in (JobStatus.queued, JobStatus.running):
             raise Conflict(f"session {session_id!r} is being calibrated already by job {job.id} ({job.status})", job=job.id)
         if job.status == JobStatus.succeeded:
@@ -44,7 +43,7 @@ def enqueue(db: Session, session_id: str, *, actor: str) -> str:
 
 def locking_job(db: Session, session_id: str) -> str | None:
     """The job that closes the session to uploads (queued, running or succeeded), if any."""
-    return db.scalar(select(JobRow.id).where(JobRow.session_id == session_id, JobRow.status.in_(LOCKING_STATUSES)))
+    return repository.locking_job_id(db, session_id)
 
 
 def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:
@@ -54,15 +53,10 @@ def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:
 
 
 def describe(db: Session, job_id: str) -> JobOut:
-    row = db.execute(
-        select(JobRow, CalibrationVersion.device_id, CalibrationVersion.version)
-        .outerjoin(CalibrationVersion, CalibrationVersion.session_id == JobRow.session_id)
-        .where(JobRow.id == job_id)
-    ).first()
-    if row is None:
+    job = repository.get(db, job_id)
+    if job is None:
         raise NotFound(f"no job {job_id!r}")
-    job, device, version = row
-    succeeded = job.status == JobStatus.succeeded
+    made = calibrations.made_from_session(db, job.session_id) if job.status == JobStatus.succeeded else None
     return JobOut(
         id=job.id,
         session=job.session_id,
@@ -74,7 +68,7 @@ def describe(db: Session, job_id: str) -> JobOut:
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
-        calibration=CalibrationRef(device=device, version=version) if succeeded and version is not None else None,
+        calibration=None if made is None else CalibrationRef(device=made.device_id, version=made.version),
     )
 
 
