@@ -62,6 +62,13 @@ def version_row(db: Session, device_id: str, version: int) -> CalibrationVersion
     )
 
 
+def all_oldest_first(db: Session, device_id: str) -> list[CalibrationVersion]:
+    """Every version of the device, oldest first."""
+    return list(db.scalars(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id).order_by(CalibrationVersion.version)
+    ))
+
+
 def newest_version(db: Session | Connection, device_id: str) -> int | None:
     return db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
 

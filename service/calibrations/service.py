@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from datetime import datetime
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Connection
 from sqlalchemy.orm import Session
@@ -24,7 +25,6 @@ from megcal_core.contract import GeometryDocument
 
 from ..audit import service as audit
 from ..db import utcnow
-from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
 from ..devices.service import require as require_device
 from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
@@ -32,6 +32,9 @@ from ..pagination import decode_cursor, encode_cursor
 from . import repository
 from .models import CalibrationVersion
 from .schemas import Activation, CalibrationItem, CalibrationPage, Status
+
+if TYPE_CHECKING:  # the row arrives from the devices room's service; only its type is named here
+    from ..devices.models import DeviceRow
 
 NOT_AUTO_ACTIVATED = "the session was registered with activate=false"
 AUTOMATIC = "automatic: every quality gate passed and the session asked for activation"

@@ -22,20 +22,18 @@ import uuid
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from megcal_core.contract import Device, GeometryDocument
 
-from ..calibrations.models import CalibrationVersion
+from ..calibrations import repository as versions
 from ..calibrations.service import activation_history, status_of
-from ..devices.models import DeviceRow
 from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound, RenderFailed
-from ..sessions.models import SessionRow
-from . import plots
+from . import plots, repository
 from .compare import Comparison, compare, movement_summary, worst_first
 from .schemas import (
     Activation,
@@ -50,6 +48,9 @@ from .schemas import (
     Report,
     SensorRow,
 )
+
+if TYPE_CHECKING:  # versions arrive from the calibrations room's repository; only their type is named here
+    from ..calibrations.models import CalibrationVersion
 
 # Each gate of megcal_core.quality for people: its label and what its value is in.
 GATE_LABELS = {
@@ -128,11 +129,9 @@ cache = _Cache(CACHE_ENTRIES)
 
 
 def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersion:
-    row = db.scalar(
-        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id, CalibrationVersion.version == version)
-    )
+    row = versions.version_row(db, device_id, version)
     if row is None:
-        newest = db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
+        newest = versions.newest_version(db, device_id)
         have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
         raise NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
     return row
@@ -332,33 +331,11 @@ def _gate_out(gate) -> GateOut:
     return GateOut(**gate.model_dump(), label=label, unit=unit)
 
 
-def _calibrated_sessions():
-    """Per device, when its newest session with a calibration version was registered."""
-    return (
-        select(SessionRow.device_id, func.max(SessionRow.created_at).label("at"))
-        .join(CalibrationVersion, CalibrationVersion.session_id == SessionRow.id)
-        .group_by(SessionRow.device_id).subquery()
-    )
-
-
-def _last_cooldown(db: Session, device_id: str):
-    """The newest calibrated cooldown, and whether a newer session is still uploading (not calibrated yet)."""
-    done = _calibrated_sessions()
-    at = db.scalar(select(done.c.at).where(done.c.device_id == device_id))
-    newer = select(SessionRow.id).where(SessionRow.device_id == device_id).outerjoin(
-        CalibrationVersion, CalibrationVersion.session_id == SessionRow.id).where(CalibrationVersion.version.is_(None))
-    if at is not None:
-        newer = newer.where(SessionRow.created_at > at)
-    return at, db.scalar(newer.limit(1)) is not None
-
-
 def history(db: Session, device_id: str) -> History:
     """Every version of a device, newest first, with how far it moved and who activated it."""
     device_row = get_device_row(db, device_id)
     device = Device.model_validate_json(device_row.document)
-    rows = list(db.scalars(
-        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id).order_by(CalibrationVersion.version)
-    ))
+    rows = versions.all_oldest_first(db, device_id)
     activations = _activations(db, device_id)
     items: list[HistoryItem] = []
     before: GeometryDocument | None = None
@@ -383,7 +360,7 @@ def history(db: Session, device_id: str) -> History:
         ))
         before, before_version = document, row.version
     items.reverse()
-    last, uploading = _last_cooldown(db, device_id)
+    last, uploading = repository.last_cooldown(db, device_id)
     return History(
         device=device_id, name=device_row.name, active_version=device_row.active_version,
         last_cooldown=last, uploading=uploading, items=items,
@@ -392,20 +369,8 @@ def history(db: Session, device_id: str) -> History:
 
 def overview(db: Session) -> Overview:
     """Every device with its active version, its last cooldown and its newest version's status."""
-    newest = (
-        select(CalibrationVersion.device_id, func.max(CalibrationVersion.version).label("version"))
-        .group_by(CalibrationVersion.device_id).subquery()
-    )
-    cooldowns = _calibrated_sessions()
-    rows = db.execute(
-        select(DeviceRow, newest.c.version, CalibrationVersion.passed, cooldowns.c.at)
-        .outerjoin(newest, newest.c.device_id == DeviceRow.id)
-        .outerjoin(CalibrationVersion, (CalibrationVersion.device_id == DeviceRow.id) & (CalibrationVersion.version == newest.c.version))
-        .outerjoin(cooldowns, cooldowns.c.device_id == DeviceRow.id)
-        .order_by(DeviceRow.id)
-    ).all()
     items = []
-    for device, version, passed, at in rows:
+    for device, version, passed, at in repository.overview_rows(db):
         status = None if version is None else status_of(active=device.active_version == version, passed=passed)
         items.append(DeviceOverview(
             id=device.id, name=device.name, n_channels=device.n_channels, active_version=device.active_version,

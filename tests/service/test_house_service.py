@@ -169,3 +169,89 @@ def test_domain_services_and_the_worker_speak_no_http():
     paths = [p for p in SERVICE.glob("*/*.py") if p.name in SPEAKS_NO_HTTP] + [SERVICE / "worker.py"]
     assert len(paths) > 10
     assert {str(p.relative_to(ROOT)): _http_imports(p) for p in paths if _http_imports(p)} == {}
+
+
+# The statement builders: a module that calls one is building a query.
+STATEMENTS = {"select", "update", "delete", "insert", "text"}
+# How service code names a session or connection: a query method called on one runs a query.
+SESSIONS = {"db", "session", "conn", "connection"}
+QUERY_METHODS = {"execute", "scalar", "scalars", "get"}
+# db.py reads the database's clock with one raw statement; it is the engine, not a room.
+QUERY_OUTSIDE_REPOSITORIES = {"service.db"}
+
+
+def _type_checking_nodes(tree: ast.Module) -> set[int]:
+    """The nodes inside ``if TYPE_CHECKING:`` blocks: imports there name a type and run nothing."""
+    inside = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            inside |= {id(n) for child in node.body for n in ast.walk(child)}
+    return inside
+
+
+def _queries(tree: ast.Module) -> list[str]:
+    """Where a module builds or runs a query: a sqlalchemy statement builder, or ``db.execute/scalar(s)/get``."""
+    builders = {
+        a.asname or a.name
+        for node in ast.walk(tree)
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "sqlalchemy"
+        for a in node.names
+        if a.name in STATEMENTS
+    }
+    found = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        if isinstance(f, ast.Name) and f.id in builders:
+            found.append(f"{f.id}( at line {node.lineno}")
+        elif isinstance(f, ast.Attribute) and f.attr in QUERY_METHODS and isinstance(f.value, ast.Name) and f.value.id in SESSIONS:
+            found.append(f"{f.value.id}.{f.attr}( at line {node.lineno}")
+    return found
+
+
+def _foreign_models(name: str, tree: ast.Module, modules: dict[str, Path]) -> list[str]:
+    """The other rooms' models modules a module imports at run time."""
+    package = name.rpartition(".")[0]
+    typing_only = _type_checking_nodes(tree)
+    found = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.ImportFrom) or id(node) in typing_only:
+            continue
+        base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+        target = ".".join(base + ([node.module] if node.module else []))
+        if target.endswith(".models") and target in modules and _domain(target) != _domain(name):
+            found.append(target)
+    return found
+
+
+def test_queries_live_in_repositories():
+    """Polar's rule (issue 14): a room's queries are in its repository.py; services and the rest only call them."""
+    found = {
+        name: _queries(_tree(path))
+        for name, path in _modules().items()
+        if path.name != "repository.py" and name not in QUERY_OUTSIDE_REPOSITORIES
+    }
+    assert {name: q for name, q in found.items() if q} == {}
+
+
+def test_only_repositories_read_another_rooms_models():
+    """A room's rows reach other rooms through its service or repository; joins across tables live in repositories."""
+    modules = _modules()
+    found = {
+        name: _foreign_models(name, _tree(path), modules)
+        for name, path in modules.items()
+        if _domain(name) is not None and path.name != "repository.py"
+    }
+    assert {name: m for name, m in found.items() if m} == {}
+
+
+def test_the_query_rules_see_a_violation():
+    """Both rules fail on code that breaks them: the checks are not vacuous."""
+    service = ast.parse("from sqlalchemy import select\ndef f(db):\n    db.get(Row, 1)\n    return select(Row)\n")
+    assert _queries(service) == ["db.get( at line 3", "select( at line 4"]
+    modules = _modules()
+    reader = ast.parse("from ..devices.models import DeviceRow\nfrom .models import JobRow\n")
+    assert _foreign_models("service.jobs.service", reader, modules) == ["service.devices.models"]
+    typed = ast.parse("if TYPE_CHECKING:\n    from ..devices.models import DeviceRow\n")
+    assert _foreign_models("service.jobs.service", typed, modules) == []
