@@ -50,7 +50,7 @@ def oldest_claimable(db: Session, now: datetime, *, skip_locked: bool) -> JobRow
         .limit(1)
     )
     if skip_locked:
-        query = query.with_for_update(skip_locked=True)
+        query = query.with_for_update(of=JobRow, skip_locked=True)
     return db.scalar(query)
 
 
