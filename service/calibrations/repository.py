@@ -62,6 +62,13 @@ def version_row(db: Session, device_id: str, version: int) -> CalibrationVersion
     )
 
 
+def all_oldest_first(db: Session, device_id: str) -> list[CalibrationVersion]:
+    """Every version of the device, oldest first."""
+    return list(db.scalars(
+        select(CalibrationVersion).where(CalibrationVersion.device_id == device_id).order_by(CalibrationVersion.version)
+    ))
+
+
 def newest_version(db: Session | Connection, device_id: str) -> int | None:
     return db.scalar(select(func.max(CalibrationVersion.version)).where(CalibrationVersion.device_id == device_id))
 
@@ -72,6 +79,13 @@ def version_of_session(db: Session, device_id: str, session_id: str) -> int | No
             CalibrationVersion.device_id == device_id, CalibrationVersion.session_id == session_id
         )
     )
+
+
+def made_from_session(db: Session, session_id: str):
+    """The device and version made from the session (its device and version columns), or None."""
+    return db.execute(
+        select(CalibrationVersion.device_id, CalibrationVersion.version).where(CalibrationVersion.session_id == session_id)
+    ).first()
 
 
 def document_sha256(db: Session, device_id: str, version: int) -> str | None:
