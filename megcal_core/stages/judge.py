@@ -8,10 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..contract import Gate
-from ..frames import skew
+from ..frames import rotvec_to_matrix, skew
 from ..initial import refine_dipoles
 from ..model import CalibratorModel, Geometry, Pose, predict
 from ..quality import coil_clearance, coils_outside_helmet, gates
@@ -85,7 +84,7 @@ def pose_uncertainty(geometry: Geometry, calibrator: CalibratorModel, sigma, dat
     center = pose.apply(calibrator.positions.mean(axis=0))
 
     def readings(v):
-        turn = Rotation.from_rotvec(v[3:]).as_matrix()
+        turn = rotvec_to_matrix(v[3:])
         moved = Pose(turn @ pose.rotation, turn @ (pose.translation - center) + center + v[:3])
         return predict(Geometry(geometry.sensors, moved, geometry.intensities), calibrator).value[data_mask]
 
