@@ -185,3 +185,11 @@ def test_rejects_shapes_that_see_the_twist_about_the_normal():
     bad = dataclasses.replace(init, sensors=init.sensors.replace(twist=np.ones(len(init.sensors), bool)))
     with pytest.raises(ValueError, match="rotation about their normal"):
         solve_simplex(sim.amplitudes, 1.0, cal, bad)
+
+
+def test_the_euler_chart_constant_is_the_quarter_turn_it_names():
+    # written out so that importing the solver needs no scipy.spatial; exact to rounding
+    from megcal_core.frames import euler_to_matrix
+    from megcal_core.solvers import simplex
+
+    np.testing.assert_allclose(simplex._EULER_CHART, euler_to_matrix(0.0, np.pi / 2, 0.0), atol=1e-15)

@@ -60,7 +60,7 @@ from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
-import scipy.optimize
+import scipy  # scipy.optimize loads on first use: at the top it costs 0.2 s of every start-up
 
 from ..forward import dipole_field
 from ..frames import euler_to_matrix, frame_from_normal, kabsch, spherical_to_unit, unit_to_spherical
@@ -77,7 +77,7 @@ NM_DEFAULTS = {"xatol": 1e-3, "fatol": 1e-10, "maxiter": 2000}
 # about z. The sphere's rotation relative to the initial pose is therefore
 # written as E(alpha, beta + pi/2, gamma) E(0, pi/2, 0)^T, which is the
 # identity at (0, 0, 0) and turns about three independent axes there.
-_EULER_CHART = euler_to_matrix(0.0, np.pi / 2, 0.0)
+_EULER_CHART = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # E(0, pi/2, 0), a quarter turn about y
 
 
 @dataclass(frozen=True)
