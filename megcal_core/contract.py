@@ -226,30 +226,135 @@ class Calibrator(_Model):
         return self
 
 
+# Two drive frequencies of one recording are told apart when they lie this many
+# cycles of the recording apart: their regressors' correlation is then below
+# 1 / (pi * RESOLVE_CYCLES), about 0.1, and neither sits in the other's noise band.
+RESOLVE_CYCLES = 3.0
+
+
+def resolving_duration(f1: float, f2: float) -> float:
+    """The shortest recording (s) in which drive frequencies ``f1`` and ``f2`` (Hz) are resolved."""
+    return RESOLVE_CYCLES / abs(f1 - f2) if f1 != f2 else math.inf
+
+
+def unresolved_pair(frequencies, duration: float) -> tuple[float, float] | None:
+    """The closest pair of ``frequencies`` (Hz) that a ``duration`` (s) recording cannot resolve, or None."""
+    fs = sorted(float(f) for f in frequencies)
+    pairs = sorted(zip(fs, fs[1:]), key=lambda p: p[1] - p[0])
+    if pairs and resolving_duration(*pairs[0]) > duration:
+        return pairs[0]
+    return None
+
+
+class Block(_Model):
+    """One recording that drives a group of coils at once, each at its own frequency.
+
+    Coil ``coils[i]`` is driven by ``sin(2 pi frequencies[i] t + phases[i])``
+    with ``t = 0`` at the block's first sample; a phase (rad) is estimated from
+    the data when ``phases`` is absent. ``duration`` (s) is the planned length
+    of the recording, checked against the frequencies when given.
+    """
+
+    coils: list[Annotated[int, Field(ge=0)]] = Field(min_length=1, max_length=1024)
+    frequencies: list[PositiveFloat] = Field(min_length=1, max_length=1024)
+    phases: list[FiniteFloat] | None = None
+    duration: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Block:
+        n = len(self.coils)
+        if len(self.frequencies) != n or (self.phases is not None and len(self.phases) != n):
+            given = f"{len(self.frequencies)} frequencies" + ("" if self.phases is None else f" and {len(self.phases)} phases")
+            raise ValueError(f"a block of {n} coils needs one frequency (and phase, when given) per coil; got {given}")
+        if len(set(self.coils)) != n:
+            raise ValueError(f"a block names coil(s) {sorted({c for c in self.coils if self.coils.count(c) > 1})} more than once")
+        if len(set(self.frequencies)) != n:
+            raise ValueError(f"drive frequencies within a block must be distinct; got {self.frequencies}")
+        if self.duration is not None:
+            check_resolved(self.frequencies, self.duration, what="the block")
+        return self
+
+
+def check_resolved(frequencies, duration: float, *, what: str) -> None:
+    """Raise ValueError naming the pair of ``frequencies`` that ``duration`` (s) cannot resolve."""
+    pair = unresolved_pair(frequencies, duration)
+    if pair is not None:
+        f1, f2 = pair
+        raise ValueError(
+            f"drive frequencies {f1:g} Hz and {f2:g} Hz of {what} are {f2 - f1:.3g} Hz apart, "
+            f"which a {duration:g} s recording cannot resolve; they need at least "
+            f"{resolving_duration(f1, f2):.3g} s ({RESOLVE_CYCLES:g} cycles of their difference), "
+            "or frequencies further apart"
+        )
+
+
 class Session(_Model):
     """One cooldown's recording session.
 
-    The drive reference of every coil is ``sin(2 pi f t + drive_phase)`` with
-    ``t = 0`` at the first sample; ``drive_phase`` (rad) is estimated from the
-    data when absent.
+    Coil by coil (the default): recording k drives coil k alone with
+    ``sin(2 pi drive_frequency t + drive_phase)``, ``t = 0`` at its first
+    sample; ``drive_phase`` (rad) is estimated from the data when absent.
+
+    Multiplexed: ``blocks`` lists the recordings, each driving a group of
+    coils at once at distinct frequencies (:class:`Block`); such a session has
+    no ``drive_frequency`` or ``drive_phase``, and every coil of the
+    calibrator appears in exactly one block (checked against the calibrator
+    by :meth:`design`).
     """
 
     device: Identifier
     calibrator: Identifier
     sfreq: PositiveFloat
-    drive_frequency: PositiveFloat
+    drive_frequency: PositiveFloat | None = None
     drive_phase: FiniteFloat | None = None
+    blocks: list[Block] | None = Field(default=None, min_length=1, max_length=1024)
     line_frequency: PositiveFloat | None = None
     label: str = Field(default="", max_length=200)
 
     @model_validator(mode="after")
-    def _below_nyquist(self) -> Session:
-        if self.drive_frequency >= self.sfreq / 2:
+    def _one_design(self) -> Session:
+        if self.blocks is None:
+            if self.drive_frequency is None:
+                raise ValueError("a session needs drive_frequency (coil by coil) or blocks (multiplexed)")
+            frequencies = [self.drive_frequency]
+        else:
+            if self.drive_frequency is not None or self.drive_phase is not None:
+                raise ValueError("a session with blocks has no drive_frequency or drive_phase; each block gives its own")
+            coils = [c for b in self.blocks for c in b.coils]
+            repeated = sorted({c for c in coils if coils.count(c) > 1})
+            if repeated:
+                raise ValueError(f"every coil must appear in exactly one block; coil(s) {repeated} appear in more than one")
+            frequencies = [f for b in self.blocks for f in b.frequencies]
+        too_high = [f for f in frequencies if f >= self.sfreq / 2]
+        if too_high:
             raise ValueError(
-                f"drive_frequency ({self.drive_frequency} Hz) must be below the "
-                f"Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)"
+                f"drive frequency {too_high[0]} Hz must be below the Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)"
             )
         return self
+
+    def design(self, n_coils: int) -> list[Block]:
+        """The session's blocks for a calibrator of ``n_coils`` coils.
+
+        Coil by coil, block k drives coil k alone at ``drive_frequency``.
+        Raises ValueError when the blocks do not cover coils ``0 .. n_coils-1``
+        exactly.
+        """
+        if self.blocks is None:
+            phases = None if self.drive_phase is None else [self.drive_phase]
+            return [Block(coils=[k], frequencies=[self.drive_frequency], phases=phases) for k in range(n_coils)]
+        covered = {c for b in self.blocks for c in b.coils}
+        missing, extra = sorted(set(range(n_coils)) - covered), sorted(covered - set(range(n_coils)))
+        if missing or extra:
+            parts = ([f"coil(s) {missing} in no block"] if missing else []) + (
+                [f"coil(s) {extra} beyond the calibrator's {n_coils}"] if extra else []
+            )
+            raise ValueError(f"the blocks must cover the calibrator's coils 0..{n_coils - 1} exactly; " + " and ".join(parts))
+        return list(self.blocks)
+
+    @property
+    def multiplexed(self) -> bool:
+        """True when the session drives coils in blocks rather than one by one."""
+        return self.blocks is not None
 
 
 # --------------------------------------------------------------------------
