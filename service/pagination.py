@@ -1,11 +1,24 @@
-"""Opaque cursors for keyset pagination, newest first."""
+"""Opaque cursors for keyset pagination, newest first, and the page a service hands its router."""
 
 from __future__ import annotations
 
 import base64
 import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 from .exceptions import BadRequest
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Page(Generic[T]):
+    """One page of domain objects; ``next`` is the cursor of the following page, None on the last."""
+
+    items: Sequence[T]
+    next: str | None
 
 
 def encode_cursor(before: int) -> str:

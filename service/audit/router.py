@@ -25,4 +25,5 @@ def audit_trail(
     limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
 ) -> AuditPage:
     """The whole trail, newest first, for admins: failed authentication has no device and is read here."""
-    return service.trail(db, action=action, cursor=cursor, limit=limit or settings.page_size)
+    page = service.trail(db, action=action, cursor=cursor, limit=limit or settings.page_size)
+    return AuditPage.model_validate(page, from_attributes=True)

@@ -7,10 +7,9 @@ import time
 
 from sqlalchemy.orm import Session
 
-from ..pagination import decode_cursor, encode_cursor
+from ..pagination import Page, decode_cursor, encode_cursor
 from . import repository
 from .models import AuditRecord
-from .schemas import AuditPage, AuditRecordOut
 
 
 def record(
@@ -77,20 +76,17 @@ class FailedAuthThrottle:
             return self._suppressed.pop(client, 0)
 
 
-def trail(db: Session, *, action: str | None, cursor: str | None, limit: int) -> AuditPage:
+def trail(db: Session, *, action: str | None, cursor: str | None, limit: int) -> Page[AuditRecord]:
     """Every record, newest first, optionally of one action (e.g. ``auth.failed``)."""
     return _page(db, cursor=cursor, limit=limit, action=action)
 
 
-def device_trail(db: Session, device: str, *, cursor: str | None, limit: int) -> AuditPage:
+def device_trail(db: Session, device: str, *, cursor: str | None, limit: int) -> Page[AuditRecord]:
     return _page(db, cursor=cursor, limit=limit, device=device)
 
 
-def _page(db: Session, *, cursor: str | None, limit: int, action: str | None = None, device: str | None = None) -> AuditPage:
+def _page(db: Session, *, cursor: str | None, limit: int, action: str | None = None, device: str | None = None) -> Page[AuditRecord]:
     # One record more than the page: whether it exists says whether there is a next page.
     rows = repository.newest_first(db, action=action, device=device, before=decode_cursor(cursor), limit=limit + 1)
     page = rows[:limit]
-    return AuditPage(
-        items=[AuditRecordOut.model_validate(r, from_attributes=True) for r in page],
-        next=encode_cursor(page[-1].id) if len(rows) > limit else None,
-    )
+    return Page(page, encode_cursor(page[-1].id) if len(rows) > limit else None)

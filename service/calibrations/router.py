@@ -40,7 +40,8 @@ def list_calibrations(
     cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
     limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
 ) -> CalibrationPage:
-    return service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
+    page = service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
+    return CalibrationPage.from_domain(page)
 
 
 # The two reads below are what pipelines poll: coroutines doing one indexed
@@ -81,9 +82,9 @@ def activate_calibration(
     if_match: Annotated[str | None, Header(description="The ETag of the active calibration you decided against.")] = None,
 ) -> Activation:
     """Move the active pointer to this version (rolling back is activating an older one)."""
-    activation, etag = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
-    response.headers["ETag"] = etag
-    return activation
+    moved = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
+    response.headers["ETag"] = moved.etag
+    return Activation(device=moved.device, version=moved.version, previous=moved.previous, status="active")
 
 
 @router.get(

@@ -1,10 +1,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+if TYPE_CHECKING:
+    from ..pagination import Page
+    from .models import CalibrationVersion
 
 Status = Literal["active", "candidate", "needs_review"]
 
@@ -23,10 +27,23 @@ class CalibrationItem(BaseModel):
     reasons: list[str] = Field(description="Why the version was not activated automatically; empty if it was.")
     created_at: datetime
 
+    @classmethod
+    def from_domain(cls, row: CalibrationVersion, *, status: Status, active: bool) -> CalibrationItem:
+        return cls(
+            version=row.version, session=row.session_id, job=row.job_id, status=status, active=active,
+            passed=row.passed, reasons=row.reasons, created_at=row.created_at,
+        )
+
 
 class CalibrationPage(BaseModel):
     items: list[CalibrationItem]
     next: str | None = Field(description="Pass as ?cursor= for the next, older page; null on the last page.")
+
+    @classmethod
+    def from_domain(cls, page: Page) -> CalibrationPage:
+        """From a page of the service's version summaries (row, status, active)."""
+        items = [CalibrationItem.from_domain(v.row, status=v.status, active=v.active) for v in page.items]
+        return cls(items=items, next=page.next)
 
 
 class ActivateBody(BaseModel):

@@ -28,10 +28,10 @@ from ..db import utcnow
 from ..devices.service import get_row as get_device_row
 from ..devices.service import require as require_device
 from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
-from ..pagination import decode_cursor, encode_cursor
+from ..pagination import Page, decode_cursor, encode_cursor
 from . import repository
 from .models import CalibrationVersion
-from .schemas import Activation, CalibrationItem, CalibrationPage, Status
+from .schemas import Status
 
 if TYPE_CHECKING:  # the row arrives from the devices room's service; only its type is named here
     from ..devices.models import DeviceRow
@@ -176,24 +176,28 @@ def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFo
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
 
 
-def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> CalibrationPage:
+@dataclass(frozen=True)
+class VersionSummary:
+    """A version's row with its status, read against the device's active pointer."""
+
+    row: CalibrationVersion
+    status: Status
+    active: bool
+
+
+def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> Page[VersionSummary]:
     """Versions newest first, ``limit`` per page."""
     device = get_device_row(db, device_id)
     rows = repository.versions_before(db, device_id, decode_cursor(cursor), limit + 1)
     items = [
-        CalibrationItem(
-            version=r.version,
-            session=r.session_id,
-            job=r.job_id,
-            status=status_of(active=r.version == device.active_version, passed=r.passed),
-            active=r.version == device.active_version,
-            passed=r.passed,
-            reasons=r.reasons,
-            created_at=r.created_at,
+        VersionSummary(
+            r,
+            status_of(active=r.version == device.active_version, passed=r.passed),
+            r.version == device.active_version,
         )
         for r in rows[:limit]
     ]
-    return CalibrationPage(items=items, next=encode_cursor(items[-1].version) if len(rows) > limit else None)
+    return Page(items, encode_cursor(items[-1].row.version) if len(rows) > limit else None)
 
 
 def _if_match(header: str, current_etag: str | None) -> bool:
@@ -204,10 +208,20 @@ def _if_match(header: str, current_etag: str | None) -> bool:
     return current_etag is not None and current_etag in tags
 
 
+@dataclass(frozen=True)
+class Activated:
+    """A move of the active pointer: to ``version`` from ``previous``, and the active representation's new ETag."""
+
+    device: str
+    version: int
+    previous: int | None
+    etag: str
+
+
 def activate(
     db: Session, device_id: str, version: int, *, reason: str, if_match: str | None, actor: str
-) -> tuple[Activation, str]:
-    """Make ``version`` the device's active version; returns the activation and the new ETag.
+) -> Activated:
+    """Make ``version`` the device's active version; returns what moved and the new ETag.
 
     A refused attempt (no such version, a stale If-Match, already active) is
     recorded in the audit trail before it is refused.
@@ -240,5 +254,4 @@ def activate(
         raise refuse(Conflict(f"version {version} of device {device_id!r} is active already"))
     previous = _move_pointer(db, device, version, actor=actor, reason=reason)
     db.commit()
-    activation = Activation(device=device_id, version=version, previous=previous, status="active")
-    return activation, _etag(target.document_sha256, "active")
+    return Activated(device_id, version, previous, _etag(target.document_sha256, "active"))

@@ -85,7 +85,7 @@ def _content_length(request: Request) -> int | None:
 
 @router.get("")
 def list_devices(db: ReadDB) -> DeviceList:
-    return service.list_devices(db)
+    return DeviceList.model_validate({"items": service.list_devices(db)}, from_attributes=True)
 
 
 @router.get("/{device_id}", response_model=Device)
@@ -103,4 +103,5 @@ def device_audit(
 ) -> AuditPage:
     """Who did what to this device, when and why, newest first."""
     service.get_row(db, device_id)
-    return audit.device_trail(db, device_id, cursor=cursor, limit=limit or settings.page_size)
+    page = audit.device_trail(db, device_id, cursor=cursor, limit=limit or settings.page_size)
+    return AuditPage.model_validate(page, from_attributes=True)

@@ -11,7 +11,6 @@ from ..audit import service as audit
 from ..exceptions import Conflict, NotFound
 from . import repository
 from .models import DeviceRow
-from .schemas import DeviceList, DeviceSummary
 
 
 def register(db: Session, device: Device, *, actor: str) -> bool:
@@ -49,6 +48,6 @@ def require(db: Session | Connection, device_id: str) -> None:
         raise NotFound(f"no device {device_id!r} is registered")
 
 
-def list_devices(db: Session) -> DeviceList:
-    rows = repository.all_by_id(db)
-    return DeviceList(items=[DeviceSummary.model_validate(r, from_attributes=True) for r in rows])
+def list_devices(db: Session) -> list[DeviceRow]:
+    """Every registered device, by id."""
+    return repository.all_by_id(db)

@@ -19,10 +19,10 @@ def calibrate_session(session_id: str, db: WriteDB, caller: Caller) -> JobAccept
 
 @router.get("/jobs/{job_id}")
 def get_job(job_id: str, db: ReadDB) -> JobOut:
-    return service.describe(db, job_id)
+    return JobOut.from_domain(service.describe(db, job_id))
 
 
 @router.post("/jobs/{job_id}/cancel")
 def cancel_job(job_id: str, db: WriteDB, caller: Caller) -> JobOut:
     """Cancel a queued or running job; 409 when it has finished already."""
-    return service.cancel(db, job_id, actor=caller.name)
+    return JobOut.from_domain(service.cancel(db, job_id, actor=caller.name))

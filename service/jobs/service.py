@@ -5,6 +5,8 @@ Every change of a job's state after it is queued is a transition in queue.py.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from sqlalchemy.orm import Session
 
 from ..audit import service as audit
@@ -15,7 +17,14 @@ from ..ids import new_id
 from ..sessions import service as sessions
 from . import queue, repository
 from .models import JobRow, JobStatus
-from .schemas import CalibrationRef, JobOut
+
+
+@dataclass(frozen=True)
+class Job:
+    """A job's row and, once it has succeeded, the (device, version) it made."""
+
+    row: JobRow
+    made: tuple[str, int] | None
 
 
 def enqueue(db: Session, session_id: str, *, actor: str) -> str:
@@ -46,30 +55,18 @@ def locking_job(db: Session, session_id: str) -> str | None:
     return repository.locking_job_id(db, session_id)
 
 
-def cancel(db: Session, job_id: str, *, actor: str) -> JobOut:
+def cancel(db: Session, job_id: str, *, actor: str) -> Job:
     """Cancel a queued or running job (see queue.cancel); returns the job as it is now."""
     queue.cancel(db, job_id, actor=actor)
     return describe(db, job_id)
 
 
-def describe(db: Session, job_id: str) -> JobOut:
+def describe(db: Session, job_id: str) -> Job:
     job = repository.get(db, job_id)
     if job is None:
         raise NotFound(f"no job {job_id!r}")
     made = calibrations.made_from_session(db, job.session_id) if job.status == JobStatus.succeeded else None
-    return JobOut(
-        id=job.id,
-        session=job.session_id,
-        status=job.status,
-        progress=job.progress,
-        stage=job.stage,
-        error=job.error,
-        attempts=job.attempts,
-        created_at=job.created_at,
-        started_at=job.started_at,
-        finished_at=job.finished_at,
-        calibration=None if made is None else CalibrationRef(device=made.device_id, version=made.version),
-    )
+    return Job(job, None if made is None else (made.device_id, made.version))
 
 
 def _ranges(numbers: list[int]) -> str:

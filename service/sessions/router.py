@@ -23,12 +23,12 @@ router = APIRouter(prefix=V1, tags=["sessions"])
 
 @router.post("/devices/{device_id}/sessions", status_code=201, **JSON_BODY)
 def register_session(device_id: str, body: SessionCreate, db: WriteDB, caller: Caller) -> SessionOut:
-    return service.register(db, device_id, body, actor=caller.name)
+    return SessionOut.from_domain(service.register(db, device_id, body, actor=caller.name), {})
 
 
 @router.get("/sessions/{session_id}")
 def get_session(session_id: str, db: ReadDB) -> SessionOut:
-    return service.describe(db, session_id)
+    return SessionOut.from_domain(service.get_row(db, session_id), service.recordings(db, session_id))
 
 
 def _body(request: Request) -> uploads.Body:

@@ -9,11 +9,16 @@ rejected, as everywhere in the contract.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from datetime import datetime
+from typing import TYPE_CHECKING
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from megcal_core.contract import Session
+
+if TYPE_CHECKING:
+    from .models import RecordingRow, SessionRow
 
 SessionCreate = create_model(
     "SessionCreate",
@@ -51,3 +56,19 @@ class SessionOut(BaseModel):
     recordings: dict[str, RecordingOut] = Field(
         description="Each coil received so far, by its index as a string."
     )
+
+    @classmethod
+    def from_domain(cls, row: SessionRow, received: Mapping[int, RecordingRow]) -> SessionOut:
+        session = Session.model_validate_json(row.document)
+        return cls(
+            id=row.id,
+            device=row.device_id,
+            calibrator=row.calibrator_id,
+            sfreq=session.sfreq,
+            drive_frequency=session.drive_frequency,
+            drive_phase=session.drive_phase,
+            label=session.label,
+            activate=row.activate,
+            created_at=row.created_at,
+            recordings={str(k): RecordingOut(bytes=r.bytes, sha256=r.sha256) for k, r in sorted(received.items())},
+        )

@@ -21,10 +21,11 @@ from ..ids import new_id
 from ..storage import StoredBlob
 from . import repository
 from .models import RecordingRow, SessionRow
-from .schemas import RecordingOut, SessionCreate, SessionOut
+from .schemas import SessionCreate
 
 
-def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionOut:
+def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionRow:
+    """Register a session of a device with a calibrator; returns its row, committed."""
     get_device_row(db, device_id)
     fields = body.model_dump(exclude={"activate"})
     try:
@@ -46,7 +47,7 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
         details={"calibrator": session.calibrator, "activate": body.activate, "label": session.label},
     )
     db.commit()
-    return _out(row, {})
+    return row
 
 
 def get_row(db: Session, session_id: str) -> SessionRow:
@@ -70,26 +71,6 @@ def contract_session(row: SessionRow) -> ContractSession:
 
 def recordings(db: Session, session_id: str) -> dict[int, RecordingRow]:
     return {r.coil: r for r in repository.recordings(db, session_id)}
-
-
-def describe(db: Session, session_id: str) -> SessionOut:
-    return _out(get_row(db, session_id), recordings(db, session_id))
-
-
-def _out(row: SessionRow, received: dict[int, RecordingRow]) -> SessionOut:
-    session = contract_session(row)
-    return SessionOut(
-        id=row.id,
-        device=row.device_id,
-        calibrator=row.calibrator_id,
-        sfreq=session.sfreq,
-        drive_frequency=session.drive_frequency,
-        drive_phase=session.drive_phase,
-        label=session.label,
-        activate=row.activate,
-        created_at=row.created_at,
-        recordings={str(k): RecordingOut(bytes=r.bytes, sha256=r.sha256) for k, r in sorted(received.items())},
-    )
 
 
 def save_recording(db: Session, session_id: str, device_id: str, coil: int, blob: StoredBlob, *, actor: str) -> str | None:

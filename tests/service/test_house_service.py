@@ -255,3 +255,74 @@ def test_the_query_rules_see_a_violation():
     assert _foreign_models("service.jobs.service", reader, modules) == ["service.devices.models"]
     typed = ast.parse("if TYPE_CHECKING:\n    from ..devices.models import DeviceRow\n")
     assert _foreign_models("service.jobs.service", typed, modules) == []
+
+
+# The reports room's tables (Report, History, Overview) are its product: the page, the PDF and the
+# JSON are rendered from the same objects, so its service builds them itself for now.
+RESPONSE_BUILDERS = {"service.reports.service"}
+
+
+def _response_classes() -> set[type]:
+    """Every pydantic model a route answers with, and every model nested in one: the shapes of the HTTP edge."""
+    import importlib
+    import typing
+
+    from pydantic import BaseModel
+
+    found: set[type] = set()
+
+    def visit(annotation) -> None:
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            if annotation not in found:
+                found.add(annotation)
+                for field in annotation.model_fields.values():
+                    visit(field.annotation)
+        for arg in typing.get_args(annotation):
+            visit(arg)
+
+    for path in SERVICE.glob("*/router.py"):
+        module = importlib.import_module(f"service.{path.parent.name}.router")
+        for route in module.router.routes:
+            visit(getattr(route, "response_model", None))
+    return found
+
+
+def _schema_imports(name: str, tree: ast.Module) -> list[tuple[str, str]]:
+    """(module, name) of each name a module imports from a ``schemas`` module, at run time or for typing."""
+    package = name.rpartition(".")[0].split(".")
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").rpartition(".")[2] == "schemas":
+            base = package[: len(package) - node.level + 1] if node.level else []
+            found += [(".".join(base + [node.module]), a.name) for a in node.names]
+    return found
+
+
+def _responses_imported(name: str, tree: ast.Module, responses: set[type]) -> list[str]:
+    import importlib
+
+    return [f"{m}.{n}" for m, n in _schema_imports(name, tree) if getattr(importlib.import_module(m), n) in responses]
+
+
+def test_domain_services_return_domain_objects_not_response_schemas():
+    """A service hands rows or small frozen dataclasses to its router, which builds the response (issue 14).
+
+    Read from the source: a service module imports no class any route answers with, from any room's
+    schemas (request bodies and plain types such as ``Status`` it may use).
+    """
+    responses = _response_classes()
+    assert len(responses) > 15  # the routes were read: JobOut, SessionOut, AuditPage, ... are among them
+    found = {
+        name: _responses_imported(name, _tree(path), responses)
+        for name, path in _modules().items()
+        if path.name == "service.py" and name not in RESPONSE_BUILDERS
+    }
+    assert {name: r for name, r in found.items() if r} == {}
+
+
+def test_the_response_rule_sees_a_violation():
+    responses = _response_classes()
+    building = ast.parse("from .schemas import CalibrationRef, JobOut\nfrom ..sessions.schemas import SessionCreate\n")
+    assert _responses_imported("service.jobs.service", building, responses) == [
+        "service.jobs.schemas.CalibrationRef", "service.jobs.schemas.JobOut",
+    ]

@@ -117,8 +117,8 @@ def test_active_at_reads_the_upgraded_history(release_database):
             assert active_at(db, "helmet-c", rollback.at) is None  # registered, never calibrated
         # The upgraded database keeps working: a new activation lands in the table and the audit.
         with database.write() as db:
-            activation, _ = activate(db, "helmet-a", 2, reason="after the upgrade", if_match=None, actor="test")
-            assert activation.previous == 1
+            moved = activate(db, "helmet-a", 2, reason="after the upgrade", if_match=None, actor="test")
+            assert (moved.version, moved.previous) == (2, 1)
         with database.read() as db:
             last = activation_history(db, "helmet-a")[-1]
             assert (last.version, last.by, last.reason, last.replaced) == (2, "test", "after the upgrade", 1)
