@@ -26,13 +26,25 @@ system-packages:
 run: install
 	$(VENV)/bin/megcal serve --host $(HOST) --port $(PORT) --print-admin-token
 
-# The whole suite on SQLite and, beside it in a second process, the service suite again on
-# PostgreSQL when MEGCAL_TEST_DATABASE_URL is set or a server answers at 127.0.0.1:5432 (each test
-# server gets a fresh database there, dropped after; see tests/service/databases.py). The two passes
-# share nothing but the machine, and most of their time is spent waiting on servers and workers,
-# so they run at once; the PostgreSQL pass's output follows the SQLite pass's.
+# The whole suite on SQLite, spread over two pytest workers (pytest-xdist, one test file per worker
+# at a time, so that module-scoped servers and MNE worlds are made once), and beside it, in a third
+# process, the database tests again on PostgreSQL when MEGCAL_TEST_DATABASE_URL is set or a server
+# answers at 127.0.0.1:5432 (each test server gets a fresh database there, dropped after; see
+# tests/service/databases.py). The PostgreSQL pass's output follows the SQLite pass's.
+#
+# Which tests run on PostgreSQL: those marked `database` (a module's pytestmark or a test's own
+# mark), the tests whose outcome depends on the database: storage and its transactions, the
+# queue's claims, leases and cancels, migrations, uploads and their races, activation and its
+# races, bad input that must leave nothing half-stored, and the refusals that meet a column's
+# width or an integer's range; plus those marked `postgres` (PostgreSQL only). Tests of the HTTP
+# edge (problem+json wording, schema fuzzing, the command line, FIF parsing, figures, the
+# browser) reach the database the same way on both and run once, on SQLite.
+#
+# Last measured on this 2-core machine: see README.md (Tests).
 PG_TEST_URL := postgresql+psycopg://postgres@127.0.0.1:5432/postgres
 PG_LOG := $(VENV)/postgres-pass.log
+SQLITE_PASS := -n 2 --dist loadfile -m "not postgres"
+PG_PASS := -m "database or postgres" tests/service
 
 test: install system-packages
 	@url="$${MEGCAL_TEST_DATABASE_URL:-}"; \
@@ -41,14 +53,14 @@ test: install system-packages
 	fi; \
 	if [ -z "$$url" ]; then \
 		echo "== no PostgreSQL (MEGCAL_TEST_DATABASE_URL unset, nothing at 127.0.0.1:5432): SQLite only"; \
-		MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"; \
+		MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest $(SQLITE_PASS); \
 		exit $$?; \
 	fi; \
-	echo "== the whole suite on SQLite; the service suite on PostgreSQL ($$url) runs beside it"; \
-	MEGCAL_TEST_DATABASE_URL="$$url" $(PY) -m pytest -p no:cacheprovider tests/service > $(PG_LOG) 2>&1 & pg=$$!; \
-	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -m "not postgres"; sqlite=$$?; \
+	echo "== the whole suite on SQLite; the database tests on PostgreSQL ($$url) run beside it"; \
+	MEGCAL_TEST_DATABASE_URL="$$url" $(PY) -m pytest -p no:cacheprovider $(PG_PASS) > $(PG_LOG) 2>&1 & pg=$$!; \
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest $(SQLITE_PASS); sqlite=$$?; \
 	wait $$pg; postgres=$$?; \
-	echo "== the service suite again, on PostgreSQL ($$url)"; cat $(PG_LOG); \
+	echo "== the database tests again, on PostgreSQL ($$url)"; cat $(PG_LOG); \
 	[ $$sqlite -eq 0 ] && [ $$postgres -eq 0 ]
 
 # The edit loop: the engine's tests but the slow ones, and the service tests that

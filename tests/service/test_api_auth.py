@@ -9,6 +9,8 @@ from service.app import create_app
 from service.auth.permissions import ROUTE_ROLES, Role, app_routes, check_route_table
 from service.settings import Settings
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 # Values for path parameters: the resources need not exist, authorisation comes first.
 PLACEHOLDERS = {"device_id": "no-such-device", "calibrator_id": "none", "session_id": "ses_none", "job_id": "job_none", "version": "1", "coil": "0", "name": "gain"}
 CASES = [(method, path, role) for (method, path) in sorted(ROUTE_ROLES) for role in Role]

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
 from http_helpers import assert_problem, cooldown, device_of
 
 from megcal_core.simulate import Faults
+
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
 
 
 def test_etag_and_304(tech, pipeline, session_dir):

@@ -5,9 +5,12 @@ from __future__ import annotations
 import hashlib
 import json
 
+import pytest
 from http_helpers import calibrate, coil_paths, device_of, register, upload
 
 from megcal_core.contract import GeometryDocument
+
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
 
 
 def test_whole_flow(tech, pipeline, session_dir):

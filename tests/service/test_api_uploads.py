@@ -18,6 +18,8 @@ from service.errors import ContentTooLarge
 from service.storage import BlobStore
 from service.uploads import UploadTarget, receive
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 
 def _npy(array: np.ndarray) -> bytes:
     buffer = io.BytesIO()

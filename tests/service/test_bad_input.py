@@ -36,6 +36,8 @@ from http_helpers import assert_problem, cooldown, start_server, stop_server
 from megcal_core.io import write_json
 from megcal_core.simulate import simulate_session, write_simulated
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 MAX_UPLOAD = 200_000  # bytes: MEGCAL_MAX_UPLOAD_BYTES of this module's server
 N_CHANNELS = 12
 MARKER = Path(f"/tmp/megcal-pickle-marker-{os.getpid()}")

@@ -26,6 +26,8 @@ from service.calibrations.models import CalibrationVersion
 from service.db import Database
 from service.models import metadata  # noqa: F401  (registers every table with the ORM)
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 FAST_LEASE = {"lease_seconds": "3", "heartbeat_seconds": "0.5"}
 
 

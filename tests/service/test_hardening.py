@@ -343,6 +343,7 @@ def _cursor(value) -> str:
     return base64.urlsafe_b64encode(json.dumps({"before": value}).encode()).decode().rstrip("=")
 
 
+@pytest.mark.database
 @pytest.mark.parametrize("value", [2**64, -1, True, 1.5], ids=["beyond-64-bits", "negative", "boolean", "float"])
 def test_a_cursor_the_api_never_issued_is_a_400(served, value):
     service, client, directory, _ = served
@@ -351,6 +352,7 @@ def test_a_cursor_the_api_never_issued_is_a_400(served, value):
         assert_problem(client.get(url, params={"cursor": _cursor(value)}), 400, "cursor")
 
 
+@pytest.mark.database
 @pytest.mark.parametrize("tail", ["report", "report.pdf", "plots/displacement.svg"])
 def test_a_version_beyond_64_bits_is_a_422(served, tail):
     _, client, directory, _ = served
@@ -409,6 +411,7 @@ def test_forwarded_headers_are_not_trusted_by_default(served):
     assert [r["actor"] for r in records] == ["unauthenticated@127.0.0.1"], records
 
 
+@pytest.mark.database
 def test_an_audit_value_longer_than_its_column_is_cut_with_a_marker(served):
     service, client, _, _ = served
     name = f"tech-{os.getpid()}"
@@ -422,6 +425,7 @@ def test_an_audit_value_longer_than_its_column_is_cut_with_a_marker(served):
     assert record["device"] == "d" * 63 + "\u2026"  # VARCHAR(64): 63 characters and the marker
 
 
+@pytest.mark.database
 def test_key_names_are_matched_whole(served):
     service, _, _, _ = served
     r = service.server.megcal("keys", "create", "--role", "pipeline", "--name", "trailing-newline\n", check=False)

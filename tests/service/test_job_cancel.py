@@ -10,6 +10,8 @@ from databases import fresh_database
 from fault_helpers import Service, audit, children_of, job, solvers_of, versions_of_session, wait_until
 from http_helpers import assert_problem, calibrate, coil_paths, cooldown, device_of, register, upload, upload_all
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 _keys = count()
 
 # A session whose solve takes some seconds: long enough to be cancelled mid-way.

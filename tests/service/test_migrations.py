@@ -25,6 +25,8 @@ from service.db import Database, run_migrations
 from service.models import metadata
 from service.reports.service import history
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 FIXTURES = Path(__file__).parent / "fixtures"
 RELEASE_DB = FIXTURES / "release_0001.db"
 DEVICES = ("helmet-a", "helmet-b", "helmet-c")

@@ -18,6 +18,8 @@ from service.db import run_migrations
 from service.settings import Settings
 from service.worker import Worker
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 OUTAGE_SECONDS = 4.0
 
 

@@ -14,6 +14,8 @@ import httpx
 import pytest
 from http_helpers import assert_problem, coil_paths, register, upload
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 
 @pytest.fixture
 def fresh(api_tech, session_dir):

@@ -12,6 +12,8 @@ from databases import on_postgres
 from fault_helpers import audit, job
 from http_helpers import cooldown, device_of, register, upload_all
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 N_JOBS = 40
 N_WORKERS = 4
 N_DEVICES = 4

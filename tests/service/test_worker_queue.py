@@ -27,6 +27,8 @@ from service.sessions.schemas import SessionCreate
 from service.settings import Settings
 from service.worker import Outcome, Worker
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 
 @pytest.fixture
 def settings(tmp_path, database_url) -> Settings:
