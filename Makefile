@@ -10,9 +10,17 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-$(STAMP): pyproject.toml
+# `make run` needs the service alone; `make install` (and the test targets) add the test tools.
+# A fresh clone's `make run` (the README's walk-through) installs no pytest, Playwright or schemathesis.
+RUN_STAMP := $(VENV)/.installed-run
+
+$(RUN_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $(RUN_STAMP)
+
+$(STAMP): $(RUN_STAMP)
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
@@ -23,7 +31,7 @@ system-packages:
 	@.ci/system-packages
 
 # The admin token is the last line printed, once the server is up (none when it cannot start).
-run: install
+run: $(RUN_STAMP)
 	$(VENV)/bin/megcal serve --host $(HOST) --port $(PORT) --print-admin-token
 
 # The whole suite on SQLite, spread over two pytest workers (pytest-xdist, one test file per worker
