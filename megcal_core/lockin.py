@@ -315,7 +315,9 @@ def _accumulate(data, design: _Design) -> _Stats:
     kern_real = _real_kernels(design, dtype)
     L, nk, nc = design.segment, kern.shape[1], design.n_columns
     XtY = np.zeros((nc, n_ch))
-    parts = np.zeros((n_ch, n // L, 2, nk))  # per segment: real and imaginary sums, referred to its own start
+    # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
+    # products are); every segment is written, since chunks hold whole segments
+    parts = np.empty((n_ch, n // L, 2, nk), dtype)
     lo, hi = np.full(n_ch, np.inf), np.full(n_ch, -np.inf)
     freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
     for start, M in zip(range(0, n, design.chunk), mixings):
@@ -527,7 +529,8 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
     for _ in range(MAX_LINES):
-        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
+        # half-bin grid or finer, refined after; 5-smooth, since pocketfft's 7s and 11s cost 5x here
+        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0], real=True), L / sf)
         keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
         for g in found:  # a line's own sidelobes are not lines
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
@@ -562,9 +565,17 @@ def _local_level(P: np.ndarray, width: int) -> np.ndarray:
     level = np.empty_like(P)
     if whole:
         blocks = P[:, : whole * width].reshape(P.shape[0], whole, width)
-        level[:, : whole * width] = np.repeat(np.median(blocks, axis=2), width, axis=1)
-    level[:, whole * width :] = np.median(P[:, whole * width :], axis=1, keepdims=True)
+        level[:, : whole * width] = np.repeat(_median_last(blocks), width, axis=1)
+    level[:, whole * width :] = _median_last(P[:, whole * width :])[:, None]
     return np.maximum(level / np.log(2), 1e-300)
+
+
+def _median_last(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=-1)`` by one partition about the middle: np.median's checks and copies
+    cost as much as the partition itself on the short rows here."""
+    n = x.shape[-1]
+    p = np.partition(x, [(n - 1) // 2, n // 2], axis=-1)
+    return 0.5 * (p[..., (n - 1) // 2] + p[..., n // 2])
 
 
 def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
@@ -625,7 +636,7 @@ def _steps(stats: _Stats, coef: np.ndarray):
     if means.shape[0] < 4:
         return None, None
     d2 = np.ascontiguousarray(np.diff(means, n=2, axis=0).T)  # channel-major: the median partitions rows
-    robust = np.sqrt(np.median(d2**2, axis=1) / CHI2_1_MEDIAN * L / 6)
+    robust = np.sqrt(_median_last(d2**2) / CHI2_1_MEDIAN * L / 6)
     return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
 
 
