@@ -39,6 +39,7 @@ other, needs no setting; those that stand out are reported.
 from __future__ import annotations
 
 import functools
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from math import comb
@@ -305,38 +306,56 @@ def _design_segments(design: _Design):
     return S, parts
 
 
-def _accumulate(data, design: _Design) -> _Stats:
-    """One pass: normal equations, segment sums, range. Linear in the data but for the range."""
-    n_ch, n = data.shape
-    dtype = np.dtype(np.float32 if data.dtype == np.float32 else np.float64)
-    base = design.base(dtype)
-    mixings, XtX, (S, _) = _mixings(design), _design_gram(design, dtype), _design_segments(design)
-    kern, _ = _segment_kernels(design)
-    kern_real = _real_kernels(design, dtype)
-    L, nk, nc = design.segment, kern.shape[1], design.n_columns
-    XtY = np.zeros((nc, n_ch))
-    # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
-    # products are); every segment is written, since chunks hold whole segments
-    parts = np.empty((n_ch, n // L, 2, nk), dtype)
-    lo, hi = np.full(n_ch, np.inf), np.full(n_ch, -np.inf)
-    freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
-    for start, M in zip(range(0, n, design.chunk), mixings):
-        stop = min(start + design.chunk, n)
-        y = np.asarray(data[:, start:stop], dtype=dtype)
-        lo, hi = np.minimum(lo, y.min(axis=1)), np.maximum(hi, y.max(axis=1))
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+class _Pass:
+    """The running sums of the one pass for one design and one group of channels, fed in time order.
+
+    Chunks start at multiples of ``design.chunk`` and hold ``design.chunk``
+    samples, the last one what remains. Linear in the data but for the range.
+    """
+
+    def __init__(self, design: _Design, n_channels: int, dtype) -> None:
+        self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
+        nk = len(design.drives) + 1
+        self.XtY = np.zeros((design.n_columns, n_channels))
+        # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
+        # products are); every segment is written, since chunks hold whole segments
+        self.parts = np.empty((n_channels, design.n_times // design.segment, 2, nk), self.dtype)
+        self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
+
+    def add(self, chunk, start: int) -> None:
+        design, L = self.design, self.design.segment
+        y = np.asarray(chunk, dtype=self.dtype)
+        n_ch, m = y.shape
+        self.lo, self.hi = np.minimum(self.lo, y.min(axis=1)), np.maximum(self.hi, y.max(axis=1))
+        if not (np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
             _raise_non_finite(y, start)
-        XtY += M.T @ (y @ base[: stop - start]).astype(np.float64).T
-        k, s0 = (stop - start) // L, start // L
+        M = _mixings(design)[start // design.chunk]
+        self.XtY += M.T @ (y @ design.base(self.dtype)[:m]).astype(np.float64).T
+        k, s0 = m // L, start // L
         if k:
-            parts[:, s0 : s0 + k] = (_segments_view(y, k, L) @ kern_real).reshape(n_ch, k, 2, nk)
-    # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-    rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
-    Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
-    Z.real, Z.imag = parts[:, :, 0].transpose(2, 1, 0), parts[:, :, 1].transpose(2, 1, 0)
-    Z *= rot[..., None]
-    ZF = tuple(kernel.T @ Z[d] for d, (_, kernel, _) in enumerate(_noise_bins(design)))
-    return _Stats(design, XtX, XtY, Z, S, lo, hi, ZF)
+            nk = self.parts.shape[3]
+            self.parts[:, s0 : s0 + k] = (_segments_view(y, k, L) @ _real_kernels(design, self.dtype)).reshape(n_ch, k, 2, nk)
+
+    def stats(self) -> _Stats:
+        design, parts, L = self.design, self.parts, self.design.segment
+        nk, n_ch = parts.shape[3], parts.shape[0]
+        freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+        # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
+        rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
+        Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
+        Z.real, Z.imag = parts[:, :, 0].transpose(2, 1, 0), parts[:, :, 1].transpose(2, 1, 0)
+        Z *= rot[..., None]
+        ZF = tuple(kernel.T @ Z[d] for d, (_, kernel, _) in enumerate(_noise_bins(design)))
+        XtX, (S, _) = _design_gram(design, self.dtype), _design_segments(design)
+        return _Stats(design, XtX, self.XtY, Z, S, self.lo, self.hi, ZF)
+
+
+def _accumulate(data, design: _Design) -> _Stats:
+    """One pass over a whole recording: normal equations, segment sums, range."""
+    one = _Pass(design, data.shape[0], data.dtype)
+    for start in range(0, design.n_times, design.chunk):
+        one.add(data[:, start : start + design.chunk], start)
+    return one.stats()
 
 
 @functools.lru_cache(maxsize=8)
@@ -528,30 +547,45 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     r = _residual_segments(stats, coef, d)
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
+    nu_band, kernel = _search_grid(r.shape[0], L / sf, EXCLUDE_BINS / dur, band)
     for _ in range(MAX_LINES):
-        # half-bin grid or finer, refined after; 5-smooth, since pocketfft's 7s and 11s cost 5x here
-        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0], real=True), L / sf)
-        keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+        keep = np.ones(nu_band.size, bool)
         for g in found:  # a line's own sidelobes are not lines
-            keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
+            keep &= np.abs(nu_band - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
-        # along the segments (no transposed copy), in single precision: the residual is already
-        # formed in double, and a peak 12 sd above the noise does not need 16 digits
-        R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
-        P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
+        # in single precision: the residual is already formed in double, and a peak 12 sd above
+        # the noise does not need 16 digits
+        R = r.T.astype(np.complex64) @ kernel[:, keep]  # channel-major, for the block medians
+        P = R.real**2 + R.imag**2
         level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
         power = np.sum(P / level, axis=0)
         i = int(np.argmax(power))
         if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
             break
-        g = _refine_line(r, tc, nu[keep][i], level[:, i], dur)
+        g = _refine_line(r, tc, nu_band[keep][i], level[:, i], dur)
         # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
         # segment sums alias into the band: subtract both
         E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
         found.append(f0 + g)
     return found
+
+
+@functools.lru_cache(maxsize=8)
+def _search_grid(n_segments: int, spacing: float, low: float, high: float):
+    """The search's offsets from the drive (Hz), ``low <= |nu| <= high`` on a grid of half a bin
+    of the segment sums, and their DFT kernel (n_segments, n_nu), complex64.
+
+    Only the band's bins of the FFT are wanted: one product with their kernel
+    computes them for a third of the cost of the whole FFT.
+    """
+    n_fft = scipy.fft.next_fast_len(2 * n_segments)
+    nu = np.fft.fftfreq(n_fft, spacing)
+    bins = np.flatnonzero((np.abs(nu) >= low) & (np.abs(nu) <= high))
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_segments), bins) / n_fft).astype(np.complex64)
+    kernel.flags.writeable = False
+    return nu[bins], kernel
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -644,10 +678,10 @@ def _steps(stats: _Stats, coef: np.ndarray):
 # One recording
 
 
-def _check(data, sfreq, drives):
-    if data.ndim != 2:
-        raise ValueError(f"a recording must be (n_channels, n_times); got shape {data.shape}")
-    n_times = data.shape[1]
+def _check(shape, sfreq, drives):
+    if len(shape) != 2:
+        raise ValueError(f"a recording must be (n_channels, n_times); got shape {tuple(shape)}")
+    n_times = shape[1]
     for f, _ in drives:
         if not 0 < f < sfreq / 2:
             raise ValueError(f"drive frequency {f} Hz must lie in (0, {sfreq / 2}) Hz")
@@ -665,23 +699,261 @@ def _check(data, sfreq, drives):
         )
 
 
-def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) -> _Stats:
-    """The linear statistics of one recording; accumulated again with any narrowband line found."""
-    _check(data, sfreq, drives)
-    n_times = data.shape[1]
+def _first_design(shape, sfreq, drives, line_frequencies, chunk_samples) -> _Design:
+    """The design of a recording's first pass: drives, DC and drift, line harmonics."""
+    _check(shape, sfreq, drives)
+    n_times = shape[1]
     lines = _line_harmonics(sfreq, n_times / sfreq, [f for f, _ in drives], line_frequencies)
     design = _make_design(sfreq, n_times, drives, lines, chunk_samples)
     if n_times < 2 * design.n_columns:
         raise ValueError(f"a recording of {n_times} samples is too short; need at least {2 * design.n_columns}")
-    stats = _accumulate(data, design)
+    return design
+
+
+def _design_lines(design: _Design) -> list[float]:
+    return [fam.frequency for fam in design.families[len(design.drives) + 1 :]]
+
+
+def _lines_found(stats: _Stats, harmonics) -> list[float]:
+    """Narrowband lines near the drives that the design does not hold, from the statistics alone."""
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
     coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = [g for d in range(len(drives)) for g in _narrowband_lines(stats, coef, d)]
-    found = [g for g in found if all(abs(g - f) > EXCLUDE_BINS / design.duration for f in lines)]
-    if not found:
-        return stats
-    return _accumulate(data, _make_design(sfreq, n_times, drives, lines + found, chunk_samples))
+    found = [g for d in range(len(stats.design.drives)) for g in _narrowband_lines(stats, coef, d)]
+    return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
+
+
+def _with_lines(design: _Design, found) -> _Design:
+    drives = [(fam.frequency, fam.phase) for fam in design.drives]
+    return _make_design(design.sfreq, design.n_times, drives, _design_lines(design) + list(found), design.chunk)
+
+
+def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) -> _Stats:
+    """The linear statistics of one recording; accumulated again with any narrowband line found.
+
+    ``data`` is the samples, or :class:`RecordingStatistics`: used when they
+    were computed for this design, else their ``samples`` are demodulated.
+    """
+    if isinstance(data, RecordingStatistics):
+        if data.matches(sfreq, drives, line_frequencies) and not data.pending_lines:
+            return data._stats
+        if data.samples is None:
+            raise ValueError(f"its statistics were computed for another design ({data.describe()}) and its samples are not at hand")
+        data = data.samples
+    design = _first_design(data.shape, sfreq, drives, line_frequencies, chunk_samples)
+    stats = _accumulate(data, design)
+    found = _lines_found(stats, _design_lines(design))
+    return _accumulate(data, _with_lines(design, found)) if found else stats
+
+
+# --------------------------------------------------------------------------
+# The statistics as a public object: accumulated as a recording streams in, stored, solved from
+
+STATISTICS_VERSION = 1  # of the statistics and their file; a file of another version is not read
+
+
+def _drive_key(drives) -> tuple:
+    return tuple((float(f), float(p)) for f, p in drives)
+
+
+@dataclass(frozen=True, eq=False)
+class RecordingStatistics:
+    """The lock-in's sufficient statistics of one recording, for one design.
+
+    Everything the lock-in needs after its pass over the samples: the normal
+    equations, the segment sums about each drive (the residual spectrum on the
+    fixed grid of 1/T), the range. :func:`lock_in_session` takes it in place
+    of a recording's samples. Made by :class:`Accumulator` or
+    :func:`recording_statistics`; written and read by :meth:`save` and
+    :meth:`load`.
+
+    Attributes
+    ----------
+    sfreq : float
+        Sampling frequency (Hz).
+    drives : tuple of (float, float)
+        The design's drives: frequency (Hz) and the phase (rad) of the reference.
+    line_frequencies : tuple of float
+        Line frequencies (Hz) whose harmonics the design holds.
+    dtype : str
+        The samples' dtype, ``"float32"`` or ``"float64"``.
+    pending_lines : tuple of float
+        Narrowband lines (Hz) found that the design does not yet hold; while
+        any is pending, the statistics need one more pass over the samples
+        (:meth:`completed`).
+    line_frequency : float | None
+        A FIF file's ``info["line_freq"]`` (Hz), for the session's lock-in.
+    samples : array-like | None
+        The recording itself, demodulated instead when the session's design
+        is not the one the statistics were computed for.
+    """
+
+    sfreq: float
+    drives: tuple
+    line_frequencies: tuple
+    dtype: str
+    pending_lines: tuple
+    _stats: _Stats
+    line_frequency: float | None = None
+    samples: object = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_channels, n_times) of the recording."""
+        return (self._stats.XtY.shape[1], self._stats.design.n_times)
+
+    @property
+    def ndim(self) -> int:
+        return 2
+
+    def matches(self, sfreq, drives, line_frequencies) -> bool:
+        """Whether these statistics were computed for this design."""
+        return (float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies))) == (self.sfreq, self.drives, self.line_frequencies)
+
+    def describe(self) -> str:
+        drives = ", ".join(f"{f:g} Hz" for f, _ in self.drives)
+        return f"sfreq {self.sfreq:g} Hz, drives {drives}, lines {', '.join(f'{f:g}' for f in self.line_frequencies)} Hz"
+
+    @_one_blas_thread
+    def completed(self, samples) -> RecordingStatistics:
+        """The statistics with every narrowband line found in their design: one more pass over ``samples`` if any is pending."""
+        if not self.pending_lines:
+            return self
+        stats = _accumulate(samples, _with_lines(self._stats.design, self.pending_lines))
+        return replace(self, pending_lines=(), _stats=stats)
+
+    def save(self, path) -> None:
+        """Write the statistics as an ``.npz`` (no pickles), with their version and design."""
+        st = self._stats
+        meta = {
+            "version": STATISTICS_VERSION, "sfreq": self.sfreq, "n_times": st.design.n_times, "chunk": st.design.chunk,
+            "drives": self.drives, "line_frequencies": self.line_frequencies, "design_lines": _design_lines(st.design),
+            "dtype": self.dtype, "pending_lines": self.pending_lines, "line_frequency": self.line_frequency,
+        }
+        arrays = {f"ZF{d}": zf for d, zf in enumerate(st.ZF)}
+        with open(path, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), XtY=st.XtY, Z=st.Z, lo=st.lo, hi=st.hi, **arrays)
+
+    @classmethod
+    def load(cls, path, *, samples=None) -> RecordingStatistics:
+        """Read statistics written by :meth:`save`; ValueError for another version or a damaged file."""
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            if meta.get("version") != STATISTICS_VERSION:
+                raise ValueError(f"statistics of version {meta.get('version')!r}; this lock-in reads version {STATISTICS_VERSION}")
+            drives = _drive_key(meta["drives"])
+            design = _make_design(meta["sfreq"], meta["n_times"], drives, meta["design_lines"], meta["chunk"])
+            dtype = np.dtype(meta["dtype"])
+            arrays = {k: f[k] for k in ("XtY", "Z", "lo", "hi")}
+            ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
+        n_ch = arrays["XtY"].shape[-1]
+        S, _ = _design_segments(design)
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (len(drives) + 1, S.shape[1], n_ch):
+            raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
+        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], S, arrays["lo"], arrays["hi"], ZF)
+        return cls(
+            float(meta["sfreq"]), drives, tuple(meta["line_frequencies"]), dtype.name, tuple(meta["pending_lines"]),
+            stats, meta["line_frequency"], samples,
+        )
+
+
+class Accumulator:
+    """The lock-in's statistics of one recording, summed as its samples arrive.
+
+    Parameters
+    ----------
+    sfreq : float
+        Sampling frequency (Hz).
+    n_channels, n_times : int
+        The recording's shape, known before its samples (an ``.npy`` header).
+    drives : sequence of (float, float)
+        Drive frequency (Hz) and reference phase (rad) of every coil the
+        recording drives.
+    line_frequencies : sequence of float
+        Line frequencies (Hz) whose harmonics the design holds.
+    dtype : str
+        The samples' dtype, ``"float32"`` or ``"float64"``.
+    line_frequency : float | None
+        A FIF file's ``info["line_freq"]`` (Hz), kept with the statistics.
+
+    Notes
+    -----
+    Feed the samples either in time order, every channel at once
+    (:meth:`update`, any number of samples a call), or channel by channel,
+    whole rows (:meth:`update_channels`: a C-order ``.npy`` arrives so),
+    not both. :meth:`finish` then searches the statistics for narrowband lines;
+    one found is left in ``pending_lines`` for :meth:`RecordingStatistics.completed`.
+    """
+
+    def __init__(self, sfreq, n_channels, n_times, drives, *, line_frequencies=LINE_FREQUENCIES,
+                 dtype="float32", line_frequency=None, chunk_samples=CHUNK_SAMPLES) -> None:
+        self._design = _first_design((int(n_channels), int(n_times)), float(sfreq), list(drives), line_frequencies, chunk_samples)
+        self._key = (float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)))
+        self._dtype, self._n_channels, self._line_frequency = np.dtype(dtype).name, int(n_channels), line_frequency
+        self._pass: _Pass | None = None  # time order
+        self._buffer, self._filled, self._start = None, 0, 0
+        self._groups: list[_Stats] = []  # channel order
+        self._rows = 0
+
+    @_one_blas_thread
+    def update(self, chunk) -> None:
+        """The next samples in time, (n_channels, n), every channel."""
+        chunk = np.asarray(chunk)
+        if self._groups or chunk.ndim != 2 or chunk.shape[0] != self._n_channels:
+            raise ValueError(f"update takes (n_channels={self._n_channels}, n) samples in time order, not mixed with update_channels")
+        design = self._design
+        if self._pass is None:
+            self._pass = _Pass(design, self._n_channels, self._dtype)
+            self._buffer = np.empty((self._n_channels, design.chunk), self._pass.dtype)
+        at = 0
+        while at < chunk.shape[1]:
+            room = min(design.chunk, design.n_times - self._start) - self._filled
+            if room <= 0:
+                raise ValueError(f"more samples than the {design.n_times} the recording declares")
+            take = min(room, chunk.shape[1] - at)
+            self._buffer[:, self._filled : self._filled + take] = chunk[:, at : at + take]
+            self._filled, at = self._filled + take, at + take
+            if take == room:
+                self._pass.add(self._buffer[:, : self._filled], self._start)
+                self._start, self._filled = self._start + self._filled, 0
+
+    @_one_blas_thread
+    def update_channels(self, rows) -> None:
+        """The next channels, (k, n_times): whole rows, every sample."""
+        rows = np.asarray(rows)
+        if self._pass is not None or rows.ndim != 2 or rows.shape[1] != self._design.n_times:
+            raise ValueError(f"update_channels takes whole rows (k, n_times={self._design.n_times}), not mixed with update")
+        try:
+            self._groups.append(_accumulate(rows.astype(self._dtype, copy=False), self._design))
+        except NonFiniteSample as exc:
+            raise NonFiniteSample(self._rows + exc.channel, exc.sample) from None
+        self._rows += rows.shape[0]
+
+    @_one_blas_thread
+    def finish(self) -> RecordingStatistics:
+        """The statistics; ValueError when fewer samples arrived than the recording declares."""
+        if self._pass is not None and self._start == self._design.n_times:
+            stats = self._pass.stats()
+        elif self._groups and self._rows == self._n_channels:
+            g = self._groups
+            stats = replace(
+                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g], axis=2),
+                lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
+                ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=1) for d in range(len(g[0].ZF))),
+            )
+        else:
+            raise ValueError("the recording is incomplete: not every sample of every channel arrived")
+        pending = tuple(_lines_found(stats, _design_lines(self._design)))
+        return RecordingStatistics(*self._key, self._dtype, pending, stats, self._line_frequency)
+
+
+@_one_blas_thread
+def recording_statistics(data, sfreq, drives, *, line_frequencies=LINE_FREQUENCIES, line_frequency=None,
+                         chunk_samples=CHUNK_SAMPLES) -> RecordingStatistics:
+    """The statistics of a whole recording at hand, (n_channels, n_times), with any narrowband line in their design."""
+    stats = _accumulate_recording(data, float(sfreq), list(drives), tuple(line_frequencies), chunk_samples)
+    dtype = "float32" if np.dtype(data.dtype) == np.float32 else "float64"
+    return RecordingStatistics(float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)), dtype, (), stats, line_frequency)
 
 
 def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:

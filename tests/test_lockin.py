@@ -208,3 +208,83 @@ def test_a_fif_files_line_frequency_is_used_when_the_session_gives_none(tmp_path
     assert (r.summary.line_frequency, r.summary.line_frequency_source) == (60.0, "fif")
     given = sim.session.model_copy(update={"line_frequency": 50.0})
     assert lock_in_session(given, recordings, n_channels=12).summary.line_frequency_source == "given"
+
+
+# --------------------------------------------------------------------------
+# The statistics, one pass as the samples arrive: streamed, stored, solved from
+
+
+def _recordings_and_stats(sim, n_coils, dtype=np.float32, **kwargs):
+    from megcal_core.lockin import LINE_FREQUENCIES, recording_statistics
+
+    drives = [(sim.session.drive_frequency, sim.session.drive_phase or 0.0)]
+    recordings = [sim.recording(k, dtype) for k in range(n_coils)]
+    stats = [recording_statistics(r, sim.session.sfreq, drives, line_frequencies=LINE_FREQUENCIES, **kwargs) for r in recordings]
+    return drives, recordings, stats
+
+
+def _assert_same_stats(a, b, rtol):
+    sa, sb = a._stats, b._stats
+    # a narrowband line is refined from sums that differ by rounding: its frequency agrees to 1e-6 Hz
+    fa, fb = ([(f.frequency, f.degree) for f in s.design.families] for s in (sa, sb))
+    assert len(fa) == len(fb) and all(abs(x[0] - y[0]) < 1e-6 and x[1] == y[1] for x, y in zip(fa, fb))
+    for name in ("XtY", "Z", "lo", "hi"):
+        np.testing.assert_allclose(getattr(sa, name), getattr(sb, name), rtol=rtol, atol=rtol * np.abs(getattr(sb, name)).max())
+    for za, zb in zip(sa.ZF, sb.ZF, strict=True):
+        np.testing.assert_allclose(za, zb, rtol=rtol, atol=rtol * np.abs(zb).max())
+
+
+@pytest.mark.parametrize("how", ["time", "channels"])
+def test_statistics_streamed_equal_statistics_of_the_array(how):
+    from megcal_core.lockin import LINE_FREQUENCIES, Accumulator
+
+    # a 16.7 Hz line: the stream's search finds it as the array's does, and leaves it pending
+    sim = simulate_session(60, n_coils=3, seed=5, faults=Faults(lines=((16.7, 1e-11),), mains=1e-11))
+    drives, (x, *_), _ = _recordings_and_stats(sim, 1)
+    acc = Accumulator(sim.session.sfreq, *x.shape, drives, line_frequencies=LINE_FREQUENCIES, dtype="float32")
+    if how == "time":  # odd pieces, not aligned with the chunks
+        for start in range(0, x.shape[1], 3001):
+            acc.update(x[:, start : start + 3001])
+    else:  # whole rows, as a C-order .npy arrives
+        for start in range(0, x.shape[0], 7):
+            acc.update_channels(x[start : start + 7])
+    streamed = acc.finish()
+    assert abs(streamed.pending_lines[0] - 16.7) < 1e-3  # the strongest first
+    from megcal_core.lockin import recording_statistics
+
+    whole = recording_statistics(x, sim.session.sfreq, drives, line_frequencies=LINE_FREQUENCIES)
+    # float32 products summed in another order (chunks, BLAS blocking): equal to float32 rounding
+    _assert_same_stats(streamed.completed(x), whole, rtol=1e-5)
+    with pytest.raises(ValueError, match="incomplete"):
+        Accumulator(sim.session.sfreq, *x.shape, drives).finish()
+
+
+def test_lock_in_from_stored_statistics_equals_lock_in_from_samples(tmp_path):
+    from megcal_core.lockin import STATISTICS_VERSION, RecordingStatistics
+
+    sim = simulate_session(30, n_coils=4, seed=3, faults=Faults(mains=1e-11, mains_frequency=60.0, clock_offset=5e-5))
+    _, recordings, stats = _recordings_and_stats(sim, 4)
+    loaded = []
+    for k, st in enumerate(stats):
+        st.save(tmp_path / f"{k}.npz")
+        loaded.append(RecordingStatistics.load(tmp_path / f"{k}.npz"))
+    a = lock_in_session(sim.session, recordings, n_channels=30)
+    b = lock_in_session(sim.session, loaded, n_channels=30)
+    # the same statistics solved the same way: equal to rounding
+    np.testing.assert_allclose(b.amplitudes, a.amplitudes, rtol=1e-12, atol=1e-12 * np.abs(a.amplitudes).max())
+    np.testing.assert_allclose(b.sigma, a.sigma, rtol=1e-12)
+    assert b.summary == a.summary
+    # another design: not solved from, but from the samples beside them when they are at hand
+    other = sim.session.model_copy(update={"drive_frequency": 13.5})
+    with pytest.raises(SessionError, match=r"^coil 0: its statistics were computed for another design \(sfreq 1000 Hz, drives 12.5 Hz"):
+        lock_in_session(other, loaded, n_channels=30)
+    with_samples = [RecordingStatistics.load(tmp_path / f"{k}.npz", samples=r) for k, r in enumerate(recordings)]
+    c = lock_in_session(other, with_samples, n_channels=30)
+    d = lock_in_session(other, recordings, n_channels=30)
+    np.testing.assert_array_equal(c.amplitudes, d.amplitudes)
+    # another version is refused by name, so that a caller falls back to the samples
+    meta = dict(np.load(tmp_path / "0.npz", allow_pickle=False))
+    meta["meta"] = np.array(str(meta["meta"]).replace(f'"version": {STATISTICS_VERSION}', '"version": 999'))
+    np.savez(tmp_path / "old.npz", **meta)
+    with pytest.raises(ValueError, match="version 999"):
+        RecordingStatistics.load(tmp_path / "old.npz")
