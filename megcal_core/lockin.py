@@ -823,7 +823,7 @@ class RecordingStatistics:
         return replace(self, pending_lines=(), _stats=stats)
 
     def save(self, path) -> None:
-        """Write the statistics as an ``.npz`` (no pickles), with their version and design."""
+        """Write the statistics as an ``.npz`` (no pickles), with their version and design, to a path or an open binary file."""
         st = self._stats
         meta = {
             "version": STATISTICS_VERSION, "sfreq": self.sfreq, "n_times": st.design.n_times, "chunk": st.design.chunk,
@@ -831,8 +831,12 @@ class RecordingStatistics:
             "dtype": self.dtype, "pending_lines": self.pending_lines, "line_frequency": self.line_frequency,
         }
         arrays = {f"ZF{d}": zf for d, zf in enumerate(st.ZF)}
+        arrays |= {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "lo": st.lo, "hi": st.hi}
+        if hasattr(path, "write"):  # an open binary file
+            np.savez(path, **arrays)
+            return
         with open(path, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), XtY=st.XtY, Z=st.Z, lo=st.lo, hi=st.hi, **arrays)
+            np.savez(f, **arrays)
 
     @classmethod
     def load(cls, path, *, samples=None) -> RecordingStatistics:
@@ -945,6 +949,22 @@ class Accumulator:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")
         pending = tuple(_lines_found(stats, _design_lines(self._design)))
         return RecordingStatistics(*self._key, self._dtype, pending, stats, self._line_frequency)
+
+
+def recording_drives(session: Session, index: int) -> list[tuple[float, float]]:
+    """The drives of a session's recording ``index`` (coil by coil, a coil; else a block): pairs of
+    frequency (Hz) and reference phase (rad), 0 where the phase is to be estimated."""
+    block = session.blocks[index] if session.multiplexed else None
+    if block is None:
+        return [(float(session.drive_frequency), float(session.drive_phase or 0.0))]
+    return [(float(f), float(p)) for f, p in zip(block.frequencies, block.phases or [0.0] * len(block.coils))]
+
+
+def session_line_frequencies(session: Session, file_line: float | None = None) -> tuple[float, ...]:
+    """The line frequencies (Hz) a session's lock-in holds: 50 and 60 Hz, and the session's own or,
+    when it names none, a FIF file's ``info["line_freq"]``."""
+    line = session.line_frequency if session.line_frequency is not None else file_line
+    return tuple(dict.fromkeys(LINE_FREQUENCIES + ((float(line),) if line else ())))
 
 
 @_one_blas_thread

@@ -7,6 +7,11 @@ path, and a cut-off upload leaves at most a temporary file that is removed.
 A full file system is a 507 and leaves nothing behind. A temporary file is
 named after its writer (host and pid), so that one left by a writer that was
 killed is swept when the API starts again: :meth:`BlobStore.sweep_partial`.
+
+Beside a recording's blob may lie its lock-in statistics, ``<key>.stats.npz``
+(:class:`megcal_core.lockin.RecordingStatistics`, versioned), summed while it
+uploaded; the worker solves from them instead of reading the samples again
+when their version and design are the session's (:func:`open_stored_recording`).
 """
 
 from __future__ import annotations
@@ -126,10 +131,31 @@ class BlobStore:
 
     def adopt(self, path: Path, blob: StoredBlob) -> None:
         """Land a blob another writer made durable at ``path`` (on this file system) under its key."""
+        if statistics_path(path).exists():  # its lock-in statistics, written beside it, go with it
+            os.replace(statistics_path(path), self.statistics_path(blob.key))
         os.replace(path, self.path(blob.key))
         _fsync_dir(self.blob_dir)
 
+    def statistics_path(self, key: str) -> Path:
+        return statistics_path(self.path(key))
+
+    def save_statistics(self, key: str, stats) -> None:
+        """Write a blob's lock-in statistics beside it: written whole, fsynced, then renamed into place."""
+        fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix=f"upload.{socket.gethostname()}.{os.getpid()}.", suffix=PARTIAL_SUFFIX)
+        tmp = Path(name)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                stats.save(f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.statistics_path(key))
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise _full(exc) if exc.errno in _FULL else exc
+        _fsync_dir(self.blob_dir)
+
     def delete(self, key: str) -> None:
+        self.statistics_path(key).unlink(missing_ok=True)
         self.path(key).unlink(missing_ok=True)
 
     def sweep_partial(self) -> int:
@@ -148,6 +174,26 @@ class BlobStore:
         if removed:
             log.info("removed %d partial upload(s) left by killed writers", removed)
         return removed
+
+
+def statistics_path(blob_path: Path) -> Path:
+    """Where a blob's lock-in statistics lie: beside it."""
+    return Path(blob_path).with_suffix(".stats.npz")
+
+
+def open_stored_recording(path, *, n_channels: int, coil: int):
+    """A stored recording for the lock-in: its statistics when a readable file of this version lies beside
+    it (the samples attached, for a design they were not computed for), else the samples' memory map."""
+    from megcal_core.io import open_recording
+    from megcal_core.lockin import RecordingStatistics
+
+    samples = open_recording(path, n_channels=n_channels, coil=coil)
+    try:
+        return RecordingStatistics.load(statistics_path(path), samples=samples)
+    except (OSError, ValueError, KeyError) as exc:  # none yet, another version, damaged: the samples will do
+        if not isinstance(exc, FileNotFoundError):
+            log.warning("coil %d: statistics beside %s not used: %s", coil, Path(path).name, exc)
+        return samples
 
 
 def left_by_dead_writer(path: Path, writer_host: str, pid: str) -> bool:

@@ -11,6 +11,8 @@ one FIF file of a whole session, a device's FIF file) goes the same way::
     land     -> a blob in the store (storage.py: fsynced, atomically renamed);
                 a FIF's blobs are written by the caged child into the spool and
                 adopted into the store by this process once the child succeeded
+    stats    -> in the same pass, the lock-in's statistics for the session's design
+                (megcal_core.lockin.Accumulator), stored beside the blob
     record   -> one write transaction in the sessions room: the re-upload rules
                 below, the recording row, the audit record
     clean up -> on any failure every blob this upload landed is deleted; on
@@ -46,6 +48,7 @@ import base64
 import binascii
 import hashlib
 import io
+import logging
 import shutil
 from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager
@@ -57,9 +60,11 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from megcal_core.contract import Device
+from megcal_core.contract import Session as ContractSession
 from megcal_core.errors import SessionError
 from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
-from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
+from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, open_recording, read_npy_header
+from megcal_core.lockin import Accumulator, RecordingStatistics, recording_drives, session_line_frequencies
 
 from . import fif_cage
 from .calibrators.service import get_row as get_calibrator_row
@@ -71,6 +76,8 @@ from .sessions import repository as session_recordings
 from .sessions import service as sessions
 from .sessions.schemas import RecordingReceipt
 from .storage import BlobStore, StoredBlob
+
+log = logging.getLogger("megcal.uploads")
 
 # Samples are checked in batches of about this many bytes: large enough that
 # numpy's per-call cost vanishes, small enough to keep memory flat.
@@ -126,10 +133,19 @@ class UploadTarget:
     device_id: str
     coil: int
     n_channels: int
+    design: tuple | None = None  # (sfreq, drives, line frequencies) of the lock-in's statistics
 
     @property
     def name(self) -> str:
         return f"coil {self.coil}"
+
+
+def statistics_design(session, index: int, file_line: float | None = None) -> tuple | None:
+    """What recording ``index`` of a session is demodulated with: (sfreq, drives, line frequencies);
+    None for a recording the design has no place for (refused elsewhere)."""
+    if session.multiplexed and not 0 <= index < len(session.blocks):
+        return None
+    return (session.sfreq, recording_drives(session, index), session_line_frequencies(session, file_line))
 
 
 def upload_target(db: Session, session_id: str, coil: int) -> UploadTarget:
@@ -139,7 +155,8 @@ def upload_target(db: Session, session_id: str, coil: int) -> UploadTarget:
     if not 0 <= coil < n_coils:
         raise NotFound(f"calibrator {row.calibrator_id!r} has coils 0..{n_coils - 1}; there is no coil {coil}")
     _check_open(db, session_id)
-    return UploadTarget(session_id, row.device_id, coil, get_device_row(db, row.device_id).n_channels)
+    design = statistics_design(sessions.contract_session(row), coil)
+    return UploadTarget(session_id, row.device_id, coil, get_device_row(db, row.device_id).n_channels, design)
 
 
 def parse_repr_digest(value: str | None) -> bytes | None:
@@ -175,6 +192,7 @@ class _SampleCheck:
         self._expected = header.data_bytes
         self._pending = bytearray()
         self.received = 0
+        self.statistics: _StatisticsFeed | None = None  # fed the same bytes, when the design is known
 
     def feed(self, data: bytes | memoryview) -> None:
         self.received += len(data)
@@ -186,6 +204,8 @@ class _SampleCheck:
         self._pending += data
         if len(self._pending) >= CHECK_BATCH_BYTES:
             self._check_complete_items()
+        if self.statistics is not None:
+            self.statistics.feed(data)
 
     def finish(self) -> None:
         if self.received < self._expected:
@@ -202,6 +222,72 @@ class _SampleCheck:
             raise Unprocessable(f"{self._name} holds NaN or infinite samples; expected finite values in tesla")
         del samples  # release the buffer export before resizing
         del self._pending[:usable]
+
+
+class _StatisticsFeed:
+    """Sums a recording's lock-in statistics from the bytes of its samples as they stream in.
+
+    A C-order ``.npy`` arrives channel by channel, so whole rows are handed
+    on; a Fortran-order one time sample by time sample. Whatever the
+    statistics cannot take (a recording too short for the design, a NaN that
+    the sample check refuses anyway) leaves the recording without statistics,
+    to be demodulated from its blob as before; it never fails the upload.
+    """
+
+    def __init__(self, header: NpyHeader, design: tuple, name: str) -> None:
+        sfreq, drives, lines = design
+        self._name, self._dtype, self._fortran = name, header.dtype, header.fortran_order
+        self._shape = header.shape
+        self._unit = (header.shape[0] if self._fortran else header.shape[1]) * header.dtype.itemsize
+        self._pending = bytearray()
+        self._acc: Accumulator | None = None
+        try:
+            dtype = "float32" if header.dtype.itemsize == 4 else "float64"
+            self._acc = Accumulator(sfreq, *header.shape, drives, line_frequencies=lines, dtype=dtype)
+        except ValueError as exc:
+            log.info("%s: no lock-in statistics at upload: %s", name, exc)
+
+    def feed(self, data: bytes | memoryview) -> None:
+        if self._acc is not None:
+            self._pending += data
+            self._flush(max(CHECK_BATCH_BYTES, self._unit))
+
+    def _flush(self, at_least: int) -> None:
+        usable = len(self._pending) - len(self._pending) % self._unit
+        if usable < at_least:
+            return
+        samples = np.frombuffer(self._pending, dtype=self._dtype, count=usable // self._dtype.itemsize)
+        try:
+            if self._fortran:
+                self._acc.update(samples.reshape(-1, self._shape[0]).T)
+            else:
+                self._acc.update_channels(samples.reshape(-1, self._shape[1]))
+        except ValueError as exc:  # a NaN among them: the sample check says so
+            log.info("%s: no lock-in statistics at upload: %s", self._name, exc)
+            self._acc = None
+        del samples  # release the buffer export before resizing
+        del self._pending[:usable]
+
+    def finish(self) -> RecordingStatistics | None:
+        """The statistics, once every sample was fed; None when there are none."""
+        if self._acc is not None:
+            self._flush(1)  # the last whole rows, fewer than a batch
+        if self._acc is None:
+            return None
+        try:
+            return self._acc.finish()
+        except ValueError as exc:
+            log.info("%s: no lock-in statistics at upload: %s", self._name, exc)
+            return None
+
+
+def _land_statistics(store: BlobStore, blob: StoredBlob, stats: RecordingStatistics | None) -> None:
+    """Store a landed blob's statistics beside it, with the one more pass a narrowband line found needs."""
+    if stats is None:
+        return
+    if stats.pending_lines:
+        stats = stats.completed(open_recording(store.path(blob.key)))
+    store.save_statistics(blob.key, stats)
 
 
 def _all_finite(samples: np.ndarray) -> bool:
@@ -309,7 +395,14 @@ async def receive(
                 f"{target.name}: the body's sha-256 is {base64.b64encode(writer.digest()).decode()}, "
                 f"Repr-Digest says {base64.b64encode(expected_digest).decode()}; the upload was damaged or mislabelled"
             )
-        return await run_in_threadpool(writer.commit)
+        blob = await run_in_threadpool(writer.commit)
+    feed = check.statistics
+    try:
+        await run_in_threadpool(lambda: _land_statistics(store, blob, feed.finish() if feed is not None else None))
+    except BaseException:
+        store.delete(blob.key)
+        raise
+    return blob
 
 
 def _consume(writer, check: _SampleCheck, data: bytearray) -> None:
@@ -328,6 +421,8 @@ def _start(prefix: bytearray, target: UploadTarget, writer, content_length: int 
     if content_length is not None and content_length != total:
         raise BadRequest(f"Content-Length is {content_length}; the .npy header of {target.name} declares {total} bytes")
     check = _SampleCheck(header, target.name)
+    if target.design is not None:
+        check.statistics = _StatisticsFeed(header, target.design, target.name)
     writer.write(prefix)
     check.feed(memoryview(prefix)[header.data_offset :])
     return check
@@ -351,6 +446,7 @@ class SessionTarget:
     device: Device
     sfreq: float
     n_coils: int
+    session: ContractSession | None = None  # its design, for the lock-in's statistics
 
 
 def session_target(db: Session, session_id: str) -> SessionTarget:
@@ -359,7 +455,8 @@ def session_target(db: Session, session_id: str) -> SessionTarget:
     _check_open(db, session_id)
     device = Device.model_validate_json(get_device_row(db, row.device_id).document)
     n_coils = get_calibrator_row(db, row.calibrator_id).n_coils
-    return SessionTarget(session_id, device, sessions.contract_session(row).sfreq, n_coils)
+    session = sessions.contract_session(row)
+    return SessionTarget(session_id, device, session.sfreq, n_coils, session)
 
 
 async def sniff(chunks: AsyncIterator[bytes]) -> tuple[bytes, AsyncIterator[bytes]]:
@@ -438,7 +535,14 @@ def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore, 
         raise Unprocessable(str(exc), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", name)) from None
-    return _store_npy(recording, store, name, max_bytes)
+    return _store_npy(recording, store, name, max_bytes, _fif_design(target, coil, recording))
+
+
+def _fif_design(target: SessionTarget, index: int, recording) -> tuple | None:
+    """The statistics' design for a FIF recording, which may name the line frequency itself."""
+    if target.session is None:
+        return None
+    return statistics_design(target.session, index, getattr(recording, "line_frequency", None))
 
 
 def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobStore, *, max_bytes: int) -> list[StoredBlob]:
@@ -452,11 +556,22 @@ def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobSt
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file"), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file")) from None
-    return [_store_npy(recording, store, f"coil {k}", max_bytes) for k, recording in enumerate(recordings)]
+    return [
+        _store_npy(recording, store, f"coil {k}", max_bytes, _fif_design(target, k, recording))
+        for k, recording in enumerate(recordings)
+    ]
 
 
-def _store_npy(recording, store: BlobStore, name: str, max_bytes: int) -> StoredBlob:
+def _store_npy(recording, store: BlobStore, name: str, max_bytes: int, design: tuple | None = None) -> StoredBlob:
+    """Copy a FIF recording into an ``.npy`` blob, and its lock-in statistics beside it in the same pass."""
     n_ch, n_times = recording.shape
+    acc = None
+    if design is not None:
+        try:
+            acc = Accumulator(design[0], n_ch, n_times, design[1], line_frequencies=design[2], dtype="float64",
+                              line_frequency=getattr(recording, "line_frequency", None))
+        except ValueError as exc:
+            log.info("%s: no lock-in statistics at upload: %s", name, exc)
     with store.writer() as writer:
         np.lib.format.write_array_header_1_0(
             writer, {"descr": np.lib.format.dtype_to_descr(np.dtype("<f8")), "fortran_order": True, "shape": (n_ch, n_times)}
@@ -468,7 +583,11 @@ def _store_npy(recording, store: BlobStore, name: str, max_bytes: int) -> Stored
                 raise Unprocessable(f"{name} holds NaN or infinite samples; expected finite values in tesla")
             # Fortran order of (n_ch, n) is C order of its transpose: time-major
             writer.write(np.ascontiguousarray(block.T, dtype="<f8").tobytes())
-        return writer.commit()
+            if acc is not None:
+                acc.update(block)
+        blob = writer.commit()
+    _land_statistics(store, blob, acc.finish() if acc is not None else None)
+    return blob
 
 
 # --------------------------------------------------------------------------

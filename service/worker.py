@@ -327,12 +327,12 @@ def solve_in_child(spec_json: str, sender) -> None:
         from megcal_core.calibrate import calibrate
         from megcal_core.contract import Calibrator, Device
         from megcal_core.contract import Session as ContractSession
-        from megcal_core.io import open_recording
+        from .storage import open_stored_recording
 
         spec = json.loads(spec_json)
         device = Device.model_validate_json(spec["device"])
-        recordings = [
-            open_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
+        recordings = [  # the statistics summed at upload when they are there: no second read of the samples
+            open_stored_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
         ]
         result = calibrate(
             device,

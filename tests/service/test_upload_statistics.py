@@ -1,0 +1,128 @@
+"""Test room for the lock-in's statistics summed at upload (issue 18) and a FIF file's line frequency
+through the service (issue 11): the real server, its worker and the blob store on disk."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mne
+import numpy as np
+from http_helpers import calibrate, coil_paths, device_of, register, upload, upload_all
+
+from megcal_core.contract import Device, Session
+from megcal_core.lockin import STATISTICS_VERSION, RecordingStatistics, recording_drives, session_line_frequencies
+
+
+def _landed_statistics(server, before: set) -> list:
+    """The statistics files that landed since ``before``, in the order of their blobs' recordings."""
+    return sorted(set((server.data_dir / "blobs").glob("*.stats.npz")) - before, key=lambda p: p.stat().st_mtime_ns)
+
+
+def _statistics_files(server) -> set:
+    return set((server.data_dir / "blobs").glob("*.stats.npz"))
+
+
+def _document(client, job: dict, directory) -> dict:
+    assert job["status"] == "succeeded", job
+    r = client.get(f"/v1/devices/{device_of(directory)}/calibrations/{job['calibration']['version']}")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def _geometry(doc: dict) -> dict:
+    return {k: np.array([c[k] for c in doc["channels"]]) for k in ("position", "normal", "gain")}
+
+
+def _session_with(tech, server, directory) -> tuple[str, list]:
+    """A session of ``directory`` registered and uploaded; its statistics files, by coil."""
+    before = _statistics_files(server)
+    sid = register(tech, directory, activate=False)
+    upload_all(tech, sid, directory)
+    return sid, _landed_statistics(server, before)
+
+
+def test_an_upload_stores_statistics_and_calibrating_from_them_gives_the_blobs_document(session_dir, tech, server):
+    directory = session_dir()
+    session = Session.model_validate_json((directory / "session.json").read_bytes())
+    n_coils = len(coil_paths(directory))
+
+    sid, files = _session_with(tech, server, directory)
+    assert len(files) == n_coils  # one beside each recording's blob
+    for k, path in enumerate(files):
+        stats = RecordingStatistics.load(path)
+        assert stats.matches(session.sfreq, recording_drives(session, k), session_line_frequencies(session))
+        assert stats.shape == np.load(coil_paths(directory)[k], mmap_mode="r").shape
+    from_stats = _geometry(_document(tech, calibrate(tech, sid), directory))
+
+    # the same samples without statistics: demodulated from the blobs, as before uploads summed them
+    sid, files = _session_with(tech, server, directory)
+    for path in files:
+        path.unlink()
+    from_blobs = _geometry(_document(tech, calibrate(tech, sid), directory))
+    # the statistics are the sums the worker's own pass makes, to float32 rounding of the
+    # products (another order of summation): the geometry agrees far below its sd (~1e-4 m)
+    for key, atol in (("position", 1e-9), ("normal", 1e-7), ("gain", 1e-7)):
+        np.testing.assert_allclose(from_stats[key], from_blobs[key], rtol=0, atol=atol, err_msg=key)
+
+    # statistics of another version, or for another design, are ignored: the blobs are demodulated
+    sid, files = _session_with(tech, server, directory)
+    other = session.model_copy(update={"drive_frequency": session.drive_frequency + 1.0})
+    for k, path in enumerate(files):
+        if k % 2:
+            arrays = dict(np.load(path, allow_pickle=False))
+            arrays["meta"] = np.array(str(arrays["meta"]).replace(f'"version": {STATISTICS_VERSION}', '"version": 0'))
+            np.savez(path, **arrays)
+        else:
+            from megcal_core.lockin import recording_statistics
+
+            data = np.load(coil_paths(directory)[k])
+            recording_statistics(data, other.sfreq, recording_drives(other, k)).save(path)
+    ignored = _geometry(_document(tech, calibrate(tech, sid), directory))
+    for key in ("position", "normal", "gain"):
+        np.testing.assert_array_equal(ignored[key], from_blobs[key], err_msg=key)
+
+
+def test_the_worker_solves_from_the_statistics_when_they_match(session_dir, tech, server):
+    # statistics are linear in the samples: those of channel 0 scaled by 1.05 must give that
+    # channel 5% more gain, which only a worker that reads them can find
+    directory = session_dir()
+    sid, files = _session_with(tech, server, directory)
+    for path in files:
+        stats = RecordingStatistics.load(path)
+        st = stats._stats
+        scaled = {name: getattr(st, name).copy() for name in ("XtY", "lo", "hi")}
+        scaled["Z"], scaled["ZF"] = st.Z.copy(), tuple(zf.copy() for zf in st.ZF)
+        for name in ("XtY", "Z"):
+            scaled[name][..., 0] *= 1.05
+        scaled["lo"][0] *= 1.05
+        scaled["hi"][0] *= 1.05
+        for zf in scaled["ZF"]:
+            zf[:, 0] *= 1.05
+        dataclasses.replace(stats, _stats=dataclasses.replace(st, **scaled)).save(path)
+    scaled_gain = _geometry(_document(tech, calibrate(tech, sid), directory))["gain"]
+    sid, files = _session_with(tech, server, directory)
+    gain = _geometry(_document(tech, calibrate(tech, sid), directory))["gain"]
+    ratio = scaled_gain / gain
+    # the other channels' gains move with the refitted coils by far less than 5%
+    assert abs(ratio[0] / np.median(ratio[1:]) - 1.05) < 2e-3, ratio[:4]
+
+
+def test_a_fif_files_line_frequency_reaches_the_document(session_dir, tech, server, tmp_path):
+    directory = session_dir()
+    device = Device.model_validate_json((directory / "device.json").read_bytes())
+    session = Session.model_validate_json((directory / "session.json").read_bytes())
+    assert session.line_frequency is None
+    info = mne.create_info([c.name for c in device.channels], session.sfreq, "mag")
+    info["line_freq"] = 60.0
+    before = _statistics_files(server)
+    sid = register(tech, directory, activate=False)
+    for k, path in enumerate(coil_paths(directory)):
+        fif = tmp_path / f"coil_{k}_raw.fif"
+        mne.io.RawArray(np.load(path), info, verbose="error").save(fif, fmt="double", verbose="error")
+        r = upload(tech, sid, k, fif.read_bytes())
+        assert r.status_code == 201, r.text
+    files = _landed_statistics(server, before)
+    assert len(files) == len(coil_paths(directory))
+    assert {RecordingStatistics.load(p).line_frequency for p in files} == {60.0}
+    doc = _document(tech, calibrate(tech, sid), directory)
+    assert (doc["lockin"]["line_frequency"], doc["lockin"]["line_frequency_source"]) == (60.0, "fif")
