@@ -24,6 +24,7 @@ import re
 import socket
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -190,7 +191,7 @@ def open_stored_recording(path, *, n_channels: int, coil: int):
     samples = open_recording(path, n_channels=n_channels, coil=coil)
     try:
         return RecordingStatistics.load(statistics_path(path), samples=samples)
-    except (OSError, ValueError, KeyError) as exc:  # none yet, another version, damaged: the samples will do
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:  # none yet, another version, damaged: the samples will do
         if not isinstance(exc, FileNotFoundError):
             log.warning("coil %d: statistics beside %s not used: %s", coil, Path(path).name, exc)
         return samples

@@ -10,7 +10,13 @@ import numpy as np
 from http_helpers import calibrate, coil_paths, device_of, register, upload, upload_all
 
 from megcal_core.contract import Device, Session
-from megcal_core.lockin import STATISTICS_VERSION, RecordingStatistics, recording_drives, session_line_frequencies
+from megcal_core.lockin import (
+    STATISTICS_VERSION,
+    RecordingStatistics,
+    recording_drives,
+    recording_statistics,
+    session_line_frequencies,
+)
 
 
 def _landed_statistics(server, before: set) -> list:
@@ -41,6 +47,29 @@ def _session_with(tech, server, directory) -> tuple[str, list]:
     return sid, _landed_statistics(server, before)
 
 
+def _spoil(path, k: int, directory, other: Session) -> None:
+    """Odd coils: the statistics of another version; even coils: of another design (drive frequency)."""
+    if k % 2:
+        arrays = dict(np.load(path, allow_pickle=False))
+        arrays["meta"] = np.array(str(arrays["meta"]).replace(f'"version": {STATISTICS_VERSION}', '"version": 0'))
+        np.savez(path, **arrays)
+    else:
+        data = np.load(coil_paths(directory)[k])
+        recording_statistics(data, other.sfreq, recording_drives(other, k)).save(path)
+
+
+def _scale_channel_0(path, factor: float) -> None:
+    """The statistics of the same recording with channel 0 scaled: they are linear in the samples."""
+    stats = RecordingStatistics.load(path)
+    st = stats._stats
+    XtY, Z, lo, hi = st.XtY.copy(), st.Z.copy(), st.lo.copy(), st.hi.copy()
+    ZF = tuple(zf.copy() for zf in st.ZF)
+    for a in (XtY, Z, lo, hi, *ZF):
+        a[..., 0] *= factor
+    scaled = dataclasses.replace(st, XtY=XtY, Z=Z, lo=lo, hi=hi, ZF=ZF)
+    dataclasses.replace(stats, _stats=scaled).save(path)
+
+
 def test_an_upload_stores_statistics_and_calibrating_from_them_gives_the_blobs_document(session_dir, tech, server):
     directory = session_dir()
     session = Session.model_validate_json((directory / "session.json").read_bytes())
@@ -54,57 +83,43 @@ def test_an_upload_stores_statistics_and_calibrating_from_them_gives_the_blobs_d
         assert stats.shape == np.load(coil_paths(directory)[k], mmap_mode="r").shape
     from_stats = _geometry(_document(tech, calibrate(tech, sid), directory))
 
-    # the same samples without statistics: demodulated from the blobs, as before uploads summed them
+    # statistics of another version, or for another design, are ignored: the blobs are demodulated
     sid, files = _session_with(tech, server, directory)
-    for path in files:
-        path.unlink()
+    other = session.model_copy(update={"drive_frequency": session.drive_frequency + 1.0})
+    for k, path in enumerate(files):
+        _spoil(path, k, directory, other)
     from_blobs = _geometry(_document(tech, calibrate(tech, sid), directory))
     # the statistics are the sums the worker's own pass makes, to float32 rounding of the
     # products (another order of summation): the geometry agrees far below its sd (~1e-4 m)
     for key, atol in (("position", 1e-9), ("normal", 1e-7), ("gain", 1e-7)):
         np.testing.assert_allclose(from_stats[key], from_blobs[key], rtol=0, atol=atol, err_msg=key)
 
-    # statistics of another version, or for another design, are ignored: the blobs are demodulated
-    sid, files = _session_with(tech, server, directory)
-    other = session.model_copy(update={"drive_frequency": session.drive_frequency + 1.0})
-    for k, path in enumerate(files):
-        if k % 2:
-            arrays = dict(np.load(path, allow_pickle=False))
-            arrays["meta"] = np.array(str(arrays["meta"]).replace(f'"version": {STATISTICS_VERSION}', '"version": 0'))
-            np.savez(path, **arrays)
-        else:
-            from megcal_core.lockin import recording_statistics
-
-            data = np.load(coil_paths(directory)[k])
-            recording_statistics(data, other.sfreq, recording_drives(other, k)).save(path)
-    ignored = _geometry(_document(tech, calibrate(tech, sid), directory))
-    for key in ("position", "normal", "gain"):
-        np.testing.assert_array_equal(ignored[key], from_blobs[key], err_msg=key)
-
-
-def test_the_worker_solves_from_the_statistics_when_they_match(session_dir, tech, server):
-    # statistics are linear in the samples: those of channel 0 scaled by 1.05 must give that
-    # channel 5% more gain, which only a worker that reads them can find
-    directory = session_dir()
+    # and the worker does solve from matching statistics: channel 0 scaled by 1.05 in them
+    # alone gets 5% more gain, which a worker reading the blobs would not find
     sid, files = _session_with(tech, server, directory)
     for path in files:
-        stats = RecordingStatistics.load(path)
-        st = stats._stats
-        scaled = {name: getattr(st, name).copy() for name in ("XtY", "lo", "hi")}
-        scaled["Z"], scaled["ZF"] = st.Z.copy(), tuple(zf.copy() for zf in st.ZF)
-        for name in ("XtY", "Z"):
-            scaled[name][..., 0] *= 1.05
-        scaled["lo"][0] *= 1.05
-        scaled["hi"][0] *= 1.05
-        for zf in scaled["ZF"]:
-            zf[:, 0] *= 1.05
-        dataclasses.replace(stats, _stats=dataclasses.replace(st, **scaled)).save(path)
-    scaled_gain = _geometry(_document(tech, calibrate(tech, sid), directory))["gain"]
-    sid, files = _session_with(tech, server, directory)
-    gain = _geometry(_document(tech, calibrate(tech, sid), directory))["gain"]
-    ratio = scaled_gain / gain
+        _scale_channel_0(path, 1.05)
+    ratio = _geometry(_document(tech, calibrate(tech, sid), directory))["gain"] / from_stats["gain"]
     # the other channels' gains move with the refitted coils by far less than 5%
     assert abs(ratio[0] / np.median(ratio[1:]) - 1.05) < 2e-3, ratio[:4]
+
+
+def test_a_stored_recording_opens_as_its_statistics_only_when_they_are_usable(tmp_path):
+    from megcal_core.simulate import simulate_session
+    from service.storage import open_stored_recording, statistics_path
+
+    sim = simulate_session(12, n_coils=3, seed=1, duration=1.0)
+    blob = tmp_path / "blob_0.npy"
+    np.save(blob, sim.recording(0, np.float32), allow_pickle=False)
+    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)  # none beside it
+    drives = recording_drives(sim.session, 0)
+    recording_statistics(np.load(blob), sim.session.sfreq, drives).save(statistics_path(blob))
+    opened = open_stored_recording(blob, n_channels=12, coil=0)
+    assert isinstance(opened, RecordingStatistics) and isinstance(opened.samples, np.memmap)
+    _spoil(statistics_path(blob), 1, None, sim.session)  # another version: the samples
+    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)
+    statistics_path(blob).write_bytes(b"PK\x03\x04 not an npz")  # damaged: the samples
+    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)
 
 
 def test_a_fif_files_line_frequency_reaches_the_document(session_dir, tech, server, tmp_path):
