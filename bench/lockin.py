@@ -11,7 +11,14 @@ cache, in the same run:
 
 The recordings carry 60 Hz mains with harmonics, 1/f noise and a drive clock
 offset, so that nothing is skipped. The goal is 300 M samples/s on one core;
-the lock-in limits BLAS to one thread itself. The figures say which
+the lock-in limits BLAS to one thread itself.
+
+Then one block (issue 12): the same 306 channels, 10 s, every one of the 31
+coils driven at once at its own frequency (42-84 Hz, clear of 50 and 60 Hz
+and of each other by at least 0.35 Hz, as ``megcal plan-drive`` proposes),
+with 60 Hz mains; the lock-in of that one recording (its pass, the clock
+offset, 31 phases estimated) beside the memory read of the same bytes. The
+goal there is 100 M samples/s. The figures say which
 ``OPENBLAS_NUM_THREADS`` and ``OPENBLAS_CORETYPE`` were in force (the
 memory read is numpy's own loop, not BLAS).
 
@@ -30,7 +37,7 @@ import numpy as np
 
 from megcal_core.fif import canonical_device
 from megcal_core.io import open_recording
-from megcal_core.lockin import lock_in_session
+from megcal_core.lockin import LINE_FREQUENCIES, _accumulate_recording, _fit_offset, _one_blas_thread, _reduced, _solve_recording, _weights, lock_in_session
 from megcal_core.simulate import Faults, simulate_session
 
 
@@ -41,6 +48,33 @@ def _best(fn, repeat: int) -> float:
         fn()
         times.append(time.perf_counter() - started)
     return min(times)
+
+
+# 31 frequencies (Hz) of one 10 s block at 1 kHz, clear of the 50 and 60 Hz families and resolved
+BLOCK_FREQUENCIES = (
+    42.05, 42.4, 43.1, 43.45, 45.2, 45.55, 46.25, 46.6, 51.5, 51.85, 52.55, 52.9, 54.65, 55.0, 55.7, 56.05,
+    70.4, 70.75, 71.45, 71.8, 73.55, 73.9, 74.6, 74.95, 79.85, 80.2, 80.9, 81.25, 83.0, 83.35, 84.05,
+)
+
+
+def _block_recording(n_channels: int, sfreq: float, duration: float = 10.0) -> np.ndarray:
+    """306 channels x 10 s, float32: every drive at a random amplitude and phase, 60 Hz mains, white noise."""
+    rng = np.random.default_rng(0)
+    t = np.arange(int(duration * sfreq)) / sfreq
+    drives = np.sin(2 * np.pi * np.outer(BLOCK_FREQUENCIES, t) + rng.uniform(0, 2 * np.pi, (len(BLOCK_FREQUENCIES), 1)))
+    x = rng.normal(size=(n_channels, len(BLOCK_FREQUENCIES))) * 1e-11 @ drives
+    x += 1e-11 * np.sin(2 * np.pi * 60.0 * t + rng.uniform(0, 2 * np.pi, (n_channels, 1)))
+    return (x + 1e-13 * rng.standard_normal(x.shape)).astype(np.float32)
+
+
+@_one_blas_thread
+def _lock_in_block(data, sfreq: float):
+    """The session lock-in's steps for one block: its pass, the clock offset, every drive's amplitude."""
+    drives = [(f, 0.0) for f in BLOCK_FREQUENCIES]
+    stats = _accumulate_recording(data, sfreq, drives, LINE_FREQUENCIES, 8192)
+    T, _, beta = _reduced(stats, 0.0)
+    offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
+    return _solve_recording(stats, offset, [None] * len(drives))
 
 
 def main() -> None:
@@ -69,6 +103,22 @@ def main() -> None:
     print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
     print(f"line frequency {summary.line_frequency} Hz ({summary.line_frequency_source}); "
           f"clock offset {summary.drive_clock_offset:.3e} +- {summary.drive_clock_offset_sd:.1e} (true 5e-5)")
+    block(n_ch, sim.session.sfreq, args.repeat)
+
+
+def block(n_channels: int, sfreq: float, repeat: int) -> None:
+    """One 10 s block of 31 drive frequencies, from a memory map, beside the read of the same bytes."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "block_0.npy"
+        np.save(path, _block_recording(n_channels, sfreq), allow_pickle=False)
+        data = open_recording(path)
+        _lock_in_block(data, sfreq)  # the design's own sums are computed once per design: not timed
+        read = _best(lambda: float(np.sum(data)), repeat)
+        lock = _best(lambda: _lock_in_block(data, sfreq), repeat)
+    print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}")
+    print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
+    print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
+    print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
 
 
 if __name__ == "__main__":

@@ -545,11 +545,14 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
     r = _residual_segments(stats, coef, d)
+    others = [fam.frequency for i, fam in enumerate(stats.design.drives) if i != d]
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
     nu_band, kernel = _search_grid(r.shape[0], L / sf, EXCLUDE_BINS / dur, band)
     for _ in range(MAX_LINES):
         keep = np.ones(nu_band.size, bool)
+        for g in others:  # the block's other drives: fitted, they leave the residual empty about them
+            keep &= np.abs(nu_band - (g - f0)) >= EXCLUDE_BINS / dur
         for g in found:  # a line's own sidelobes are not lines
             keep &= np.abs(nu_band - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
