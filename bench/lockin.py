@@ -42,11 +42,13 @@ from megcal_core.simulate import Faults, simulate_session
 
 
 def _best(fn, repeat: int) -> float:
+    """The best of ``repeat`` runs in CPU seconds of this thread: on a shared machine the wall
+    clock counts the other tenants (the lock-in runs BLAS on this one thread)."""
     times = []
     for _ in range(repeat):
-        started = time.perf_counter()
+        started = time.thread_time()
         fn()
-        times.append(time.perf_counter() - started)
+        times.append(time.thread_time() - started)
     return min(times)
 
 
@@ -95,7 +97,7 @@ def main() -> None:
         n_ch = maps[0].shape[0]
         lock = _best(lambda: lock_in_session(sim.session, maps, n_channels=n_ch), args.repeat)
         summary = lock_in_session(sim.session, maps, n_channels=n_ch).summary
-    print(f"{args.coils} recordings, {n_samples / 1e6:.1f} M float32 samples ({n_samples * 4 / 1e6:.0f} MB), best of {args.repeat}")
+    print(f"{args.coils} recordings, {n_samples / 1e6:.1f} M float32 samples ({n_samples * 4 / 1e6:.0f} MB), best of {args.repeat}, CPU time")
     print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}, "
           f"OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', 'unset')}")
     print(f"{'memory read (np.sum over the maps)':<40} {read:7.3f} s  {n_samples / read / 1e6:8.0f} M samples/s")
@@ -115,7 +117,7 @@ def block(n_channels: int, sfreq: float, repeat: int) -> None:
         _lock_in_block(data, sfreq)  # the design's own sums are computed once per design: not timed
         read = _best(lambda: float(np.sum(data)), repeat)
         lock = _best(lambda: _lock_in_block(data, sfreq), repeat)
-    print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}")
+    print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}, CPU time")
     print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
     print(f"lock-in / memory read: {read / lock:.2f} of the read rate")

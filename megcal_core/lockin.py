@@ -818,6 +818,12 @@ class RecordingStatistics:
     def ndim(self) -> int:
         return 2
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the statistics' arrays, as :meth:`save` writes them."""
+        st = self._stats
+        return sum(a.nbytes for a in (st.XtY, st.Z, st.lo, st.hi, *st.ZF))
+
     def matches(self, sfreq, drives, line_frequencies) -> bool:
         """Whether these statistics were computed for this design."""
         return (float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies))) == (self.sfreq, self.drives, self.line_frequencies)

@@ -140,7 +140,7 @@ class UploadTarget:
         return f"coil {self.coil}"
 
 
-def statistics_design(session, index: int, file_line: float | None = None) -> tuple | None:
+def statistics_design(session: ContractSession, index: int, file_line: float | None = None) -> tuple | None:
     """What recording ``index`` of a session is demodulated with: (sfreq, drives, line frequencies);
     None for a recording the design has no place for (refused elsewhere)."""
     if session.multiplexed and not 0 <= index < len(session.blocks):
@@ -282,8 +282,12 @@ class _StatisticsFeed:
 
 
 def _land_statistics(store: BlobStore, blob: StoredBlob, stats: RecordingStatistics | None) -> None:
-    """Store a landed blob's statistics beside it, with the one more pass a narrowband line found needs."""
-    if stats is None:
+    """Store a landed blob's statistics beside it, with the one more pass a narrowband line found needs.
+
+    Not when they would outweigh the samples (a block of many drives at fast
+    segments): reading the blob again is then the cheaper way to them.
+    """
+    if stats is None or stats.nbytes > blob.size:
         return
     if stats.pending_lines:
         stats = stats.completed(open_recording(store.path(blob.key)))
