@@ -537,9 +537,8 @@ def _noise_band(duration: float) -> float:
     return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
 
 
-def _narrowband_lines(stats: _Stats, r: np.ndarray, d: int) -> list[float]:
-    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise,
-    from the residual's segment sums ``r`` about it (n_segments, n_channels).
+def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
+    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise.
 
     The strongest peak is located, its line fitted and subtracted from the
     segment sums, and the search repeated: a line's sidelobes stand above the
@@ -547,57 +546,32 @@ def _narrowband_lines(stats: _Stats, r: np.ndarray, d: int) -> list[float]:
     """
     dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
-    others = [fam.frequency for i, fam in enumerate(stats.design.drives) if i != d]
+    r = _residual_segments(stats, coef, d)
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
-    nu_band, bins, n_fft, kernel = _search_grid(r.shape[0], L / sf, EXCLUDE_BINS / dur, band)
     for _ in range(MAX_LINES):
-        keep = np.ones(nu_band.size, bool)
-        for g in others:  # the block's other drives: fitted, they leave the residual empty about them
-            keep &= np.abs(nu_band - (g - f0)) >= EXCLUDE_BINS / dur
+        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
+        keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
         for g in found:  # a line's own sidelobes are not lines
-            keep &= np.abs(nu_band - (g - f0)) > 2 * EXCLUDE_BINS / dur
+            keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
             break
-        # in single precision: the residual is already formed in double, and a peak 12 sd above
-        # the noise does not need 16 digits
-        if kernel is None:  # along the segments (no transposed copy)
-            R = scipy.fft.fft(r.astype(np.complex64), n=n_fft, axis=0)[bins[keep]].T
-        else:
-            R = r.T.astype(np.complex64) @ kernel[:, keep]  # channel-major, for the block medians
-        P = R.real**2 + R.imag**2
+        # along the segments (no transposed copy), in single precision: the residual is already
+        # formed in double, and a peak 12 sd above the noise does not need 16 digits
+        R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
+        P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
         level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
         power = np.sum(P / level, axis=0)
         i = int(np.argmax(power))
         if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
             break
-        g = _refine_line(r, tc, nu_band[keep][i], level[:, i], dur)
+        g = _refine_line(r, tc, nu[keep][i], level[:, i], dur)
         # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
         # segment sums alias into the band: subtract both
         E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
         found.append(f0 + g)
     return found
-
-
-@functools.lru_cache(maxsize=8)
-def _search_grid(n_segments: int, spacing: float, low: float, high: float):
-    """The search's offsets from the drive (Hz), ``low <= |nu| <= high`` on a grid of half a bin
-    of the segment sums: the offsets, their bins of the FFT, its length, and, for a short series,
-    their DFT kernel (n_segments, n_nu), complex64 (else None).
-
-    Only the band's bins of the FFT are wanted: for a short series one product
-    with their kernel computes them for a third of the cost of the whole FFT;
-    for a long one (a block's fast segments) the FFT is the cheaper.
-    """
-    n_fft = scipy.fft.next_fast_len(2 * n_segments)
-    nu = np.fft.fftfreq(n_fft, spacing)
-    bins = np.flatnonzero((np.abs(nu) >= low) & (np.abs(nu) <= high))
-    if n_segments * bins.size > 20 * n_fft * np.log2(n_fft):
-        return nu[bins], bins, n_fft, None
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_segments), bins) / n_fft).astype(np.complex64)
-    kernel.flags.writeable = False
-    return nu[bins], bins, n_fft, kernel
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -731,7 +705,7 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
     coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = [g for d in range(len(stats.design.drives)) for g in _narrowband_lines(stats, _residual_segments(stats, coef, d), d)]
+    found = [g for d in range(len(stats.design.drives)) for g in _narrowband_lines(stats, coef, d)]
     return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
 
 
