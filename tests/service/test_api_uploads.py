@@ -171,6 +171,9 @@ def test_every_kept_file_is_a_recorded_recording(server):
     with engine.connect() as db:
         recorded = set(db.scalars(text("SELECT blob FROM recordings")))
     engine.dispose()
-    files = {p.stem for p in (server.data_dir / "blobs").iterdir()}
+    blobs = server.data_dir / "blobs"
+    files = {p.stem for p in blobs.glob("*.npy")}
     assert recorded and files == recorded
+    # beside them only their lock-in statistics: a replaced or refused blob's go with it
+    assert {p.name for p in blobs.iterdir()} <= {f"{k}.npy" for k in recorded} | {f"{k}.stats.npz" for k in recorded}
     assert list((server.data_dir / "tmp").iterdir()) == []
