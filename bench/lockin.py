@@ -16,9 +16,9 @@ the lock-in limits BLAS to one thread itself.
 Then one block (issue 12): the same 306 channels, 10 s, every one of the 31
 coils driven at once at its own frequency (42-84 Hz, clear of 50 and 60 Hz
 and of each other by at least 0.35 Hz, as ``megcal plan-drive`` proposes),
-with 60 Hz mains; the lock-in of that one recording (its pass, the clock
-offset, 31 phases estimated) beside the memory read of the same bytes. The
-goal there is 100 M samples/s. The figures say which
+with 60 Hz mains; ``lock_in_session`` of that one recording (its pass, the
+clock offset, 31 phases estimated) beside the memory read of the same bytes.
+The goal there is 100 M samples/s. The figures say which
 ``OPENBLAS_NUM_THREADS`` and ``OPENBLAS_CORETYPE`` were in force (the
 memory read is numpy's own loop, not BLAS).
 
@@ -37,7 +37,8 @@ import numpy as np
 
 from megcal_core.fif import canonical_device
 from megcal_core.io import open_recording
-from megcal_core.lockin import LINE_FREQUENCIES, _accumulate_recording, _fit_offset, _one_blas_thread, _reduced, _solve_recording, _weights, lock_in_session
+from megcal_core.contract import Block
+from megcal_core.lockin import lock_in_session
 from megcal_core.simulate import Faults, simulate_session
 
 
@@ -69,16 +70,6 @@ def _block_recording(n_channels: int, sfreq: float, duration: float = 10.0) -> n
     return (x + 1e-13 * rng.standard_normal(x.shape)).astype(np.float32)
 
 
-@_one_blas_thread
-def _lock_in_block(data, sfreq: float):
-    """The session lock-in's steps for one block: its pass, the clock offset, every drive's amplitude."""
-    drives = [(f, 0.0) for f in BLOCK_FREQUENCIES]
-    stats = _accumulate_recording(data, sfreq, drives, LINE_FREQUENCIES, 8192)
-    T, _, beta = _reduced(stats, 0.0)
-    offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
-    return _solve_recording(stats, offset, [None] * len(drives))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
@@ -105,18 +96,21 @@ def main() -> None:
     print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
     print(f"line frequency {summary.line_frequency} Hz ({summary.line_frequency_source}); "
           f"clock offset {summary.drive_clock_offset:.3e} +- {summary.drive_clock_offset_sd:.1e} (true 5e-5)")
-    block(n_ch, sim.session.sfreq, args.repeat)
+    block(sim.session, n_ch, args.repeat)
 
 
-def block(n_channels: int, sfreq: float, repeat: int) -> None:
+def block(session, n_channels: int, repeat: int) -> None:
     """One 10 s block of 31 drive frequencies, from a memory map, beside the read of the same bytes."""
+    coils = list(range(len(BLOCK_FREQUENCIES)))
+    blocks = [Block(coils=coils, frequencies=list(BLOCK_FREQUENCIES))]  # phases estimated
+    session = session.model_copy(update={"drive_frequency": None, "drive_phase": None, "blocks": blocks})
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "block_0.npy"
-        np.save(path, _block_recording(n_channels, sfreq), allow_pickle=False)
+        np.save(path, _block_recording(n_channels, session.sfreq), allow_pickle=False)
         data = open_recording(path)
-        _lock_in_block(data, sfreq)  # the design's own sums are computed once per design: not timed
+        lock_in_session(session, [data], n_channels=n_channels)  # the design's own sums are computed once per design: not timed
         read = _best(lambda: float(np.sum(data)), repeat)
-        lock = _best(lambda: _lock_in_block(data, sfreq), repeat)
+        lock = _best(lambda: lock_in_session(session, [data], n_channels=n_channels), repeat)
     print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}, CPU time")
     print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
