@@ -1,11 +1,12 @@
-"""calibrate(): from coil-by-coil recordings to a calibrated geometry document.
+"""calibrate(): from a session's recordings (coil by coil or in blocks) to a calibrated geometry document.
 
 Room of the house: the engine's one entry point. It runs the lock-in
 (:mod:`.lockin`) and then the stages of :mod:`.stages`, each a pure function
 handing a frozen dataclass to the next, reported through
 ``progress(stage, fraction)``:
 
-1. ``lock-in``: each coil's recording is demodulated; channels that are flat,
+1. ``lock-in``: each recording is demodulated at all of its block's drive
+   frequencies at once (:func:`~.lockin.lock_in_session`); channels that are flat,
    jump or are far noisier than their neighbours are flagged and left out;
 2. ``init``: :func:`~.stages.prepare.prepare` checks the data and
    :func:`~.stages.initialise.initialise` fits each coil's dipole, poses the
@@ -99,14 +100,15 @@ def calibrate(
     limits: QualityLimits | None = None,
     progress: Progress | None = None,
 ) -> CalibrationResult:
-    """Calibrate a device from one session's coil-by-coil recordings.
+    """Calibrate a device from one session's recordings, coil by coil or in blocks.
 
     Parameters
     ----------
     device, calibrator, session : contract models
     recordings : sequence of array-like, shape (n_channels, n_times)
-        One per calibrator coil, in tesla, float32 or float64 (memory maps
-        are read in chunks).
+        One per block of ``session.design`` (coil by coil: one per
+        calibrator coil), in tesla, float32 or float64 (memory maps are read
+        in chunks).
     method : {"lm", "simplex"}
     session_id : str
         Recorded in the document.
@@ -128,8 +130,13 @@ def calibrate(
         raise TypeError(f"progress must be a callable(stage, fraction) or None; got {type(progress).__name__}")
     report = progress or _ignore
     n_coils = len(calibrator.coils)
-    if len(recordings) != n_coils:
-        raise SessionError(f"{len(recordings)} recordings for a calibrator of {n_coils} coils")
+    try:
+        design = session.design(n_coils)
+    except ValueError as exc:
+        raise SessionError(str(exc)) from None
+    if len(recordings) != len(design):
+        unit = "blocks" if session.multiplexed else "coils"
+        raise SessionError(f"{len(recordings)} recordings for a session of {len(design)} {unit}; expected one recording per block")
     report("lock-in", 0.0)
     measured = lock_in_session(
         session, recordings, n_channels=len(device.channels), channel_names=[c.name for c in device.channels],
@@ -138,11 +145,19 @@ def calibrate(
     flags = channel_flags(measured.lockins, [c.position for c in device.channels], options.limits)
     prepared = prepare(
         device, calibrator, measured.amplitudes, measured.sigma, channel_flags=flags,
-        phase_known=session.drive_phase is not None, lockins=measured.lockins, options=options,
+        phase_known=_phase_known(design, n_coils), lockins=measured.lockins, options=options,
     )
     result = _stages(prepared, report)
     document = result.document.model_copy(update={"lockin": measured.summary})
     return replace(result, document=document)
+
+
+def _phase_known(design, n_coils: int) -> np.ndarray:
+    """Per coil, whether its block gave its drive phase."""
+    known = np.zeros(n_coils, bool)
+    for block in design:
+        known[block.coils] = block.phases is not None
+    return known
 
 
 def calibrate_amplitudes(
@@ -168,9 +183,9 @@ def calibrate_amplitudes(
     device, calibrator : contract models
     amplitudes, sigma : ndarray, shape (n_channels, n_coils)
         Lock-in amplitudes and their standard errors (T).
-    phase_known : bool
-        False when the amplitudes come from an estimated drive phase, whose
-        sign is then resolved per coil.
+    phase_known : bool or array-like of bool, shape (n_coils,)
+        False (for a coil, or for all) when the amplitudes come from an
+        estimated drive phase, whose sign is then resolved per coil.
     channel_flags : list of list of str | None
         Flags found in the recordings; flagged channels are left out.
     method, session_id, loss, accuracy, limits, progress

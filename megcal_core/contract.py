@@ -443,6 +443,20 @@ class RemovedLine(_Model):
     kind: Literal["line_harmonic", "narrowband"]
 
 
+class DrivenBlock(_Model):
+    """How one recording drove the calibrator, as the lock-in found it.
+
+    ``coils`` were driven at once at the nominal ``frequencies`` (Hz) for
+    ``duration`` (s, the recording's own length); ``phases_estimated`` is true
+    when the session gave no phases and the lock-in estimated one per coil.
+    """
+
+    coils: list[int]
+    frequencies: list[PositiveFloat]
+    duration: PositiveFloat
+    phases_estimated: bool
+
+
 class LockInSummary(_Model):
     """What the lock-in stage measured about the lab, recorded in the document.
 
@@ -456,6 +470,11 @@ class LockInSummary(_Model):
     its relative offset from the session's nominal one, with its sd.
     ``noise_band`` (Hz) is the half-width of the band about the drive
     frequency whose residual spectrum gives every amplitude's sd.
+    ``blocks`` says how the session was driven, one entry per recording
+    (coil by coil: one coil each, all at ``drive_frequency``). A multiplexed
+    session has no single drive frequency: ``drive_frequency`` is None and
+    each block's frequencies are its own, every one off by the same
+    ``drive_clock_offset``.
     """
 
     line_frequency: PositiveFloat | None
@@ -465,6 +484,7 @@ class LockInSummary(_Model):
     drive_clock_offset: FiniteFloat | None = None
     drive_clock_offset_sd: FiniteFloat | None = None
     noise_band: PositiveFloat | None = None
+    blocks: list[DrivenBlock] = Field(default_factory=list)
 
 
 class Gate(_Model):

@@ -3,10 +3,13 @@
 Room of the house: the session directory on disk: reading and writing the contract's files.
 
 A session directory holds ``device.json``, ``calibrator.json``,
-``session.json`` and one ``coil_<k>.npy`` per calibrator coil, each of shape
-``(n_channels, n_times)``, float32 or float64, in tesla; or, instead of the
-``.npy``, a FIF raw file ``coil_<k>.fif`` whose MEG channels are matched to
-the device by name (see :mod:`megcal_core.fif`). Recordings are opened
+``session.json`` and one recording per block of the session's design:
+``coil_<k>.npy`` for coil ``k`` of a coil-by-coil session, ``block_<b>.npy``
+for block ``b`` of a multiplexed one (``session.json``'s ``blocks``). Each
+is of shape ``(n_channels, n_times)``, float32 or float64, in tesla; or,
+instead of the ``.npy``, a FIF raw file of the same stem (``coil_<k>.fif``,
+``block_<b>.fif``) whose MEG channels are matched to the device by name
+(see :mod:`megcal_core.fif`). Recordings are opened
 as read-only memory maps with ``allow_pickle=False``: nothing in a data file
 is ever executed, and no recording has to fit in memory.
 """
@@ -53,17 +56,29 @@ class SessionDirectory:
     recording_paths: tuple[Path, ...]
 
     def recordings(self) -> list:
-        """Open every coil's recording: a validated read-only memory map, or a chunked FIF reader."""
+        """Open every block's recording: a validated read-only memory map, or a chunked FIF reader."""
         n_ch = len(self.device.channels)
         out = []
         for k, p in enumerate(self.recording_paths):
+            name = f"{recording_label(self.session, k)} ({p.name})"
             if p.suffix == ".fif":
                 from .fif import open_fif_recording  # imports MNE: only for FIF sessions
 
-                out.append(open_fif_recording(p, self.device, sfreq=self.session.sfreq, name=f"coil {k} ({p.name})"))
+                out.append(open_fif_recording(p, self.device, sfreq=self.session.sfreq, name=name))
             else:
-                out.append(open_recording(p, n_channels=n_ch, coil=k))
+                out.append(open_recording(p, n_channels=n_ch, name=name))
         return out
+
+
+def recording_stem(session: Session, k: int) -> str:
+    """The file name, without suffix, of recording ``k``: ``block_<k>`` for a multiplexed
+    session, ``coil_<k>`` coil by coil."""
+    return f"block_{k}" if session.multiplexed else f"coil_{k}"
+
+
+def recording_label(session: Session, k: int) -> str:
+    """How messages name recording ``k``: ``block k`` or ``coil k``."""
+    return recording_stem(session, k).replace("_", " ")
 
 
 def read_npy_header(fileobj, *, name: str = "recording") -> NpyHeader:
@@ -100,8 +115,8 @@ def read_npy_header(fileobj, *, name: str = "recording") -> NpyHeader:
     return NpyHeader(tuple(int(s) for s in shape), dtype, bool(fortran), fileobj.tell())
 
 
-def open_recording(path, *, n_channels: int | None = None, coil: int | None = None) -> np.ndarray:
-    """Open one coil's recording as a read-only memory map.
+def open_recording(path, *, n_channels: int | None = None, coil: int | None = None, name: str | None = None) -> np.ndarray:
+    """Open one recording (a coil's or a block's) as a read-only memory map.
 
     Parameters
     ----------
@@ -111,13 +126,16 @@ def open_recording(path, *, n_channels: int | None = None, coil: int | None = No
         The device's channel count; checked against the first axis.
     coil : int | None
         The coil index, used to name the file in error messages.
+    name : str | None
+        How to name the file in error messages instead, e.g. ``"block 2 (block_2.npy)"``.
 
     Returns
     -------
     data : ndarray, shape (n_channels, n_times)
         Samples in tesla, float32 or float64, not loaded into memory.
     """
-    name = f"coil {coil} ({Path(path).name})" if coil is not None else str(path)
+    if name is None:
+        name = f"coil {coil} ({Path(path).name})" if coil is not None else str(path)
     path = Path(path)
     if not path.is_file():
         raise SessionError(f"{name}: file not found")
@@ -155,7 +173,9 @@ def load_session_dir(path) -> SessionDirectory:
     ----------
     path : path-like
         A directory holding ``device.json``, ``calibrator.json``,
-        ``session.json`` and ``coil_<k>.npy`` (or ``coil_<k>.fif``) for every coil.
+        ``session.json`` and one recording per block: ``coil_<k>.npy`` (or
+        ``coil_<k>.fif``) for every coil, coil by coil; ``block_<b>.npy`` (or
+        ``block_<b>.fif``) for every block of a multiplexed session.
 
     Returns
     -------
@@ -173,9 +193,15 @@ def load_session_dir(path) -> SessionDirectory:
         raise SessionError(
             f"session.json names calibrator {session.calibrator!r}, calibrator.json is {calibrator.id!r}"
         )
+    try:
+        n_recordings = len(session.design(len(calibrator.coils)))
+    except ValueError as exc:
+        raise SessionError(f"session.json: {exc}") from None
+    what, index = ("block(s)", "b") if session.multiplexed else ("coil(s)", "k")
+    stem = f"{what[:-3]}_<{index}>"
     paths, missing, both = [], [], []
-    for k in range(len(calibrator.coils)):
-        npy, fif = path / f"coil_{k}.npy", path / f"coil_{k}.fif"
+    for k in range(n_recordings):
+        npy, fif = (path / (recording_stem(session, k) + suffix) for suffix in (".npy", ".fif"))
         if npy.is_file() and fif.is_file():
             both.append(k)
         paths.append(fif if fif.is_file() and not npy.is_file() else npy)
@@ -183,13 +209,11 @@ def load_session_dir(path) -> SessionDirectory:
             missing.append(k)
     if missing:
         raise SessionError(
-            f"recordings missing for coil(s) {', '.join(map(str, missing))}: "
-            f"expected coil_<k>.npy or coil_<k>.fif for k = 0..{len(paths) - 1}"
+            f"recordings missing for {what} {', '.join(map(str, missing))}: "
+            f"expected {stem}.npy or {stem}.fif for {index} = 0..{len(paths) - 1}"
         )
     if both:
-        raise SessionError(
-            f"coil(s) {', '.join(map(str, both))} have both coil_<k>.npy and coil_<k>.fif; keep one of them"
-        )
+        raise SessionError(f"{what} {', '.join(map(str, both))} have both {stem}.npy and {stem}.fif; keep one of them")
     paths = tuple(paths)
     return SessionDirectory(path, device, calibrator, session, paths)
 
@@ -203,7 +227,7 @@ def write_session_dir(path, device: Device, calibrator: Calibrator, session: Ses
         Created if missing.
     device, calibrator, session : contract models
     recordings : sequence of ndarray, shape (n_channels, n_times)
-        One per coil, in tesla.
+        One per block of the session's design (coil by coil, one per coil), in tesla.
 
     Returns
     -------
@@ -214,7 +238,7 @@ def write_session_dir(path, device: Device, calibrator: Calibrator, session: Ses
     for name, model in (("device", device), ("calibrator", calibrator), ("session", session)):
         write_json(path / f"{name}.json", model)
     for k, data in enumerate(recordings):
-        np.save(path / f"coil_{k}.npy", np.asarray(data), allow_pickle=False)
+        np.save(path / f"{recording_stem(session, k)}.npy", np.asarray(data), allow_pickle=False)
     return path
 
 

@@ -47,7 +47,7 @@ import numpy as np
 import scipy  # its fft, linalg and optimize load on first use: at the top they cost 0.4 s of every start-up
 from threadpoolctl import threadpool_limits
 
-from .contract import LockInSummary, RemovedLine, Session
+from .contract import Block, DrivenBlock, LockInSummary, RemovedLine, Session, check_resolved
 from .errors import SessionError
 
 CHI2_1_MEDIAN = 0.454936423119572  # scipy.stats.chi2.median(1), spelled out: scipy.stats costs 0.3 s of every start-up
@@ -524,11 +524,14 @@ def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
     dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
     r = _residual_segments(stats, coef, d)
+    others = [fam.frequency for i, fam in enumerate(stats.design.drives) if i != d]
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     found: list[float] = []
     for _ in range(MAX_LINES):
         nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
         keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+        for g in others:  # the block's other drives: fitted, they leave the residual empty about them
+            keep &= np.abs(nu - (g - f0)) >= EXCLUDE_BINS / dur
         for g in found:  # a line's own sidelobes are not lines
             keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
         if not np.any(keep):
@@ -784,7 +787,8 @@ class SessionLockIn:
     Attributes
     ----------
     lockins : list of LockIn
-        One per recording, in coil order.
+        One per coil, in coil order; the coils of one block share their
+        recording's diagnostics (noise per sample, steps, range).
     amplitudes, sigma : ndarray, shape (n_channels, n_coils)
         Amplitudes and their standard errors (T).
     summary : LockInSummary
@@ -806,18 +810,22 @@ def _line_source(session: Session, recordings) -> tuple[float | None, str]:
     return None, "none"
 
 
-def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> LockInSummary:
-    """The lines removed (merged over recordings) and, when none was given, the detected line frequency."""
+def _summarise(session: Session, line, source, blocks, recorded, offset, offset_sd) -> LockInSummary:
+    """The lines removed (merged over recordings), how the session was driven, and, when no
+    line frequency was given, the detected one.
+
+    ``recorded`` holds, per recording, its number of samples and the lines its exact fit found.
+    """
     merged: dict[float, list[RemovedLine]] = {}
-    resolution = EXCLUDE_BINS * session.sfreq / max(li.n_times for li in lockins)
-    for li in lockins:
-        for ln in li.lines:
+    resolution = EXCLUDE_BINS * session.sfreq / max(n for n, _ in recorded)
+    for _, found in recorded:
+        for ln in found:
             key = next((k for k in merged if abs(k - ln.frequency) < resolution), ln.frequency)
             merged.setdefault(key, []).append(ln)
     lines = [
         RemovedLine(frequency=float(np.median([x.frequency for x in group])), amplitude=float(np.median([x.amplitude for x in group])), kind=group[0].kind)
         for group in merged.values()
-        if len(group) * 2 > len(lockins)  # stationary: seen in most recordings, not in one by chance
+        if len(group) * 2 > len(recorded)  # stationary: seen in most recordings, not in one by chance
     ]
     lines.sort(key=lambda x: x.frequency)
     if source == "none":
@@ -825,20 +833,51 @@ def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> Lo
         best = max(strength, key=strength.get)
         if strength[best] > 0:
             line, source = best, "detected"
+    driven = [
+        DrivenBlock(coils=b.coils, frequencies=b.frequencies, duration=n / session.sfreq, phases_estimated=b.phases is None)
+        for b, (n, _) in zip(blocks, recorded)
+    ]
     return LockInSummary(
         line_frequency=line,
         line_frequency_source=source,
         lines_removed=lines,
-        drive_frequency=session.drive_frequency * (1 + offset),
+        drive_frequency=None if session.multiplexed else session.drive_frequency * (1 + offset),
         drive_clock_offset=offset,
         drive_clock_offset_sd=offset_sd if np.isfinite(offset_sd) else None,
-        noise_band=_noise_band(max(li.n_times for li in lockins) / session.sfreq),
+        noise_band=_noise_band(max(n for n, _ in recorded) / session.sfreq),
+        blocks=driven,
     )
 
 
 def _is_harmonic(f: float, base: float) -> bool:
     h = round(f / base)
     return h >= 1 and abs(f - h * base) < 1e-6 * f
+
+
+def _session_blocks(session: Session, n_recordings: int) -> list[Block]:
+    """The blocks the recordings follow: the session's own, or one coil each, coil by coil."""
+    blocks = session.blocks if session.multiplexed else session.design(n_recordings)
+    if len(blocks) != n_recordings:
+        raise SessionError(f"{n_recordings} recordings for a session of {len(blocks)} blocks; expected one recording per block")
+    return list(blocks)
+
+
+def _block_stats(session: Session, b: int, block: Block, data, n_channels, channel_names, line_frequencies) -> _Stats:
+    """One recording's statistics, every refusal a SessionError naming the recording."""
+    what = f"block {b}" if session.multiplexed else f"coil {block.coils[0]}"
+    if data.ndim != 2 or data.shape[0] != n_channels:
+        raise SessionError(f"{what}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
+    try:
+        # the design is checked against the recording's own length, whatever duration it planned
+        check_resolved(block.frequencies, data.shape[1] / session.sfreq, what=what)
+        phases = block.phases or [0.0] * len(block.coils)
+        drives = [(float(f), float(p)) for f, p in zip(block.frequencies, phases)]
+        return _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
+    except NonFiniteSample as exc:
+        name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
+        raise SessionError(f"{what}: non-finite sample in channel {name} at sample {exc.sample}") from None
+    except ValueError as exc:
+        raise SessionError(f"{what}: {exc}") from None
 
 
 @_one_blas_thread
@@ -852,14 +891,20 @@ def lock_in_session(
 ) -> SessionLockIn:
     """Demodulate every recording of a session, with one drive clock offset for all.
 
+    Each recording is regressed on all of its block's drive frequencies at
+    once, with DC, drift and the lab's lines; a coil's phase is estimated
+    when its block gives none, up to a sign that :mod:`megcal_core.initial`
+    resolves. Each amplitude's sd comes from the noise at its own drive
+    frequency.
+
     Parameters
     ----------
     session : Session
-        Sampling and drive design; ``line_frequency`` when given.
+        Sampling and drive design (coil by coil or in blocks); ``line_frequency`` when given.
     recordings : sequence of array-like, shape (n_channels, n_times)
-        One per coil, in tesla. A recording with a ``line_frequency``
-        attribute (a FIF file's ``info["line_freq"]``) names the line
-        frequency when the session does not.
+        One per block of the design (coil by coil: one per coil), in tesla.
+        A recording with a ``line_frequency`` attribute (a FIF file's
+        ``info["line_freq"]``) names the line frequency when the session does not.
     n_channels : int
         Channels of the device, checked against every recording.
     channel_names : sequence of str | None
@@ -874,45 +919,49 @@ def lock_in_session(
     """
     if channel_names is not None and len(channel_names) != n_channels:
         raise ValueError(f"{len(channel_names)} channel names for {n_channels} channels")
+    blocks = _session_blocks(session, len(recordings))
     line, source = _line_source(session, recordings)
     line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
-    drives = [(session.drive_frequency, session.drive_phase or 0.0)]
     all_stats, weights = [], []
     report = progress or (lambda fraction: None)
-    for k, data in enumerate(recordings):
-        if data.ndim != 2 or data.shape[0] != n_channels:
-            raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
-        try:
-            stats = _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
-        except NonFiniteSample as exc:
-            name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
-            raise SessionError(f"coil {k}: non-finite sample in channel {name} at sample {exc.sample}") from None
-        except ValueError as exc:
-            raise SessionError(f"coil {k}: {exc}") from None
+    for b, (block, data) in enumerate(zip(blocks, recordings)):
+        stats = _block_stats(session, b, block, data, n_channels, channel_names, line_frequencies)
         T, _, beta = _reduced(stats, 0.0)
         all_stats.append(stats)
         weights.append(_weights(stats, T @ beta))
-        report(0.5 * (k + 1) / len(recordings))
+        report(0.5 * (b + 1) / len(recordings))
     offset, offset_sd = _fit_offset(all_stats, weights)
     noise = _pooled_noise(all_stats, offset)
-    lockins = []
-    for k, stats in enumerate(all_stats):
-        lockins.append(_solve_recording(stats, offset, [session.drive_phase], noise)[0])
-        report(0.5 + 0.5 * (k + 1) / len(recordings))
+    by_coil: dict[int, LockIn] = {}
+    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+        phases = block.phases or [None] * len(block.coils)
+        by_coil.update(zip(block.coils, _solve_recording(stats, offset, phases, noise[b])))
+        report(0.5 + 0.5 * (b + 1) / len(recordings))
+    lockins = [by_coil[k] for k in sorted(by_coil)]
+    recorded = [(s.design.n_times, by_coil[block.coils[0]].lines) for block, s in zip(blocks, all_stats)]
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
-    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, lockins, offset, offset_sd))
+    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, blocks, recorded, offset, offset_sd))
 
 
-def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[np.ndarray]:
-    """Per drive, each channel's noise at the drive frequency pooled over the recordings.
+def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.ndarray]]:
+    """Per recording and drive, each channel's noise at the drive frequency, pooled over the
+    recordings that drive the same frequency.
 
-    A channel's noise is a property of the channel, not of the coil driven; pooling gives
-    its sd from every recording's band instead of one's ~70 degrees of freedom.
+    A channel's noise is a property of the channel at that frequency, not of the coil
+    driven; pooling gives its sd from every such recording's band instead of one's ~70
+    degrees of freedom (coil by coil, from all of them). Each band leaves out the lines
+    and every other drive of its recording, whose fitted columns empty the residual
+    about them: the noise there would read low.
     """
-    per = []
+    power: dict[float, list[np.ndarray]] = {}
+    per: list[list[float]] = []
     for stats in all_stats:
         T, _, beta = _reduced(stats, offset)
-        extra = [f.frequency for f in stats.design.families[len(stats.design.drives) + 1 :]]
-        per.append([_noise_at_drive(stats, T @ beta, d, extra) ** 2 for d in range(len(stats.design.drives))])
-    return [np.sqrt(np.mean([p[d] for p in per], axis=0)) for d in range(len(per[0]))]
+        drives = [f.frequency for f in stats.design.drives]
+        extra = [f.frequency for f in stats.design.families[len(drives) + 1 :]]
+        for d, f in enumerate(drives):
+            others = extra + drives[:d] + drives[d + 1 :]
+            power.setdefault(f, []).append(_noise_at_drive(stats, T @ beta, d, others) ** 2)
+        per.append(drives)
+    return [[np.sqrt(np.mean(power[f], axis=0)) for f in drives] for drives in per]

@@ -4,8 +4,10 @@ A helmet of point magnetometers on a spherical cap, a calibrator of 31 coils
 on the vertices of a dodecahedron and its dual icosahedron, and a "cryogenic"
 truth: each sensor displaced uniformly within a cube of side ``displacement``,
 its normal's spherical angles moved uniformly within an interval of length
-``angle_spread``, its gain ``1 + U(-gain_spread, gain_spread)``. Recordings
-are the drive sinusoid times the true amplitudes plus white noise, with the
+``angle_spread``, its gain ``1 + U(-gain_spread, gain_spread)``. Coils are
+driven one by one or, given a block design, in groups at distinct
+frequencies. Recordings are each driven coil's sinusoid times its true
+amplitudes plus white noise, with the
 faults of real SQUID data and real labs available on request (offsets, drift,
 mains with harmonics, narrowband lines, 1/f noise, a drive clock offset, a
 dead coil, flat, noisy or jumping channels).
@@ -14,15 +16,16 @@ dead coil, flat, noisy or jumping channels).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .contract import Calibrator, Channel, Coil, Device, Session
+from .contract import Block, Calibrator, Channel, Coil, Device, Session
 from .frames import euler_to_matrix, rotation_between, rotvec_to_matrix, spherical_to_unit, unit_to_spherical
 from .initial import fit_sphere
-from .io import write_session_dir
+from .io import recording_stem, write_session_dir
 from .model import CalibratorModel, Geometry, Pose, predict
 from .sensors import SensorArray
 
@@ -85,7 +88,12 @@ class Faults:
 
 @dataclass(frozen=True)
 class SimulatedSession:
-    """A synthetic session: the contract models, the truth and the recordings' recipe."""
+    """A synthetic session: the contract models, the truth and the recordings' recipe.
+
+    ``design`` is the session's blocks with the true phases (rad) and each
+    recording's duration (s): coil by coil, one block per coil at the drive
+    frequency; ``true_phase`` is the coil-by-coil drive phase.
+    """
 
     device: Device
     calibrator: Calibrator
@@ -97,15 +105,29 @@ class SimulatedSession:
     true_phase: float
     faults: Faults
     seed: int
+    design: tuple = ()
 
     @property
     def n_times(self) -> int:
+        """Samples of a coil-by-coil recording (``duration`` at ``sfreq``)."""
         return int(round(self.duration * self.session.sfreq))
 
+    def block_times(self, k: int) -> int:
+        """Samples of recording ``k``."""
+        return int(round(self.design[k].duration * self.session.sfreq))
+
     def amplitude_sigma(self) -> np.ndarray:
-        """Standard errors (n_sensors, n_coils) of lock-in amplitudes of the noise at the drive frequency."""
-        colour = np.sqrt(1 + self.faults.noise_corner / self.session.drive_frequency)
-        return np.broadcast_to((colour * self.noise * np.sqrt(2.0 / self.n_times))[:, None], self.amplitudes.shape).copy()
+        """Standard errors (n_sensors, n_coils) of lock-in amplitudes of the noise at each coil's drive frequency.
+
+        Those of a lone sinusoid in its recording; a block's joint regression
+        adds the small correlation between its drives' regressors.
+        """
+        sigma = np.empty_like(self.amplitudes)
+        for k, block in enumerate(self.design):
+            for coil, f in zip(block.coils, block.frequencies):
+                colour = np.sqrt(1 + self.faults.noise_corner / f)
+                sigma[:, coil] = colour * self.noise * np.sqrt(2.0 / self.block_times(k))
+        return sigma
 
     def noisy_amplitudes(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Amplitudes with the Gaussian error a lock-in of white noise leaves, and their sigma."""
@@ -114,18 +136,19 @@ class SimulatedSession:
         return self.amplitudes + sigma * rng.standard_normal(self.amplitudes.shape), sigma
 
     def recording(self, k: int, dtype=np.float64) -> np.ndarray:
-        """The samples (T) of every channel while coil ``k`` is driven, shape (n_channels, n_times)."""
-        f = self.faults
+        """The samples (T) of every channel of recording ``k`` (coil by coil: while coil ``k`` is
+        driven; in blocks: while block ``k``'s coils are), shape (n_channels, n_times)."""
+        f, block = self.faults, self.design[k]
         rng = np.random.default_rng([self.seed, k])
-        n_ch, n = len(self.device.channels), self.n_times
+        n_ch, n = len(self.device.channels), self.block_times(k)
         t = np.arange(n) / self.session.sfreq
-        drive = self.session.drive_frequency * (1 + f.clock_offset)
-        ref = np.sin(2 * np.pi * drive * t + self.true_phase)
-        amp = np.zeros(n_ch) if k in f.dead_coils else self.amplitudes[:, k]
+        drive = np.asarray(block.frequencies)[:, None] * (1 + f.clock_offset)
+        refs = np.sin(2 * np.pi * drive * t + np.asarray(block.phases)[:, None])  # (n_driven, n_times)
+        amp = self.amplitudes[:, block.coils] * [c not in f.dead_coils for c in block.coils]
         scale = self.noise.copy()
         for ch, factor in f.noisy_channels.items():
             scale[ch] *= factor
-        data = amp[:, None] * ref + scale[:, None] * _noise(rng, (n_ch, n), self.session.sfreq, f.noise_corner)
+        data = amp @ refs + scale[:, None] * _noise(rng, (n_ch, n), self.session.sfreq, f.noise_corner)
         if f.offset:
             data += f.offset * rng.uniform(-1, 1, n_ch)[:, None]
         if f.drift:
@@ -154,6 +177,7 @@ class SimulatedSession:
             "intensities": self.truth.intensities.tolist(),
             "noise": self.noise.tolist(),
             "drive_phase": self.true_phase,
+            "drive_phases": [float(p) for _, p in sorted((c, p) for b in self.design for c, p in zip(b.coils, b.phases))],
         }
 
 
@@ -192,6 +216,7 @@ def simulate_session(
     device: Device | None = None,
     accuracy: str = "accurate",
     gradiometer_noise: float | None = None,
+    blocks: Sequence[Block] | None = None,
 ) -> SimulatedSession:
     """Simulate one calibration session.
 
@@ -203,13 +228,14 @@ def simulate_session(
         White noise per sample (T); 1.1e-13 is 5 fT/sqrt(Hz) at 1 kHz.
     seed : int
     duration : float
-        Seconds of drive per coil.
+        Seconds of each recording (a block's own ``duration`` overrides it).
     sfreq, drive_frequency : float
         Hz.
     drive_phase : float
-        True phase (rad) of the drive reference.
+        True phase (rad) of the drive reference, coil by coil.
     phase_known : bool
-        Whether ``session.json`` states the drive phase.
+        Whether ``session.json`` states the drive phase; in blocks, every
+        coil's phase (else only those the design gives).
     moment : float
         Coil moment (A m^2 per unit drive).
     helmet_radius, calibrator_radius : float
@@ -233,6 +259,10 @@ def simulate_session(
     gradiometer_noise : float | None
         White noise per sample of planar gradiometers (T/m); by default 60x
         ``noise``, as 3 fT/cm/sqrt(Hz) stands to 5 fT/sqrt(Hz).
+    blocks : sequence of Block | None
+        A multiplexed design (``drive_frequency`` and ``drive_phase`` then
+        unused); a block without phases is driven at phases drawn uniformly
+        after the geometry, so that a seed gives the same helmet for any design.
 
     Returns
     -------
@@ -257,15 +287,6 @@ def simulate_session(
         id=f"cal{n_coils}",
         coils=[Coil(position=tuple(p), normal=tuple(n), moment=moment) for p, n in zip(coil_pos, coil_nrm)],
     )
-    session = Session(
-        device=device.id,
-        calibrator=calibrator.id,
-        sfreq=sfreq,
-        drive_frequency=drive_frequency,
-        drive_phase=drive_phase if phase_known else None,
-        label=f"simulated cooldown, seed {seed}",
-    )
-
     true_pos = nominal.positions + rng.uniform(-displacement / 2, displacement / 2, (n_sensors, 3))
     theta, phi = unit_to_spherical(nominal.normals)
     theta = theta + rng.uniform(-angle_spread / 2, angle_spread / 2, n_sensors)
@@ -289,18 +310,33 @@ def simulate_session(
     amplitudes = predict(truth, CalibratorModel.from_contract(calibrator)).value
     grad_noise = 60 * noise if gradiometer_noise is None else gradiometer_noise
     channel_noise = np.where(np.array(nominal.kinds) == "planar_gradiometer", grad_noise, noise)
-    return SimulatedSession(device, calibrator, session, truth, amplitudes, channel_noise, duration, drive_phase, faults, seed)
+    if blocks is None:
+        design = tuple(Block(coils=[k], frequencies=[drive_frequency], phases=[drive_phase], duration=duration) for k in range(n_coils))
+        drive = dict(drive_frequency=drive_frequency, drive_phase=drive_phase if phase_known else None)
+    else:
+        design = tuple(_true_block(b, duration, rng) for b in blocks)
+        given = [t if phase_known or b.phases is not None else t.model_copy(update={"phases": None}) for b, t in zip(blocks, design)]
+        drive = dict(blocks=given)
+    session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, label=f"simulated cooldown, seed {seed}", **drive)
+    session.design(n_coils)  # every coil in exactly one block
+    return SimulatedSession(device, calibrator, session, truth, amplitudes, channel_noise, duration, drive_phase, faults, seed, design)
+
+
+def _true_block(block: Block, duration: float, rng) -> Block:
+    """``block`` with its true phases (given, or drawn) and its recording's duration (s)."""
+    phases = block.phases if block.phases is not None else rng.uniform(0, 2 * np.pi, len(block.coils)).tolist()
+    return block.model_copy(update={"phases": phases, "duration": block.duration or duration})
 
 
 def write_simulated(path, sim: SimulatedSession, dtype=np.float64) -> Path:
     """Write a simulated session directory plus ``truth.json``.
 
-    Recordings are generated and written one coil at a time.
+    Recordings are generated and written one at a time (coil by coil: one
+    per coil, ``coil_<k>.npy``; in blocks: ``block_<b>.npy``).
     """
     path = Path(path)
-    n_coils = len(sim.calibrator.coils)
     write_session_dir(path, sim.device, sim.calibrator, sim.session, ())
-    for k in range(n_coils):
-        np.save(path / f"coil_{k}.npy", sim.recording(k, dtype), allow_pickle=False)
+    for k in range(len(sim.design)):
+        np.save(path / f"{recording_stem(sim.session, k)}.npy", sim.recording(k, dtype), allow_pickle=False)
     (path / "truth.json").write_text(json.dumps(sim.truth_document(), indent=2) + "\n")
     return path

@@ -20,7 +20,7 @@ from .prepare import Prepared
 class Initialised:
     """Where the fit starts.
 
-    ``amplitudes`` have the sign of each coil resolved when the drive phase
+    ``amplitudes`` have the sign of each coil resolved whose drive phase
     was estimated; ``start`` is the nominal sensors with the calibrator pose
     of the dipole fit and unit intensities.
     """
@@ -44,8 +44,9 @@ def initialise(prepared: Prepared) -> Initialised:
         raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
     start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
     lockins = p.lockins
-    if not p.phase_known:
+    if not p.phase_known.all():
         signs = coil_signs(p.scan.subset(mask), M[mask], start.coil_centers(p.model), start.coil_moments(p.model))
+        signs = np.where(p.phase_known, 1.0, signs)  # a given phase fixes its coil's sign
         M = M * signs[None, :]
         lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(lockins, signs))
     return Initialised(M, start, coil_mask, flags, lockins)

@@ -50,6 +50,8 @@ class Prepared:
     data are judged against what the model can reach, not against zero.
     ``reference`` marks the device's reference channels: they take part in
     the fit but not in what describes the helmet (:attr:`helmet_mask`).
+    ``phase_known`` says per coil whether its drive phase was given; an
+    estimated one leaves the coil's sign to resolve.
     """
 
     device: Device
@@ -62,7 +64,7 @@ class Prepared:
     channel_mask: np.ndarray
     channel_flags: tuple
     reference: np.ndarray
-    phase_known: bool
+    phase_known: np.ndarray
     lockins: tuple
     options: Options
     started: float
@@ -86,7 +88,7 @@ def check_options(device, calibrator, *, method, loss, accuracy, limits, session
 
 
 def prepare(
-    device: Device, calibrator: Calibrator, amplitudes, sigma, *, channel_flags, phase_known: bool, lockins, options: Options
+    device: Device, calibrator: Calibrator, amplitudes, sigma, *, channel_flags, phase_known, lockins, options: Options
 ) -> Prepared:
     """Check the amplitudes against the device and calibrator and mask the flagged channels."""
     started = time.perf_counter()
@@ -107,6 +109,7 @@ def prepare(
     reference = np.array([c.is_reference for c in device.channels])
     if (mask & ~reference).sum() < 10:
         raise SessionError(f"only {int((mask & ~reference).sum())} usable helmet channels (not references); at least 10 are needed")
+    known = np.broadcast_to(np.asarray(phase_known, bool), (n_coils,)).copy()  # one bool for all coils, or one per coil
     nominal = SensorArray.from_device(device, options.accuracy)
     return Prepared(
         device=device,
@@ -119,7 +122,7 @@ def prepare(
         channel_mask=mask,
         channel_flags=flags,
         reference=reference,
-        phase_known=bool(phase_known),
+        phase_known=known,
         lockins=tuple(lockins or ()),
         options=options,
         started=started,
