@@ -65,7 +65,7 @@ SEGMENT_BAND = 10.0  # Hz: the segment sums see +-10 Hz about each drive, clear 
 NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise is measured
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
-MAX_LINES = 4  # narrowband lines sought about each drive
+MAX_LINES = 4  # narrowband lines sought about the drives of one recording
 
 
 def _one_blas_thread(func):
@@ -477,31 +477,37 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     return nu[bins], r.T @ kernel
 
 
-def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None) -> np.ndarray:
+def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None, drives=()) -> np.ndarray:
     """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``.
 
     From the residual spectrum within ``half_width`` (Hz; the noise band by
     default) of ``centre`` (Hz from the drive), leaving out the drive and
-    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins.
+    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins, and each of ``drives``
+    (Hz: the recording's other drives, whose fitted sine and cosine empty the
+    residual within about a bin of them) by one bin.
     """
     n_used = stats.Z.shape[1] * stats.design.segment
-    gap = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used
+    gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
     f0 = stats.design.drives[d].frequency
-    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, _, SF = _noise_bins(stats.design)[d]
-        ZF = stats.ZF[d]
+
+    def clear(nu):
         ok = np.ones(nu.size, bool)
         for f in lines:
             ok &= np.abs(nu - (f - f0)) >= gap
+        for f in drives:
+            ok &= np.abs(nu - (f - f0)) >= one_bin
+        return ok
+
+    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
+        nu, _, SF = _noise_bins(stats.design)[d]
+        ZF = stats.ZF[d]
+        ok = clear(nu)
         R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
         return np.sqrt(np.mean(R_re**2 + R_im**2, axis=0) / n_used)
     half_width = _noise_band(stats.design.duration) if half_width is None else half_width
 
     def keep(nu):
-        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
-        for f in lines:
-            ok &= np.abs(nu - (f - f0)) >= gap
-        return ok
+        return (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap) & clear(nu)
 
     _, R = _residual_spectrum(stats, coef, d, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
@@ -514,44 +520,54 @@ def _noise_band(duration: float) -> float:
     return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
 
 
-def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
-    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise.
+def _narrowband_lines(stats: _Stats, coef) -> list[float]:
+    """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
-    The strongest peak is located, its line fitted and subtracted from the
-    segment sums, and the search repeated: a line's sidelobes stand above the
-    noise far from it and must not count as lines of their own.
+    The strongest peak about any drive is located, its line fitted and
+    subtracted from every drive's segment sums, and the search repeated: a
+    line's sidelobes stand above the noise far from it, also about the other
+    drives of a block, and must not count as lines of their own.
     """
+    found: list[float] = []
+    for _ in range(MAX_LINES):
+        peaks = [p for d in range(len(stats.design.drives)) if (p := _strongest_line(stats, coef, d, found)) is not None]
+        if not peaks:
+            break
+        found.append(max(peaks)[1])
+    return found
+
+
+def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about drive ``d`` once the ``known``
+    lines are subtracted, or None when none stands ``DETECT_Z`` sd above the noise."""
     dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
     r = _residual_segments(stats, coef, d)
-    others = [fam.frequency for i, fam in enumerate(stats.design.drives) if i != d]
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
-    found: list[float] = []
-    for _ in range(MAX_LINES):
-        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
-        keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
-        for g in others:  # the block's other drives: fitted, they leave the residual empty about them
-            keep &= np.abs(nu - (g - f0)) >= EXCLUDE_BINS / dur
-        for g in found:  # a line's own sidelobes are not lines
-            keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
-        if not np.any(keep):
-            break
-        # along the segments (no transposed copy), in single precision: the residual is already
-        # formed in double, and a peak 12 sd above the noise does not need 16 digits
-        R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
-        P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
-        level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
-        power = np.sum(P / level, axis=0)
-        i = int(np.argmax(power))
-        if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
-            break
-        g = _refine_line(r, tc, nu[keep][i], level[:, i], dur)
-        # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
-        # segment sums alias into the band: subtract both
-        E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
+    if known:
+        # a real line at f is also at -f, -f0 - f from the drive, which the segment sums
+        # alias into the band: subtract both
+        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - f0, -f0 - f)]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
-        found.append(f0 + g)
-    return found
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
+    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+    for i, fam in enumerate(stats.design.drives):  # the block's other drives: fitted, they leave the residual empty about them
+        keep &= (i == d) | (np.abs(nu - (fam.frequency - f0)) >= EXCLUDE_BINS / dur)
+    for f in known:  # a line's own sidelobes are not lines
+        keep &= np.abs(nu - (f - f0)) > 2 * EXCLUDE_BINS / dur
+    if not np.any(keep):
+        return None
+    # along the segments (no transposed copy), in single precision: the residual is already
+    # formed in double, and a peak 12 sd above the noise does not need 16 digits
+    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
+    P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
+    level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
+    power = np.sum(P / level, axis=0)
+    i = int(np.argmax(power))
+    z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
+    if z < DETECT_Z:
+        return None
+    return float(z), f0 + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -669,8 +685,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
     coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = [g for d in range(len(drives)) for g in _narrowband_lines(stats, coef, d)]
-    found = [g for g in found if all(abs(g - f) > EXCLUDE_BINS / design.duration for f in lines)]
+    found = [g for g in _narrowband_lines(stats, coef) if all(abs(g - f) > EXCLUDE_BINS / design.duration for f in lines)]
     if not found:
         return stats
     return _accumulate(data, _make_design(sfreq, n_times, drives, lines + found, chunk_samples))
@@ -951,8 +966,8 @@ def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.nd
     A channel's noise is a property of the channel at that frequency, not of the coil
     driven; pooling gives its sd from every such recording's band instead of one's ~70
     degrees of freedom (coil by coil, from all of them). Each band leaves out the lines
-    and every other drive of its recording, whose fitted columns empty the residual
-    about them: the noise there would read low.
+    and every other drive of its recording, whose fitted sine and cosine empty the
+    residual about them: the noise there would read low.
     """
     power: dict[float, list[np.ndarray]] = {}
     per: list[list[float]] = []
@@ -961,7 +976,13 @@ def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.nd
         drives = [f.frequency for f in stats.design.drives]
         extra = [f.frequency for f in stats.design.families[len(drives) + 1 :]]
         for d, f in enumerate(drives):
-            others = extra + drives[:d] + drives[d + 1 :]
-            power.setdefault(f, []).append(_noise_at_drive(stats, T @ beta, d, others) ** 2)
+            noise = _noise_at_drive(stats, T @ beta, d, extra, drives=drives[:d] + drives[d + 1 :])
+            if not np.all(np.isfinite(noise)):
+                raise SessionError(
+                    f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "
+                    f"leave no frequency within {_noise_band(stats.design.duration):.3g} Hz of it; plan the drive "
+                    "frequencies further apart (megcal plan-drive) or record longer"
+                )
+            power.setdefault(f, []).append(noise**2)
         per.append(drives)
     return [[np.sqrt(np.mean(power[f], axis=0)) for f in drives] for drives in per]

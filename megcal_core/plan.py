@@ -42,6 +42,7 @@ ANTI_ALIAS_FRACTION = 0.25  # highest drive frequency, as a fraction of sfreq
 CORNER_FACTOR = 2.0  # lowest drive frequency, in multiples of the 1/f corner
 LINE_CLEARANCE = 2 * RESOLVE_CYCLES  # cycles of the recording between a drive and a line harmonic
 LINE_FAMILIES = (50.0, 60.0)
+NOMINAL_COILS = 32  # the vertices of simulate's dodecahedron and icosahedron
 SPACING_MARGIN = 0.5  # cycles beyond the resolving distance: a rounded frequency must not fall short of it
 
 
@@ -77,7 +78,7 @@ def _block_frequencies(n: int, sfreq: float, duration: float, lines, corner: flo
                 return [round(f, 6) for f in picked]
         spare += 1
     raise ValueError(
-        f"{n} drive frequencies do not fit between {lo:g} Hz (the 1/f corner) and {hi:g} Hz (sfreq / 4) "
+        f"{n} drive frequencies do not fit between {lo:g} Hz (twice the 1/f corner) and {hi:g} Hz (sfreq / 4) "
         f"clear of the lines and of each other's intermodulation in a {duration:g} s recording; "
         "use more blocks or longer recordings"
     )
@@ -167,6 +168,8 @@ def expected_position_sd(blocks, sfreq: float, *, noise: float = 1.1e-13) -> flo
     from .simulate import simulate_session
 
     n_coils = sum(len(b.coils) for b in blocks)
+    if n_coils > NOMINAL_COILS:
+        raise ValueError(f"the nominal calibrator has {NOMINAL_COILS} coils; a design of {n_coils} has no expected sd")
     sim = simulate_session(306, noise=noise, sfreq=sfreq, n_coils=n_coils, displacement=0.0, angle_spread=0.0,
                            gain_spread=0.0, pose_offset=0.0, pose_angle=0.0, blocks=blocks)
     sigma = design_sigma(sim.design, sfreq, sim.noise)

@@ -65,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_activate(commands)
     _add_device(commands)
     # Engine commands: no server, no database.
+    _add_plan_drive(commands)
     _add_simulate(commands)
     _add_calibrate(commands)
     return parser
@@ -433,6 +434,43 @@ def _device_import(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------- plan-drive
+
+
+def _add_plan_drive(commands) -> None:
+    p = commands.add_parser("plan-drive", help="propose the frequencies that drive the coils at once, and the accuracy they buy")
+    p.add_argument("--coils", type=int, default=31, help="coils of the calibrator (default 31)")
+    p.add_argument("--sfreq", type=float, required=True, help="sampling frequency, Hz")
+    p.add_argument("--duration", type=float, required=True, help="seconds of each block's recording")
+    p.add_argument("--blocks", type=int, default=1, help="recordings to split the coils over (default 1: all at once)")
+    p.add_argument("--line-frequency", type=float, help="the lab's mains, Hz (default: keep clear of 50 and 60 Hz and their harmonics)")
+    p.add_argument("--corner", type=float, default=3.0, help="1/f corner of the sensors' noise, Hz (default 3)")
+    p.add_argument("--noise", type=float, default=1.1e-13, help="white noise per sample for the expected sd, T (default 1.1e-13)")
+    p.set_defaults(func=_plan_drive)
+
+
+def _plan_drive(args) -> int:
+    """The design as JSON on stdout (``{"blocks": [...]}``, for session.json or ``simulate --design``);
+    its session time and expected accuracy on stderr, beside coil by coil's."""
+    import json
+
+    from megcal_core.plan import expected_position_sd, plan_drive
+
+    try:
+        blocks = plan_drive(args.coils, args.sfreq, args.duration, n_blocks=args.blocks,
+                            line_frequency=args.line_frequency, corner=args.corner)
+        sd = expected_position_sd(blocks, args.sfreq, noise=args.noise)
+    except ValueError as exc:
+        raise SessionError(f"plan-drive: {exc}") from None
+    print(json.dumps({"blocks": [b.model_dump(exclude_none=True) for b in blocks]}, indent=2))
+    session = sum(b.duration for b in blocks)
+    print(f"plan-drive: {len(blocks)} block(s) of {args.duration:g} s, {session:g} s of recording in all "
+          f"(coil by coil at {args.duration:g} s per coil: {args.coils * args.duration:g} s); "
+          f"expected position sd of a typical sensor {sd * 1e6:.2f} um "
+          f"(nominal 306-magnetometer helmet, {args.noise:g} T noise per sample)", file=sys.stderr)
+    return 0
+
+
 # ------------------------------------------------------------- simulate
 
 
@@ -445,33 +483,101 @@ def _add_simulate(commands) -> None:
                         "canonical:neuromag (ctf151, ctf275), MNE's canonical layout")
     p.add_argument("--noise", type=float, default=1.1e-13, help="white noise per sample, T (default 1.1e-13)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=10.0, help="seconds of drive per coil (default 10)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of each recording (default 10)")
     p.add_argument("--sfreq", type=float, default=1000.0, help="sampling frequency, Hz")
-    p.add_argument("--drive-frequency", type=float, default=12.5, help="Hz")
-    p.add_argument("--unknown-phase", action="store_true", help="leave drive_phase out of session.json")
+    p.add_argument("--drive-frequency", type=float, default=12.5, help="Hz, coil by coil")
+    design = p.add_mutually_exclusive_group()
+    design.add_argument("--blocks", type=int, metavar="N", help="drive the coils in N blocks as plan-drive proposes (default: coil by coil)")
+    design.add_argument("--design", type=Path, metavar="FILE", help="drive the blocks of this JSON (plan-drive's output, or a session's blocks)")
+    p.add_argument("--unknown-phase", action="store_true", help="leave the drive phases out of session.json")
     p.add_argument("--float64", action="store_true", help="write float64 recordings (default float32, half the size)")
+    faults = p.add_argument_group("lab faults", "what real recordings carry; all off by default")
+    faults.add_argument("--offset", type=float, default=0.0, help="scale of per-channel DC offsets, T")
+    faults.add_argument("--drift", type=float, default=0.0, help="scale of a linear drift over each recording, T")
+    faults.add_argument("--mains", type=float, default=0.0, help="mains amplitude, T")
+    faults.add_argument("--mains-frequency", type=float, default=50.0, help="Hz (default 50)")
+    faults.add_argument("--mains-harmonics", type=float, nargs="+", default=[1.0], metavar="REL",
+                        help="amplitude of harmonics 1, 2, ... relative to --mains (default 1)")
+    faults.add_argument("--line", type=_frequency_amplitude, action="append", default=[], metavar="HZ:T",
+                        help="a stationary narrowband line, e.g. 16.7:1e-11 (repeatable)")
+    faults.add_argument("--noise-corner", type=float, default=0.0, help="1/f corner of the noise, Hz")
+    faults.add_argument("--clock-offset", type=float, default=0.0, help="relative error of the drive clock, e.g. 5e-5")
+    faults.add_argument("--dead-coil", type=int, action="append", default=[], metavar="K", help="a coil that produces no field (repeatable)")
+    faults.add_argument("--flat-channel", type=int, action="append", default=[], metavar="I", help="a channel that reads zero (repeatable)")
+    faults.add_argument("--noisy-channel", type=_index_factor, action="append", default=[], metavar="I:FACTOR",
+                        help="a channel with FACTOR times the noise, e.g. 20:100 (repeatable)")
+    faults.add_argument("--jump-channel", type=int, action="append", default=[], metavar="I", help="a channel with a 0.1 nT flux jump mid-record (repeatable)")
     p.set_defaults(func=_simulate)
+
+
+def _pair(text: str, first, what: str):
+    try:
+        a, b = text.split(":")
+        return first(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}; got {text!r}") from None
+
+
+def _frequency_amplitude(text: str):
+    return _pair(text, float, "HZ:T, e.g. 16.7:1e-11")
+
+
+def _index_factor(text: str):
+    return _pair(text, int, "I:FACTOR, e.g. 20:100")
 
 
 def _simulate(args) -> int:
     import numpy as np
 
-    from megcal_core.simulate import simulate_session, write_simulated
+    from megcal_core.simulate import Faults, simulate_session, write_simulated
 
     device = _simulated_device(args.device) if args.device else None
     n_sensors = len(device.channels) if device else args.sensors
-    sim = simulate_session(
-        n_sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
-        drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase, device=device,
+    faults = Faults(
+        offset=args.offset, drift=args.drift, mains=args.mains, mains_frequency=args.mains_frequency,
+        mains_harmonics=tuple(args.mains_harmonics), lines=tuple(args.line), noise_corner=args.noise_corner,
+        clock_offset=args.clock_offset, dead_coils=tuple(args.dead_coil), flat_channels=tuple(args.flat_channel),
+        noisy_channels=dict(args.noisy_channel), jump_channels=tuple(args.jump_channel),
     )
+    try:
+        sim = simulate_session(
+            n_sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
+            drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase, device=device,
+            faults=faults, blocks=_simulated_blocks(args),
+        )
+    except ValueError as exc:  # a design that does not cover the calibrator, or that the session refuses
+        raise SessionError(f"simulate: {exc}") from None
     dtype = np.dtype(np.float64 if args.float64 else np.float32)
-    n_coils, n_times = len(sim.calibrator.coils), int(round(args.duration * args.sfreq))
-    size = n_coils * n_sensors * n_times * dtype.itemsize
-    print(f"writing {args.directory}: {n_coils} coils x {n_sensors} channels x {n_times} samples of {dtype.name}, "
+    n_coils, n_times = len(sim.calibrator.coils), sum(sim.block_times(k) for k in range(len(sim.design)))
+    size = n_sensors * n_times * dtype.itemsize
+    how = f"{len(sim.design)} blocks" if sim.session.multiplexed else f"{n_coils} coils"
+    print(f"writing {args.directory}: {how} x {n_sensors} channels x {n_times // len(sim.design)} samples of {dtype.name}, "
           f"{size / 1e6:.0f} MB", flush=True)
     write_simulated(args.directory, sim, dtype.type)
     print(f"wrote {args.directory}: device {sim.device.id}, truth in truth.json")
     return 0
+
+
+def _simulated_blocks(args):
+    """The block design ``--blocks`` or ``--design`` asks for; None coil by coil."""
+    from megcal_core.contract import Block
+    from megcal_core.plan import plan_drive
+
+    if args.blocks is not None:
+        try:
+            return plan_drive(31, args.sfreq, args.duration, n_blocks=args.blocks)
+        except ValueError as exc:
+            raise SessionError(f"--blocks {args.blocks}: {exc}") from None
+    if args.design is None:
+        return None
+    import json
+
+    try:
+        spec = json.loads(args.design.read_text())
+        return [Block.model_validate(b) for b in (spec["blocks"] if isinstance(spec, dict) else spec)]
+    except (OSError, ValueError, KeyError, TypeError) as exc:  # a ValidationError is a ValueError
+        raise SessionError(f"--design {args.design}: expected a JSON object with a list of blocks under \"blocks\" "
+                           f"(plan-drive's output): {exc}") from None
 
 
 def _simulated_device(spec: str):

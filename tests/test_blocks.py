@@ -9,6 +9,10 @@ information per coil, so the errors must agree. Recordings are float32, as
 acquisition systems write them.
 """
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pydantic
 import pytest
@@ -16,7 +20,7 @@ import pytest
 from megcal_core.calibrate import calibrate
 from megcal_core.contract import Block, Session
 from megcal_core.errors import SessionError
-from megcal_core.io import load_session_dir
+from megcal_core.io import load_session_dir, read_geometry
 from megcal_core.lockin import lock_in_session
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
@@ -187,3 +191,25 @@ def test_the_expected_sd_trades_session_time_for_accuracy():
     assert short == pytest.approx(np.sqrt(2) * one, rel=0.03)
     with pytest.raises(ValueError, match="31 drive frequencies do not fit between 6 Hz"):
         plan_drive(31, SFREQ, 1.0)  # 3.5 Hz apart, 121 steps of it: beyond an octave below sfreq / 4
+
+
+def test_plan_drive_then_simulate_then_calibrate_on_the_command_line(tmp_path):
+    def megcal(*args):
+        return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+
+    plan = megcal("plan-drive", "--coils", "31", "--sfreq", "1000", "--duration", "2", "--blocks", "4", "--line-frequency", "50")
+    assert plan.returncode == 0, plan.stderr
+    assert "4 block(s) of 2 s, 8 s of recording in all (coil by coil at 2 s per coil: 62 s)" in plan.stderr
+    assert "expected position sd of a typical sensor" in plan.stderr
+    (tmp_path / "plan.json").write_text(plan.stdout)
+    assert [b["coils"] for b in json.loads(plan.stdout)["blocks"]][0] == list(range(8))
+    sim = megcal("simulate", "s", "--design", "plan.json", "--sensors", "60", "--duration", "2", "--unknown-phase",
+                 "--offset", "1e-9", "--mains", "5e-12", "--mains-frequency", "50", "--dead-coil", "3", "--line", "16.7:1e-11")
+    assert sim.returncode == 0, sim.stderr
+    assert "4 blocks x 60 channels x 2000 samples of float32" in sim.stdout
+    cal = megcal("calibrate", "s", "--out", "g.json")
+    doc = read_geometry(tmp_path / "g.json")
+    assert [c.index for c in doc.coils if c.flags] == [3], cal.stdout
+    assert [b.coils for b in doc.lockin.blocks] == [b["coils"] for b in json.loads(plan.stdout)["blocks"]]
+    bad = megcal("simulate", "b", "--design", "plan.json", "--sensors", "60", "--sfreq", "10")
+    assert bad.returncode == 1 and "Nyquist" in bad.stderr and "Traceback" not in bad.stderr
