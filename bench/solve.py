@@ -10,7 +10,11 @@ so that the machine's load falls on both alike. Times are the best of
 roto-translation. A section runs the hostile session of issue 4 from
 raw recordings through :func:`megcal_core.calibrate.calibrate`; the last one
 a 306-channel Vectorview with the calibrator at the head position (issue 11's
-disorder), the scenario of ``tests/test_head_position_vectorview.py``.
+disorder), the scenario of ``tests/test_head_position_vectorview.py``. The
+``blocks`` section (issue 12) records one helmet coil by coil (31 x 10 s), in
+four blocks and in one block of 10 s (``megcal plan-drive``'s designs) and
+prints session time and accuracy side by side, each against the Cramer-Rao
+bound of its own design.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 from megcal_core.calibrate import calibrate, calibrate_amplitudes
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
+from megcal_core.plan import design_sigma, plan_drive
 from megcal_core.simulate import Faults, simulate_session
 
 REALISTIC = 1.1e-13
@@ -107,18 +112,42 @@ def bench_head_position(repeat, seed=0):
     print(f"  gates passed: {doc.passed}   flagged channels: {[i for i, c in enumerate(doc.channels) if c.flags]}")
 
 
+def bench_blocks(n_sensors=306, seed=0, duration=10.0):
+    print(f"session designs: {n_sensors} sensors x 31 coils, {duration:g} s per recording, phases estimated, float32")
+    designs = [("coil by coil", None), ("4 blocks", plan_drive(31, 1000.0, duration, n_blocks=4)), ("1 block", plan_drive(31, 1000.0, duration))]
+    for label, blocks in designs:
+        sim = simulate_session(n_sensors, seed=seed, duration=duration, blocks=blocks, phase_known=False)
+        recordings = [sim.recording(k, np.float32) for k in range(len(sim.design))]
+        t = time.perf_counter()
+        result = calibrate(sim.device, sim.calibrator, sim.session, recordings)
+        seconds = time.perf_counter() - t
+        good = result.channel_mask
+        sigma = design_sigma(sim.design, sim.session.sfreq, sim.noise)
+        crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), sigma, sensor_mask=good, coil_mask=result.coil_mask)
+        rms = float(np.sqrt(np.mean(sensor_errors(result.fitted, sim.truth).position[good] ** 2)))
+        session = sum(b.duration for b in sim.design)
+        samples = sum(r.size for r in recordings)
+        print(f"  {label:12s} session {session:6.0f} s   position RMS {rms * 1e6:6.2f} um   RMS/CRB {rms / crb.rms_position(good):5.2f}"
+              f"   calibrate() {seconds:5.1f} s ({samples / seconds / 1e6:4.0f} M samples/s)   gates passed: {result.document.passed}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sensors", type=int, nargs="+", default=[160, 306])
     parser.add_argument("--noise", type=float, nargs="+", default=[1, 10, 100], help="multiples of realistic noise")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-hostile", action="store_true")
+    parser.add_argument("--blocks-only", action="store_true", help="only the session designs section")
     args = parser.parse_args(argv)
+    if args.blocks_only:
+        bench_blocks()
+        return
     for n in args.sensors:
         bench_clean(n, args.noise, args.repeat)
     if not args.no_hostile:
         bench_hostile()
     bench_head_position(args.repeat)
+    bench_blocks()
 
 
 if __name__ == "__main__":
