@@ -29,6 +29,7 @@ from megcal_core.simulate import Faults, simulate_session, write_simulated
 
 N_SENSORS, SEED, SFREQ, DURATION = 306, 0, 1000.0, 10.0
 DEAD_COIL, FLAT, NOISY = 7, 10, 20
+CLOCK_OFFSET = 5e-5  # within a driver's 1e-4 specification
 
 
 def _run(sim):
@@ -142,7 +143,7 @@ def test_a_design_a_block_cannot_resolve_is_refused_with_the_pair_and_the_durati
 def hostile_block():
     faults = Faults(
         offset=2e-9, drift=5e-11, mains=5e-12, mains_frequency=50.0, mains_harmonics=(1.0, 0.3, 0.1),
-        dead_coils=(DEAD_COIL,), flat_channels=(FLAT,), noisy_channels={NOISY: 100.0},
+        dead_coils=(DEAD_COIL,), flat_channels=(FLAT,), noisy_channels={NOISY: 100.0}, clock_offset=CLOCK_OFFSET,
     )
     sim = simulate_session(N_SENSORS, seed=3, blocks=plan_drive(31, SFREQ, DURATION), phase_known=False, faults=faults)
     return sim, _run(sim)
@@ -167,6 +168,8 @@ def test_the_hostile_faults_in_one_block_are_handled_as_coil_by_coil(hostile_blo
     rms, bound = _rms_and_bound(sim, result)
     assert rms < 1.5 * bound, (rms, bound)
     assert doc.lockin.line_frequency == 50.0 and doc.lockin.line_frequency_source == "detected"
+    # one clock for all 31 drives, fitted from the one recording: within 4 of its own sd
+    assert abs(doc.lockin.drive_clock_offset - CLOCK_OFFSET) < 4 * doc.lockin.drive_clock_offset_sd
 
 
 def test_a_block_session_directory_round_trips(tmp_path):
