@@ -877,14 +877,26 @@ def _session_blocks(session: Session, n_recordings: int) -> list[Block]:
     return list(blocks)
 
 
-def _block_stats(session: Session, b: int, block: Block, data, n_channels, channel_names, line_frequencies) -> _Stats:
-    """One recording's statistics, every refusal a SessionError naming the recording."""
-    what = f"block {b}" if session.multiplexed else f"coil {block.coils[0]}"
+def _recording_name(session: Session, b: int, block: Block) -> str:
+    return f"block {b}" if session.multiplexed else f"coil {block.coils[0]}"
+
+
+def _check_recording(session: Session, b: int, block: Block, data, n_channels) -> None:
+    """Refuse a recording of the wrong shape, or one too short to resolve its block's frequencies."""
+    what = _recording_name(session, b, block)
     if data.ndim != 2 or data.shape[0] != n_channels:
         raise SessionError(f"{what}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
     try:
-        # the design is checked against the recording's own length, whatever duration it planned
+        # the design is judged by the recording's own length, whatever duration it planned
         check_resolved(block.frequencies, data.shape[1] / session.sfreq, what=what)
+    except ValueError as exc:
+        raise SessionError(f"{what}: {exc}") from None
+
+
+def _block_stats(session: Session, b: int, block: Block, data, channel_names, line_frequencies) -> _Stats:
+    """One recording's statistics, every refusal a SessionError naming the recording."""
+    what = _recording_name(session, b, block)
+    try:
         phases = block.phases or [0.0] * len(block.coils)
         drives = [(float(f), float(p)) for f, p in zip(block.frequencies, phases)]
         return _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
@@ -937,10 +949,12 @@ def lock_in_session(
     blocks = _session_blocks(session, len(recordings))
     line, source = _line_source(session, recordings)
     line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
+    for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
+        _check_recording(session, b, block, data, n_channels)
     all_stats, weights = [], []
     report = progress or (lambda fraction: None)
     for b, (block, data) in enumerate(zip(blocks, recordings)):
-        stats = _block_stats(session, b, block, data, n_channels, channel_names, line_frequencies)
+        stats = _block_stats(session, b, block, data, channel_names, line_frequencies)
         T, _, beta = _reduced(stats, 0.0)
         all_stats.append(stats)
         weights.append(_weights(stats, T @ beta))
