@@ -48,7 +48,7 @@ import numpy as np
 import scipy  # its fft, linalg and optimize load on first use: at the top they cost 0.4 s of every start-up
 from threadpoolctl import threadpool_limits
 
-from .contract import LockInSummary, RemovedLine, Session
+from .contract import Block, DrivenBlock, LockInSummary, RemovedLine, Session, check_resolved
 from .errors import SessionError
 
 CHI2_1_MEDIAN = 0.454936423119572  # scipy.stats.chi2.median(1), spelled out: scipy.stats costs 0.3 s of every start-up
@@ -66,7 +66,7 @@ SEGMENT_BAND = 10.0  # Hz: the segment sums see +-10 Hz about each drive, clear 
 NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise is measured
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
-MAX_LINES = 4  # narrowband lines sought about each drive
+MAX_LINES = 4  # narrowband lines sought about the drives of one recording
 
 
 def _one_blas_thread(func):
@@ -500,31 +500,37 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     return nu[bins], r.T @ kernel
 
 
-def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None) -> np.ndarray:
+def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None, drives=()) -> np.ndarray:
     """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``.
 
     From the residual spectrum within ``half_width`` (Hz; the noise band by
     default) of ``centre`` (Hz from the drive), leaving out the drive and
-    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins.
+    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins, and each of ``drives``
+    (Hz: the recording's other drives, whose fitted sine and cosine empty the
+    residual within about a bin of them) by one bin.
     """
     n_used = stats.Z.shape[1] * stats.design.segment
-    gap = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used
+    gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
     f0 = stats.design.drives[d].frequency
-    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, _, SF = _noise_bins(stats.design)[d]
-        ZF = stats.ZF[d]
+
+    def clear(nu):
         ok = np.ones(nu.size, bool)
         for f in lines:
             ok &= np.abs(nu - (f - f0)) >= gap
+        for f in drives:
+            ok &= np.abs(nu - (f - f0)) >= one_bin
+        return ok
+
+    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
+        nu, _, SF = _noise_bins(stats.design)[d]
+        ZF = stats.ZF[d]
+        ok = clear(nu)
         R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
         return np.sqrt(np.mean(R_re**2 + R_im**2, axis=0) / n_used)
     half_width = _noise_band(stats.design.duration) if half_width is None else half_width
 
     def keep(nu):
-        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
-        for f in lines:
-            ok &= np.abs(nu - (f - f0)) >= gap
-        return ok
+        return (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap) & clear(nu)
 
     _, R = _residual_spectrum(stats, coef, d, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
@@ -537,41 +543,54 @@ def _noise_band(duration: float) -> float:
     return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
 
 
-def _narrowband_lines(stats: _Stats, coef, d: int) -> list[float]:
-    """Frequencies (Hz) of lines near drive ``d`` standing ``DETECT_Z`` sd above the noise.
+def _narrowband_lines(stats: _Stats, coef) -> list[float]:
+    """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
-    The strongest peak is located, its line fitted and subtracted from the
-    segment sums, and the search repeated: a line's sidelobes stand above the
-    noise far from it and must not count as lines of their own.
+    The strongest peak about any drive is located, its line fitted and
+    subtracted from every drive's segment sums, and the search repeated: a
+    line's sidelobes stand above the noise far from it, also about the other
+    drives of a block, and must not count as lines of their own.
     """
+    found: list[float] = []
+    for _ in range(MAX_LINES):
+        peaks = [p for d in range(len(stats.design.drives)) if (p := _strongest_line(stats, coef, d, found)) is not None]
+        if not peaks:
+            break
+        found.append(max(peaks)[1])
+    return found
+
+
+def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about drive ``d`` once the ``known``
+    lines are subtracted, or None when none stands ``DETECT_Z`` sd above the noise."""
     dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
     band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
     r = _residual_segments(stats, coef, d)
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
-    found: list[float] = []
-    for _ in range(MAX_LINES):
-        nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
-        keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
-        for g in found:  # a line's own sidelobes are not lines
-            keep &= np.abs(nu - (g - f0)) > 2 * EXCLUDE_BINS / dur
-        if not np.any(keep):
-            break
-        # along the segments (no transposed copy), in single precision: the residual is already
-        # formed in double, and a peak 12 sd above the noise does not need 16 digits
-        R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
-        P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
-        level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
-        power = np.sum(P / level, axis=0)
-        i = int(np.argmax(power))
-        if (power[i] - P.shape[0]) / np.sqrt(P.shape[0]) < DETECT_Z:
-            break
-        g = _refine_line(r, tc, nu[keep][i], level[:, i], dur)
-        # a real line at f0 + g is also at -(f0 + g), -2 f0 - g from the drive, which the
-        # segment sums alias into the band: subtract both
-        E = np.exp(2j * np.pi * np.outer(tc, [g, -2 * f0 - g]))
+    if known:
+        # a real line at f is also at -f, -f0 - f from the drive, which the segment sums
+        # alias into the band: subtract both
+        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - f0, -f0 - f)]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
-        found.append(f0 + g)
-    return found
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
+    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
+    for i, fam in enumerate(stats.design.drives):  # the block's other drives: fitted, they leave the residual empty about them
+        keep &= (i == d) | (np.abs(nu - (fam.frequency - f0)) >= EXCLUDE_BINS / dur)
+    for f in known:  # a line's own sidelobes are not lines
+        keep &= np.abs(nu - (f - f0)) > 2 * EXCLUDE_BINS / dur
+    if not np.any(keep):
+        return None
+    # along the segments (no transposed copy), in single precision: the residual is already
+    # formed in double, and a peak 12 sd above the noise does not need 16 digits
+    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
+    P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
+    level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
+    power = np.sum(P / level, axis=0)
+    i = int(np.argmax(power))
+    z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
+    if z < DETECT_Z:
+        return None
+    return float(z), f0 + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -705,7 +724,7 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
     coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = [g for d in range(len(stats.design.drives)) for g in _narrowband_lines(stats, coef, d)]
+    found = _narrowband_lines(stats, coef)
     return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
 
 
@@ -735,7 +754,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 1  # of the statistics and their file; a file of another version is not read
+STATISTICS_VERSION = 2  # of the statistics and their file; a file of another version is not read
 
 
 def _drive_key(drives) -> tuple:
@@ -1079,7 +1098,8 @@ class SessionLockIn:
     Attributes
     ----------
     lockins : list of LockIn
-        One per recording, in coil order.
+        One per coil, in coil order; the coils of one block share their
+        recording's diagnostics (noise per sample, steps, range).
     amplitudes, sigma : ndarray, shape (n_channels, n_coils)
         Amplitudes and their standard errors (T).
     summary : LockInSummary
@@ -1101,18 +1121,22 @@ def _line_source(session: Session, recordings) -> tuple[float | None, str]:
     return None, "none"
 
 
-def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> LockInSummary:
-    """The lines removed (merged over recordings) and, when none was given, the detected line frequency."""
+def _summarise(session: Session, line, source, blocks, recorded, offset, offset_sd) -> LockInSummary:
+    """The lines removed (merged over recordings), how the session was driven, and, when no
+    line frequency was given, the detected one.
+
+    ``recorded`` holds, per recording, its number of samples and the lines its exact fit found.
+    """
     merged: dict[float, list[RemovedLine]] = {}
-    resolution = EXCLUDE_BINS * session.sfreq / max(li.n_times for li in lockins)
-    for li in lockins:
-        for ln in li.lines:
+    resolution = EXCLUDE_BINS * session.sfreq / max(n for n, _ in recorded)
+    for _, found in recorded:
+        for ln in found:
             key = next((k for k in merged if abs(k - ln.frequency) < resolution), ln.frequency)
             merged.setdefault(key, []).append(ln)
     lines = [
         RemovedLine(frequency=float(np.median([x.frequency for x in group])), amplitude=float(np.median([x.amplitude for x in group])), kind=group[0].kind)
         for group in merged.values()
-        if len(group) * 2 > len(lockins)  # stationary: seen in most recordings, not in one by chance
+        if len(group) * 2 > len(recorded)  # stationary: seen in most recordings, not in one by chance
     ]
     lines.sort(key=lambda x: x.frequency)
     if source == "none":
@@ -1120,20 +1144,63 @@ def _summarise(session: Session, line, source, lockins, offset, offset_sd) -> Lo
         best = max(strength, key=strength.get)
         if strength[best] > 0:
             line, source = best, "detected"
+    driven = [
+        DrivenBlock(coils=b.coils, frequencies=b.frequencies, duration=n / session.sfreq, phases_estimated=b.phases is None)
+        for b, (n, _) in zip(blocks, recorded)
+    ]
     return LockInSummary(
         line_frequency=line,
         line_frequency_source=source,
         lines_removed=lines,
-        drive_frequency=session.drive_frequency * (1 + offset),
+        drive_frequency=None if session.multiplexed else session.drive_frequency * (1 + offset),
         drive_clock_offset=offset,
         drive_clock_offset_sd=offset_sd if np.isfinite(offset_sd) else None,
-        noise_band=_noise_band(max(li.n_times for li in lockins) / session.sfreq),
+        noise_band=_noise_band(max(n for n, _ in recorded) / session.sfreq),
+        blocks=driven,
     )
 
 
 def _is_harmonic(f: float, base: float) -> bool:
     h = round(f / base)
     return h >= 1 and abs(f - h * base) < 1e-6 * f
+
+
+def _session_blocks(session: Session, n_recordings: int) -> list[Block]:
+    """The blocks the recordings follow: the session's own, or one coil each, coil by coil."""
+    blocks = session.blocks if session.multiplexed else session.design(n_recordings)
+    if len(blocks) != n_recordings:
+        raise SessionError(f"{n_recordings} recordings for a session of {len(blocks)} blocks; expected one recording per block")
+    return list(blocks)
+
+
+def _recording_name(session: Session, b: int, block: Block) -> str:
+    return f"block {b}" if session.multiplexed else f"coil {block.coils[0]}"
+
+
+def _check_recording(session: Session, b: int, block: Block, data, n_channels) -> None:
+    """Refuse a recording of the wrong shape, or one too short to resolve its block's frequencies."""
+    what = _recording_name(session, b, block)
+    if data.ndim != 2 or data.shape[0] != n_channels:
+        raise SessionError(f"{what}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
+    try:
+        # the design is judged by the recording's own length, whatever duration it planned
+        check_resolved(block.frequencies, data.shape[1] / session.sfreq, what=what)
+    except ValueError as exc:
+        raise SessionError(f"{what}: {exc}") from None
+
+
+def _block_stats(session: Session, b: int, block: Block, data, channel_names, line_frequencies) -> _Stats:
+    """One recording's statistics, every refusal a SessionError naming the recording."""
+    what = _recording_name(session, b, block)
+    try:
+        phases = block.phases or [0.0] * len(block.coils)
+        drives = [(float(f), float(p)) for f, p in zip(block.frequencies, phases)]
+        return _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
+    except NonFiniteSample as exc:
+        name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
+        raise SessionError(f"{what}: non-finite sample in channel {name} at sample {exc.sample}") from None
+    except ValueError as exc:
+        raise SessionError(f"{what}: {exc}") from None
 
 
 @_one_blas_thread
@@ -1147,14 +1214,20 @@ def lock_in_session(
 ) -> SessionLockIn:
     """Demodulate every recording of a session, with one drive clock offset for all.
 
+    Each recording is regressed on all of its block's drive frequencies at
+    once, with DC, drift and the lab's lines; a coil's phase is estimated
+    when its block gives none, up to a sign that :mod:`megcal_core.initial`
+    resolves. Each amplitude's sd comes from the noise at its own drive
+    frequency.
+
     Parameters
     ----------
     session : Session
-        Sampling and drive design; ``line_frequency`` when given.
+        Sampling and drive design (coil by coil or in blocks); ``line_frequency`` when given.
     recordings : sequence of array-like, shape (n_channels, n_times)
-        One per coil, in tesla. A recording with a ``line_frequency``
-        attribute (a FIF file's ``info["line_freq"]``) names the line
-        frequency when the session does not.
+        One per block of the design (coil by coil: one per coil), in tesla.
+        A recording with a ``line_frequency`` attribute (a FIF file's
+        ``info["line_freq"]``) names the line frequency when the session does not.
     n_channels : int
         Channels of the device, checked against every recording.
     channel_names : sequence of str | None
@@ -1169,45 +1242,57 @@ def lock_in_session(
     """
     if channel_names is not None and len(channel_names) != n_channels:
         raise ValueError(f"{len(channel_names)} channel names for {n_channels} channels")
+    blocks = _session_blocks(session, len(recordings))
     line, source = _line_source(session, recordings)
     line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
-    drives = [(session.drive_frequency, session.drive_phase or 0.0)]
+    for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
+        _check_recording(session, b, block, data, n_channels)
     all_stats, weights = [], []
     report = progress or (lambda fraction: None)
-    for k, data in enumerate(recordings):
-        if data.ndim != 2 or data.shape[0] != n_channels:
-            raise SessionError(f"coil {k}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
-        try:
-            stats = _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
-        except NonFiniteSample as exc:
-            name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
-            raise SessionError(f"coil {k}: non-finite sample in channel {name} at sample {exc.sample}") from None
-        except ValueError as exc:
-            raise SessionError(f"coil {k}: {exc}") from None
+    for b, (block, data) in enumerate(zip(blocks, recordings)):
+        stats = _block_stats(session, b, block, data, channel_names, line_frequencies)
         T, _, beta = _reduced(stats, 0.0)
         all_stats.append(stats)
         weights.append(_weights(stats, T @ beta))
-        report(0.5 * (k + 1) / len(recordings))
+        report(0.5 * (b + 1) / len(recordings))
     offset, offset_sd = _fit_offset(all_stats, weights)
     noise = _pooled_noise(all_stats, offset)
-    lockins = []
-    for k, stats in enumerate(all_stats):
-        lockins.append(_solve_recording(stats, offset, [session.drive_phase], noise)[0])
-        report(0.5 + 0.5 * (k + 1) / len(recordings))
+    by_coil: dict[int, LockIn] = {}
+    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+        phases = block.phases or [None] * len(block.coils)
+        by_coil.update(zip(block.coils, _solve_recording(stats, offset, phases, noise[b])))
+        report(0.5 + 0.5 * (b + 1) / len(recordings))
+    lockins = [by_coil[k] for k in sorted(by_coil)]
+    recorded = [(s.design.n_times, by_coil[block.coils[0]].lines) for block, s in zip(blocks, all_stats)]
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
-    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, lockins, offset, offset_sd))
+    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, blocks, recorded, offset, offset_sd))
 
 
-def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[np.ndarray]:
-    """Per drive, each channel's noise at the drive frequency pooled over the recordings.
+def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.ndarray]]:
+    """Per recording and drive, each channel's noise at the drive frequency, pooled over the
+    recordings that drive the same frequency.
 
-    A channel's noise is a property of the channel, not of the coil driven; pooling gives
-    its sd from every recording's band instead of one's ~70 degrees of freedom.
+    A channel's noise is a property of the channel at that frequency, not of the coil
+    driven; pooling gives its sd from every such recording's band instead of one's ~70
+    degrees of freedom (coil by coil, from all of them). Each band leaves out the lines
+    and every other drive of its recording, whose fitted sine and cosine empty the
+    residual about them: the noise there would read low.
     """
-    per = []
+    power: dict[float, list[np.ndarray]] = {}
+    per: list[list[float]] = []
     for stats in all_stats:
         T, _, beta = _reduced(stats, offset)
-        extra = [f.frequency for f in stats.design.families[len(stats.design.drives) + 1 :]]
-        per.append([_noise_at_drive(stats, T @ beta, d, extra) ** 2 for d in range(len(stats.design.drives))])
-    return [np.sqrt(np.mean([p[d] for p in per], axis=0)) for d in range(len(per[0]))]
+        drives = [f.frequency for f in stats.design.drives]
+        extra = [f.frequency for f in stats.design.families[len(drives) + 1 :]]
+        for d, f in enumerate(drives):
+            noise = _noise_at_drive(stats, T @ beta, d, extra, drives=drives[:d] + drives[d + 1 :])
+            if not np.all(np.isfinite(noise)):
+                raise SessionError(
+                    f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "
+                    f"leave no frequency within {_noise_band(stats.design.duration):.3g} Hz of it; plan the drive "
+                    "frequencies further apart (megcal plan-drive) or record longer"
+                )
+            power.setdefault(f, []).append(noise**2)
+        per.append(drives)
+    return [[np.sqrt(np.mean(power[f], axis=0)) for f in drives] for drives in per]
