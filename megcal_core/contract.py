@@ -316,7 +316,7 @@ class Session(_Model):
         if self.blocks is None:
             if self.drive_frequency is None:
                 raise ValueError("a session needs drive_frequency (coil by coil) or blocks (multiplexed)")
-            frequencies = [self.drive_frequency]
+            frequencies = [("drive_frequency", self.drive_frequency)]
         else:
             if self.drive_frequency is not None or self.drive_phase is not None:
                 raise ValueError("a session with blocks has no drive_frequency or drive_phase; each block gives its own")
@@ -324,12 +324,12 @@ class Session(_Model):
             repeated = sorted({c for c in coils if coils.count(c) > 1})
             if repeated:
                 raise ValueError(f"every coil must appear in exactly one block; coil(s) {repeated} appear in more than one")
-            frequencies = [f for b in self.blocks for f in b.frequencies]
-        too_high = [f for f in frequencies if f >= self.sfreq / 2]
+            frequencies = [(f"blocks[{b}].frequencies[{i}]", f) for b, block in enumerate(self.blocks)
+                           for i, f in enumerate(block.frequencies)]
+        too_high = [(name, f) for name, f in frequencies if f >= self.sfreq / 2]
         if too_high:
-            raise ValueError(
-                f"drive frequency {too_high[0]} Hz must be below the Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)"
-            )
+            name, f = too_high[0]
+            raise ValueError(f"{name} {f} Hz must be below the Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)")
         return self
 
     def design(self, n_coils: int) -> list[Block]:

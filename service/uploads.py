@@ -56,13 +56,12 @@ import numpy as np
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from megcal_core.contract import Device
+from megcal_core.contract import Device, check_resolved
 from megcal_core.errors import SessionError
 from megcal_core.fif import FIF_MAGIC, GZIP_MAGIC, MissingChannelsError, is_fif, open_fif_recording, split_fif_session
 from megcal_core.io import MAX_HEADER_BYTES, NpyHeader, read_npy_header
 
 from . import fif_cage
-from .calibrators.service import get_row as get_calibrator_row
 from .devices import fif as device_fif
 from .devices.service import get_row as get_device_row
 from .exceptions import BadRequest, Conflict, ContentTooLarge, NotFound, PreconditionFailed, Unprocessable, UnsupportedMediaType
@@ -120,26 +119,50 @@ def _check_open(db: Session, session_id: str) -> None:
 
 @dataclass(frozen=True)
 class UploadTarget:
-    """Where a recording goes and what it must look like."""
+    """Where a recording goes and what it must look like.
+
+    ``coil`` is the index of the recording's block in the session's design
+    (coil by coil: the coil's); ``frequencies`` (Hz) are the block's drive
+    frequencies, which the recording's length at ``sfreq`` (Hz) must resolve.
+    """
 
     session_id: str
     device_id: str
     coil: int
     n_channels: int
+    sfreq: float | None = None
+    frequencies: tuple[float, ...] = ()
+    what: str = "coil"
 
     @property
     def name(self) -> str:
-        return f"coil {self.coil}"
+        return f"{self.what} {self.coil}"
 
 
 def upload_target(db: Session, session_id: str, coil: int) -> UploadTarget:
-    """Check that the session exists, has this coil and still takes uploads."""
+    """Check that the session exists, has this block (coil by coil: this coil) and still takes uploads."""
     row = sessions.get_row(db, session_id)
-    n_coils = get_calibrator_row(db, row.calibrator_id).n_coils
-    if not 0 <= coil < n_coils:
-        raise NotFound(f"calibrator {row.calibrator_id!r} has coils 0..{n_coils - 1}; there is no coil {coil}")
+    blocks, what = sessions.design(db, row), sessions.recording_word(row)
+    if not 0 <= coil < len(blocks):
+        if what == "coil":
+            raise NotFound(f"calibrator {row.calibrator_id!r} has coils 0..{len(blocks) - 1}; there is no coil {coil}")
+        raise NotFound(
+            f"session {session_id!r} has blocks 0..{len(blocks) - 1}, one recording each; there is no block {coil}"
+        )
     _check_open(db, session_id)
-    return UploadTarget(session_id, row.device_id, coil, get_device_row(db, row.device_id).n_channels)
+    return UploadTarget(
+        session_id, row.device_id, coil, get_device_row(db, row.device_id).n_channels,
+        sfreq=sessions.contract_session(row).sfreq, frequencies=tuple(blocks[coil].frequencies), what=what,
+    )
+
+
+def check_length(n_times: int, sfreq: float, frequencies, name: str) -> None:
+    """Refuse a recording too short to resolve its block's drive frequencies (the contract's rule, from its own length)."""
+    duration = n_times / sfreq
+    try:
+        check_resolved(frequencies, duration, what=name)
+    except ValueError as exc:
+        raise Unprocessable(f"{name} is {n_times} samples long ({duration:g} s at {sfreq:g} Hz): {exc}") from None
 
 
 def parse_repr_digest(value: str | None) -> bytes | None:
@@ -247,6 +270,8 @@ def _parse_header(prefix: bytes, target: UploadTarget) -> NpyHeader:
         )
     if header.shape[1] < 2:
         raise Unprocessable(f"{target.name} has {header.shape[1]} samples; expected a recording of at least 2")
+    if target.sfreq is not None:
+        check_length(header.shape[1], target.sfreq, target.frequencies, target.name)
     return header
 
 
@@ -345,21 +370,27 @@ CONVERT_CHUNK_SAMPLES = 16384
 
 @dataclass(frozen=True)
 class SessionTarget:
-    """What a FIF upload of a session must match."""
+    """What a FIF upload of a session must match: ``frequencies`` (Hz) are each block's, in design order."""
 
     session_id: str
     device: Device
     sfreq: float
-    n_coils: int
+    frequencies: tuple[tuple[float, ...], ...]
+    what: str = "coil"
+
+    @property
+    def n_recordings(self) -> int:
+        """How many recordings the session has: one per block (coil by coil: per coil)."""
+        return len(self.frequencies)
 
 
 def session_target(db: Session, session_id: str) -> SessionTarget:
-    """The session's device, sampling frequency and coil count; refuses a session that takes no uploads."""
+    """The session's device, sampling frequency and design; refuses a session that takes no uploads."""
     row = sessions.get_row(db, session_id)
     _check_open(db, session_id)
     device = Device.model_validate_json(get_device_row(db, row.device_id).document)
-    n_coils = get_calibrator_row(db, row.calibrator_id).n_coils
-    return SessionTarget(session_id, device, sessions.contract_session(row).sfreq, n_coils)
+    frequencies = tuple(tuple(b.frequencies) for b in sessions.design(db, row))
+    return SessionTarget(session_id, device, sessions.contract_session(row).sfreq, frequencies, sessions.recording_word(row))
 
 
 async def sniff(chunks: AsyncIterator[bytes]) -> tuple[bytes, AsyncIterator[bytes]]:
@@ -430,14 +461,15 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
 
 
 def convert_one(path: Path, target: SessionTarget, coil: int, store: BlobStore, *, max_bytes: int) -> StoredBlob:
-    """Check one coil's FIF file and store the device's channels as an ``.npy`` blob (run caged)."""
-    name = f"coil {coil}"
+    """Check one block's (coil's) FIF file and store the device's channels as an ``.npy`` blob (run caged)."""
+    name = f"{target.what} {coil}"
     try:
         recording = open_fif_recording(path, target.device, sfreq=target.sfreq, name=name)
     except MissingChannelsError as exc:
         raise Unprocessable(str(exc), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", name)) from None
+    check_length(recording.shape[1], target.sfreq, target.frequencies[coil], name)
     return _store_npy(recording, store, name, max_bytes)
 
 
@@ -447,12 +479,15 @@ def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobSt
     ``store`` is the upload's spool: what a failure leaves there goes with it.
     """
     try:
-        recordings = split_fif_session(path, target.device, target.n_coils, trigger, sfreq=target.sfreq)
+        recordings = split_fif_session(path, target.device, target.n_recordings, trigger, sfreq=target.sfreq)
     except MissingChannelsError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file"), missing=exc.missing) from None
     except SessionError as exc:
         raise Unprocessable(str(exc).replace("upload_raw.fif", "the session file")) from None
-    return [_store_npy(recording, store, f"coil {k}", max_bytes) for k, recording in enumerate(recordings)]
+    names = [f"{target.what} {k}" for k in range(len(recordings))]
+    for recording, frequencies, name in zip(recordings, target.frequencies, names):
+        check_length(recording.shape[1], target.sfreq, frequencies, name)
+    return [_store_npy(recording, store, name, max_bytes) for recording, name in zip(recordings, names)]
 
 
 def _store_npy(recording, store: BlobStore, name: str, max_bytes: int) -> StoredBlob:
@@ -613,7 +648,7 @@ async def put_session_file(
         raise UnsupportedMediaType("a whole session is taken as one FIF raw file; this body is not FIF")
     path, size, sha256 = await spool(
         Body(chunks, body.content_length, body.repr_digest), store,
-        max_bytes=max_bytes * target.n_coils, name="the session file",
+        max_bytes=max_bytes * target.n_recordings, name="the session file",
     )
     with _landed(store) as blobs:
         with _spooled(path):
@@ -621,7 +656,8 @@ async def put_session_file(
                 _land_caged, cage, "the session file", convert_split, path, store, blobs, target, trigger,
                 max_bytes=max_bytes,
             )
-        targets = [UploadTarget(session_id, target.device.id, k, len(target.device.channels)) for k in range(len(blobs))]
+        targets = [UploadTarget(session_id, target.device.id, k, len(target.device.channels), what=target.what)
+                   for k in range(len(blobs))]
         landed = await run_in_threadpool(record, db, targets, blobs, rule, actor=actor)
     _delete_replaced(store, landed)
     return {

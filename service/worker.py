@@ -151,16 +151,16 @@ class Worker:
             device = devices.get_row(db, session.device_id)
             calibrator = calibrators.get_row(db, session.calibrator_id)
             received = sessions.recordings(db, claim.session_id)
-        missing = sorted(set(range(calibrator.n_coils)) - received.keys())
+            missing, n_blocks = sessions.missing(db, session)  # one recording per block (coil by coil: per coil)
         if missing:
-            raise SessionError(f"the recordings of coil(s) {missing} are missing")
+            raise SessionError(f"the recordings of {sessions.recording_word(session)}(s) {missing} are missing")
         return json.dumps(
             {
                 "session_id": claim.session_id,
                 "device": device.document,
                 "calibrator": calibrator.document,
                 "session": session.document,
-                "recordings": [str(self.store.path(received[k].blob)) for k in range(calibrator.n_coils)],
+                "recordings": [str(self.store.path(received[b].blob)) for b in range(n_blocks)],
                 "method": METHOD,
             }
         )

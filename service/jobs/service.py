@@ -9,7 +9,6 @@ from sqlalchemy.orm import Session
 
 from ..audit import service as audit
 from ..calibrations import repository as calibrations
-from ..calibrators.service import get_row as get_calibrator_row
 from ..exceptions import Conflict, NotFound
 from ..ids import new_id
 from ..sessions import service as sessions
@@ -19,14 +18,14 @@ from .schemas import CalibrationRef, JobOut
 
 
 def enqueue(db: Session, session_id: str, *, actor: str) -> str:
-    """Queue the calibration of a session whose every coil has arrived; returns the job id."""
+    """Queue the calibration of a session whose every recording (one per block) has arrived; returns the job id."""
     session = sessions.get_row(db, session_id)
-    n_coils = get_calibrator_row(db, session.calibrator_id).n_coils
-    missing = sorted(set(range(n_coils)) - sessions.recordings(db, session_id).keys())
+    missing, n_blocks = sessions.missing(db, session)
     if missing:
+        what = sessions.recording_word(session)
         raise Conflict(
-            f"session {session_id!r} lacks the recordings of coil(s) {_ranges(missing)} "
-            f"({len(missing)} of {n_coils}); upload each with PUT /v1/sessions/{session_id}/recordings/<coil> first",
+            f"session {session_id!r} lacks the recordings of {what}(s) {_ranges(missing)} "
+            f"({len(missing)} of {n_blocks}); upload each with PUT /v1/sessions/{session_id}/recordings/<{what}> first",
             missing=missing,
         )
     for job in repository.of_session(db, session_id):

@@ -27,8 +27,9 @@ def register_session(device_id: str, body: SessionCreate, db: WriteDB, caller: C
 
 
 @router.get("/sessions/{session_id}")
-def get_session(session_id: str, db: ReadDB) -> SessionOut:
-    return service.describe(db, session_id)
+def get_session(session_id: str, db: ReadDB, store: Store) -> SessionOut:
+    """The session, with its design as blocks and each block's received state (coil by coil: a block per coil)."""
+    return service.describe(db, store, session_id)
 
 
 def _body(request: Request) -> uploads.Body:
@@ -42,14 +43,14 @@ REPLACE = Query(description="Replace a recording of different content that is th
     "/sessions/{session_id}/recordings/{coil}",
     response_model=RecordingReceipt,
     responses={
-        201: {"description": "The coil's first recording"},
+        201: {"description": "The block's (coil's) first recording"},
         200: {"description": "A replaced recording, or the same bytes again (nothing changed)"},
     },
     openapi_extra={"requestBody": {"required": True, "content": {"application/octet-stream": {}}}},
 )
 async def put_recording(
     session_id: str,
-    coil: Annotated[int, Path(ge=0, le=1023, description="The coil's index in the calibrator, from 0.")],
+    coil: Annotated[int, Path(ge=0, le=1023, description="The block's index in the session's design, from 0 (coil by coil: the coil's).")],
     request: Request,
     read_db: ReadDB,
     db: WriteDB,
@@ -59,7 +60,10 @@ async def put_recording(
     replace: Annotated[bool, REPLACE] = False,
     if_match: Annotated[str | None, Header(description='Replace only the recording of this sha256 ("<hex>").')] = None,
 ) -> JSONResponse:
-    """Stream one coil's recording in, ``.npy`` or FIF raw (told apart by content); it is checked before it is kept.
+    """Stream one block's recording in (coil by coil: one coil's), ``.npy`` or FIF raw (told apart by content).
+
+    It is checked before it is kept: a block whose frequencies its length
+    cannot resolve is a 422 naming the pair and the length it would need.
 
     A FIF body is stored as the ``.npy`` of the device's channels; the
     receipt describes that stored recording, plus ``source_bytes`` and

@@ -3,13 +3,20 @@
 The request body is the contract's Session without ``device`` (it is in the
 path) plus ``activate``. Its fields are taken from the contract model itself,
 and the service builds a contract Session from it, so the contract's checks
-(e.g. the drive frequency below Nyquist) apply unchanged. Unknown fields are
-rejected, as everywhere in the contract.
+(e.g. the drive frequency below Nyquist, a block's frequencies resolvable in
+its planned duration) apply unchanged. Unknown fields are rejected, as
+everywhere in the contract.
+
+The response describes the session's design as blocks whatever it is: a
+coil-by-coil session is one block per coil at ``drive_frequency``, and
+recording ``k`` is block ``k``'s (coil ``k``'s). Frequencies in Hz, phases
+in rad, durations in s.
 """
 
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
@@ -33,7 +40,23 @@ class RecordingOut(BaseModel):
 
 
 class RecordingReceipt(RecordingOut):
-    coil: int
+    coil: int = Field(description="The block's index (coil by coil: the coil's), as in the request's path.")
+
+
+class BlockOut(BaseModel):
+    """One block of the design and whether its recording has arrived."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    index: int = Field(description="The block's index: PUT its recording to /v1/sessions/{id}/recordings/{index}.")
+    coils: list[int] = Field(description="The calibrator coils this recording drives at once.")
+    frequencies: list[float] = Field(description="Each coil's drive frequency (Hz).")
+    phases: list[float] | None = Field(description="Each coil's drive phase (rad); null when estimated from the data.")
+    duration: float | None = Field(description="The planned length of the recording (s), when given.")
+    state: Literal["received", "missing"]
+    sha256: str | None = Field(description="The stored recording's sha256, when received.")
+    bytes: int | None = Field(description="The stored recording's size, when received.")
+    n_times: int | None = Field(description="The stored recording's samples per channel, when received.")
 
 
 class SessionOut(BaseModel):
@@ -43,11 +66,14 @@ class SessionOut(BaseModel):
     device: str
     calibrator: str
     sfreq: float
-    drive_frequency: float
+    drive_frequency: float | None = Field(description="Coil by coil: every coil's drive frequency (Hz); null with blocks.")
     drive_phase: float | None
+    line_frequency: float | None
+    multiplexed: bool = Field(description="Whether the session drives its coils in blocks rather than one by one.")
     label: str
     activate: bool
     created_at: datetime
+    blocks: list[BlockOut] = Field(description="The design: one recording per block (coil by coil: one per coil).")
     recordings: dict[str, RecordingOut] = Field(
-        description="Each coil received so far, by its index as a string."
+        description="Each recording received so far, by its block's index as a string (coil by coil: the coil's)."
     )

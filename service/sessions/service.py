@@ -1,4 +1,10 @@
-"""The sessions room: registering sessions, and the rows of their recordings.
+"""The sessions room: registering sessions, their design, and the rows of their recordings.
+
+A session's design is its list of blocks, checked against its calibrator
+when it is registered (every coil in exactly one block): coil by coil it is
+one block per coil, and a session has one recording per block, stored under
+the block's index (the ``coil`` column of a coil-by-coil session's
+recordings, which it is).
 
 Receiving a recording (streaming, checking, landing its blob, the re-upload
 rules) is the uploads room's unit of work (service/uploads.py); it records
@@ -10,18 +16,21 @@ from __future__ import annotations
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
+from megcal_core.contract import Block
 from megcal_core.contract import Session as ContractSession
+from megcal_core.errors import SessionError
+from megcal_core.io import read_npy_header
 
 from ..audit import service as audit
 from ..calibrators.service import get_row as get_calibrator_row
 from ..db import utcnow
 from ..devices.service import get_row as get_device_row
-from ..exceptions import NotFound, invalid_body
+from ..exceptions import NotFound, Unprocessable, invalid_body
 from ..ids import new_id
-from ..storage import StoredBlob
+from ..storage import BlobStore, StoredBlob
 from . import repository
 from .models import RecordingRow, SessionRow
-from .schemas import RecordingOut, SessionCreate, SessionOut
+from .schemas import BlockOut, RecordingOut, SessionCreate, SessionOut
 
 
 def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionOut:
@@ -31,7 +40,7 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
         session = ContractSession(device=device_id, **fields)
     except ValidationError as exc:
         raise invalid_body(exc.errors()) from None
-    get_calibrator_row(db, session.calibrator)
+    _check_design(session, get_calibrator_row(db, session.calibrator).n_coils)
     row = SessionRow(
         id=new_id("ses"),
         device_id=device_id,
@@ -46,7 +55,15 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
         details={"calibrator": session.calibrator, "activate": body.activate, "label": session.label},
     )
     db.commit()
-    return _out(row, {})
+    return _out(row, {}, design(db, row), {})
+
+
+def _check_design(session: ContractSession, n_coils: int) -> None:
+    """Refuse blocks that do not drive each of the calibrator's coils exactly once."""
+    try:
+        session.design(n_coils)
+    except ValueError as exc:
+        raise Unprocessable(f"blocks: {exc}", errors=[{"field": "blocks", "message": str(exc)}]) from None
 
 
 def get_row(db: Session, session_id: str) -> SessionRow:
@@ -68,15 +85,43 @@ def contract_session(row: SessionRow) -> ContractSession:
     return ContractSession.model_validate_json(row.document)
 
 
+def design(db: Session, row: SessionRow) -> list[Block]:
+    """The session's blocks, one recording each (coil by coil: block k drives coil k alone)."""
+    return contract_session(row).design(get_calibrator_row(db, row.calibrator_id).n_coils)
+
+
+def recording_word(row: SessionRow) -> str:
+    """What a recording of the session is called: the recording of a ``block``, or of a ``coil``."""
+    return "block" if contract_session(row).multiplexed else "coil"
+
+
 def recordings(db: Session, session_id: str) -> dict[int, RecordingRow]:
+    """The session's recordings by their block's index (coil by coil: the coil's)."""
     return {r.coil: r for r in repository.recordings(db, session_id)}
 
 
-def describe(db: Session, session_id: str) -> SessionOut:
-    return _out(get_row(db, session_id), recordings(db, session_id))
+def missing(db: Session, row: SessionRow) -> tuple[list[int], int]:
+    """The blocks whose recording has not arrived, and how many blocks there are."""
+    n_blocks = len(design(db, row))
+    return sorted(set(range(n_blocks)) - recordings(db, row.id).keys()), n_blocks
 
 
-def _out(row: SessionRow, received: dict[int, RecordingRow]) -> SessionOut:
+def describe(db: Session, store: BlobStore, session_id: str) -> SessionOut:
+    """The session, its design and each block's received state (n_times read from the stored header)."""
+    row = get_row(db, session_id)
+    received = recordings(db, session_id)
+    return _out(row, received, design(db, row), {b: _n_times(store, r) for b, r in received.items()})
+
+
+def _n_times(store: BlobStore, recording: RecordingRow) -> int | None:
+    try:
+        with store.path(recording.blob).open("rb") as f:
+            return read_npy_header(f).shape[1]
+    except (OSError, SessionError):  # a blob gone from the store reads as unknown, not as a 500
+        return None
+
+
+def _out(row: SessionRow, received: dict[int, RecordingRow], blocks: list[Block], n_times: dict[int, int | None]) -> SessionOut:
     session = contract_session(row)
     return SessionOut(
         id=row.id,
@@ -85,10 +130,23 @@ def _out(row: SessionRow, received: dict[int, RecordingRow]) -> SessionOut:
         sfreq=session.sfreq,
         drive_frequency=session.drive_frequency,
         drive_phase=session.drive_phase,
+        line_frequency=session.line_frequency,
+        multiplexed=session.multiplexed,
         label=session.label,
         activate=row.activate,
         created_at=row.created_at,
+        blocks=[_block_out(b, block, received.get(b), n_times.get(b)) for b, block in enumerate(blocks)],
         recordings={str(k): RecordingOut(bytes=r.bytes, sha256=r.sha256) for k, r in sorted(received.items())},
+    )
+
+
+def _block_out(index: int, block: Block, recording: RecordingRow | None, n_times: int | None) -> BlockOut:
+    return BlockOut(
+        index=index, coils=block.coils, frequencies=block.frequencies, phases=block.phases, duration=block.duration,
+        state="missing" if recording is None else "received",
+        sha256=None if recording is None else recording.sha256,
+        bytes=None if recording is None else recording.bytes,
+        n_times=n_times,
     )
 
 
