@@ -254,7 +254,7 @@ def _add_upload(commands) -> None:
     p.add_argument("directory", type=Path)
     _add_server_arguments(p)
     p.add_argument("--no-activate", action="store_true", help="keep the result a candidate even if it passes")
-    p.add_argument("--calibrate", action="store_true", help="start the calibration once every coil is up")
+    p.add_argument("--calibrate", action="store_true", help="start the calibration once every recording is up")
     p.add_argument("--wait", action="store_true", help="with --calibrate: follow the job to its end")
     p.set_defaults(func=_upload)
 
@@ -262,7 +262,7 @@ def _add_upload(commands) -> None:
 def _upload(args) -> int:
     with _client(args) as client:
         session_id = client.upload_session(args.directory, activate=not args.no_activate)
-        print(f"session {session_id}: every coil uploaded")
+        print(f"session {session_id}: every recording uploaded")
         if not args.calibrate:
             return 0
         return _queue_and_follow(client, session_id, args.wait)

@@ -58,20 +58,25 @@ class Client:
         return response
 
     def upload_session(self, directory: Path, *, activate: bool = True) -> str:
-        """Register the device and calibrator (if new), the session, and upload every coil; returns the session id."""
+        """Register the device and calibrator (if new), the session, and upload every recording; returns the session id.
+
+        A recording is a coil's (``coil_<k>.npy``) or, when the session has
+        ``blocks``, a block's (``block_<b>.npy``): the session directory's
+        reader tells which, and recording ``b`` goes to ``.../recordings/<b>``.
+        """
         sd = load_session_dir(directory)
         for kind, model in (("calibrators", sd.calibrator), ("devices", sd.device)):
             # Registration is idempotent: 201 when new, 200 when the same, 409 when different.
             self.request("POST", f"/v1/{kind}", content=model.model_dump_json(), headers={"Content-Type": "application/json"})
         body = sd.session.model_dump(exclude={"device"}) | {"activate": activate}
         session_id = self.request("POST", f"/v1/devices/{sd.device.id}/sessions", json=body).json()["id"]
-        n = len(sd.recording_paths)
-        for coil, path in enumerate(sd.recording_paths):
-            self.upload_recording(session_id, coil, path, label=f"coil {coil + 1}/{n}")
+        n, what = len(sd.recording_paths), "block" if sd.session.multiplexed else "coil"
+        for index, path in enumerate(sd.recording_paths):
+            self.upload_recording(session_id, index, path, label=f"{what} {index + 1}/{n}")
         return session_id
 
     def upload_recording(self, session_id: str, coil: int, path: Path, *, label: str | None = None) -> dict:
-        """PUT one coil's recording (``coil`` counts from 0); ``label`` names it in the progress."""
+        """PUT one recording, a block's (coil by coil: a coil's), ``coil`` counting from 0; ``label`` names it in the progress."""
         size = path.stat().st_size
         digest = _sha256(path)
         label = label or f"coil {coil + 1}"

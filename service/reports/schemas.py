@@ -54,6 +54,7 @@ class Report(BaseModel):
     version: int
     status: Status
     session: str
+    driven: str = Field(description="How the session drove the calibrator: coil by coil at f Hz, or its blocks' coils and frequencies (Hz).")
     created_at: datetime
     method: str
     frame: str

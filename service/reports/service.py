@@ -33,6 +33,7 @@ from ..calibrations import repository as versions
 from ..calibrations.service import activation_history, status_of
 from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound, RenderFailed
+from ..sessions.service import how_driven
 from . import plots, repository
 from .compare import Comparison, compare, movement_summary, worst_first
 from .schemas import (
@@ -87,6 +88,7 @@ class Subject:
     status: str
     previous: int | None
     previous_document: GeometryDocument | None
+    driven: str = ""  # how the session drove the calibrator (the sessions room's words)
 
     @property
     def key(self) -> tuple[str, int, int | None]:
@@ -161,6 +163,7 @@ def load(db: Session, device_id: str, version: int) -> Subject:
         status=status_of(active=device_row.active_version == version, passed=row.passed),
         previous=previous,
         previous_document=previous_document,
+        driven=how_driven(db, row.session_id),
     )
 
 
@@ -216,7 +219,7 @@ def _render_pdf(subject: Subject) -> bytes:
     coils = [[str(k.index), "; ".join(k.flags)] for k in summary.flagged_coils]
     overview = [
         ["device", subject.device.id], ["version", str(subject.row.version)], ["status", summary.status],
-        ["session", summary.session], ["created", f"{summary.created_at:%Y-%m-%d %H:%M:%S} UTC"],
+        ["session", summary.session], ["driven", summary.driven], ["created", f"{summary.created_at:%Y-%m-%d %H:%M:%S} UTC"],
         ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
@@ -307,6 +310,7 @@ def report(subject: Subject, c: Comparison | None = None) -> Report:
         version=version,
         status=subject.status,
         session=subject.row.session_id,
+        driven=subject.driven,
         created_at=subject.row.created_at,
         method=doc.method,
         frame=doc.frame,

@@ -95,6 +95,22 @@ def recording_word(row: SessionRow) -> str:
     return "block" if contract_session(row).multiplexed else "coil"
 
 
+def how_driven(db: Session, session_id: str) -> str:
+    """How the session drove the calibrator, for people: coil by coil at f Hz, or its blocks' coils and frequencies."""
+    row = get_row(db, session_id)
+    session, blocks = contract_session(row), design(db, row)
+    if not session.multiplexed:
+        phase = "its phase estimated" if session.drive_phase is None else f"at phase {session.drive_phase:g} rad"
+        return f"coil by coil: {len(blocks)} recordings, each driving one coil at {session.drive_frequency:g} Hz, {phase}"
+    parts = [
+        f"block {b} drives coil(s) {', '.join(map(str, block.coils))} at {', '.join(f'{f:g}' for f in block.frequencies)} Hz"
+        + ("" if block.phases is None else " (phases given)")
+        for b, block in enumerate(blocks)
+    ]
+    n_coils = sum(len(block.coils) for block in blocks)
+    return f"in {len(blocks)} block(s) of coils driven at once, {n_coils} coils each at its own frequency: " + "; ".join(parts)
+
+
 def recordings(db: Session, session_id: str) -> dict[int, RecordingRow]:
     """The session's recordings by their block's index (coil by coil: the coil's)."""
     return {r.coil: r for r in repository.recordings(db, session_id)}

@@ -152,3 +152,16 @@ def test_a_coil_by_coil_session_is_one_block_per_coil(api_tech, world):
     assert s["blocks"][3]["n_times"] == 200
     assert_problem(api_tech.put(f"/v1/sessions/{session_id}/recordings/{N_COILS}", content=data), 404, "no coil 6")
     assert_problem(api_tech.post(f"/v1/sessions/{session_id}/calibrate"), 409, "coil(s) 0\u20132, 4, 5", "(5 of 6)")
+
+
+def test_the_report_words_say_how_the_session_was_driven(api, api_tech, world):
+    from service.sessions.service import how_driven
+
+    multiplexed = _register(api_tech, world)
+    by_coil = _register(api_tech, world, blocks=None, drive_frequency=12.5)
+    with api.app.state.db.read() as db:
+        assert how_driven(db, multiplexed) == (
+            "in 2 block(s) of coils driven at once, 6 coils each at its own frequency: "
+            "block 0 drives coil(s) 0, 2, 4 at 11, 17, 23 Hz; block 1 drives coil(s) 5, 3, 1 at 13, 13.4, 29 Hz (phases given)"
+        )
+        assert how_driven(db, by_coil) == "coil by coil: 6 recordings, each driving one coil at 12.5 Hz, its phase estimated"

@@ -311,6 +311,7 @@
       + `${when(report.created_at)} from session ${report.session}; compared with `,
       ...(report.previous ? [versionLink(device, report.previous, `version ${report.previous}`), ", the previous active version."]
         : ["nominal only: no earlier version was ever active."]));
+    $("#report-driven").textContent = `Driven ${report.driven}.`;
     const columns = report.previous ? SENSOR_COLUMNS : SENSOR_COLUMNS.filter(([label]) => !label.startsWith("From previous"));
 
     const fit = $("#fit tbody");
@@ -384,13 +385,31 @@
 
   // ---------------------------------------------------------------- upload
 
+  // A recording is a coil's (coil_<k>.npy) or, when session.json has blocks, a block's (block_<b>.npy);
+  // FIF raw files work the same way. Each is PUT to /v1/sessions/<id>/recordings/<index>.
   function classify(file) {
     const name = file.name;
     if (["device.json", "calibrator.json", "session.json"].includes(name)) return { kind: name.replace(".json", "") };
-    const coil = /^coil_(\d+)\.npy$/.exec(name);
-    if (coil) return { kind: "coil", coil: Number(coil[1]) };
+    const recording = /^(coil|block)_(\d+)\.(npy|fif)$/.exec(name);
+    if (recording) return { kind: recording[1], index: Number(recording[2]) };
     return { kind: "ignored" };
   }
+
+  const isRecording = (f) => f.kind === "coil" || f.kind === "block";
+  const recordingKey = (kind, index) => `${kind}_${index}`;
+
+  /** The session's blocks: its own, or one per calibrator coil at drive_frequency (null when not yet known). */
+  function designOf(session, calibrator) {
+    if (!session) return null;
+    if (Array.isArray(session.blocks)) return { what: "block", blocks: session.blocks };
+    if (!calibrator || !Array.isArray(calibrator.coils)) return null;
+    return { what: "coil", blocks: calibrator.coils.map((_, k) => ({ coils: [k], frequencies: [session.drive_frequency] })) };
+  }
+
+  const hz = (fs) => fs.map((f) => num(f)).join(", ");
+  const blockLabel = (what, b, block) => (what === "block"
+    ? `Block ${b}: coil(s) ${block.coils.join(", ")} at ${hz(block.frequencies)} Hz`
+    : `Coil ${b} at ${hz(block.frequencies)} Hz`);
 
   function uploadPage() {
     const form = $("#upload-form");
@@ -402,33 +421,48 @@
       return;
     }
     let files = new Map();
+    let shown = 0; // the design shown is the newest choice's, even if an older read finishes last
     const list = $("#file-list");
-    const choose = (chosen) => {
-      files = new Map();
-      for (const file of chosen) files.set(file.name, { file, ...classify(file) });
+    const showFiles = () => {
       const tbody = list.querySelector("tbody");
       tbody.replaceChildren();
-      const ordered = [...files.values()].sort((a, b) => (a.kind === "coil") - (b.kind === "coil") || (a.coil ?? 0) - (b.coil ?? 0));
+      const ordered = [...files.values()].sort((a, b) => isRecording(a) - isRecording(b) || (a.index ?? 0) - (b.index ?? 0));
       for (const f of ordered) {
-        const what = f.kind === "coil" ? `recording of coil ${f.coil}` : f.kind === "ignored" ? "not part of the contract: ignored" : f.kind;
-        const bar = f.kind === "coil"
-          ? el("progress", { max: 1, value: 0, "data-coil": f.coil, "aria-label": `upload of ${f.file.name}` }) : "";
+        const what = isRecording(f) ? `recording of ${f.kind} ${f.index}` : f.kind === "ignored" ? "not part of the contract: ignored" : f.kind;
+        const bar = isRecording(f)
+          ? el("progress", { max: 1, value: 0, [`data-${f.kind}`]: f.index, "aria-label": `upload of ${f.file.name}` }) : "";
         f.bar = bar || null;
         tbody.append(el("tr", {}, el("th", { scope: "row", class: "mono", text: f.file.name }), el("td", { text: what }),
           el("td", { text: bytes(f.file.size) }), el("td", {}, bar)));
       }
       list.hidden = files.size === 0;
-      say(`${files.size} file(s) chosen.`);
     };
-    $("#files").addEventListener("change", (e) => choose(e.target.files));
-    $("#directory").addEventListener("change", (e) => choose(e.target.files));
+    const pick = (what, b, file) => {
+      files.set(recordingKey(what, b), { file, kind: what, index: b });
+      showFiles();
+      say(`${file.name} is the recording of ${what} ${b}.`);
+    };
+    const choose = async (chosen) => {
+      files = new Map();
+      for (const file of chosen) {
+        const f = { file, ...classify(file) };
+        files.set(isRecording(f) ? recordingKey(f.kind, f.index) : file.name, f);
+      }
+      showFiles();
+      say(`${files.size} file(s) chosen.`);
+      const generation = ++shown;
+      const design = await readDesign(files);
+      if (generation === shown) showDesign(design, files, pick);
+    };
+    $("#files").addEventListener("change", (e) => choose(e.target.files).catch(fail));
+    $("#directory").addEventListener("change", (e) => choose(e.target.files).catch(fail));
     const zone = $("#drop-zone");
     zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });
     zone.addEventListener("dragleave", () => zone.classList.remove("over"));
     zone.addEventListener("drop", async (e) => {
       e.preventDefault();
       zone.classList.remove("over");
-      choose(await droppedFiles(e.dataTransfer));
+      await choose(await droppedFiles(e.dataTransfer)).catch(fail);
     });
     form.addEventListener("submit", async (event) => {
       event.preventDefault();
@@ -441,6 +475,42 @@
       } finally {
         $("#upload-submit").disabled = false;
       }
+    });
+  }
+
+  /** The design of the chosen session.json (and calibrator.json, coil by coil), or null while either is unreadable. */
+  async function readDesign(files) {
+    const json = async (kind) => {
+      const entry = [...files.values()].find((f) => f.kind === kind);
+      if (!entry) return null;
+      try { return JSON.parse(await entry.file.text()); } catch { return null; }
+    };
+    return designOf(await json("session"), await json("calibrator"));
+  }
+
+  /** One file input per block, labelled with its coils and frequencies, showing the file it will send. */
+  function showDesign(design, files, pick) {
+    const section = $("#design");
+    const tbody = section.querySelector("tbody");
+    tbody.replaceChildren();
+    section.hidden = !design;
+    if (!design) return;
+    $("#design-caption").textContent = design.what === "block"
+      ? `${design.blocks.length} block(s), each one recording driving its coils at once`
+      : `Coil by coil: ${design.blocks.length} recordings, one per coil`;
+    design.blocks.forEach((block, b) => {
+      const id = `${design.what}-file-${b}`;
+      const chosen = files.get(recordingKey(design.what, b));
+      const shows = el("span", { class: "mono", "data-chosen": b, text: chosen ? chosen.file.name : "none yet" });
+      const input = el("input", { id, type: "file", accept: ".npy,.fif", "data-index": b });
+      input.addEventListener("change", () => {
+        if (!input.files.length) return;
+        pick(design.what, b, input.files[0]);
+        shows.textContent = input.files[0].name;
+      });
+      tbody.append(el("tr", {},
+        el("th", { scope: "row" }, el("label", { for: id, text: blockLabel(design.what, b, block) })),
+        el("td", {}, input), el("td", {}, shows)));
     });
   }
 
@@ -479,18 +549,21 @@
     const calibrator = await readJson(files, "calibrator");
     const session = await readJson(files, "session");
     if (session.device !== device.id) throw new Error(`session.json names device ${session.device}; device.json is ${device.id}`);
-    const coils = [...files.values()].filter((f) => f.kind === "coil").sort((a, b) => a.coil - b.coil);
-    const n = (calibrator.coils || []).length;
-    const missing = [...Array(n).keys()].filter((k) => !coils.some((c) => c.coil === k));
-    if (missing.length) throw new Error(`recordings missing for coil(s) ${missing.join(", ")}: expected coil_<k>.npy for k = 0..${n - 1}`);
+    const { what, blocks } = designOf(session, calibrator);
+    const recordings = blocks.map((_, b) => files.get(recordingKey(what, b)));
+    const missing = [...blocks.keys()].filter((b) => !recordings[b]);
+    if (missing.length) {
+      throw new Error(`recordings missing for ${what}(s) ${missing.join(", ")}: expected ${what}_<${what[0]}>.npy `
+        + `for ${what[0]} = 0..${blocks.length - 1}, or pick each one's file under the session's design`);
+    }
 
     say("Registering the calibrator, the device and the session\u2026");
     await api("/v1/calibrators", { method: "POST", json: calibrator });
     await api("/v1/devices", { method: "POST", json: device });
     const { device: _device, ...rest } = session;
     const created = await api(`/v1/devices/${encodeURIComponent(device.id)}/sessions`, { method: "POST", json: { ...rest, activate } });
-    for (const [i, c] of coils.entries()) {
-      say(`Uploading ${c.file.name} (${i + 1} of ${coils.length})\u2026`);
+    for (const [i, c] of recordings.entries()) {
+      say(`Uploading ${c.file.name} (${i + 1} of ${recordings.length})\u2026`);
       await putRecording(created.id, c);
     }
     say("Every recording is in; queueing the calibration\u2026");
@@ -508,7 +581,7 @@
     const repr = await digest(c.file);
     return new Promise((resolve, reject) => {
       const xhr = new XMLHttpRequest();
-      xhr.open("PUT", `/v1/sessions/${encodeURIComponent(sessionId)}/recordings/${c.coil}`);
+      xhr.open("PUT", `/v1/sessions/${encodeURIComponent(sessionId)}/recordings/${c.index}`);
       xhr.setRequestHeader("Authorization", `Bearer ${me.token}`);
       xhr.setRequestHeader("Content-Type", "application/octet-stream");
       if (repr) xhr.setRequestHeader("Repr-Digest", repr);
