@@ -327,17 +327,19 @@ def solve_in_child(spec_json: str, sender) -> None:
         from megcal_core.calibrate import calibrate
         from megcal_core.contract import Calibrator, Device
         from megcal_core.contract import Session as ContractSession
-        from megcal_core.io import open_recording
+        from megcal_core.io import open_recording, recording_label
 
         spec = json.loads(spec_json)
         device = Device.model_validate_json(spec["device"])
-        recordings = [
-            open_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
+        session = ContractSession.model_validate_json(spec["session"])
+        recordings = [  # one per block of the design (coil by coil: per coil)
+            open_recording(path, n_channels=len(device.channels), name=recording_label(session, k))
+            for k, path in enumerate(spec["recordings"])
         ]
         result = calibrate(
             device,
             Calibrator.model_validate_json(spec["calibrator"]),
-            ContractSession.model_validate_json(spec["session"]),
+            session,
             recordings,
             method=spec["method"],
             session_id=spec["session_id"],
