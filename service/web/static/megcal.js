@@ -438,6 +438,7 @@
       list.hidden = files.size === 0;
     };
     const pick = (what, b, file) => {
+      $("#error").hidden = true;
       files.set(recordingKey(what, b), { file, kind: what, index: b });
       showFiles();
       say(`${file.name} is the recording of ${what} ${b}.`);
