@@ -22,14 +22,14 @@ router = APIRouter(prefix=V1, tags=["sessions"])
 
 
 @router.post("/devices/{device_id}/sessions", status_code=201, **JSON_BODY)
-def register_session(device_id: str, body: SessionCreate, db: WriteDB, caller: Caller) -> SessionOut:
-    return service.register(db, device_id, body, actor=caller.name)
+def register_session(device_id: str, body: SessionCreate, db: WriteDB, store: Store, caller: Caller) -> SessionOut:
+    return SessionOut.from_domain(service.describe(db, store, service.register(db, device_id, body, actor=caller.name)))
 
 
 @router.get("/sessions/{session_id}")
 def get_session(session_id: str, db: ReadDB, store: Store) -> SessionOut:
     """The session, with its design as blocks and each block's received state (coil by coil: a block per coil)."""
-    return service.describe(db, store, session_id)
+    return SessionOut.from_domain(service.describe(db, store, service.get_row(db, session_id)))
 
 
 def _body(request: Request) -> uploads.Body:

@@ -16,11 +16,14 @@ in rad, durations in s.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from megcal_core.contract import Session
+
+if TYPE_CHECKING:
+    from .models import BlockState, SessionState
 
 SessionCreate = create_model(
     "SessionCreate",
@@ -58,6 +61,17 @@ class BlockOut(BaseModel):
     bytes: int | None = Field(description="The stored recording's size, when received.")
     n_times: int | None = Field(description="The stored recording's samples per channel, when received.")
 
+    @classmethod
+    def from_domain(cls, state: BlockState) -> BlockOut:
+        block, recording = state.block, state.recording
+        return cls(
+            index=state.index, coils=block.coils, frequencies=block.frequencies, phases=block.phases,
+            duration=block.duration, state="missing" if recording is None else "received",
+            sha256=None if recording is None else recording.sha256,
+            bytes=None if recording is None else recording.bytes,
+            n_times=state.n_times,
+        )
+
 
 class SessionOut(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -77,3 +91,25 @@ class SessionOut(BaseModel):
     recordings: dict[str, RecordingOut] = Field(
         description="Each recording received so far, by its block's index as a string (coil by coil: the coil's)."
     )
+
+    @classmethod
+    def from_domain(cls, state: SessionState) -> SessionOut:
+        row, session = state.row, state.session
+        return cls(
+            id=row.id,
+            device=row.device_id,
+            calibrator=row.calibrator_id,
+            sfreq=session.sfreq,
+            drive_frequency=session.drive_frequency,
+            drive_phase=session.drive_phase,
+            line_frequency=session.line_frequency,
+            multiplexed=session.multiplexed,
+            label=session.label,
+            activate=row.activate,
+            created_at=row.created_at,
+            blocks=[BlockOut.from_domain(b) for b in state.blocks],
+            recordings={
+                str(b.index): RecordingOut(bytes=b.recording.bytes, sha256=b.recording.sha256)
+                for b in state.blocks if b.recording is not None
+            },
+        )

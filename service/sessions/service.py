@@ -29,11 +29,12 @@ from ..exceptions import NotFound, Unprocessable, invalid_body
 from ..ids import new_id
 from ..storage import BlobStore, StoredBlob
 from . import repository
-from .models import RecordingRow, SessionRow
-from .schemas import BlockOut, RecordingOut, SessionCreate, SessionOut
+from .models import BlockState, RecordingRow, SessionRow, SessionState
+from .schemas import SessionCreate
 
 
-def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionOut:
+def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) -> SessionRow:
+    """Register a session of a device with a calibrator; returns its row, committed."""
     get_device_row(db, device_id)
     fields = body.model_dump(exclude={"activate"})
     try:
@@ -55,7 +56,7 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
         details={"calibrator": session.calibrator, "activate": body.activate, "label": session.label},
     )
     db.commit()
-    return _out(row, {}, design(db, row), {})
+    return row
 
 
 def _check_design(session: ContractSession, n_coils: int) -> None:
@@ -122,11 +123,13 @@ def missing(db: Session, row: SessionRow) -> tuple[list[int], int]:
     return sorted(set(range(n_blocks)) - recordings(db, row.id).keys()), n_blocks
 
 
-def describe(db: Session, store: BlobStore, session_id: str) -> SessionOut:
+def describe(db: Session, store: BlobStore, row: SessionRow) -> SessionState:
     """The session, its design and each block's received state (n_times read from the stored header)."""
-    row = get_row(db, session_id)
-    received = recordings(db, session_id)
-    return _out(row, received, design(db, row), {b: _n_times(store, r) for b, r in received.items()})
+    received = recordings(db, row.id)
+    return SessionState(row, contract_session(row), [
+        BlockState(b, block, received.get(b), None if b not in received else _n_times(store, received[b]))
+        for b, block in enumerate(design(db, row))
+    ])
 
 
 def _n_times(store: BlobStore, recording: RecordingRow) -> int | None:
@@ -135,35 +138,6 @@ def _n_times(store: BlobStore, recording: RecordingRow) -> int | None:
             return read_npy_header(f).shape[1]
     except (OSError, SessionError):  # a blob gone from the store reads as unknown, not as a 500
         return None
-
-
-def _out(row: SessionRow, received: dict[int, RecordingRow], blocks: list[Block], n_times: dict[int, int | None]) -> SessionOut:
-    session = contract_session(row)
-    return SessionOut(
-        id=row.id,
-        device=row.device_id,
-        calibrator=row.calibrator_id,
-        sfreq=session.sfreq,
-        drive_frequency=session.drive_frequency,
-        drive_phase=session.drive_phase,
-        line_frequency=session.line_frequency,
-        multiplexed=session.multiplexed,
-        label=session.label,
-        activate=row.activate,
-        created_at=row.created_at,
-        blocks=[_block_out(b, block, received.get(b), n_times.get(b)) for b, block in enumerate(blocks)],
-        recordings={str(k): RecordingOut(bytes=r.bytes, sha256=r.sha256) for k, r in sorted(received.items())},
-    )
-
-
-def _block_out(index: int, block: Block, recording: RecordingRow | None, n_times: int | None) -> BlockOut:
-    return BlockOut(
-        index=index, coils=block.coils, frequencies=block.frequencies, phases=block.phases, duration=block.duration,
-        state="missing" if recording is None else "received",
-        sha256=None if recording is None else recording.sha256,
-        bytes=None if recording is None else recording.bytes,
-        n_times=n_times,
-    )
 
 
 def save_recording(db: Session, session_id: str, device_id: str, coil: int, blob: StoredBlob, *, actor: str) -> str | None:
