@@ -100,11 +100,12 @@ async def post_session_recording(
     trigger: Annotated[str, Query(min_length=1, max_length=64, description="The trigger channel, e.g. STI101")],
     replace: Annotated[bool, REPLACE] = False,
 ) -> JSONResponse:
-    """Take one continuous FIF raw file of the whole session and split it into per-coil recordings.
+    """Take one continuous FIF raw file of the whole session and split it into its recordings.
 
-    The channel named by ``trigger`` holds ``k + 1`` while coil ``k`` is
-    driven; each coil's run becomes its recording (``t = 0`` at the run's
-    first sample), stored as every other recording is. A coil whose
+    The channel named by ``trigger`` holds ``k + 1`` while coil ``k`` (in a
+    session with blocks: block ``k``) is driven; each run becomes its
+    recording (``t = 0`` at the run's first sample), stored as every other
+    recording is. A coil whose
     recording differs from the one there already is a 409 (nothing is kept)
     unless ``?replace=true``. The file may be as large as all the per-coil
     uploads together (``n_coils * MEGCAL_MAX_UPLOAD_BYTES``).

@@ -165,3 +165,19 @@ def test_the_report_words_say_how_the_session_was_driven(api, api_tech, world):
             "block 0 drives coil(s) 0, 2, 4 at 11, 17, 23 Hz; block 1 drives coil(s) 5, 3, 1 at 13, 13.4, 29 Hz (phases given)"
         )
         assert how_driven(db, by_coil) == "coil by coil: 6 recordings, each driving one coil at 12.5 Hz, its phase estimated"
+
+
+def test_a_fif_block_too_short_for_its_frequencies_is_refused(api_tech, world, tmp_path):
+    import mne
+
+    device, _ = world
+    session_id = _register(api_tech, world)
+    info = mne.create_info([c.name for c in device.channels], SFREQ, "mag")
+    path = tmp_path / "block_1_raw.fif"
+    data = np.random.default_rng(2).normal(0, 1e-12, (N_SENSORS, 2000))
+    mne.io.RawArray(data, info, verbose="error").save(path, verbose="error")
+    assert_problem(
+        api_tech.put(f"/v1/sessions/{session_id}/recordings/1", content=path.read_bytes()), 422,
+        "block 1 is 2000 samples long (2 s at 1000 hz)", "13 hz and 13.4 hz", "at least 7.5 s",
+    )
+    assert api_tech.get(f"/v1/sessions/{session_id}").json()["recordings"] == {}
