@@ -20,6 +20,8 @@ from sqlalchemy import func, select
 from megcal_core.simulate import simulate_session
 from service.sessions.models import RecordingRow, SessionRow
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 N_SENSORS, N_COILS, SFREQ = 8, 6, 1000.0
 # Block 0 needs 3 / 6 Hz = 0.5 s to resolve its closest pair; block 1 needs 3 / 0.4 Hz = 7.5 s.
 BLOCKS = [

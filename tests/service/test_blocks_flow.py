@@ -17,6 +17,8 @@ from megcal_core.contract import Block, Device, Session
 from megcal_core.io import write_json
 from megcal_core.simulate import simulate_session, write_simulated
 
+pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
+
 DURATION = 1.0  # s per block, as the coil-by-coil service tests record 1 s per coil
 # 6 Hz apart (a 1 s recording resolves 3 Hz) and clear of the 50 and 60 Hz harmonics.
 FREQUENCIES = [17.0, 23.0, 29.0, 35.0, 41.0, 67.0, 73.0, 79.0]
