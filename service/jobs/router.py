@@ -13,7 +13,7 @@ router = APIRouter(prefix=V1, tags=["jobs"])
 
 @router.post("/sessions/{session_id}/calibrate", status_code=202)
 def calibrate_session(session_id: str, db: WriteDB, caller: Caller) -> JobAccepted:
-    """Queue the calibration; 409 names the coils still missing."""
+    """Queue the calibration; 409 names the recordings still missing (of coils, or of blocks)."""
     return JobAccepted(job=service.enqueue(db, session_id, actor=caller.name))
 
 
