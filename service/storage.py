@@ -182,18 +182,18 @@ def statistics_path(blob_path: Path) -> Path:
     return Path(blob_path).with_suffix(".stats.npz")
 
 
-def open_stored_recording(path, *, n_channels: int, coil: int):
+def open_stored_recording(path, *, n_channels: int, name: str):
     """A stored recording for the lock-in: its statistics when a readable file of this version lies beside
     it (the samples attached, for a design they were not computed for), else the samples' memory map."""
     from megcal_core.io import open_recording
     from megcal_core.lockin import RecordingStatistics
 
-    samples = open_recording(path, n_channels=n_channels, coil=coil)
+    samples = open_recording(path, n_channels=n_channels, name=name)
     try:
         return RecordingStatistics.load(statistics_path(path), samples=samples)
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:  # none yet, another version, damaged: the samples will do
         if not isinstance(exc, FileNotFoundError):
-            log.warning("coil %d: statistics beside %s not used: %s", coil, Path(path).name, exc)
+            log.warning("%s: statistics beside %s not used: %s", name, Path(path).name, exc)
         return samples
 
 

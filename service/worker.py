@@ -151,16 +151,16 @@ class Worker:
             device = devices.get_row(db, session.device_id)
             calibrator = calibrators.get_row(db, session.calibrator_id)
             received = sessions.recordings(db, claim.session_id)
-        missing = sorted(set(range(calibrator.n_coils)) - received.keys())
+            missing, n_blocks = sessions.missing(db, session)  # one recording per block (coil by coil: per coil)
         if missing:
-            raise SessionError(f"the recordings of coil(s) {missing} are missing")
+            raise SessionError(f"the recordings of {sessions.recording_word(session)}(s) {missing} are missing")
         return json.dumps(
             {
                 "session_id": claim.session_id,
                 "device": device.document,
                 "calibrator": calibrator.document,
                 "session": session.document,
-                "recordings": [str(self.store.path(received[k].blob)) for k in range(calibrator.n_coils)],
+                "recordings": [str(self.store.path(received[b].blob)) for b in range(n_blocks)],
                 "method": METHOD,
             }
         )
@@ -327,17 +327,21 @@ def solve_in_child(spec_json: str, sender) -> None:
         from megcal_core.calibrate import calibrate
         from megcal_core.contract import Calibrator, Device
         from megcal_core.contract import Session as ContractSession
+        from megcal_core.io import recording_label
+
         from .storage import open_stored_recording
 
         spec = json.loads(spec_json)
         device = Device.model_validate_json(spec["device"])
-        recordings = [  # the statistics summed at upload when they are there: no second read of the samples
-            open_stored_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
+        session = ContractSession.model_validate_json(spec["session"])
+        recordings = [  # one per block of the design (coil by coil: per coil); the statistics summed at upload when they are there
+            open_stored_recording(path, n_channels=len(device.channels), name=recording_label(session, k))
+            for k, path in enumerate(spec["recordings"])
         ]
         result = calibrate(
             device,
             Calibrator.model_validate_json(spec["calibrator"]),
-            ContractSession.model_validate_json(spec["session"]),
+            session,
             recordings,
             method=spec["method"],
             session_id=spec["session_id"],

@@ -1,9 +1,15 @@
+"""The sessions room's tables, and the domain objects its service hands out (a session with its design's state)."""
+
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import datetime
 
 from sqlalchemy import BigInteger, ForeignKey, String, Text, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
+
+from megcal_core.contract import Block
+from megcal_core.contract import Session as ContractSession
 
 from ..db import Base, UTCDateTime, utcnow
 
@@ -36,3 +42,22 @@ class RecordingRow(Base):
     blob: Mapped[str] = mapped_column(String(40))
     received_at: Mapped[datetime] = mapped_column(UTCDateTime)
     received_by: Mapped[str] = mapped_column(String(64))
+
+
+@dataclass(frozen=True)
+class BlockState:
+    """One block of a session's design, and the recording received for it (None while missing)."""
+
+    index: int
+    block: Block
+    recording: RecordingRow | None
+    n_times: int | None  # samples per channel of the stored recording, read from its header
+
+
+@dataclass(frozen=True)
+class SessionState:
+    """A session with its design and what has arrived: every block, in design order."""
+
+    row: SessionRow
+    session: ContractSession
+    blocks: list[BlockState]

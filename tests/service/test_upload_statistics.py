@@ -111,15 +111,15 @@ def test_a_stored_recording_opens_as_its_statistics_only_when_they_are_usable(tm
     sim = simulate_session(12, n_coils=3, seed=1, duration=1.0)
     blob = tmp_path / "blob_0.npy"
     np.save(blob, sim.recording(0, np.float32), allow_pickle=False)
-    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)  # none beside it
+    assert isinstance(open_stored_recording(blob, n_channels=12, name="coil 0"), np.memmap)  # none beside it
     drives = recording_drives(sim.session, 0)
     recording_statistics(np.load(blob), sim.session.sfreq, drives).save(statistics_path(blob))
-    opened = open_stored_recording(blob, n_channels=12, coil=0)
+    opened = open_stored_recording(blob, n_channels=12, name="coil 0")
     assert isinstance(opened, RecordingStatistics) and isinstance(opened.samples, np.memmap)
     _spoil(statistics_path(blob), 1, None, sim.session)  # another version: the samples
-    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)
+    assert isinstance(open_stored_recording(blob, n_channels=12, name="coil 0"), np.memmap)
     statistics_path(blob).write_bytes(b"PK\x03\x04 not an npz")  # damaged: the samples
-    assert isinstance(open_stored_recording(blob, n_channels=12, coil=0), np.memmap)
+    assert isinstance(open_stored_recording(blob, n_channels=12, name="coil 0"), np.memmap)
 
 
 def test_a_fif_files_line_frequency_reaches_the_document(session_dir, tech, server, tmp_path):
