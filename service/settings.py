@@ -33,6 +33,13 @@ class Settings(BaseSettings):
     )
     max_attempts: int = Field(default=3, ge=1, description="Claims of one job before it is failed for good.")
     poll_seconds: float = Field(default=0.5, gt=0, description="How often an idle worker looks for a job.")
+    solver_max_jobs: int = Field(default=50, ge=1, description="Jobs a worker's solver process serves before it is replaced.")
+    solver_max_rss_mb: int = Field(
+        default=2048, ge=64, description="A solver process resident in more than this (MiB) after a job is replaced."
+    )
+    solver_segfault_session: str | None = Field(
+        default=None, description="Tests only: the solver crashes with SIGSEGV on this session's jobs."
+    )
     page_size: int = Field(default=50, ge=1, le=1000)
     failed_auth_audit_seconds: float = Field(
         default=10.0, ge=0, description="At most one audit record of failed authentication per client address per this."

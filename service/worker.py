@@ -6,16 +6,15 @@ to make them. A worker claims the oldest queued job (or a running one whose
 lease has run out: its worker died). While the job runs, a
 heartbeat thread renews the lease; should the lease be lost (another worker
 reclaimed the job, or it was cancelled) the run is abandoned and its solve
-killed. The numerical work happens in a child process started with the
-``spawn`` method, so that a crash or an out-of-memory kill of the solve ends
-the child only. Parent and child speak JSON over a pipe: nothing is
-unpickled from the engine's side.
+killed. The numerical work happens in the worker's warm solver process
+(service/solver.py), which a crash or an out-of-memory kill ends without
+the worker; the next job gets a fresh one.
 
 Finishing is idempotent: a session yields at most one calibration version
 (a unique constraint), so a job that was run twice stores one version.
 
 The database may go away for a while (a restart, a failover): a worker then
-keeps its child solving, keeps trying to renew its lease, retries its finish
+keeps its solver solving, keeps trying to renew its lease, retries its finish
 and its next claim with a growing pause, and never exits for it. Leases are
 judged by the database's clock, so workers on hosts whose clocks differ still
 agree on when one has run out.
@@ -25,13 +24,12 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import signal
 import socket
 import threading
 import time
-import traceback
+import weakref
 from dataclasses import dataclass
 
 from megcal_core.contract import GeometryDocument
@@ -44,6 +42,7 @@ from .jobs import queue
 from .jobs.queue import Claim
 from .sessions import service as sessions
 from .settings import Settings
+from .solver import SolverProcess
 from .storage import BlobStore
 
 log = logging.getLogger("megcal.worker")
@@ -82,6 +81,14 @@ class Worker:
         self.store = BlobStore(settings.data_dir)
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
         self._stop = threading.Event()
+        self.solver = SolverProcess(max_jobs=settings.solver_max_jobs, max_rss_bytes=settings.solver_max_rss_mb * 2**20)
+        # A worker dropped without close() (a test's) must not leave its solver behind.
+        weakref.finalize(self, self.solver.kill)
+
+    def close(self) -> None:
+        """End the solver and the database pool."""
+        self.solver.retire()
+        self.db.dispose()
 
     def stop(self, *_signal) -> None:
         self._stop.set()
@@ -96,6 +103,7 @@ class Worker:
                 if self._parent_pid is not None and os.getppid() != self._parent_pid:
                     log.warning("worker %s: megcal serve has gone; stopping", self.name)
                     break
+                self.solver.start()  # warm before the claim: the job finds its imports done
                 try:
                     claim = self.claim()
                     if claim is None:
@@ -108,7 +116,7 @@ class Worker:
                     self._stop.wait(pause)
                     pause = min(2 * pause, MAX_RETRY_PAUSE)
         finally:
-            self.db.dispose()
+            self.close()
 
     # ---------------------------------------------------------------- claim
 
@@ -125,6 +133,7 @@ class Worker:
         """Run one claimed job to its end and record how it ended."""
         log.info("job %s: attempt %d", claim.job_id, claim.attempt)
         started = time.monotonic()
+        timeline = {"claimed": time.time()}  # wall-clock times of the job's steps, for bench/latency.py
         # The lease is renewed from the claim until the outcome is recorded:
         # waiting for the child to exit or for the device's lock to finish
         # must not let the lease run out under a live worker.
@@ -136,13 +145,15 @@ class Worker:
             except SessionError as exc:
                 outcome = Outcome(error=str(exc))
             else:
-                outcome = self._solve(claim, spec, heartbeat)
+                outcome = self._solve(claim, spec, heartbeat, timeline)
             heartbeat.finishing = True
             self._finish(claim, outcome)
+            timeline["stored"] = time.time()
         finally:
             heartbeat.stop()
         how = outcome.error or ("abandoned" if outcome.abandoned else "done")
         log.info("job %s: %s after %.1f s", claim.job_id, how, time.monotonic() - started)
+        log.info("job %s: timeline %s", claim.job_id, json.dumps(timeline))
 
     def _spec(self, claim: Claim) -> str:
         """What the child needs, as JSON: the contract documents and the recording paths."""
@@ -156,6 +167,7 @@ class Worker:
             raise SessionError(f"the recordings of coil(s) {missing} are missing")
         return json.dumps(
             {
+                "segfault": claim.session_id == self.settings.solver_segfault_session,
                 "session_id": claim.session_id,
                 "device": device.document,
                 "calibrator": calibrator.document,
@@ -165,45 +177,48 @@ class Worker:
             }
         )
 
-    def _solve(self, claim: Claim, spec: str, heartbeat: _Heartbeat) -> Outcome:
-        context = multiprocessing.get_context("spawn")
-        receiver, sender = context.Pipe(duplex=False)
-        child = context.Process(target=solve_in_child, args=(spec, sender), name=f"megcal-solve-{claim.job_id}")
-        child.start()
-        sender.close()  # the child holds the only writing end now: EOF means it has gone
+    def _solve(self, claim: Claim, spec: str, heartbeat: _Heartbeat, timeline: dict[str, float]) -> Outcome:
+        """Hand the spec to the warm solver and follow it; a job abandoned mid-solve kills the solver."""
         outcome = Outcome(abandoned=True)
         try:
-            outcome = self._follow(claim, receiver, child, heartbeat)
+            if self.solver.submit(spec):
+                outcome = self._follow(receiver=self.solver, heartbeat=heartbeat, timeline=timeline, claim=claim)
+            else:
+                outcome = self._died()
             return outcome
         finally:
-            if not outcome.abandoned:
-                child.join(2)  # a child that has sent its result is exiting anyway
-            if child.is_alive():
-                child.kill()
-                child.join()
-            receiver.close()
+            if outcome.abandoned:
+                self.solver.kill()  # a fresh one is started before the next claim
+            else:
+                self.solver.finished_job()
 
-    def _follow(self, claim: Claim, receiver, child, heartbeat: _Heartbeat) -> Outcome:
-        """Relay the child's progress to the job row until it sends its result or dies."""
+    def _died(self) -> Outcome:
+        how = self.solver.death()
+        return Outcome(error=f"the solver process {how} before it sent a result (out of memory?)", retry=True)
+
+    def _follow(self, *, receiver: SolverProcess, heartbeat: _Heartbeat, timeline: dict[str, float], claim: Claim) -> Outcome:
+        """Relay the solver's progress to the job row until it sends its result or dies."""
         stage, last_write = None, 0.0
         while True:
             if self._stop.is_set() or heartbeat.lost.is_set():
                 return Outcome(abandoned=True)
-            if not receiver.poll(0.2):
-                continue
             try:
-                message = json.loads(receiver.recv_bytes())
+                message = receiver.receive(0.2)
             except EOFError:
-                child.join(5)
-                code = child.exitcode
-                how = f"was killed by signal {-code}" if code is not None and code < 0 else f"exited with code {code}"
-                return Outcome(error=f"the solver process {how} before it sent a result (out of memory?)", retry=True)
-            if "progress" in message:
+                return self._died()
+            if message is None:
+                continue
+            if "accepted" in message:
+                timeline["solver ready"] = time.time()
+            elif "progress" in message:
                 new_stage, fraction = message["progress"]
+                if new_stage != stage:
+                    timeline.setdefault(new_stage, time.time())
                 if new_stage != stage or time.monotonic() - last_write >= PROGRESS_INTERVAL:
                     self._progress(claim, new_stage, fraction)
                     stage, last_write = new_stage, time.monotonic()
             elif "document" in message:
+                timeline["result"] = time.time()
                 return Outcome(document=GeometryDocument.model_validate_json(message["document"]))
             else:
                 return Outcome(error=message["error"])
@@ -300,54 +315,3 @@ class _Heartbeat(threading.Thread):
 
 def _first_line(exc: BaseException) -> str:
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    """In the child: end the solve if the worker is killed (kill -9 leaves no one to read the result)."""
-    while os.getppid() == parent_pid:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-# Scheduling priority of solver processes relative to the API and the worker (0 to 19).
-SOLVER_NICENESS = 10
-
-
-def solve_in_child(spec_json: str, sender) -> None:
-    """The child process: open the recordings, calibrate, send the document back."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker decides when the child stops
-    # A solve may take every core it is given; the API on the same host must keep answering.
-    os.nice(SOLVER_NICENESS)
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="exit-with-parent", daemon=True).start()
-
-    def send(message: dict) -> None:
-        sender.send_bytes(json.dumps(message).encode())
-
-    try:
-        from megcal_core.calibrate import calibrate
-        from megcal_core.contract import Calibrator, Device
-        from megcal_core.contract import Session as ContractSession
-        from megcal_core.io import open_recording
-
-        spec = json.loads(spec_json)
-        device = Device.model_validate_json(spec["device"])
-        recordings = [
-            open_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
-        ]
-        result = calibrate(
-            device,
-            Calibrator.model_validate_json(spec["calibrator"]),
-            ContractSession.model_validate_json(spec["session"]),
-            recordings,
-            method=spec["method"],
-            session_id=spec["session_id"],
-            progress=lambda stage, fraction: send({"progress": [stage, float(fraction)]}),
-        )
-        send({"document": result.document.model_dump_json()})
-    except SessionError as exc:
-        send({"error": str(exc)})
-    except Exception as exc:  # the job's error says what; the worker's log has the traceback
-        traceback.print_exc()
-        send({"error": f"the calibration failed unexpectedly: {type(exc).__name__}: {exc}"})
-    finally:
-        sender.close()

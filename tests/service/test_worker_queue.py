@@ -9,6 +9,7 @@ import threading
 import time
 from datetime import timedelta
 
+import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -26,6 +27,9 @@ from service.sessions.models import RecordingRow
 from service.sessions.schemas import SessionCreate
 from service.settings import Settings
 from service.worker import Outcome, Worker
+
+from fault_helpers import alive
+from http_helpers import DURATION, N_SENSORS
 
 
 @pytest.fixture
@@ -103,6 +107,7 @@ def test_one_claim_per_job_and_reclaim_after_the_lease(settings, job_id):
 def test_unusable_recordings_fail_the_job_with_a_plain_message(settings, job_id):
     worker = Worker(settings, name="w")
     worker.run(worker.claim())
+    worker.close()
     job = _job(settings, job_id)
     assert job.status == "failed" and job.attempts == 1
     assert "is not a valid .npy file" in job.error and "Traceback" not in job.error
@@ -122,6 +127,72 @@ def test_a_crashed_solver_leaves_the_worker_standing_and_the_job_queued(settings
     job = _job(settings, job_id)
     assert job.status == "queued" and job.attempts == 1 and "killed by signal 9" in job.error
     assert worker.claim().attempt == 2  # and the worker goes on
+    worker.close()
+
+
+def _simulated_job(settings, sim, device_id: str) -> tuple[str, str]:
+    """A queued job of a real simulated session (its recordings stored as blobs); (session id, job id)."""
+    db = Database(settings.sqlalchemy_url)
+    device = sim.device.model_copy(update={"id": device_id})
+    with db.write() as s:
+        if device_id.endswith("-a"):
+            calibrators.register(s, sim.calibrator, actor="t")
+        devices.register(s, device, actor="t")
+        body = SessionCreate.model_validate(sim.session.model_dump(exclude={"device"}))
+        session_id = sessions.register(s, device_id, body, actor="t").id
+        for k in range(len(sim.calibrator.coils)):
+            blob = f"blob_{device_id.endswith('-b'):016x}{k:016x}"
+            path = settings.data_dir / "blobs" / f"{blob}.npy"
+            path.parent.mkdir(exist_ok=True)
+            np.save(path, sim.recording(k, np.float32), allow_pickle=False)
+            s.add(RecordingRow(session_id=session_id, coil=k, bytes=path.stat().st_size, sha256="0" * 64, blob=blob,
+                               received_at=utcnow(), received_by="t"))
+        s.commit()
+        job = jobs.enqueue(s, session_id, actor="t")
+    db.dispose()
+    return session_id, job
+
+
+def test_a_segfaulting_solver_fails_its_job_and_the_next_job_on_the_worker_succeeds(tmp_path, database_url):
+    """A real SIGSEGV in the warm solver (a test-only setting) fails that job; the worker's next job succeeds."""
+    sim = simulate_session(N_SENSORS, seed=1, duration=DURATION)
+    settings = Settings(data_dir=tmp_path, database_url=database_url, max_attempts=1, heartbeat_seconds=0.2)
+    run_migrations(settings.sqlalchemy_url)
+    crashing, crashing_job = _simulated_job(settings, sim, "helmet-a")
+    _, next_job = _simulated_job(settings, sim, "helmet-b")
+    worker = Worker(settings.model_copy(update={"solver_segfault_session": crashing}), name="w")
+    try:
+        worker.solver.start()
+        crashed_pid = worker.solver.pid
+        worker.run(worker.claim())
+        job = _job(settings, crashing_job)
+        assert job.status == "failed" and "killed by signal 11" in job.error, job.error
+        claim = worker.claim()
+        assert claim.job_id == next_job
+        worker.run(claim)
+        assert _job(settings, next_job).status == "succeeded", _job(settings, next_job).error
+        assert worker.solver.pid not in (None, crashed_pid)  # a fresh solver, still warm for the job after
+    finally:
+        worker.close()
+
+
+def test_the_solver_stays_warm_across_jobs_and_is_replaced_after_max_jobs(tmp_path, database_url):
+    """Two jobs in one solver process (no start per job); MEGCAL_SOLVER_MAX_JOBS=2 retires it after the second."""
+    sim = simulate_session(N_SENSORS, seed=1, duration=DURATION)
+    settings = Settings(data_dir=tmp_path, database_url=database_url, heartbeat_seconds=0.2, solver_max_jobs=2)
+    run_migrations(settings.sqlalchemy_url)
+    first = _simulated_job(settings, sim, "helmet-a")[1]
+    second = _simulated_job(settings, sim, "helmet-b")[1]
+    worker = Worker(settings, name="w")
+    try:
+        worker.run(worker.claim())
+        solver_pid = worker.solver.pid
+        assert _job(settings, first).status == "succeeded" and solver_pid is not None and alive(solver_pid)
+        worker.run(worker.claim())
+        assert _job(settings, second).status == "succeeded"
+        assert worker.solver.pid is None and not multiprocessing.active_children()  # retired after its 2nd job
+    finally:
+        worker.close()
 
 
 def test_each_transition_checks_the_state_it_leaves(settings, job_id):
