@@ -1,13 +1,17 @@
-"""Reading the active geometry of a 306-channel device: requests/s at 32 clients, and p99 during a solve.
+"""Reading the active geometry of a 306-channel device: megcal beside a bare endpoint, and p99 during a solve.
 
-Targets (issue 3): at least 1,000 requests/s at 32 concurrent clients on a
-2-core machine, and the API still answering under 100 ms while a calibration
-runs. The clients are asyncio connections speaking plain HTTP/1.1 with
-keep-alive, so that the load generator takes as little of the two cores as
-it can; every response is read in full and its status checked. Loopback only,
-bounded in time.
+Targets (issue 18): ``GET .../calibrations/active`` at least 0.6x the
+requests/s of a bare FastAPI endpoint serving the same bytes the same way
+(bench/bare_endpoint.py), for the 200 and for the 304 (If-None-Match), with
+p99 under 25 ms at 32 keep-alive clients; (issue 3) the API still answering
+under 100 ms while a calibration runs. The side-by-side load is wrk (Debian's
+``wrk``), 32 connections over ``--threads`` threads, megcal and bare
+alternately so that the machine's load falls on both alike. The load during
+a solve is asyncio connections speaking plain HTTP/1.1 with keep-alive,
+every response read in full and its status checked. Loopback only, bounded
+in time.
 
-    .venv/bin/python bench/read.py [--seconds 10] [--clients 32]
+    .venv/bin/python bench/read.py [--seconds 10] [--clients 32] [--duration 10]
 """
 
 from __future__ import annotations
@@ -15,12 +19,15 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import re
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from service_harness import register_session, start_service
+from service_harness import free_port, register_session, start_service, wait_until_up
 
 from megcal_core.simulate import simulate_session
 
@@ -65,15 +72,58 @@ def _report(label: str, latencies: list[float], statuses: dict, seconds: float) 
     )
 
 
+# The acceptance figures of issue 18.
+MIN_RATIO, MAX_P99_MS = 0.6, 25.0
+
+
+def _wrk(url: str, token: str, seconds: float, clients: int, threads: int, extra: dict[str, str]) -> tuple[float, float]:
+    """wrk's requests/s and p99 (ms) for one URL; fails on any non-2xx/3xx answer."""
+    headers = [f"--header=Authorization: Bearer {token}"] + [f"--header={k}: {v}" for k, v in extra.items()]
+    out = subprocess.run(
+        ["wrk", f"--threads={threads}", f"--connections={clients}", f"--duration={seconds:g}s", "--latency", *headers, url],
+        check=True, capture_output=True, text=True,
+    ).stdout
+    if "Non-2xx or 3xx responses" in out:
+        raise RuntimeError(f"wrk saw errors:\n{out}")
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
+    value, unit = re.search(r"99%\s+([\d.]+)(us|ms|s)", out).groups()
+    return rate, float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
+
+
+def _side_by_side(megcal: str, bare: str, token: str, etag: str, args) -> None:
+    """megcal and the bare endpoint, alternately, for the 200 and the 304; the ratio against the target."""
+    print(f"| request ({args.clients} clients, wrk) | megcal req/s | p99 | bare req/s | p99 | ratio | target |")
+    print("|---|---|---|---|---|---|---|")
+    for label, extra in (("200", {}), ("304 (If-None-Match)", {"If-None-Match": etag})):
+        ours = _wrk(megcal, token, args.seconds, args.clients, args.threads, extra)
+        theirs = _wrk(bare, token, args.seconds, args.clients, args.threads, extra)
+        ratio = ours[0] / theirs[0]
+        met = ratio >= MIN_RATIO and ours[1] < MAX_P99_MS
+        print(f"| {label} | {ours[0]:,.0f} | {ours[1]:.1f} ms | {theirs[0]:,.0f} | {theirs[1]:.1f} ms | {ratio:.2f} | "
+              f">= {MIN_RATIO}x, p99 < {MAX_P99_MS:g} ms: {'met' if met else 'NOT met'} |")
+
+
+def _start_bare(tmp: Path, body: bytes, etag: str) -> tuple[subprocess.Popen, int]:
+    (tmp / "body.json").write_bytes(body)
+    port = free_port()
+    process = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("bare_endpoint.py")), str(tmp / "body.json"), etag, str(port)]
+    )
+    wait_until_up(f"http://127.0.0.1:{port}/docs", process)
+    return process, port
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--clients", type=int, default=32)
+    parser.add_argument("--threads", type=int, default=1, help="wrk's threads")
+    parser.add_argument("--duration", type=float, default=10.0, help="s of drive per coil (the solve under load)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="megcal-bench-read-") as tmp:
         service = start_service(Path(tmp), workers="1")
         try:
-            sim = simulate_session(306, seed=1, duration=10.0)
+            sim = simulate_session(306, seed=1, duration=args.duration)
             device = sim.device.id
             with service.client(timeout=120) as tech:
                 for cooldown in range(2):  # the second one is the solve that runs under load below
@@ -92,11 +142,12 @@ def main() -> None:
                 path = f"/v1/devices/{device}/calibrations/active"
                 token = service.tokens["pipeline"]
 
-                _report(f"GET active, {args.clients} clients", *asyncio.run(
-                    _load(service.url, path, token, args.clients, args.seconds)), args.seconds)
-                _report(f"GET active 304, {args.clients} clients", *asyncio.run(
-                    _load(service.url, path, token, args.clients, args.seconds,
-                          f"If-None-Match: {active.headers['etag']}\r\n")), args.seconds)
+                bare, port = _start_bare(Path(tmp), active.content, active.headers["etag"])
+                try:
+                    _side_by_side(service.url + path, f"http://127.0.0.1:{port}{path}", token, active.headers["etag"], args)
+                finally:
+                    bare.terminate()
+                    bare.wait(timeout=30)
 
                 # Under load while the worker solves: slices of 0.5 s, kept only while the job runs.
                 job = tech.post(f"/v1/sessions/{session_id}/calibrate").json()["job"]

@@ -11,9 +11,11 @@ from starlette.requests import ClientDisconnect
 from . import __doc__ as description
 from .audit.router import router as audit_router
 from .audit.service import FailedAuthThrottle
+from .auth.cache import KeyCache
 from .auth.dependencies import authorize
 from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
+from .calibrations.cache import ActiveCache
 from .calibrations.router import router as calibrations_router
 from .calibrators.router import router as calibrators_router
 from .db import Database
@@ -56,6 +58,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = Database(settings.sqlalchemy_url)
     app.state.store = BlobStore(settings.data_dir)
     app.state.failed_auth = FailedAuthThrottle(settings.failed_auth_audit_seconds)
+    app.state.keys = KeyCache()  # who a token is, for 0.5 s
+    app.state.active = ActiveCache()  # the active versions' bytes, checked against the database every 0.25 s
 
     # Every route is authorised against the route table, health included (as public).
     for router in (

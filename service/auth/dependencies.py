@@ -13,11 +13,11 @@ from ..db import Database
 from ..dependencies import Db
 from ..errors import Forbidden, Unauthorized
 from .permissions import ROUTE_ROLES
-from .service import Principal, authenticate
+from .service import Principal
 
 
 async def authorize(request: Request, db: Db) -> Principal | None:
-    """Authenticate the bearer token (one indexed read, on the loop) and check the route table."""
+    """Authenticate the bearer token (auth/cache.py: a read on the loop at most every 0.5 s), check the route table."""
     return await authorize_route(request, db, request.scope["route"].path)
 
 
@@ -27,8 +27,7 @@ async def authorize_route(request: Request, db: Database, route_path: str) -> Pr
     if permission.role is None:
         return None
     try:
-        with db.engine.connect() as connection:
-            principal = authenticate(connection, request.headers.get("authorization"))
+        principal = request.app.state.keys.authenticate(db.engine, request.headers.get("authorization"))
     except Unauthorized as exc:
         if request.app.state.failed_auth.admit(_client(request)):
             await run_in_threadpool(_record_failed_auth, request, route_path, exc.detail)

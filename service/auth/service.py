@@ -68,15 +68,20 @@ def revoke_key(db: Session, name: str) -> None:
         db.commit()
 
 
-def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
-    """Check an ``Authorization`` header and return its key's principal."""
+def token_digest(authorization: str | None) -> str:
+    """The sha256 of an ``Authorization: Bearer`` header's token; Unauthorized if there is none."""
     if not authorization:
         raise Unauthorized("this route needs an API key: send 'Authorization: Bearer <token>'")
     scheme, _, token = authorization.partition(" ")
     token = token.strip()
     if scheme.lower() != "bearer" or not token:
         raise Unauthorized("the Authorization header must be 'Bearer <token>'")
-    digest = hash_token(token)
+    return hash_token(token)
+
+
+def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
+    """Check an ``Authorization`` header and return its key's principal."""
+    digest = token_digest(authorization)
     row = repository.live_by_digest(db, digest)
     # The lookup is by hash already; the constant-time compare keeps it that way
     # should the query ever change to a prefix or name lookup.

@@ -119,3 +119,11 @@ def last_activation_until(db: Session | Connection, device_id: str, at: datetime
         .order_by(ActivationRow.activated_at.desc(), ActivationRow.id.desc())
         .limit(1)
     ).first()
+
+
+_ACTIVE_POINTER = select(DeviceRow.active_version).where(DeviceRow.id == bindparam("device_id"))
+
+
+def active_pointer(db: Session | Connection, device_id: str) -> int | None:
+    """The device's active version number (None if none, or no such device): one primary-key read."""
+    return db.execute(_ACTIVE_POINTER, {"device_id": device_id}).scalar()

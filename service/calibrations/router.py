@@ -43,8 +43,8 @@ def list_calibrations(
     return service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
 
 
-# The two reads below are what pipelines poll: coroutines doing one indexed
-# read on the event loop, serving bytes stored when the version was made.
+# The two reads below are what pipelines poll: coroutines on the event loop
+# serving bytes stored when the version was made (the active one from memory).
 
 
 @router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
@@ -58,8 +58,10 @@ async def get_active_calibration(
     ] = None,
 ) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    if at is None:
+        return _conditional(request, request.app.state.active.active(db.engine, device_id))  # calibrations/cache.py
     with db.engine.connect() as connection:
-        representation = service.active(connection, device_id) if at is None else service.active_then(connection, device_id, at)
+        representation = service.active_then(connection, device_id, at)
     return _conditional(request, representation)
 
 
@@ -77,11 +79,13 @@ def activate_calibration(
     body: ActivateBody,
     db: WriteDB,
     caller: Caller,
+    request: Request,
     response: Response,
     if_match: Annotated[str | None, Header(description="The ETag of the active calibration you decided against.")] = None,
 ) -> Activation:
     """Move the active pointer to this version (rolling back is activating an older one)."""
     activation, etag = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
+    request.app.state.active.forget(device_id)  # this process's readers see it at once, others within 0.25 s
     response.headers["ETag"] = etag
     return activation
 

@@ -44,6 +44,7 @@ AUTOMATIC = "automatic: every quality gate passed and the session asked for acti
 class Representation:
     body: bytes
     etag: str
+    version: int
 
 
 def status_of(*, active: bool, passed: bool) -> Status:
@@ -58,7 +59,7 @@ def _etag(document_sha256: str, status: Status) -> str:
 
 def _representation(version: int, status: Status, document: bytes, document_sha256: str) -> Representation:
     body = b'{"version":%d,"status":"%s",%s' % (version, status.encode(), document[1:])
-    return Representation(body, _etag(document_sha256, status))
+    return Representation(body, _etag(document_sha256, status), version)
 
 
 def create_version(
