@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import os
 import re
 import subprocess
 import sys
@@ -76,9 +77,17 @@ def _report(label: str, latencies: list[float], statuses: dict, seconds: float) 
 MIN_RATIO, MAX_P99_MS = 0.6, 25.0
 
 
-def _wrk(url: str, token: str, seconds: float, clients: int, threads: int, extra: dict[str, str]) -> tuple[float, float]:
-    """wrk's requests/s and p99 (ms) for one URL; fails on any non-2xx/3xx answer."""
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (every thread of it), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wrk(url: str, token: str, seconds: float, clients: int, threads: int, extra: dict[str, str],
+         pid: int) -> tuple[float, float, float]:
+    """wrk's requests/s and p99 (ms) for one URL, and the server's CPU ms per request; fails on any non-2xx/3xx."""
     headers = [f"--header=Authorization: Bearer {token}"] + [f"--header={k}: {v}" for k, v in extra.items()]
+    cpu = _cpu_seconds(pid)
     out = subprocess.run(
         ["wrk", f"--threads={threads}", f"--connections={clients}", f"--duration={seconds:g}s", "--latency", *headers, url],
         check=True, capture_output=True, text=True,
@@ -87,20 +96,27 @@ def _wrk(url: str, token: str, seconds: float, clients: int, threads: int, extra
         raise RuntimeError(f"wrk saw errors:\n{out}")
     rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     value, unit = re.search(r"99%\s+([\d.]+)(us|ms|s)", out).groups()
-    return rate, float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
+    requests = int(re.search(r"(\d+) requests in", out).group(1))
+    return rate, float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit], (_cpu_seconds(pid) - cpu) / requests * 1e3
 
 
-def _side_by_side(megcal: str, bare: str, token: str, etag: str, args) -> None:
-    """megcal and the bare endpoint, alternately, for the 200 and the 304; the ratio against the target."""
-    print(f"| request ({args.clients} clients, wrk) | megcal req/s | p99 | bare req/s | p99 | ratio | target |")
-    print("|---|---|---|---|---|---|---|")
+def _side_by_side(megcal: tuple[str, int], bare: tuple[str, int], token: str, etag: str, args) -> None:
+    """megcal and the bare endpoint (url, server pid), alternately, for the 200 and the 304; ratios against the target.
+
+    Besides wrk's rate, each server's CPU time per request: on a machine
+    others share, the rate follows their load, the CPU per request much less.
+    """
+    print(f"| request ({args.clients} clients, wrk) | megcal req/s | p99 | CPU/req | bare req/s | p99 | CPU/req "
+          "| ratio req/s | ratio CPU/req (bare/megcal) | target |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for label, extra in (("200", {}), ("304 (If-None-Match)", {"If-None-Match": etag})):
-        ours = _wrk(megcal, token, args.seconds, args.clients, args.threads, extra)
-        theirs = _wrk(bare, token, args.seconds, args.clients, args.threads, extra)
+        ours = _wrk(*megcal[:1], token, args.seconds, args.clients, args.threads, extra, megcal[1])
+        theirs = _wrk(*bare[:1], token, args.seconds, args.clients, args.threads, extra, bare[1])
         ratio = ours[0] / theirs[0]
         met = ratio >= MIN_RATIO and ours[1] < MAX_P99_MS
-        print(f"| {label} | {ours[0]:,.0f} | {ours[1]:.1f} ms | {theirs[0]:,.0f} | {theirs[1]:.1f} ms | {ratio:.2f} | "
-              f">= {MIN_RATIO}x, p99 < {MAX_P99_MS:g} ms: {'met' if met else 'NOT met'} |")
+        print(f"| {label} | {ours[0]:,.0f} | {ours[1]:.1f} ms | {ours[2]:.3f} ms | {theirs[0]:,.0f} | {theirs[1]:.1f} ms "
+              f"| {theirs[2]:.3f} ms | {ratio:.2f} | {theirs[2] / ours[2]:.2f} "
+              f"| >= {MIN_RATIO}x, p99 < {MAX_P99_MS:g} ms: {'met' if met else 'NOT met'} |")
 
 
 def _start_bare(tmp: Path, body: bytes, etag: str) -> tuple[subprocess.Popen, int]:
@@ -144,7 +160,8 @@ def main() -> None:
 
                 bare, port = _start_bare(Path(tmp), active.content, active.headers["etag"])
                 try:
-                    _side_by_side(service.url + path, f"http://127.0.0.1:{port}{path}", token, active.headers["etag"], args)
+                    _side_by_side((service.url + path, service.process.pid), (f"http://127.0.0.1:{port}{path}", bare.pid),
+                                  token, active.headers["etag"], args)
                 finally:
                     bare.terminate()
                     bare.wait(timeout=30)

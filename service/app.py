@@ -62,13 +62,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.active = ActiveCache()  # the active versions' bytes, checked against the database every 0.25 s
 
     # Every route is authorised against the route table, health included (as public).
+    # Routers are matched in this order, one after another: the pipelines' read
+    # (calibrations) first; no other router has a path its patterns match.
     for router in (
+        calibrations_router,
         health_router,
         calibrators_router,
         devices_router,
         sessions_router,
         jobs_router,
-        calibrations_router,
         audit_router,
         auth_router,
         reports_router,

@@ -10,15 +10,17 @@ from starlette.concurrency import run_in_threadpool
 
 from ..audit import service as audit
 from ..db import Database
-from ..dependencies import Db
 from ..errors import Forbidden, Unauthorized
 from .permissions import ROUTE_ROLES
 from .service import Principal
 
 
-async def authorize(request: Request, db: Db) -> Principal | None:
-    """Authenticate the bearer token (auth/cache.py: a read on the loop at most every 0.5 s), check the route table."""
-    return await authorize_route(request, db, request.scope["route"].path)
+async def authorize(request: Request) -> Principal | None:
+    """Authenticate the bearer token (auth/cache.py: a read on the loop at most every 0.5 s), check the route table.
+
+    Its one parameter is the request: each dependency FastAPI resolves costs every request of every route.
+    """
+    return await authorize_route(request, request.app.state.db, request.scope["route"].path)
 
 
 async def authorize_route(request: Request, db: Database, route_path: str) -> Principal | None:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from pydantic import AwareDatetime
+from fastapi.exceptions import RequestValidationError
+from pydantic import AwareDatetime, TypeAdapter, ValidationError
 
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
@@ -47,17 +49,35 @@ def list_calibrations(
 # serving bytes stored when the version was made (the active one from memory).
 
 
-@router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
-async def get_active_calibration(
-    device_id: str,
-    request: Request,
-    db: Db,
-    at: Annotated[
-        AwareDatetime | None,
-        Query(description="The version that was active at this time (ISO 8601 with its time zone), not the one now."),
-    ] = None,
-) -> Response:
+# ?at= is read by the route rather than declared as a parameter: FastAPI's
+# per-request validation of that one optional parameter cost the hot path a
+# third of its time. It is documented and refused (422) as a declared one would be.
+_AT = TypeAdapter(AwareDatetime)
+AT_PARAMETER = {
+    "name": "at", "in": "query", "required": False, "schema": {"type": "string", "format": "date-time"},
+    "description": "The version that was active at this time (ISO 8601 with its time zone), not the one now.",
+}
+
+
+def _moment(request: Request) -> datetime | None:
+    raw = request.query_params.get("at")
+    if raw is None:
+        return None
+    try:
+        return _AT.validate_python(raw)
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("query", "at")} for e in exc.errors(include_url=False)]) from None
+
+
+@router.get(
+    "/active",
+    responses={200: {"description": "The active geometry document with version and status"}},
+    openapi_extra={"parameters": [AT_PARAMETER]},
+)
+async def get_active_calibration(device_id: str, request: Request) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    db = request.app.state.db  # not a dependency: see auth.dependencies.authorize
+    at = _moment(request)
     if at is None:
         return _conditional(request, request.app.state.active.active(db.engine, device_id))  # calibrations/cache.py
     with db.engine.connect() as connection:
