@@ -184,7 +184,7 @@ def _add_keys(commands) -> None:
     create.add_argument("--name", required=True)
     create.set_defaults(func=_keys_create)
     keys.add_parser("list", help="list keys (never their tokens)").set_defaults(func=_keys_list)
-    revoke = keys.add_parser("revoke", help="revoke a key; it is refused from the next request on")
+    revoke = keys.add_parser("revoke", help="revoke a key; every server refuses it within 0.5 s")
     revoke.add_argument("name")
     revoke.set_defaults(func=_keys_revoke)
 

@@ -11,27 +11,32 @@ from __future__ import annotations
 import time
 
 import pytest
-from databases import fresh_database
 from fault_helpers import wait_until
-from http_helpers import admin_token, cooldown, device_of, start_server, stop_server
+from http_helpers import cooldown, device_of, start_server, stop_server
 
 # The issue's bound: a revocation refused, an activation served, everywhere within this (s).
 WITHIN_SECONDS = 1.0
 
 
 @pytest.fixture(scope="module")
-def two_servers(tmp_path_factory):
-    """Server A (with a worker) and server B (none) on the same database and data dir; A's admin token."""
-    data_dir = tmp_path_factory.mktemp("shared-data")
-    with fresh_database("readcache") as url:
-        settings = {"data_dir": str(data_dir)} | ({"database_url": url} if url else {})
-        a, a_process = start_server(tmp_path_factory.mktemp("a"), "--print-admin-token", workers="1", **settings)
-        b, b_process = start_server(tmp_path_factory.mktemp("b"), workers="0", **settings)
-        try:
-            yield a, b, admin_token(a)
-        finally:
-            stop_server(b_process)
-            stop_server(a_process)
+def server_b(server):
+    """A second `megcal serve`, without workers, on the suite server's database and data dir."""
+    settings = {"data_dir": str(server.data_dir)}
+    if "MEGCAL_DATABASE_URL" in server.env:
+        settings["database_url"] = server.env["MEGCAL_DATABASE_URL"]
+    b, process = start_server(server.data_dir.parent / "server-b", workers="0", **settings)
+    yield b
+    stop_server(process)
+
+
+def _two_versions(server, tokens, session_dir) -> tuple[str, int, int]:
+    """A device calibrated twice through the suite server, the second version active: (device, first, second)."""
+    device_id = f"helmet-readcache-{time.monotonic_ns()}"
+    with server.client(tokens["technician"]) as tech:
+        first, second = (
+            cooldown(tech, session_dir(device_id=device_id, seed=seed))["calibration"]["version"] for seed in (1, 3)
+        )
+    return device_id, first, second
 
 
 def _key(server, role: str, name: str) -> str:
@@ -44,9 +49,9 @@ def _first_time(condition, what: str) -> float:
     return time.monotonic()
 
 
-def test_a_revoked_key_is_refused_by_every_server_within_a_second(two_servers, session_dir):
-    a, b, admin = two_servers
-    with a.client(admin) as tech:
+def test_a_revoked_key_is_refused_by_every_server_within_a_second(server, server_b, tokens, session_dir):
+    a, b = server, server_b
+    with a.client(tokens["technician"]) as tech:
         device = device_of(path := session_dir())
         cooldown(tech, path)
     url = f"/v1/devices/{device}/calibrations/active"
@@ -63,12 +68,9 @@ def test_a_revoked_key_is_refused_by_every_server_within_a_second(two_servers, s
     assert max(refused) < WITHIN_SECONDS, refused
 
 
-def test_an_activation_is_served_by_every_server_within_a_second(two_servers, session_dir):
-    a, b, admin = two_servers
-    device_id = f"helmet-readcache-{time.monotonic_ns()}"
-    with a.client(admin) as tech:
-        first = cooldown(tech, session_dir(device_id=device_id, seed=1))["calibration"]["version"]
-        second = cooldown(tech, session_dir(device_id=device_id, seed=3))["calibration"]["version"]
+def test_an_activation_is_served_by_every_server_within_a_second(server, server_b, tokens, session_dir):
+    a, b, admin = server, server_b, tokens["admin"]
+    device_id, first, second = _two_versions(server, tokens, session_dir)
     url = f"/v1/devices/{device_id}/calibrations/active"
     token = _key(a, "pipeline", "pipe-readers")
     with a.client(token) as on_a, b.client(token) as on_b, a.client(admin) as admin_a:
