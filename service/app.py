@@ -59,7 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store = BlobStore(settings.data_dir)
     app.state.failed_auth = FailedAuthThrottle(settings.failed_auth_audit_seconds)
     app.state.keys = KeyCache()  # who a token is, for 0.5 s
-    app.state.active = ActiveCache()  # the active versions' bytes, checked against the database every 0.25 s
+    app.state.active = ActiveCache()  # the active versions' bytes, checked against the database every 0.1 s
 
     # Every route is authorised against the route table, health included (as public).
     # Routers are matched in this order, one after another: the pipelines' read

@@ -21,7 +21,7 @@ from . import repository, service
 
 # How often a process re-reads a device's active pointer (s): the bound on
 # how long after an activation elsewhere it may still serve the previous version.
-CHECK_SECONDS = 0.25
+CHECK_SECONDS = 0.1
 
 
 @dataclass

@@ -106,7 +106,7 @@ def activate_calibration(
 ) -> Activation:
     """Move the active pointer to this version (rolling back is activating an older one)."""
     moved = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
-    request.app.state.active.forget(device_id)  # this process's readers see it at once, others within 0.25 s
+    request.app.state.active.forget(device_id)  # this process's readers see it at once, others within 0.1 s
     response.headers["ETag"] = moved.etag
     return Activation(device=moved.device, version=moved.version, previous=moved.previous, status="active")
 

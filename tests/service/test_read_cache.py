@@ -1,7 +1,7 @@
 """The read path's caches across processes: two `megcal serve` on one database, a revocation and an activation.
 
 Each server keeps who a token is (0.5 s) and the active version's bytes
-(checked against the database every 0.25 s) in its own memory; these tests
+(checked against the database every 0.1 s) in its own memory; these tests
 change the database from elsewhere and time how soon every server follows.
 The bound they hold the servers to is the issue's, 1 s, on a loaded machine.
 """
