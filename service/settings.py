@@ -32,7 +32,9 @@ class Settings(BaseSettings):
         default=10.0, gt=0, description=f"How often a running job's lease is renewed; at most 1/{LEASE_PER_HEARTBEAT} of the lease."
     )
     max_attempts: int = Field(default=3, ge=1, description="Claims of one job before it is failed for good.")
-    poll_seconds: float = Field(default=0.5, gt=0, description="How often an idle worker looks for a job.")
+    poll_seconds: float = Field(
+        default=0.1, gt=0, description="How often an idle worker looks for a job (a read; it claims when there is one)."
+    )
     solver_max_jobs: int = Field(default=50, ge=1, description="Jobs a worker's solver process serves before it is replaced.")
     solver_max_rss_mb: int = Field(
         default=2048, ge=64, description="A solver process resident in more than this (MiB) after a job is replaced."

@@ -122,6 +122,9 @@ class Worker:
 
     def claim(self) -> Claim | None:
         """Claim the oldest claimable job, or return None if there is none."""
+        with self.db.read() as db:
+            if not queue.claimable(db):  # idle: no write transaction for it
+                return None
         with self.db.write() as db:
             return queue.claim(
                 db, worker=self.name, lease_seconds=self.settings.lease_seconds, max_attempts=self.settings.max_attempts

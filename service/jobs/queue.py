@@ -57,6 +57,13 @@ class Claim:
     worker: str
 
 
+def claimable(db: Session) -> bool:
+    """Whether a claim would find a job: a read, so that an idle worker may ask often without taking a write lock."""
+    found = repository.oldest_claimable(db, database_now(db), skip_locked=False) is not None
+    db.rollback()
+    return found
+
+
 def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) -> Claim | None:
     """queued (or running with its lease run out) -> running: the oldest claimable job, or None.
 
