@@ -147,6 +147,7 @@ def serve(conn) -> None:
     os.nice(SOLVER_NICENESS)
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="exit-with-parent", daemon=True).start()
     import megcal_core.calibrate  # noqa: F401  the imports are the warm-up: done before the first job arrives
+    from . import storage  # noqa: F401
 
     def send(message: dict) -> None:
         conn.send_bytes(json.dumps(message).encode())
@@ -168,12 +169,13 @@ def _solve(spec: dict, send) -> dict:
     from megcal_core.calibrate import calibrate
     from megcal_core.contract import Calibrator, Device
     from megcal_core.contract import Session as ContractSession
-    from megcal_core.io import open_recording
+
+    from .storage import open_stored_recording
 
     try:
         device = Device.model_validate_json(spec["device"])
-        recordings = [
-            open_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
+        recordings = [  # the statistics summed at upload when they are there: no second read of the samples
+            open_stored_recording(path, n_channels=len(device.channels), coil=k) for k, path in enumerate(spec["recordings"])
         ]
         result = calibrate(
             device,
