@@ -8,7 +8,9 @@ coil) makes the device's first version, then the measured one uploads its
 every 5 ms. The breakdown comes from the worker's timeline of the job (its
 log): when it claimed the job, when the warm solver accepted it, when each
 stage of the engine began, when the result came back and was stored; and
-the solve alone (initialisation, fit and gates) beside the whole.
+the solve alone (initialisation, fit and gates) beside the whole. The
+solver's CPU time per step is printed too: on a machine others share, the
+wall times of a solver at niceness 10 follow their load.
 
     .venv/bin/python bench/latency.py [--duration 10] [--sensors 306]
 """
@@ -72,14 +74,18 @@ def _cooldown(tech: httpx.Client, pipeline: httpx.Client, sim, version: int) -> 
     return marks, r.json()["job"]
 
 
-def _print(marks: dict[str, float], timeline: dict[str, float]) -> None:
+def _print(marks: dict[str, float], timeline: dict) -> None:
+    """The steps in order; beside the wall times, the solver's CPU time from the previous solver step to this one."""
+    cpu = timeline.pop("solver cpu")
     steps = sorted({**marks, **timeline}.items(), key=lambda item: item[1])
     start = marks["upload answered"]
-    print("| step | at (s after the last upload's answer) | since the previous step (s) |")
-    print("|---|---|---|")
-    previous = start
+    print("| step | at (s after the last upload's answer) | since the previous step (s) | solver CPU since (s) |")
+    print("|---|---|---|---|")
+    previous, previous_cpu = start, None
     for name, at in steps:
-        print(f"| {name} | {at - start:.3f} | {at - previous:.3f} |")
+        spent = "" if name not in cpu or previous_cpu is None else f"{cpu[name] - previous_cpu:.3f}"
+        previous_cpu = cpu.get(name, previous_cpu)
+        print(f"| {name} | {at - start:.3f} | {at - previous:.3f} | {spent} |")
         previous = at
     total = marks["activation visible"] - start
     solve = timeline["result"] - timeline.get("init", timeline["result"])

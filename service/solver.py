@@ -4,8 +4,9 @@ A solve runs in a child process started with the ``spawn`` method, so that a
 crash or an out-of-memory kill of the solve ends the child only. The child
 imports the engine once and then serves jobs one at a time: the worker
 sends a job's spec (JSON) down a pipe, the child answers ``accepted``, its
-progress, and the document or an error (JSON): nothing is unpickled from the
-engine's side. A child that dies mid-job (a segfault, the OOM killer) fails
+progress, and the document or an error (JSON, each with the child's CPU
+time so far, for the job's timeline): nothing is unpickled from the engine's
+side. A child that dies mid-job (a segfault, the OOM killer) fails
 that job only; a job the worker abandons (cancelled, lease lost, stopping)
 is ended by killing the child. Either way the worker starts a fresh one.
 The child is also retired after ``MEGCAL_SOLVER_MAX_JOBS`` jobs or once its
@@ -157,10 +158,10 @@ def serve(conn) -> None:
             spec = json.loads(conn.recv_bytes())
         except EOFError:  # retired
             return
-        send({"accepted": True})
+        send({"accepted": True, "cpu": time.process_time()})
         if spec.get("segfault"):  # tests only (MEGCAL_SOLVER_SEGFAULT_SESSION): a real SIGSEGV
             ctypes.string_at(0)
-        send(_solve(spec, send))
+        send(_solve(spec, send) | {"cpu": time.process_time()})
         gc.collect()  # what the job left in cycles goes before the worker reads this process's size
 
 
@@ -184,7 +185,7 @@ def _solve(spec: dict, send) -> dict:
             recordings,
             method=spec["method"],
             session_id=spec["session_id"],
-            progress=lambda stage, fraction: send({"progress": [stage, float(fraction)]}),
+            progress=lambda stage, fraction: send({"progress": [stage, float(fraction)], "cpu": time.process_time()}),
         )
         return {"document": result.document.model_dump_json()}
     except SessionError as exc:

@@ -136,7 +136,8 @@ class Worker:
         """Run one claimed job to its end and record how it ended."""
         log.info("job %s: attempt %d", claim.job_id, claim.attempt)
         started = time.monotonic()
-        timeline = {"claimed": time.time()}  # wall-clock times of the job's steps, for bench/latency.py
+        # Wall-clock times of the job's steps and the solver's CPU time at each, for bench/latency.py.
+        timeline: dict = {"claimed": time.time(), "solver cpu": {}}
         # The lease is renewed from the claim until the outcome is recorded:
         # waiting for the child to exit or for the device's lock to finish
         # must not let the lease run out under a live worker.
@@ -180,7 +181,7 @@ class Worker:
             }
         )
 
-    def _solve(self, claim: Claim, spec: str, heartbeat: _Heartbeat, timeline: dict[str, float]) -> Outcome:
+    def _solve(self, claim: Claim, spec: str, heartbeat: _Heartbeat, timeline: dict) -> Outcome:
         """Hand the spec to the warm solver and follow it; a job abandoned mid-solve kills the solver."""
         outcome = Outcome(abandoned=True)
         try:
@@ -199,7 +200,7 @@ class Worker:
         how = self.solver.death()
         return Outcome(error=f"the solver process {how} before it sent a result (out of memory?)", retry=True)
 
-    def _follow(self, *, receiver: SolverProcess, heartbeat: _Heartbeat, timeline: dict[str, float], claim: Claim) -> Outcome:
+    def _follow(self, *, receiver: SolverProcess, heartbeat: _Heartbeat, timeline: dict, claim: Claim) -> Outcome:
         """Relay the solver's progress to the job row until it sends its result or dies."""
         stage, last_write = None, 0.0
         while True:
@@ -211,6 +212,8 @@ class Worker:
                 return self._died()
             if message is None:
                 continue
+            step = "solver ready" if "accepted" in message else message.get("progress", ["result"])[0]
+            timeline["solver cpu"].setdefault(step, message.get("cpu"))
             if "accepted" in message:
                 timeline["solver ready"] = time.time()
             elif "progress" in message:
