@@ -16,6 +16,7 @@ from .auth.dependencies import authorize
 from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
 from .calibrations.cache import ActiveCache
+from .calibrations.router import poll_router
 from .calibrations.router import router as calibrations_router
 from .calibrators.router import router as calibrators_router
 from .db import Database
@@ -64,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Every route is authorised against the route table, health included (as public).
     # Routers are matched in this order, one after another: the pipelines' read
     # (calibrations) first; no other router has a path its patterns match.
+    app.include_router(poll_router, responses=PROBLEM_RESPONSES)  # it runs authorize itself, first
     for router in (
         calibrations_router,
         health_router,

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import AwareDatetime, TypeAdapter, ValidationError
 
-from ..auth.dependencies import Caller
+from ..auth.dependencies import Caller, authorize
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
@@ -70,13 +70,20 @@ def _moment(request: Request) -> datetime | None:
         raise RequestValidationError([{**e, "loc": ("query", "at")} for e in exc.errors(include_url=False)]) from None
 
 
-@router.get(
+# The pipelines' poll is authorised in its body rather than by the router's
+# dependency: FastAPI's resolution of one more dependency level was a fifth
+# of this route's time. It runs the same authorize, first, on every request.
+poll_router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
+
+
+@poll_router.get(
     "/active",
     responses={200: {"description": "The active geometry document with version and status"}},
     openapi_extra={"parameters": [AT_PARAMETER]},
 )
 async def get_active_calibration(device_id: str, request: Request) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    await authorize(request)
     db = request.app.state.db  # not a dependency: see auth.dependencies.authorize
     at = _moment(request)
     if at is None:
