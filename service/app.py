@@ -11,9 +11,12 @@ from starlette.requests import ClientDisconnect
 from . import __doc__ as description
 from .audit.router import router as audit_router
 from .audit.service import FailedAuthThrottle
+from .auth.cache import KeyCache
 from .auth.dependencies import authorize
 from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
+from .calibrations.cache import ActiveCache
+from .calibrations.router import poll_router
 from .calibrations.router import router as calibrations_router
 from .calibrators.router import router as calibrators_router
 from .db import Database
@@ -56,15 +59,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = Database(settings.sqlalchemy_url)
     app.state.store = BlobStore(settings.data_dir)
     app.state.failed_auth = FailedAuthThrottle(settings.failed_auth_audit_seconds)
+    app.state.keys = KeyCache()  # who a token is, for 0.5 s
+    app.state.active = ActiveCache()  # the active versions' bytes, checked against the database every 0.1 s
 
     # Every route is authorised against the route table, health included (as public).
+    # Routers are matched in this order, one after another: the pipelines' read
+    # (calibrations) first; no other router has a path its patterns match.
+    app.include_router(poll_router, responses=PROBLEM_RESPONSES)  # it runs authorize itself, first
     for router in (
+        calibrations_router,
         health_router,
         calibrators_router,
         devices_router,
         sessions_router,
         jobs_router,
-        calibrations_router,
         audit_router,
         auth_router,
         reports_router,

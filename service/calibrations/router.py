@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from pydantic import AwareDatetime
+from fastapi.exceptions import RequestValidationError
+from pydantic import AwareDatetime, TypeAdapter, ValidationError
 
-from ..auth.dependencies import Caller
+from ..auth.dependencies import Caller, authorize
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
@@ -44,23 +46,50 @@ def list_calibrations(
     return CalibrationPage.from_domain(page)
 
 
-# The two reads below are what pipelines poll: coroutines doing one indexed
-# read on the event loop, serving bytes stored when the version was made.
+# The two reads below are what pipelines poll: coroutines on the event loop
+# serving bytes stored when the version was made (the active one from memory).
 
 
-@router.get("/active", responses={200: {"description": "The active geometry document with version and status"}})
-async def get_active_calibration(
-    device_id: str,
-    request: Request,
-    db: Db,
-    at: Annotated[
-        AwareDatetime | None,
-        Query(description="The version that was active at this time (ISO 8601 with its time zone), not the one now."),
-    ] = None,
-) -> Response:
+# ?at= is read by the route rather than declared as a parameter: FastAPI's
+# per-request validation of that one optional parameter cost the hot path a
+# third of its time. It is documented and refused (422) as a declared one would be.
+_AT = TypeAdapter(AwareDatetime)
+AT_PARAMETER = {
+    "name": "at", "in": "query", "required": False, "schema": {"type": "string", "format": "date-time"},
+    "description": "The version that was active at this time (ISO 8601 with its time zone), not the one now.",
+}
+
+
+def _moment(request: Request) -> datetime | None:
+    raw = request.query_params.get("at")
+    if raw is None:
+        return None
+    try:
+        return _AT.validate_python(raw)
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("query", "at")} for e in exc.errors(include_url=False)]) from None
+
+
+# The pipelines' poll is authorised in its body rather than by the router's
+# dependency: FastAPI's resolution of one more dependency level was a fifth
+# of this route's time. It runs the same authorize, first, on every request.
+poll_router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
+
+
+@poll_router.get(
+    "/active",
+    responses={200: {"description": "The active geometry document with version and status"}},
+    openapi_extra={"parameters": [AT_PARAMETER]},
+)
+async def get_active_calibration(device_id: str, request: Request) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    await authorize(request)
+    db = request.app.state.db  # not a dependency: see auth.dependencies.authorize
+    at = _moment(request)
+    if at is None:
+        return _conditional(request, request.app.state.active.active(db.engine, device_id))  # calibrations/cache.py
     with db.engine.connect() as connection:
-        representation = service.active(connection, device_id) if at is None else service.active_then(connection, device_id, at)
+        representation = service.active_then(connection, device_id, at)
     return _conditional(request, representation)
 
 
@@ -78,11 +107,13 @@ def activate_calibration(
     body: ActivateBody,
     db: WriteDB,
     caller: Caller,
+    request: Request,
     response: Response,
     if_match: Annotated[str | None, Header(description="The ETag of the active calibration you decided against.")] = None,
 ) -> Activation:
     """Move the active pointer to this version (rolling back is activating an older one)."""
     moved = service.activate(db, device_id, version, reason=body.reason, if_match=if_match, actor=caller.name)
+    request.app.state.active.forget(device_id)  # this process's readers see it at once, others within 0.1 s
     response.headers["ETag"] = moved.etag
     return Activation(device=moved.device, version=moved.version, previous=moved.previous, status="active")
 
