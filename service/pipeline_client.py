@@ -21,12 +21,15 @@ import re
 import tempfile
 import warnings
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import httpx
 import numpy as np
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+# The response header carrying the full sha256 of a served geometry's stored document.
+DOCUMENT_SHA256 = "Megcal-Document-Sha256"
 
 
 class ApiError(Exception):
@@ -94,7 +97,9 @@ class Client:
         geometry : dict
             The served document: ``version``, ``status``, ``device``,
             ``channels`` (``name``, ``position``, ``ex``, ``ey``, ``normal``,
-            ``gain``, their uncertainties and flags), ...
+            ``gain``, their uncertainties and flags), ..., and
+            ``document_sha256``, the hash of the stored document (from the
+            ``Megcal-Document-Sha256`` header).
         """
         _check_id(device)
         path = self.cache_dir / f"{device}.active.json"
@@ -104,10 +109,29 @@ class Client:
         self.last_status = response.status_code
         if response.status_code == 304 and cached:
             return cached["geometry"]
-        _raise_for(response)
-        geometry = response.json()
+        geometry = _geometry_of(response)
         _write_cache(path, {"etag": response.headers.get("etag"), "geometry": geometry})
         return geometry
+
+    def geometry_at(self, device: str, at: datetime) -> dict:
+        """The geometry that was active on the device at time ``at`` (timezone-aware), as :meth:`active_geometry`.
+
+        Its ``status`` is the version's status now. Raises :class:`ApiError`
+        (a 404) for a time before the device's first activation.
+        """
+        _check_id(device)
+        if not isinstance(at, datetime) or at.tzinfo is None:
+            raise ValueError(f"at must be a timezone-aware datetime, e.g. datetime.now(timezone.utc); got {at!r}")
+        response = self._http.get(f"/v1/devices/{device}/calibrations/active", params={"at": at.isoformat()})
+        self.last_status = response.status_code
+        return _geometry_of(response)
+
+    def geometry(self, device: str, version: int) -> dict:
+        """One version's geometry, as :meth:`active_geometry`."""
+        _check_id(device)
+        response = self._http.get(f"/v1/devices/{device}/calibrations/{int(version)}")
+        self.last_status = response.status_code
+        return _geometry_of(response)
 
     def fine_calibration(self, device: str, version: int, fname) -> Path:
         """Download a version's MNE fine-calibration file to ``fname`` (``.dat``)."""
@@ -283,16 +307,33 @@ def _calibrated_loc(loc: np.ndarray, cal: dict) -> np.ndarray:
     return loc
 
 
-def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = False) -> ApplyReport:
-    """Apply the geometry to ``raw.info`` and correct every matched channel's gain, in place.
+def apply_to_raw(
+    raw, calibration, *, device: str | None = None, version: int | None = None, at: datetime | None = None,
+    min_match: float = 0.9, force: bool = False,
+) -> ApplyReport:
+    """Apply a geometry to ``raw.info`` and correct every matched channel's gain, in place.
+
+    Given a :class:`Client`, it fetches the calibration that was valid when
+    the data were recorded (``raw.info["meas_date"]``), so that reprocessing
+    old data gets the calibration of its day.
 
     Parameters
     ----------
     raw : mne.io.Raw
         Loaded (``preload=True``); apply once: the gain correction is not
-        idempotent.
-    geometry : dict
-        As :meth:`Client.active_geometry` returns it.
+        idempotent, and a Raw that records an earlier application is refused.
+    calibration : Client | dict
+        A :class:`Client`: the geometry is fetched from it, version ``version``
+        if given, else the one active at ``at`` if given, else the one active
+        at ``raw.info["meas_date"]``; a Raw without a ``meas_date`` gets the
+        one active now, with a :class:`UserWarning`. A dict: that geometry, as
+        :meth:`Client.active_geometry` returns it.
+    device : str | None
+        With a Client, the device id; by default ``raw.info["device_info"]["serial"]``.
+    version : int | None
+        With a Client, this version, whatever was active when.
+    at : datetime | None
+        With a Client, the version active at this timezone-aware time.
     min_match, force
         As for :func:`apply_to_info`, which refuses a geometry of another device.
 
@@ -310,9 +351,24 @@ def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = F
     own integer-to-unit factor and changing it would not change loaded data.
     Do not also give ``maxwell_filter`` megcal's fine-calibration file: its
     magnetometer coefficients would correct the gains a second time.
+
+    What was applied (device, version, the stored document's sha256, how it
+    was chosen and the time it was chosen for, the server) is recorded as a
+    line of ``raw.info["description"]``, which FIF keeps across
+    ``raw.save`` and :func:`mne.io.read_raw_fif`; read it back with
+    :func:`applied_calibration`. (``info["proc_history"]`` is MaxFilter's
+    record, which ``maxwell_filter`` reads; ``info["experimenter"]`` names a
+    person.)
     """
     if not raw.preload:
         raise ValueError("apply_to_raw needs loaded data: raw.load_data() first")
+    earlier = applied_calibration(raw.info)
+    if earlier is not None:
+        raise ValueError(
+            f"this Raw already had megcal calibration {earlier.get('device')!r} version {earlier.get('version')} "
+            "applied (see info['description']); applying another would divide the gains twice"
+        )
+    geometry, record = _chosen_geometry(raw, calibration, device=device, version=version, at=at)
     report = apply_to_info(raw.info, geometry, min_match=min_match, force=force)
     gains = {c["name"].replace(" ", ""): float(c["gain"]) for c in geometry["channels"]}
     picks = [raw.ch_names.index(n) for n in report.matched]
@@ -322,7 +378,80 @@ def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = F
     if picks:
         raw.apply_function(lambda x: x / g[:, None], picks=picks, channel_wise=False)
     report.gains = {raw.ch_names[p]: float(gi) for p, gi in zip(picks, g)}
+    _record(raw.info, record)
     return report
+
+
+# The line of info["description"] that records what apply_to_raw applied; JSON follows it.
+RECORD_PREFIX = "megcal calibration applied: "
+
+
+def applied_calibration(info) -> dict | None:
+    """What :func:`apply_to_raw` applied to this Info's data, or None if it never did.
+
+    Returns
+    -------
+    record : dict | None
+        ``device``, ``version``, ``document_sha256`` (of the stored geometry
+        document), ``chosen_by`` (``"meas_date"``, ``"at"``, ``"version"``,
+        ``"active"`` or ``"given"``), ``valid_at`` (the ISO 8601 time the
+        version was chosen for, or None), ``server`` and ``applied_at`` (UTC).
+    """
+    for line in (info["description"] or "").splitlines():
+        if line.startswith(RECORD_PREFIX):
+            return json.loads(line[len(RECORD_PREFIX):])
+    return None
+
+
+def _chosen_geometry(raw, calibration, *, device, version, at) -> tuple[dict, dict]:
+    """The geometry to apply and the record of how it was chosen."""
+    if isinstance(calibration, dict):
+        if (device, version, at) != (None, None, None):
+            raise ValueError("device, version and at choose what a Client fetches; with a geometry dict pass none of them")
+        return calibration, _record_of(calibration, "given", None, None)
+    if not isinstance(calibration, Client):
+        raise TypeError(f"calibration must be a Client or a geometry dict; got {type(calibration).__name__}")
+    if version is not None and at is not None:
+        raise ValueError("pass version or at, not both")
+    device = device or str((raw.info.get("device_info") or {}).get("serial") or "")
+    if not device:
+        raise ValueError("name the device (device='...'): raw.info['device_info']['serial'] does not")
+    server = str(calibration._http.base_url)
+    if version is not None:
+        return _fetched(calibration.geometry(device, version), "version", None, server)
+    if at is None and raw.info["meas_date"] is None:
+        warnings.warn("raw.info['meas_date'] is not set, so the calibration valid when these data were recorded is "
+                      f"unknown: applying device {device!r}'s active calibration of now", UserWarning, stacklevel=3)
+        return _fetched(calibration.active_geometry(device), "active", None, server)
+    chosen_by, when = ("at", at) if at is not None else ("meas_date", raw.info["meas_date"])
+    return _fetched(calibration.geometry_at(device, when), chosen_by, when, server)
+
+
+def _fetched(geometry: dict, chosen_by: str, when: datetime | None, server: str) -> tuple[dict, dict]:
+    return geometry, _record_of(geometry, chosen_by, when, server)
+
+
+def _record_of(geometry: dict, chosen_by: str, when: datetime | None, server: str | None) -> dict:
+    return {
+        "device": geometry.get("device"), "version": geometry.get("version"),
+        "document_sha256": geometry.get("document_sha256"), "chosen_by": chosen_by,
+        "valid_at": when.isoformat() if when is not None else None, "server": server,
+        "applied_at": datetime.now(timezone.utc).isoformat(),
+    }
+
+
+def _record(info, record: dict) -> None:
+    """Append the record to ``info["description"]``, which FIF keeps."""
+    lines = [line for line in (info["description"] or "").splitlines() if line]
+    info["description"] = "\n".join([*lines, RECORD_PREFIX + json.dumps(record, sort_keys=True)])
+
+
+def _geometry_of(response: httpx.Response) -> dict:
+    """A served geometry, with the full sha256 of its stored document."""
+    _raise_for(response)
+    geometry = response.json()
+    geometry["document_sha256"] = response.headers.get(DOCUMENT_SHA256)
+    return geometry
 
 
 def _check_id(device: str) -> None:

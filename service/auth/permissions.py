@@ -62,6 +62,7 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ("POST", "/v1/jobs/{job_id}/cancel"): WRITE,
     ("GET", "/v1/devices/{device_id}/calibrations"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/active"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/activations"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}/fine-calibration.dat"): READ,
     ("POST", "/v1/devices/{device_id}/calibrations/{version}/activate"): Permission(

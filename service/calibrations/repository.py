@@ -119,3 +119,8 @@ def last_activation_until(db: Session | Connection, device_id: str, at: datetime
         .order_by(ActivationRow.activated_at.desc(), ActivationRow.id.desc())
         .limit(1)
     ).first()
+
+
+def first_activation_at(db: Session | Connection, device_id: str) -> datetime | None:
+    """When the device's first version was made active, or None if none ever was."""
+    return db.scalar(select(func.min(ActivationRow.activated_at)).where(ActivationRow.device_id == device_id))

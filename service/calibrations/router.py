@@ -12,7 +12,7 @@ from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
 from . import finecal, service
-from .schemas import Activation, ActivateBody, CalibrationPage, VersionNumber
+from .schemas import Activation, ActivateBody, ActivationHistory, ActivationItem, CalibrationPage, VersionNumber
 
 router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
 
@@ -21,8 +21,13 @@ router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["cal
 CACHE_CONTROL = "no-cache"
 
 
+# The full sha256 of the stored geometry document (the ETag carries 40 hex of it
+# and the status), for clients that record which document they applied.
+DOCUMENT_SHA256 = "Megcal-Document-Sha256"
+
+
 def _conditional(request: Request, rep: service.Representation) -> Response:
-    headers = {"ETag": rep.etag, "Cache-Control": CACHE_CONTROL}
+    headers = {"ETag": rep.etag, "Cache-Control": CACHE_CONTROL, DOCUMENT_SHA256: rep.document_sha256}
     if_none_match = request.headers.get("if-none-match")
     if if_none_match is not None:
         # Weak comparison (RFC 9110, 13.1.2): W/ is ignored for If-None-Match.
@@ -61,6 +66,16 @@ async def get_active_calibration(
     with db.engine.connect() as connection:
         representation = service.active(connection, device_id) if at is None else service.active_then(connection, device_id, at)
     return _conditional(request, representation)
+
+
+@router.get("/activations")
+def list_activations(device_id: str, db: ReadDB) -> ActivationHistory:
+    """Every move of the active pointer, oldest first: a version is valid from its activation to the next one."""
+    items = [
+        ActivationItem(version=a.version, activated_at=a.at, activated_by=a.by, reason=a.reason, replaced=a.replaced)
+        for a in service.activation_history(db, device_id)
+    ]
+    return ActivationHistory(device=device_id, items=items)
 
 
 @router.get("/{version}", responses={200: {"description": "The geometry document with version and status"}})

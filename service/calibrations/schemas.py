@@ -42,3 +42,16 @@ class Activation(BaseModel):
     version: int
     previous: int | None = Field(description="The version that was active before, if any.")
     status: Status
+
+
+class ActivationItem(BaseModel):
+    version: int
+    activated_at: datetime = Field(description="When the version became active (UTC).")
+    activated_by: str
+    reason: str | None
+    replaced: int | None = Field(description="The version that was active until then, if any.")
+
+
+class ActivationHistory(BaseModel):
+    device: str
+    items: list[ActivationItem] = Field(description="Every activation, oldest first; each lasts until the next.")

@@ -44,6 +44,7 @@ AUTOMATIC = "automatic: every quality gate passed and the session asked for acti
 class Representation:
     body: bytes
     etag: str
+    document_sha256: str  # of the stored document alone, which the ETag abbreviates
 
 
 def status_of(*, active: bool, passed: bool) -> Status:
@@ -58,7 +59,7 @@ def _etag(document_sha256: str, status: Status) -> str:
 
 def _representation(version: int, status: Status, document: bytes, document_sha256: str) -> Representation:
     body = b'{"version":%d,"status":"%s",%s' % (version, status.encode(), document[1:])
-    return Representation(body, _etag(document_sha256, status))
+    return Representation(body, _etag(document_sha256, status), document_sha256)
 
 
 def create_version(
@@ -157,7 +158,10 @@ def active_then(db: Session | Connection, device_id: str, at: datetime) -> Repre
     """The representation of the version that was active at ``at`` (its status is the one it has now)."""
     version = active_at(db, device_id, at)
     if version is None:
-        raise NotFound(f"device {device_id!r} had no active calibration at {at.isoformat()}")
+        first = repository.first_activation_at(db, device_id)
+        why = (f"that is before its first activation, at {first.isoformat()}" if first is not None
+               else "it has never had an active calibration")
+        raise NotFound(f"device {device_id!r} had no active calibration at {at.isoformat()}: {why}")
     return one_version(db, device_id, version)
 
 

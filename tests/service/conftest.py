@@ -7,16 +7,10 @@ keep out of each other's way by registering their own device ids.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import pytest
 from databases import fresh_database
-from http_helpers import DURATION, N_SENSORS, Server, start_server, stop_server
-
-from megcal_core.contract import Device, Session
-from megcal_core.io import write_json
-from megcal_core.simulate import Faults, simulate_session, write_simulated
+from http_helpers import Server, simulated_session, start_server, stop_server
 
 
 @pytest.fixture(scope="session")
@@ -80,29 +74,13 @@ def pipeline(server, tokens):
         yield client
 
 
-_counter = iter(range(10**6))
-
-
 @pytest.fixture
 def session_dir(tmp_path_factory):
     """make(seed=1, faults=None) -> a simulated session directory of a device of its own.
 
     Seeds 1 and 3 pass every quality gate at this size (seed 0 misses calibrator_fit narrowly).
     """
-
-    def make(
-        *, device_id: str | None = None, seed: int = 1, faults: Faults | None = None,
-        n_sensors: int = N_SENSORS, duration: float = DURATION, n_coils: int | None = None,
-    ) -> Path:
-        device_id = device_id or f"helmet-{os.getpid()}-{next(_counter)}"
-        coils = {} if n_coils is None else {"n_coils": n_coils}
-        sim = simulate_session(n_sensors, seed=seed, duration=duration, faults=faults, **coils)
-        path = write_simulated(tmp_path_factory.mktemp(device_id), sim)
-        write_json(path / "device.json", Device.model_validate(sim.device.model_dump() | {"id": device_id}))
-        write_json(path / "session.json", Session.model_validate(sim.session.model_dump() | {"device": device_id}))
-        return path
-
-    return make
+    return lambda **kwargs: simulated_session(tmp_path_factory, **kwargs)
 
 
 @pytest.fixture

@@ -14,6 +14,8 @@ from pathlib import Path
 import httpx
 
 from megcal_core.contract import Device, Session
+from megcal_core.io import write_json
+from megcal_core.simulate import Faults, simulate_session, write_simulated
 
 
 MEGCAL = [sys.executable, "-m", "service.cli"]
@@ -39,6 +41,23 @@ class Server:
     def client(self, token: str | None = None) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+
+_counter = iter(range(10**6))
+
+
+def simulated_session(
+    tmp_path_factory, *, device_id: str | None = None, seed: int = 1, faults: Faults | None = None,
+    n_sensors: int = N_SENSORS, duration: float = DURATION, n_coils: int | None = None,
+) -> Path:
+    """A simulated session directory of a device of its own (or ``device_id``); see ``session_dir``."""
+    device_id = device_id or f"helmet-{os.getpid()}-{next(_counter)}"
+    coils = {} if n_coils is None else {"n_coils": n_coils}
+    sim = simulate_session(n_sensors, seed=seed, duration=duration, faults=faults, **coils)
+    path = write_simulated(tmp_path_factory.mktemp(device_id), sim)
+    write_json(path / "device.json", Device.model_validate(sim.device.model_dump() | {"id": device_id}))
+    write_json(path / "session.json", Session.model_validate(sim.session.model_dump() | {"device": device_id}))
+    return path
 
 
 def _free_port() -> int:
