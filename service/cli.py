@@ -41,8 +41,11 @@ def _is_user_error(exc: Exception) -> bool:
         return True
     # Only a module that was imported can have raised its exception; importing
     # them here would cost the start-up time the lazy imports save.
-    errors, client = sys.modules.get(f"{__package__}.errors"), sys.modules.get(f"{__package__}.client")
-    return (errors is not None and isinstance(exc, errors.Problem)) or (client is not None and isinstance(exc, client.ApiError))
+    refusals = [("errors", "Problem"), ("client", "ApiError"), ("pipeline_client", "ApiError"), ("bids_export", "ExportError")]
+    return any(
+        (module := sys.modules.get(f"{__package__}.{name}")) is not None and isinstance(exc, getattr(module, kind))
+        for name, kind in refusals
+    )
 
 
 def _settings():
@@ -63,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_jobs(commands)
     _add_versions(commands)
     _add_activate(commands)
+    _add_export_bids(commands)
     _add_device(commands)
     # Engine commands: no server, no database.
     _add_simulate(commands)
@@ -367,6 +371,46 @@ def _activate(client, args) -> int:
     r = client.request("POST", path, json={"reason": args.reason}).json()
     previous = f"version {r['previous']}" if r["previous"] is not None else "no version"
     print(f"device {r['device']}: version {r['version']} is active ({previous} was)")
+    return 0
+
+
+# ----------------------------------------------------------- export-bids
+
+
+def _add_export_bids(commands) -> None:
+    p = commands.add_parser(
+        "export-bids", help="write a device's fine-calibration file into a BIDS dataset, with megcal's sidecar beside it"
+    )
+    p.add_argument("--device", required=True, help="the device id")
+    p.add_argument("--bids-root", required=True, type=Path, help="the BIDS dataset's root (made if missing)")
+    p.add_argument("--subject", required=True, help="the BIDS subject label, without 'sub-'")
+    p.add_argument("--session", help="the BIDS session label, without 'ses-'")
+    p.add_argument("--at", type=_aware_datetime, help="the calibration active at this ISO 8601 time with its zone "
+                   "(e.g. 2026-03-01T10:00:00Z); default: the active one now")
+    _add_server_arguments(p)
+    p.set_defaults(func=_export_bids)
+
+
+def _aware_datetime(text: str) -> datetime:
+    try:
+        value = datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an ISO 8601 time: {text!r} (e.g. 2026-03-01T10:00:00Z)") from None
+    if value.tzinfo is None:
+        raise argparse.ArgumentTypeError(f"{text!r} has no time zone; add one, e.g. Z or +01:00")
+    return value
+
+
+def _export_bids(args) -> int:
+    from .bids_export import export_bids
+    from .pipeline_client import Client
+
+    with Client(args.server, args.token) as client:
+        dat, sidecar = export_bids(
+            client, args.device, args.bids_root, subject=args.subject, session=args.session, at=args.at
+        )
+    print(f"wrote {dat}")
+    print(f"wrote {sidecar}")
     return 0
 
 

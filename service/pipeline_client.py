@@ -60,14 +60,17 @@ class Client:
 
     Attributes
     ----------
+    url : str
+        The server, without a trailing slash.
     last_status : int | None
         The HTTP status of the last geometry request: 200 (fetched) or 304
         (the cached copy was still current).
     """
 
     def __init__(self, url: str, token: str, *, cache_dir=None, timeout: float = 30.0) -> None:
+        self.url = url.rstrip("/")
         self._http = httpx.Client(
-            base_url=url.rstrip("/"), headers={"Authorization": f"Bearer {token}"}, timeout=timeout
+            base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout
         )
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.last_status: int | None = None
@@ -81,7 +84,7 @@ class Client:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    def active_geometry(self, device: str) -> dict:
+    def active_geometry(self, device: str, *, cache: bool = True) -> dict:
         """The device's active geometry, revalidated against the server.
 
         A cached copy is sent as ``If-None-Match``; on 304 the cached copy is
@@ -91,6 +94,8 @@ class Client:
         ----------
         device : str
             The device id.
+        cache : bool
+            False: fetch it, neither reading nor writing the cache.
 
         Returns
         -------
@@ -102,6 +107,10 @@ class Client:
             ``Megcal-Document-Sha256`` header).
         """
         _check_id(device)
+        if not cache:
+            response = self._http.get(f"/v1/devices/{device}/calibrations/active")
+            self.last_status = response.status_code
+            return _geometry_of(response)
         path = self.cache_dir / f"{device}.active.json"
         cached = _read_cache(path)
         headers = {"If-None-Match": cached["etag"]} if cached else {}
@@ -132,6 +141,14 @@ class Client:
         response = self._http.get(f"/v1/devices/{device}/calibrations/{int(version)}")
         self.last_status = response.status_code
         return _geometry_of(response)
+
+    def activations(self, device: str) -> list[dict]:
+        """Every activation of the device, oldest first: ``version``, ``activated_at`` (ISO 8601, UTC),
+        ``activated_by``, ``reason``, ``replaced``. Each lasts until the next one."""
+        _check_id(device)
+        response = self._http.get(f"/v1/devices/{device}/calibrations/activations")
+        _raise_for(response)
+        return response.json()["items"]
 
     def fine_calibration(self, device: str, version: int, fname) -> Path:
         """Download a version's MNE fine-calibration file to ``fname`` (``.dat``)."""
@@ -416,7 +433,7 @@ def _chosen_geometry(raw, calibration, *, device, version, at) -> tuple[dict, di
     device = device or str((raw.info.get("device_info") or {}).get("serial") or "")
     if not device:
         raise ValueError("name the device (device='...'): raw.info['device_info']['serial'] does not")
-    server = str(calibration._http.base_url)
+    server = calibration.url
     if version is not None:
         return _fetched(calibration.geometry(device, version), "version", None, server)
     if at is None and raw.info["meas_date"] is None:

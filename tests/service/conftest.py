@@ -7,10 +7,11 @@ keep out of each other's way by registering their own device ids.
 
 from __future__ import annotations
 
+from datetime import datetime
 
 import pytest
 from databases import fresh_database
-from http_helpers import Server, simulated_session, start_server, stop_server
+from http_helpers import Server, cooldown, device_of, simulated_session, start_server, stop_server
 
 
 @pytest.fixture(scope="session")
@@ -81,6 +82,23 @@ def session_dir(tmp_path_factory):
     Seeds 1 and 3 pass every quality gate at this size (seed 0 misses calibrator_fit narrowly).
     """
     return lambda **kwargs: simulated_session(tmp_path_factory, **kwargs)
+
+
+@pytest.fixture(scope="session")
+def three_activations(server, tokens, tmp_path_factory):
+    """(device, session directory, [(version, activated_at)] oldest first) after three cooldowns.
+
+    Each cooldown's job activates its version, so the server records three
+    activations, read back from ``GET .../calibrations/activations``.
+    """
+    path = simulated_session(tmp_path_factory)
+    device = device_of(path)
+    with server.client(tokens["technician"]) as tech:
+        for _ in range(3):
+            cooldown(tech, path)
+    with server.client(tokens["pipeline"]) as pipeline:
+        items = pipeline.get(f"/v1/devices/{device}/calibrations/activations").json()["items"]
+    return device, path, [(a["version"], datetime.fromisoformat(a["activated_at"])) for a in items]
 
 
 @pytest.fixture

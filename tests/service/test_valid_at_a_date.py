@@ -1,8 +1,7 @@
 """The calibration valid at a date (issue 15): over HTTP, and chosen by the pipeline client from ``meas_date``.
 
-One device of the session server gets three cooldowns, each activated by its
-own job, so three activations at times the server recorded (read back from
-``GET .../calibrations/activations``). Instants are taken 1 ms either side of
+``three_activations`` (conftest.py): one device of the session server with
+three cooldowns, each activated by its own job. Instants are taken 1 ms either side of
 them: the activations are seconds apart, and both SQLite and PostgreSQL keep
 microseconds.
 """
@@ -17,24 +16,11 @@ from datetime import datetime, timedelta
 import mne
 import numpy as np
 import pytest
-from http_helpers import assert_problem, cooldown, device_of, simulated_session
+from http_helpers import assert_problem
 
 from service.pipeline_client import ApiError, Client, applied_calibration, apply_to_raw
 
 TICK = timedelta(milliseconds=1)
-
-
-@pytest.fixture(scope="module")
-def three_activations(server, tokens, tmp_path_factory):
-    """(device, session directory, [(version, activated_at)] oldest first) after three cooldowns."""
-    path = simulated_session(tmp_path_factory)
-    device = device_of(path)
-    with server.client(tokens["technician"]) as tech:
-        for _ in range(3):
-            cooldown(tech, path)
-    with server.client(tokens["pipeline"]) as pipeline:
-        items = pipeline.get(f"/v1/devices/{device}/calibrations/activations").json()["items"]
-    return device, path, [(a["version"], datetime.fromisoformat(a["activated_at"])) for a in items]
 
 
 def _document_sha256(body: bytes) -> str:
