@@ -1,24 +1,33 @@
 """Rendering a 306-channel calibration report: the four SVG figures with the tables, and the PDF.
 
-Target (issue 8): the report of a 306-channel version renders in under 2 s.
-Two versions are calibrated from simulated lock-in amplitudes (seeds 1 and
-2), the second compared with the first as its previous active version; the
-render cache is emptied before each repeat, so every figure is drawn anew.
+Target (issues 8 and 15): the report of a 306-channel version, its tables
+and four figures requested at once as the page does, renders cold in under
+2 s. Two versions are calibrated from simulated lock-in amplitudes (seeds 1
+and 2), the second compared with the first as its previous active version;
+the render cache is emptied before each repeat, so every figure is drawn
+anew. It runs with one render process (one figure after another, as before
+issue 15) and with --processes, side by side, so that the ratio holds on a
+loaded machine. Then the trend view of 50 cooldowns of 306 sensors (built
+from the contract, see tests/service/history_docs.py): 49 diffs, the drift
+search and the SVG heatmap, target 2 s.
 
-    .venv/bin/python bench/report.py [--repeat 3] [--channels 306]
+    .venv/bin/python bench/report.py [--repeat 3] [--channels 306] [--processes 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import sys
 import time
+from pathlib import Path
 from datetime import UTC, datetime
 
 from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.simulate import simulate_session
 from service.calibrations.models import CalibrationVersion
-from service.reports import plots, service
+from service.reports import plots, service, trend
+from service.reports.render import renderer
 
 TARGET_SECONDS = 2.0
 
@@ -33,6 +42,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--channels", type=int, default=306)
+    parser.add_argument("--processes", type=int, default=2)
     args = parser.parse_args(argv)
 
     device, previous = _document(args.channels, 1)
@@ -44,23 +54,52 @@ def main(argv=None) -> int:
     subject = service.Subject(device, row, document, "candidate", 1, previous)
 
     print(f"{args.channels} channels, {len(document.coils)} coils; best of {args.repeat}, cache emptied each time")
-    print(f"{'what':<36}{'seconds':>10}")
-    svg_times, pdf_times = [], []
+    print(f"{'what':<44}{'seconds':>10}")
+    best = {}
+    for processes in sorted({1, args.processes}):
+        renderer.start(processes)
+        best[processes] = min(_cold_report(subject) for _ in range(args.repeat))
+        print(f"{f'report: tables + 4 SVG figures, {processes} process(es)':<44}{best[processes]:>10.3f}")
+    pdf = []
     for _ in range(args.repeat):
         service.cache.clear()
         start = time.perf_counter()
-        service.report(subject)
-        sizes = [len(asyncio.run(service.plot_svg(subject, name))) for name in plots.PLOTS]
-        svg_times.append(time.perf_counter() - start)
+        asyncio.run(service.report_pdf(subject))
+        pdf.append(time.perf_counter() - start)
+    print(f"{'report as one PDF':<44}{min(pdf):>10.3f}")
+    renderer.stop()
+    trend_seconds = _trend(args.repeat)
+    print(f"{'trend: 50 cooldowns x 306 sensors, SVG':<44}{trend_seconds:>10.3f}")
+    ok = best[args.processes] < TARGET_SECONDS and trend_seconds < TARGET_SECONDS
+    print(f"target {TARGET_SECONDS:.1f} s for the report and for the trend: {'within' if ok else 'OVER'}")
+    return 0 if ok else 1
+
+
+def _cold_report(subject) -> float:
+    """Seconds for the tables and the four figures, requested at once, from an empty cache."""
+    service.cache.clear()
+    start = time.perf_counter()
+    service.report(subject)
+
+    async def figures():
+        return await asyncio.gather(*(service.plot_svg(subject, name) for name in plots.PLOTS))
+
+    asyncio.run(figures())
+    return time.perf_counter() - start
+
+
+def _trend(repeat: int) -> float:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "service"))
+    from history_docs import cooldown, helmet
+
+    device = helmet("bench-trend")
+    versions = [(k + 1, cooldown(device, k, seed=k)) for k in range(50)]
+    times = []
+    for _ in range(repeat):
         start = time.perf_counter()
-        pdf_size = len(asyncio.run(service.report_pdf(subject)))
-        pdf_times.append(time.perf_counter() - start)
-    svg_best, pdf_best = min(svg_times), min(pdf_times)
-    print(f"{'report: tables + ' + str(len(sizes)) + ' SVG figures':<36}{svg_best:>10.3f}   ({sum(sizes) / 1e3:.0f} kB)")
-    print(f"{'report as one PDF':<36}{pdf_best:>10.3f}   ({pdf_size / 1e3:.0f} kB)")
-    verdict = "within" if svg_best < TARGET_SECONDS else "OVER"
-    print(f"target {TARGET_SECONDS:.1f} s for the report: {verdict}")
-    return 0 if svg_best < TARGET_SECONDS else 1
+        trend.svg(trend.trend(versions, z_threshold=5.0, floors=service.Floors()), device.id)
+        times.append(time.perf_counter() - start)
+    return min(times)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,18 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         default=16 * 2**20, gt=0, description="The largest body of any route that is not an upload, whatever its Content-Type."
     )
+    diff_z_threshold: float = Field(
+        default=5.0, gt=0, allow_inf_nan=False, description="A change between two versions counts as a move above this many sd."
+    )
+    diff_position_floor: float = Field(
+        default=1e-4, ge=0, allow_inf_nan=False, description="The smallest displacement (m) that counts as a move, however significant."
+    )
+    diff_normal_floor: float = Field(
+        default=3e-3, ge=0, allow_inf_nan=False, description="The smallest rotation of a normal (rad) that counts as a move."
+    )
+    diff_gain_floor: float = Field(
+        default=1e-3, ge=0, allow_inf_nan=False, description="The smallest relative gain change that counts as a move."
+    )
     forwarded_allow_ips: str = Field(
         default="", description="Proxies (comma-separated addresses) whose X-Forwarded-* headers are trusted; none when empty."
     )

@@ -64,6 +64,7 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ("GET", "/v1/devices/{device_id}/calibrations/active"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}/fine-calibration.dat"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/diff"): READ,
     ("POST", "/v1/devices/{device_id}/calibrations/{version}/activate"): Permission(
         Role.admin, refusal_action="calibration.activation_refused"
     ),
@@ -76,11 +77,15 @@ ROUTE_ROLES: dict[tuple[str, str], Permission] = {
     ("GET", "/v1/devices/{device_id}/calibrations/{version}/report"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}/report.pdf"): READ,
     ("GET", "/v1/devices/{device_id}/calibrations/{version}/plots/{name}.svg"): READ,
+    ("GET", "/v1/devices/{device_id}/calibrations/{version}/diff/plots/{name}.svg"): READ,
+    ("GET", "/v1/devices/{device_id}/trend"): READ,
+    ("GET", "/v1/devices/{device_id}/trend.svg"): READ,
     # the web pages: shells whose script calls the API with the user's token
     ("GET", "/"): PUBLIC,
     ("GET", "/devices"): PUBLIC,
     ("GET", "/devices/{device_id}"): PUBLIC,
     ("GET", "/devices/{device_id}/calibrations/{version}"): PUBLIC,
+    ("GET", "/devices/{device_id}/compare"): PUBLIC,
     ("GET", "/upload"): PUBLIC,
     ("GET", "/static/megcal.css"): PUBLIC,
     ("GET", "/static/megcal.js"): PUBLIC,

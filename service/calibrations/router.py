@@ -12,7 +12,8 @@ from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
 from . import finecal, service
-from .schemas import Activation, ActivateBody, CalibrationPage, VersionNumber
+from .diff import Diff
+from .schemas import Activation, ActivateBody, CalibrationPage, DiffOut, VersionNumber
 
 router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
 
@@ -68,6 +69,37 @@ async def get_calibration(device_id: str, version: VersionNumber, request: Reque
     with db.engine.connect() as connection:
         representation = service.one_version(connection, device_id, version)
     return _conditional(request, representation)
+
+
+Floor = Annotated[float | None, Query(ge=0, allow_inf_nan=False)]
+
+
+@router.get("/{version}/diff")
+def diff_calibrations(
+    device_id: str,
+    version: VersionNumber,
+    db: ReadDB,
+    settings: AppSettings,
+    against: Annotated[int, Query(ge=1, le=2**31 - 1, description="The version to compare with.")],
+    z_threshold: Annotated[float | None, Query(gt=0, allow_inf_nan=False, description="Default MEGCAL_DIFF_Z_THRESHOLD.")] = None,
+    position_floor: Annotated[Floor, Query(description="m; default MEGCAL_DIFF_POSITION_FLOOR.")] = None,
+    normal_floor: Annotated[Floor, Query(description="rad; default MEGCAL_DIFF_NORMAL_FLOOR.")] = None,
+    gain_floor: Annotated[Floor, Query(description="relative; default MEGCAL_DIFF_GAIN_FLOOR.")] = None,
+) -> DiffOut:
+    """Per channel, what changed from version ``against`` to this one, the sd of each change and whether it moved."""
+    threshold, floors = service.diff_criteria(
+        settings, z_threshold=z_threshold, position=position_floor, normal=normal_floor, gain=gain_floor
+    )
+    return diff_out(device_id, version, against, service.diff(db, device_id, version, against, z_threshold=threshold, floors=floors))
+
+
+def diff_out(device_id: str, version: int, against: int, d: Diff) -> DiffOut:
+    """The API's body of a diff (the domain object's fields, as they are)."""
+    return DiffOut.model_validate(
+        {"device": device_id, "version": version, "against": against, "z_threshold": d.z_threshold, "floors": d.floors,
+         "summary": d.summary, "channels": list(d.channels), "excluded": list(d.excluded)},
+        from_attributes=True,
+    )
 
 
 @router.post("/{version}/activate", **JSON_BODY)

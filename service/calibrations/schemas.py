@@ -42,3 +42,51 @@ class Activation(BaseModel):
     version: int
     previous: int | None = Field(description="The version that was active before, if any.")
     status: Status
+
+
+class Floors(BaseModel):
+    position: float = Field(description="The smallest displacement that counts as a move (m).")
+    normal: float = Field(description="The smallest rotation of the normal that counts as a move (rad).")
+    gain: float = Field(description="The smallest relative gain change that counts as a move.")
+
+
+class ChannelChange(BaseModel):
+    name: str
+    shift: tuple[float, float, float] = Field(description="Position change as a vector, helmet frame (m).")
+    displacement: float = Field(description="Length of the shift (m).")
+    displacement_sd: float | None = Field(description="sd of the displacement, from both versions' position sds (m).")
+    displacement_z: float | None = Field(description="displacement / displacement_sd.")
+    rotation: float = Field(description="Angle between the two normals (rad).")
+    rotation_sd: float | None = Field(description="sd of the rotation, from both versions' normal sds (rad).")
+    rotation_z: float | None
+    gain_change: float = Field(description="This version's gain over the other's, minus 1.")
+    gain_sd: float | None = Field(description="sd of the gain change (relative).")
+    gain_z: float | None
+    moved: bool = Field(description="Some change exceeds z_threshold sd and its floor.")
+
+
+class ExcludedChannel(BaseModel):
+    name: str
+    reasons: list[str] = Field(description="Flagged in a version (which, and why), or absent from one.")
+
+
+class DiffSummary(BaseModel):
+    n_compared: int
+    n_moved: int
+    n_excluded: int
+    moved: list[str] = Field(description="The moved channels, largest z first.")
+    displacement_median: float | None = Field(description="Over the compared channels (m).")
+    displacement_max: float | None = Field(description="Over the compared channels (m).")
+    rotation_max: float | None = Field(description="Over the compared channels (rad).")
+    z_max: float | None = Field(description="The largest z of any change of any compared channel.")
+
+
+class DiffOut(BaseModel):
+    device: str
+    version: int
+    against: int = Field(description="The version compared with; every change is this version minus that one.")
+    z_threshold: float
+    floors: Floors
+    summary: DiffSummary
+    channels: list[ChannelChange] = Field(description="Every channel both versions calibrated, in this version's order.")
+    excluded: list[ExcludedChannel] = Field(description="Channels flagged in either version or missing from one: never counted as moved.")

@@ -27,9 +27,11 @@ from ..audit import service as audit
 from ..db import utcnow
 from ..devices.service import get_row as get_device_row
 from ..devices.service import require as require_device
-from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem
+from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem, Unprocessable
 from ..pagination import decode_cursor, encode_cursor
+from ..settings import Settings
 from . import repository
+from .diff import Diff, Floors, diff_documents
 from .models import CalibrationVersion
 from .schemas import Activation, CalibrationItem, CalibrationPage, Status
 
@@ -174,6 +176,35 @@ def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFo
     newest = repository.newest_version(db, device_id)
     have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
+
+
+def document(db: Session, device_id: str, version: int) -> GeometryDocument:
+    """A version's geometry document; raises NotFound naming the versions the device has."""
+    row = repository.version_row(db, device_id, version)
+    if row is None:
+        raise _no_version(db, device_id, version)
+    return GeometryDocument.model_validate_json(row.document)
+
+
+def diff_criteria(
+    settings: Settings, *, z_threshold: float | None = None, position: float | None = None,
+    normal: float | None = None, gain: float | None = None,
+) -> tuple[float, Floors]:
+    """What counts as a move: the values given, else the settings' (MEGCAL_DIFF_*)."""
+    floors = Floors(
+        position=settings.diff_position_floor if position is None else position,
+        normal=settings.diff_normal_floor if normal is None else normal,
+        gain=settings.diff_gain_floor if gain is None else gain,
+    )
+    return (settings.diff_z_threshold if z_threshold is None else z_threshold), floors
+
+
+def diff(db: Session, device_id: str, version: int, against: int, *, z_threshold: float, floors: Floors) -> Diff:
+    """What changed from version ``against`` to version ``version`` of one device (``version`` minus ``against``)."""
+    if version == against:
+        raise Unprocessable(f"a version compared with itself changes nothing; give another version as against= (not {version})")
+    newer, older = document(db, device_id, version), document(db, device_id, against)
+    return diff_documents(newer, older, z_threshold=z_threshold, floors=floors, labels=(f"v{version}", f"v{against}"))
 
 
 def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int) -> CalibrationPage:

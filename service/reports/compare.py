@@ -1,5 +1,9 @@
 """How far a calibration version moved: from the nominal device and from the previous active version.
 
+Room of the house: the reports room's numbers. The change from the previous
+active version is the calibrations room's diff (``diff_documents``): a
+channel flagged in either version is excluded (nan here), never counted.
+
 Pure functions of the contract models, so that the plots, the PDF, the
 report's tables and the device's timeline all read the same numbers. Lengths
 are kept in metres and angles in radians here; the presentation converts.
@@ -14,6 +18,8 @@ import numpy as np
 from megcal_core.contract import Device, GeometryDocument
 from megcal_core import angle_between, fit_sphere
 
+from ..calibrations.diff import Z_THRESHOLD, Diff, Floors, diff_documents
+
 
 @dataclass(frozen=True)
 class Comparison:
@@ -27,9 +33,11 @@ class Comparison:
     positions: np.ndarray  # (N, 3) m, calibrated
     nominal_positions: np.ndarray  # (N, 3) m
     displacement: np.ndarray  # (N,) m, from nominal
-    displacement_previous: np.ndarray | None  # (N,) m, from the previous active version
+    displacement_previous: np.ndarray | None  # (N,) m, from the previous active version; nan where excluded
     rotation: np.ndarray  # (N,) rad, angle between the calibrated and the nominal normal
-    rotation_previous: np.ndarray | None  # (N,) rad
+    rotation_previous: np.ndarray | None  # (N,) rad; nan where excluded
+    z_previous: np.ndarray | None  # (N,) the larger of the displacement's and the rotation's z; nan where excluded
+    diff: Diff | None  # against the previous active version
     gain_change: np.ndarray  # (N,) relative: gain / nominal gain - 1
     position_sd: np.ndarray  # (N,) m
     normal_sd: np.ndarray  # (N,) rad
@@ -56,7 +64,10 @@ def _aligned(document: GeometryDocument, other_names: list[str], other: np.ndarr
     return out
 
 
-def compare(document: GeometryDocument, device: Device, previous: GeometryDocument | None = None) -> Comparison:
+def compare(
+    document: GeometryDocument, device: Device, previous: GeometryDocument | None = None, *,
+    z_threshold: float = Z_THRESHOLD, floors: Floors | None = None,
+) -> Comparison:
     """Compare a geometry document with its nominal device and, optionally, the previous active version.
 
     Parameters
@@ -67,6 +78,8 @@ def compare(document: GeometryDocument, device: Device, previous: GeometryDocume
         The nominal geometry it was calibrated from.
     previous : GeometryDocument | None
         The version that was active before this one, if any.
+    z_threshold, floors
+        What counts as a move against ``previous`` (see ``diff_documents``).
 
     Returns
     -------
@@ -80,12 +93,12 @@ def compare(document: GeometryDocument, device: Device, previous: GeometryDocume
     nominal = np.array([[*c.position, *c.resolved_normal, c.gain] for c in device.channels], float)
     nominal = _aligned(document, nominal_names, nominal)
     nominal_positions, nominal_normals, nominal_gains = nominal[:, :3], nominal[:, 3:6], nominal[:, 6]
-    displacement_previous = rotation_previous = None
+    d = displacement_previous = rotation_previous = z_previous = None
     if previous is not None:
-        before = np.array([[*c.position, *c.normal] for c in previous.channels], float)
-        before = _aligned(document, [c.name for c in previous.channels], before)
-        displacement_previous = np.linalg.norm(positions - before[:, :3], axis=1)
-        rotation_previous = angle_between(normals, before[:, 3:])
+        d = diff_documents(document, previous, z_threshold=z_threshold, floors=floors)
+        rows = [[c.displacement, c.rotation, max(c.displacement_z or 0.0, c.rotation_z or 0.0)] for c in d.channels]
+        per_channel = _aligned(document, [c.name for c in d.channels], np.array(rows, float).reshape(-1, 3))
+        displacement_previous, rotation_previous, z_previous = per_channel.T
     center, radius = fit_sphere(np.array([c.position for c in device.channels], float))
     return Comparison(
         names=names,
@@ -95,6 +108,8 @@ def compare(document: GeometryDocument, device: Device, previous: GeometryDocume
         displacement_previous=displacement_previous,
         rotation=angle_between(normals, nominal_normals),
         rotation_previous=rotation_previous,
+        z_previous=z_previous,
+        diff=d,
         gain_change=gains / nominal_gains - 1,
         position_sd=_optional([c.position_sd for c in document.channels]),
         normal_sd=_optional([c.normal_sd for c in document.channels]),

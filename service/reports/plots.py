@@ -87,6 +87,23 @@ def _uncertainty(c: Comparison) -> list[Quantity]:
     ]
 
 
+def _change(c: Comparison) -> list[Quantity]:
+    missing = "no version to compare with"
+    return [
+        Quantity("Displacement from the compared version", "mm", None if c.displacement_previous is None else 1e3 * c.displacement_previous, missing),
+        Quantity("Change of the normal from the compared version", "deg", None if c.rotation_previous is None else np.rad2deg(c.rotation_previous), missing),
+    ]
+
+
+def _z(c: Comparison) -> list[Quantity]:
+    return [Quantity("Change over its sd (z, the larger of displacement and normal)", "sd", c.z_previous, "no version to compare with")]
+
+
+# The compare page's figures: one version against any other (grey: excluded, flagged in either).
+DIFF_PLOTS: dict[str, PlotSpec] = {
+    spec.name: spec for spec in (PlotSpec("z", "Change over its sd", _z), PlotSpec("change", "Change between versions", _change))
+}
+
 PLOTS: dict[str, PlotSpec] = {
     spec.name: spec
     for spec in (
@@ -205,8 +222,8 @@ def _coils(ax: Axes, c: Comparison, *, flat_view: bool, gid: str) -> None:
 
 
 def figure(name: str, comparison: Comparison, heading: str) -> Figure:
-    """Build one of :data:`PLOTS` as a matplotlib figure (not attached to pyplot)."""
-    spec = PLOTS[name]
+    """Build one of :data:`PLOTS` or :data:`DIFF_PLOTS` as a matplotlib figure (not attached to pyplot)."""
+    spec = PLOTS.get(name) or DIFF_PLOTS[name]
     everything = spec.quantities(comparison)
     # A row with nothing to show (no previous version) collapses to one line under the title.
     quantities = [q for q in everything if q.values is not None] or everything[:1]

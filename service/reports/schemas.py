@@ -64,7 +64,9 @@ class Report(BaseModel):
     )
     gates: list[GateOut]
     from_nominal: Movement
-    from_previous: Movement | None
+    from_previous: Movement | None = Field(description="Over the channels the diff compared: flagged ones in either version are excluded.")
+    moved_from_previous: list[str] = Field(description="Channels that moved since the previous active version (the diff's verdict), largest z first.")
+    excluded_from_previous: list[str] = Field(description="Channels flagged in either version: not compared, never counted as moved.")
     rotation: Movement
     rotation_previous: Movement | None
     worst: list[SensorRow] = Field(description="Flagged sensors first, then by position uncertainty, largest first.")
@@ -92,7 +94,8 @@ class HistoryItem(BaseModel):
     n_flagged_coils: int
     from_nominal: Movement
     before: int | None = Field(description="The version before this one, which from_before compares against.")
-    from_before: Movement | None
+    from_before: Movement | None = Field(description="Over the channels the diff compared (flagged ones in either version excluded).")
+    moved: list[str] = Field(description="Channels that moved since the version before, by the diff's verdict.")
     activations: list[Activation] = Field(description="Every time this version was made active, oldest first.")
 
 
@@ -117,3 +120,28 @@ class DeviceOverview(BaseModel):
 
 class Overview(BaseModel):
     items: list[DeviceOverview]
+
+
+class DriftOut(BaseModel):
+    name: str
+    start: int = Field(description="The version the drift starts from.")
+    end: int = Field(description="The version it reaches.")
+    steps: int
+    displacement: float = Field(description="From start to end (m).")
+    z: float = Field(description="displacement over its sd, from both end versions' position sds.")
+
+
+class SensorTrend(BaseModel):
+    name: str
+    z_max: float = Field(description="The largest z of any step's displacement.")
+    n_moved: int = Field(description="Steps in which the diff found it moved.")
+
+
+class TrendOut(BaseModel):
+    device: str
+    versions: list[int] = Field(description="Oldest first; step k is versions[k + 1] against versions[k].")
+    n_sensors: int
+    z_threshold: float
+    drifts: list[DriftOut] = Field(description="Sensors whose steps are significant and go the same way: a drift, not a jump.")
+    most_changed: list[SensorTrend] = Field(description="The sensors with the largest step z, largest first.")
+    svg: str = Field(description="The heatmap of every sensor's step z.")

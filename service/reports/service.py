@@ -1,12 +1,10 @@
 """Reports on calibration versions: the figures, the PDF, the tables and a device's history.
 
-A version is immutable, and so is the version it is compared against once
-chosen, so a rendered figure is cached under (device, version, previous,
-name) and rendered once per process; so is a render that failed, which is
-logged once and answered as a cached 500 after. matplotlib is not
-thread-safe: renders run one at a time on a thread of their own, awaited
-by the request, so that requests waiting for a figure hold no thread of the
-request pool and no database connection that health and API reads need.
+Room of the house: the reports room's service. A figure is keyed by
+(device, version, compared version, what counts as a move, name) and drawn
+once, in a render process (render.py), so that a report's four figures are
+drawn at once; requests waiting for one hold no thread of the request pool
+and no database connection that health and API reads need.
 
 "The previous active version" of version v is the newest version older than
 v that was ever activated (the calibrations room's activation history): what
@@ -15,12 +13,6 @@ the helmet was calibrated as before this cooldown.
 
 from __future__ import annotations
 
-import asyncio
-import logging
-import threading
-import uuid
-from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -30,10 +22,12 @@ from sqlalchemy.orm import Session
 from megcal_core.contract import Device, GeometryDocument
 
 from ..calibrations import repository as versions
+from ..calibrations.diff import Z_THRESHOLD, Floors
 from ..calibrations.service import activation_history, status_of
 from ..devices.service import get_row as get_device_row
-from ..exceptions import NotFound, RenderFailed
-from . import plots, repository
+from ..exceptions import NotFound
+from . import plots, repository, trend
+from .render import renderer
 from .compare import Comparison, compare, movement_summary, worst_first
 from .schemas import (
     Activation,
@@ -65,16 +59,7 @@ GATE_LABELS = {
     "calibrator_offset": ("Calibrator offset from the helmet centre", "m"),  # versions made before 0.2
 }
 WORST_ROWS = 10
-CACHE_ENTRIES = 256
 
-log = logging.getLogger("megcal.reports")
-# One render at a time (matplotlib is not thread-safe), off the request thread pool.
-_renderer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="megcal-render")
-
-
-@dataclass(frozen=True)
-class _Failure:
-    reference: str
 
 
 @dataclass(frozen=True)
@@ -87,10 +72,11 @@ class Subject:
     status: str
     previous: int | None
     previous_document: GeometryDocument | None
+    criteria: tuple[float, Floors] = (Z_THRESHOLD, Floors())  # what counts as a move against ``previous``
 
     @property
-    def key(self) -> tuple[str, int, int | None]:
-        return (self.device.id, self.row.version, self.previous)
+    def key(self) -> tuple:
+        return (self.device.id, self.row.version, self.previous, self.criteria)
 
     @property
     def heading(self) -> str:
@@ -98,34 +84,7 @@ class Subject:
         return f"{self.device.id} v{self.row.version}{against}"
 
 
-class _Cache:
-    """A small LRU of rendered bytes; versions are immutable, so entries never go stale."""
-
-    def __init__(self, size: int) -> None:
-        self._size = size
-        self._items: OrderedDict[tuple, bytes | _Failure] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: tuple) -> bytes | _Failure | None:
-        with self._lock:
-            if key in self._items:
-                self._items.move_to_end(key)
-                return self._items[key]
-            return None
-
-    def put(self, key: tuple, value: bytes | _Failure) -> None:
-        with self._lock:
-            self._items[key] = value
-            self._items.move_to_end(key)
-            while len(self._items) > self._size:
-                self._items.popitem(last=False)
-
-    def clear(self) -> None:
-        with self._lock:
-            self._items.clear()
-
-
-cache = _Cache(CACHE_ENTRIES)
+cache = renderer.cache
 
 
 def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersion:
@@ -145,12 +104,17 @@ def _activations(db: Session, device_id: str) -> dict[int, list[Activation]]:
     return out
 
 
-def load(db: Session, device_id: str, version: int) -> Subject:
-    """Read a version, its device and the previous active version; raises NotFound for either missing."""
+def load(db: Session, device_id: str, version: int, *, against: int | None = None,
+         criteria: tuple[float, Floors] = (Z_THRESHOLD, Floors())) -> Subject:
+    """Read a version, its device and the version it is compared with; raises NotFound for either missing.
+
+    That is ``against`` when given, else the previous active version (if any).
+    """
     device_row = get_device_row(db, device_id)
     row = _version_row(db, device_id, version)
-    ever_active = [v for v in _activations(db, device_id) if v < version]
-    previous = max(ever_active, default=None)
+    previous = against
+    if against is None:
+        previous = max((v for v in _activations(db, device_id) if v < version), default=None)
     previous_document = None
     if previous is not None:
         previous_document = GeometryDocument.model_validate_json(_version_row(db, device_id, previous).document)
@@ -161,43 +125,35 @@ def load(db: Session, device_id: str, version: int) -> Subject:
         status=status_of(active=device_row.active_version == version, passed=row.passed),
         previous=previous,
         previous_document=previous_document,
+        criteria=criteria,
     )
 
 
 def comparison(subject: Subject) -> Comparison:
-    return compare(subject.document, subject.device, subject.previous_document)
-
-
-async def rendered(key: tuple, make) -> bytes:
-    """``make()``'s bytes, cached under ``key``; rendered (or failed) once, on the render thread."""
-    hit = cache.get(key)
-    if hit is None:
-        hit = await asyncio.get_running_loop().run_in_executor(_renderer, _render_once, key, make)
-    if isinstance(hit, _Failure):
-        raise RenderFailed(f"this report could not be drawn; quote reference {hit.reference} to the operator")
-    return hit
-
-
-def _render_once(key: tuple, make) -> bytes | _Failure:
-    hit = cache.get(key)  # rendered while this request waited its turn
-    if hit is None:
-        try:
-            hit = make()
-        except Exception:
-            hit = _Failure(uuid.uuid4().hex[:12])
-            log.exception("render of %s failed (reference %s); the failure is cached", key, hit.reference)
-        cache.put(key, hit)
-    return hit
+    z_threshold, floors = subject.criteria
+    return compare(subject.document, subject.device, subject.previous_document, z_threshold=z_threshold, floors=floors)
 
 
 async def plot_svg(subject: Subject, name: str) -> bytes:
-    """One figure of the report as SVG."""
-    return await rendered((*subject.key, name), lambda: plots.svg(name, comparison(subject), subject.heading))
+    """One figure of the report as SVG, drawn in a render process."""
+    return await renderer.rendered((*subject.key, name), plots.svg, name, comparison(subject), subject.heading)
 
 
 async def report_pdf(subject: Subject) -> bytes:
-    """The whole report, tables and figures, as one PDF."""
-    return await rendered((*subject.key, "pdf"), lambda: _render_pdf(subject))
+    """The whole report, tables and figures, as one PDF, drawn in a render process."""
+    return await renderer.rendered((*subject.key, "pdf"), _render_pdf, subject)
+
+
+async def diff_plot_svg(subject: Subject, name: str) -> bytes:
+    """A figure of the compare page (``z`` or ``change``) of ``subject`` against ``subject.previous``."""
+    return await renderer.rendered((*subject.key, "diff", name), plots.svg, name, comparison(subject), subject.heading)
+
+
+def device_trend(db: Session, device_id: str, criteria: tuple[float, Floors]) -> trend.Trend:
+    """Every version of the device, oldest first, as a trend of each step's changes; NotFound for an unknown device."""
+    get_device_row(db, device_id)
+    documents = [(r.version, GeometryDocument.model_validate_json(r.document)) for r in versions.all_oldest_first(db, device_id)]
+    return trend.trend(documents, z_threshold=criteria[0], floors=criteria[1])
 
 
 def _render_pdf(subject: Subject) -> bytes:
@@ -316,6 +272,8 @@ def report(subject: Subject, c: Comparison | None = None) -> Report:
         gates=[_gate_out(g) for g in doc.gates],
         from_nominal=_movement(c.displacement),
         from_previous=_movement(c.displacement_previous),
+        moved_from_previous=[] if c.diff is None else list(c.diff.summary.moved),
+        excluded_from_previous=[] if c.diff is None else [e.name for e in c.diff.excluded],
         rotation=_movement(c.rotation),
         rotation_previous=_movement(c.rotation_previous),
         worst=[_sensor(c, int(i)) for i in worst_first(c)[:WORST_ROWS]],
@@ -331,7 +289,7 @@ def _gate_out(gate) -> GateOut:
     return GateOut(**gate.model_dump(), label=label, unit=unit)
 
 
-def history(db: Session, device_id: str) -> History:
+def history(db: Session, device_id: str, criteria: tuple[float, Floors] = (Z_THRESHOLD, Floors())) -> History:
     """Every version of a device, newest first, with how far it moved and who activated it."""
     device_row = get_device_row(db, device_id)
     device = Device.model_validate_json(device_row.document)
@@ -342,7 +300,7 @@ def history(db: Session, device_id: str) -> History:
     before_version: int | None = None
     for row in rows:
         document = GeometryDocument.model_validate_json(row.document)
-        c = compare(document, device, before)
+        c = compare(document, device, before, z_threshold=criteria[0], floors=criteria[1])
         items.append(HistoryItem(
             version=row.version,
             session=row.session_id,
@@ -356,6 +314,7 @@ def history(db: Session, device_id: str) -> History:
             from_nominal=_movement(c.displacement),
             before=before_version,
             from_before=_movement(c.displacement_previous),
+            moved=[] if c.diff is None else list(c.diff.summary.moved),
             activations=activations.get(row.version, []),
         ))
         before, before_version = document, row.version

@@ -54,6 +54,12 @@ def device_page(request: Request, device_id: str) -> HTMLResponse:
     return _page(request, "device.html", device_id=device_id)
 
 
+@router.get("/devices/{device_id}/compare")
+def compare_page(request: Request, device_id: str) -> HTMLResponse:
+    """Two versions side by side: ``?a=3&b=7`` (the script reads them; changes are b minus a)."""
+    return _page(request, "compare.html", device_id=device_id)
+
+
 @router.get("/devices/{device_id}/calibrations/{version}")
 def report_page(request: Request, device_id: str, version: int) -> HTMLResponse:
     return _page(request, "report.html", device_id=device_id, version=version)

@@ -4,6 +4,11 @@ No solver runs: each cooldown is the nominal geometry plus the changes a test
 asks for, plus Gaussian noise of exactly the sds the document states (so
 that ``z`` behaves as it would for an honest fit). Lengths in metres,
 angles in radians.
+
+:func:`store` keeps them through the real service: the device, calibrator
+and sessions are registered over its HTTP API, and each document is stored
+by the jobs room's own ``succeed`` transition, as a worker would, on a job
+held as running under a claim (so that no worker of the server can take it).
 """
 
 from __future__ import annotations
@@ -13,7 +18,10 @@ from datetime import UTC, datetime, timedelta
 import numpy as np
 
 from megcal_core.contract import Channel, Device, GeometryDocument
-from megcal_core.simulate import helmet_positions
+from megcal_core.simulate import calibrator_positions, helmet_positions
+from service.ids import new_id
+from service.jobs import queue
+from service.jobs.models import JobRow, JobStatus
 
 # The sd of one version's position (RMS length, m): a difference of two versions
 # then has sd 30 um, so that 0.3 mm is 10 sd, as the issue's acceptance puts it.
@@ -73,3 +81,37 @@ def cooldown(device: Device, index: int, seed: int, *, offsets: dict[int, np.nda
         calibrator_pose=dict(rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)), translation=(0, 0, 0)),
         fit=dict(residual_rms=5e-15, chi2_per_dof=1.0, seconds=1.0, iterations=10),
     ))
+
+
+CALIBRATOR = {
+    "id": "history-calibrator",
+    "coils": [{"position": tuple(p), "normal": (0.0, 0.0, 1.0), "moment": 1e-7} for p in calibrator_positions(n_coils=8)],
+}
+
+
+def store(client, database, device: Device, documents: list[GeometryDocument]) -> list[int]:
+    """Register ``device`` and store ``documents`` as its versions, in order; returns their version numbers.
+
+    ``client`` is an httpx-like client with a technician's key; ``database`` a
+    :class:`service.db.Database` on the server's database. Every document
+    passes its (absent) gates and its session asks for activation, so each
+    version becomes the active one in turn.
+    """
+    for path, body in (("/v1/calibrators", CALIBRATOR), ("/v1/devices", device.model_dump(mode="json"))):
+        r = client.post(path, json=body)
+        assert r.status_code in (200, 201), r.text
+    out = []
+    for document in documents:
+        r = client.post(f"/v1/devices/{device.id}/sessions",
+                        json={"calibrator": CALIBRATOR["id"], "sfreq": 1000.0, "drive_frequency": 12.5, "label": document.session})
+        assert r.status_code == 201, r.text
+        session_id = r.json()["id"]
+        job = JobRow(id=new_id("job"), session_id=session_id, created_by="history-tests", status=JobStatus.running.value,
+                     attempts=1, worker="history-tests", lease_expires_at=datetime.now(UTC) + timedelta(hours=1))
+        with database.write() as db:
+            db.add(job)
+            db.commit()
+            claim = queue.Claim(job.id, session_id, device.id, 1, "history-tests")
+            assert queue.succeed(db, claim, document.model_copy(update={"session": session_id}))
+        out.append(client.get(f"/v1/devices/{device.id}/calibrations", params={"limit": 1}).json()["items"][0]["version"])
+    return out
