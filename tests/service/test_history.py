@@ -13,45 +13,14 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 from databases import fresh_database
-from history_docs import cooldown, helmet, store
+from history_docs import DRIFT, DRIFTING, FLAGGED, JUMP, JUMPED, cooldown, five_cooldowns, helmet, store
 from inprocess import start_api, stop_api
 
 from service.calibrations.diff import Floors, diff_documents
 from service.reports import trend
 from service.settings import Settings
-
-JUMPED = (10, 150, 290)
-DRIFTING = 77
-FLAGGED = 200
-JUMP = 3e-4  # m
-DRIFT = 1e-4  # m per cooldown
-COLD = 3e-3  # m: the scale of every sensor's cold offset from nominal
-
-
-def _directions(n: int, seed: int) -> np.ndarray:
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-
-def five_cooldowns(device):
-    """The five documents of the acceptance scenario (cooldowns 1..5, fixed seeds 101..105)."""
-    cold = {i: COLD * v for i, v in enumerate(_directions(len(device.channels), 7))}
-    jump_dirs, drift_dir = _directions(3, 8), _directions(1, 9)[0]
-    documents = []
-    for k in range(1, 6):
-        offsets = dict(cold)
-        if k >= 3:
-            for i, d in zip(JUMPED, jump_dirs):
-                offsets[i] = offsets[i] + JUMP * d
-        if k >= 4:
-            offsets[DRIFTING] = offsets[DRIFTING] + DRIFT * (k - 3) * drift_dir
-        documents.append(cooldown(device, k, seed=100 + k, offsets=offsets,
-                                  flagged={FLAGGED: "flat: no signal above the noise"} if k == 3 else None))
-    return documents
-
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):

@@ -200,7 +200,7 @@
     const timeline = $("#timeline");
     for (const item of history.items) timeline.append(timelineItem(device, history, item));
     if (!history.items.length) timeline.append(el("li", { text: "No calibration version yet." }));
-    await auditTable(base);
+    await Promise.all([auditTable(base), trendView(device, base, history)]);
     say(`${history.items.length} version(s).`);
 
     const dialog = $("#activate-dialog");
@@ -262,6 +262,10 @@
       el("dt", { text: "Moved from nominal (mm)" }), el("dd", { text: movement(item.from_nominal) }),
       el("dt", {}, ...(item.before ? ["Moved from ", versionLink(device, item.before), " (mm)"] : ["Moved from the one before"])),
       el("dd", { text: item.before ? movement(item.from_before) : "first version" }),
+      el("dt", { text: "Moved sensors" }),
+      el("dd", {}, ...(item.before ? [item.moved.length ? `${item.moved.length}: ${item.moved.join(", ")} ` : "none ",
+        el("a", { href: `/devices/${encodeURIComponent(device)}/compare?a=${item.before}&b=${item.version}`, text: `compare with v${item.before}` })]
+        : [dash])),
       el("dt", { text: "Flagged" }), el("dd", { text: flags }),
       el("dt", { text: "Activated" }), el("dd", {}, activations));
     if (item.reasons.length) {
@@ -281,14 +285,117 @@
       el("h3", {}, el("a", { href: report, text: `Version ${item.version}` }), " ", badge(item.status)), details, actions);
   }
 
+  const AUDIT_PAGE = 30;
+
+  /** The audit trail, a page at a time; a session's uploads by one person fold into one row ("31 recordings by tech-anna"). */
   async function auditTable(base) {
-    const page = await api(`${base}/audit?limit=200`);
     const tbody = $("#audit tbody");
-    for (const r of page.items) {
-      tbody.append(el("tr", {},
-        el("td", { text: when(r.at) }), el("td", { text: r.actor }), el("td", { text: r.action }),
-        el("td", { class: "mono", text: r.subject || dash }), el("td", { text: r.reason || dash })));
+    const older = $("#audit-older");
+    let cursor = null;
+    let fold = null; // the last row, while it is a run of uploads that the next record may extend
+    const more = async () => {
+      const query = new URLSearchParams({ limit: AUDIT_PAGE, ...(cursor ? { cursor } : {}) });
+      const page = await api(`${base}/audit?${query}`);
+      for (const r of page.items) {
+        if (r.action === "recording.uploaded" && fold && fold.subject === r.subject && fold.actor === r.actor) {
+          fold.count += 1;
+          fold.when.textContent = `${when(r.at)} – ${fold.newest}`;
+          fold.what.textContent = `${fold.count} recordings by ${r.actor}`;
+          continue;
+        }
+        const whenCell = el("td", { text: when(r.at) });
+        const what = el("td", { text: r.action === "recording.uploaded" ? `1 recording by ${r.actor}` : r.action });
+        tbody.append(el("tr", {}, whenCell, el("td", { text: r.actor }), what,
+          el("td", { class: "mono", text: r.subject || dash }), el("td", { text: r.reason || dash })));
+        fold = r.action === "recording.uploaded"
+          ? { subject: r.subject, actor: r.actor, count: 1, newest: when(r.at), when: whenCell, what } : null;
+      }
+      cursor = page.next;
+      older.hidden = !cursor;
+    };
+    older.addEventListener("click", async () => {
+      older.disabled = true;
+      try { await more(); } catch (error) { fail(error); } finally { older.disabled = false; }
+    });
+    await more();
+  }
+
+  /** The sensors-by-cooldowns view: the drifting sensors named, the most changed listed, the heatmap. */
+  async function trendView(device, base, history) {
+    const t = await api(`${base}/trend`);
+    const drifts = $("#trend-drifts");
+    if (t.versions.length < 3) drifts.textContent = "A trend needs at least three versions.";
+    else if (!t.drifts.length) drifts.textContent = "No sensor drifts: no run of significant steps going the same way.";
+    else {
+      drifts.replaceChildren(`Drifting (${t.drifts.length}): `, ...t.drifts.flatMap((d, i) => [i ? "; " : "",
+        el("strong", { class: "mono", text: d.name }),
+        ` ${mm(d.displacement)} mm from v${d.start} to v${d.end} over ${d.steps} cooldowns (${d.z.toFixed(1)} sd)`]));
     }
+    for (const s of t.most_changed) {
+      $("#trend-top tbody").append(el("tr", {}, el("th", { scope: "row", class: "mono", text: s.name }),
+        el("td", { text: s.z_max.toFixed(1) }), el("td", { text: s.n_moved })));
+    }
+    const img = $("#trend-svg");
+    await new Promise(async (resolve, reject) => {
+      img.addEventListener("load", resolve, { once: true });
+      img.addEventListener("error", () => reject(new Error("the trend view could not be shown")), { once: true });
+      img.src = URL.createObjectURL(await api(t.svg, { as: "blob" }));
+    });
+    img.alt = `${t.n_sensors} sensors by ${Math.max(t.versions.length - 1, 0)} cooldowns, coloured by each step's z`;
+    img.dataset.loaded = "true";
+    const versions = history.items.map((i) => i.version);
+    if (versions.length >= 2) {
+      $("#pick-a").value = versions[1];
+      $("#pick-b").value = versions[0];
+    }
+  }
+
+  // ---------------------------------------------------------------- comparing two versions
+
+  const MOVED_COLUMNS = [
+    (c) => mm(c.displacement), (c) => um(c.displacement_sd), (c) => z(c.displacement_z), (c) => milli(c.rotation),
+    (c) => z(c.rotation_z), (c) => pct(c.gain_change), (c) => z(c.gain_z),
+  ];
+  const z = (x) => (x === null || x === undefined ? dash : x.toFixed(1));
+
+  async function comparePage() {
+    const device = body.dataset.device;
+    const query = new URLSearchParams(location.search);
+    const a = query.get("a");
+    const b = query.get("b");
+    $("#compare-a").value = a || "";
+    $("#compare-b").value = b || "";
+    if (!a || !b) {
+      say("Choose two versions to compare.");
+      return;
+    }
+    say("Comparing…");
+    const base = `/v1/devices/${encodeURIComponent(device)}/calibrations/${encodeURIComponent(b)}`;
+    const d = await api(`${base}/diff?against=${encodeURIComponent(a)}`);
+    const s = d.summary;
+    $("#compare-summary").replaceChildren(versionLink(device, d.version, `Version ${d.version}`), " against ",
+      versionLink(device, d.against, `version ${d.against}`),
+      `: ${s.n_moved} of ${s.n_compared} sensors moved (more than ${d.z_threshold} sd and ${mm(d.floors.position)} mm, `
+      + `${milli(d.floors.normal)} mrad or ${pct(d.floors.gain)} % of gain); median displacement ${mm(s.displacement_median)} mm; `
+      + `${s.n_excluded} left out.`);
+    const moved = d.channels.filter((c) => c.moved).sort((x, y) => Math.max(y.displacement_z || 0, y.rotation_z || 0)
+      - Math.max(x.displacement_z || 0, x.rotation_z || 0));
+    for (const c of moved) {
+      $("#moved tbody").append(el("tr", {}, el("th", { scope: "row", class: "mono", text: c.name }),
+        ...MOVED_COLUMNS.map((cell) => el("td", { text: cell(c) }))));
+    }
+    if (!moved.length) $("#moved tbody").append(el("tr", {}, el("td", { colspan: 8, text: "none" })));
+    for (const e of d.excluded) {
+      $("#excluded tbody").append(el("tr", {}, el("th", { scope: "row", class: "mono", text: e.name }), el("td", { text: e.reasons.join("; ") })));
+    }
+    if (!d.excluded.length) $("#excluded tbody").append(el("tr", {}, el("td", { colspan: 2, text: "none" })));
+    const plots = $("#compare-plots");
+    await Promise.all([["z", "Each sensor's change over its sd (z)"], ["change", "Each sensor's displacement and normal change"]].map(([name, title]) => {
+      const img = el("img", { alt: `${title}: loading`, "data-plot": name });
+      plots.append(el("figure", { class: "plot" }, img, el("figcaption", { text: title })));
+      return loadPlot(img, { name, title, url: `${base}/diff/plots/${name}.svg?against=${encodeURIComponent(a)}` });
+    }));
+    say(`Compared version ${d.version} with version ${d.against}.`);
   }
 
   // ---------------------------------------------------------------- a report
@@ -319,7 +426,9 @@
       ["Iterations", num(report.fit.iterations)], ["Solve time", `${num(report.fit.seconds)} s`],
       ...(report.fit.message ? [["Solver stopped", report.fit.message]] : []),
       ["Moved from nominal (mm)", movement(report.from_nominal)],
-      ...(report.previous ? [["Moved from previous (mm)", movement(report.from_previous)]] : []),
+      ...(report.previous ? [["Moved from previous (mm)", movement(report.from_previous)],
+        ["Sensors moved since the previous", report.moved_from_previous.join(", ") || "none"],
+        ["Left out (flagged in either)", report.excluded_from_previous.join(", ") || "none"]] : []),
       ["Normal change from nominal (deg)", `${deg(report.rotation.median)} (max ${deg(report.rotation.max)})`],
     ];
     for (const [label, value] of rows) fit.append(el("tr", {}, el("th", { scope: "row", text: label }), el("td", { text: value })));
@@ -589,7 +698,7 @@
 
   // ---------------------------------------------------------------- start
 
-  const pages = { devices: devicesPage, device: devicePage, report: reportPage, upload: uploadPage };
+  const pages = { devices: devicesPage, device: devicePage, report: reportPage, upload: uploadPage, compare: comparePage };
   const page = body.dataset.page;
   if (page === "signin") {
     if (me.token) showIdentity();
