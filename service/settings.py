@@ -47,6 +47,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         default=16 * 2**20, gt=0, description="The largest body of any route that is not an upload, whatever its Content-Type."
     )
+    render_processes: int = Field(
+        default=2, ge=1, le=16, description="Processes that draw the reports' figures, so that a report's four are drawn at once."
+    )
     diff_z_threshold: float = Field(
         default=5.0, gt=0, allow_inf_nan=False, description="A change between two versions counts as a move above this many sd."
     )

@@ -93,14 +93,19 @@ class Renderer:
         self._inflight: dict[tuple, Future] = {}
         self._lock = threading.Lock()
 
-    def start(self, processes: int = DEFAULT_PROCESSES) -> None:
-        """Start (or restart with ``processes``) the pool, each process warmed, so the first report is not slower."""
+    def start(self, processes: int = DEFAULT_PROCESSES, *, wait: bool = True) -> None:
+        """Start (or restart with ``processes``) the pool and warm each process, so the first report is not slower.
+
+        With ``wait=False`` the processes warm in the background (a server's start-up does not wait for matplotlib).
+        """
         self.stop()
         with self._lock:
             self._processes = processes
             pool = self._pool_locked()
-        for future in [pool.submit(_warm) for _ in range(processes)]:
-            future.result()
+        warming = [pool.submit(_warm) for _ in range(processes)]
+        if wait:
+            for future in warming:
+                future.result()
 
     def stop(self) -> None:
         with self._lock:

@@ -118,8 +118,8 @@ def _run(name, numbers, k, end, sds, positions) -> Drift | None:
     return Drift(name, numbers[k], numbers[end], end - k, d, d / float(np.hypot(a, b)))
 
 
-# The heatmap: a cell per sensor and step, sensors down, cooldowns across.
-CELL_W, CELL_H, LEFT, TOP, RIGHT = 12, 3, 70, 40, 150
+# The heatmap: a cell per sensor and step, sensors across (channel order), cooldowns down (oldest on top).
+CELL_W, CELL_H, LEFT, TOP, BOTTOM = 3, 12, 46, 34, 40
 _STOPS = ((0.0, (247, 251, 255)), (0.2, (198, 219, 239)), (0.5, (107, 174, 214)), (0.8, (33, 113, 181)), (1.0, (8, 48, 107)))
 
 
@@ -134,27 +134,32 @@ def _colour(z: np.ndarray) -> list[str]:
 def svg(t: Trend, device_id: str) -> bytes:
     """The trend as an SVG heatmap: z of each step's displacement, moves outlined, drifting sensors named."""
     n, m = t.z.shape
-    width, height = LEFT + CELL_W * max(m, 1) + RIGHT, TOP + CELL_H * n + 60
+    drift_rows = 14 * len(t.drifts)
+    width = max(LEFT + CELL_W * n + 10, 520)
+    height = TOP + CELL_H * max(m, 1) + BOTTOM + drift_rows
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" width="{width}" height="{height}" '
            f'font-family="DejaVu Sans, sans-serif" font-size="10" role="img" aria-labelledby="trend-title">',
            f'<title id="trend-title">{escape(device_id)}: z of each sensor\'s displacement from one cooldown to the next</title>',
-           f'<text x="{LEFT}" y="14" font-size="12" font-weight="bold">Displacement z, version against the one before '
-           f'(cap {Z_CAP:g}; moved above {t.z_threshold:g} and the floor: outlined)</text>']
-    colours = _colour(t.z.ravel())
-    cells = [f'<rect x="{LEFT + CELL_W * k}" y="{TOP + CELL_H * i}" width="{CELL_W}" height="{CELL_H}" fill="{colours[i * m + k]}"/>'
-             for i in range(n) for k in range(m)]
+           f'<text x="{LEFT}" y="13" font-size="11" font-weight="bold">Displacement z against the version before '
+           f'(colour capped at {Z_CAP:g}; moves outlined in red)</text>',
+           f'<text x="{LEFT}" y="27" font-size="9">{n} sensors across, in channel order; grey: flagged or absent in either version</text>']
+    colours = _colour(t.z.T.ravel())
+    cells = [f'<rect x="{LEFT + CELL_W * i}" y="{TOP + CELL_H * k}" width="{CELL_W}" height="{CELL_H}" fill="{colours[k * n + i]}"/>'
+             for k in range(m) for i in range(n)]
     out.append(f'<g id="trend-cells" shape-rendering="crispEdges">{"".join(cells)}</g>')
-    moved = [f'<rect x="{LEFT + CELL_W * k}" y="{TOP + CELL_H * i}" width="{CELL_W}" height="{CELL_H}"/>' for i, k in zip(*np.nonzero(t.moved))]
-    out.append(f'<g id="trend-moved" fill="none" stroke="#c4001a" stroke-width="1">{"".join(moved)}</g>')
-    for k in range(m):
-        if m <= 25 or k % 5 == 0:
-            out.append(f'<text x="{LEFT + CELL_W * k + CELL_W / 2}" y="{TOP - 4}" text-anchor="middle" font-size="8">v{t.versions[k + 1]}</text>')
+    moved = [f'<rect x="{LEFT + CELL_W * i - 1}" y="{TOP + CELL_H * k}" width="{CELL_W + 2}" height="{CELL_H}"/>'
+             for i, k in zip(*np.nonzero(t.moved))]
+    out.append(f'<g id="trend-moved" fill="none" stroke="#c4001a" stroke-width="1.2">{"".join(moved)}</g>')
+    out.extend(f'<text x="{LEFT - 4}" y="{TOP + CELL_H * k + CELL_H - 2}" text-anchor="end" font-size="8">v{t.versions[k + 1]}</text>'
+               for k in range(m) if m <= 25 or k % 5 == 0)
     rows = {name: i for i, name in enumerate(t.names)}
-    labels = [f'<text x="{LEFT + CELL_W * m + 6}" y="{TOP + CELL_H * rows[d.name] + CELL_H}" fill="#c4001a">'
-              f'{escape(d.name)} drifts v{d.start}\u2013v{d.end}</text>' for d in t.drifts]
-    out.append(f'<g id="trend-drifts">{"".join(labels)}</g>')
-    out.append(f'<text x="4" y="{TOP + 8}" font-size="9">{n} sensors</text>')
-    out.append(f'<text x="{LEFT}" y="{height - 30}">Columns: cooldowns (versions); rows: sensors in channel order; '
-               'grey: flagged or absent in either version.</text>')
+    bottom = TOP + CELL_H * max(m, 1)
+    marks = []
+    for j, d in enumerate(t.drifts):
+        x = LEFT + CELL_W * rows[d.name] + CELL_W / 2
+        y = bottom + 16 + 14 * j
+        marks.append(f'<line x1="{x}" y1="{TOP}" x2="{x}" y2="{y - 9}" stroke="#c4001a" stroke-dasharray="2 2"/>'
+                     f'<text x="{min(x, width - 160)}" y="{y}" fill="#c4001a">{escape(d.name)} drifts v{d.start}\u2013v{d.end}</text>')
+    out.append(f'<g id="trend-drifts">{"".join(marks)}</g>')
     out.append("</svg>")
     return "".join(out).encode()

@@ -305,32 +305,40 @@ def test_mathtext_in_channel_names_draws_as_text(tech, session_dir):
     assert r.status_code == 200 and r.content.startswith(b"%PDF"), r.text[:200]
 
 
-def test_a_failed_render_is_cached_and_waiting_blocks_nothing():
+def _failing_render(calls: str) -> bytes:
+    """A figure that cannot be drawn; it notes the process that tried, in the file ``calls``."""
+    with open(calls, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    time.sleep(1.0)
+    raise ValueError("a figure that cannot be drawn")
+
+
+def test_a_failed_render_is_cached_and_waiting_blocks_nothing(tmp_path):
     import asyncio
-    import threading
 
-    from service.reports import service as reports
+    from service.exceptions import RenderFailed
+    from service.reports.render import renderer
 
-    calls = []
-
-    def failing() -> bytes:
-        calls.append(threading.current_thread().name)
-        time.sleep(1.0)
-        raise ValueError("a figure that cannot be drawn")
+    calls = tmp_path / "calls"
+    key = ("test-device", 1, None, f"failing-{os.getpid()}")
 
     async def attack() -> tuple[list, float]:
-        key = ("test-device", 1, None, f"failing-{os.getpid()}")
-        renders = [asyncio.ensure_future(reports.rendered(key, failing)) for _ in range(48)]
+        renders = [asyncio.ensure_future(renderer.rendered(key, _failing_render, str(calls))) for _ in range(48)]
         start = time.monotonic()
         await asyncio.sleep(0.01)  # the loop still turns while 48 requests wait for one render
         loop_latency = time.monotonic() - start
         return await asyncio.gather(*renders, return_exceptions=True), loop_latency
 
     results, loop_latency = asyncio.run(attack())
-    assert len(calls) == 1 and calls[0].startswith("megcal-render")
-    assert all(isinstance(r, reports.RenderFailed) for r in results)
+    drawn_by = calls.read_text().split()
+    assert len(drawn_by) == 1 and int(drawn_by[0]) != os.getpid()  # once, in a render process
+    assert all(isinstance(r, RenderFailed) for r in results), results
     # A loop blocked by the 1 s render would wait >= 1 s; 0.5 s leaves room for a loaded machine.
     assert loop_latency < 0.5
+    # The failure is cached: asked again, it is refused without another drawing.
+    with pytest.raises(RenderFailed, match="quote reference"):
+        asyncio.run(renderer.rendered(key, _failing_render, str(calls)))
+    assert len(calls.read_text().split()) == 1
 
 
 # ---------------------------------------------------------------- the last 500s, headers, names, files
