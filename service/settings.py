@@ -4,13 +4,18 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
+from urllib.parse import urlsplit
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 # A lease lasts at least this many heartbeats.
 LEASE_PER_HEARTBEAT = 3
+
+
+def _split(urls: str) -> list[str]:
+    return [u.strip() for u in urls.split(",") if u.strip()]
 
 
 class Settings(BaseSettings):
@@ -62,6 +67,15 @@ class Settings(BaseSettings):
     diff_gain_floor: float = Field(
         default=1e-3, ge=0, allow_inf_nan=False, description="The smallest relative gain change that counts as a move."
     )
+    notify_urls: str = Field(
+        default="", description="Webhooks (comma-separated http(s) URLs) POSTed a JSON notification of each event: "
+        "a version needs review, a job failed, a version moved sensors against the active one; none when empty."
+    )
+    notify_attempts: int = Field(default=5, ge=1, le=20, description="Tries of one notification to one webhook before it is dropped (logged).")
+    notify_backoff_seconds: float = Field(
+        default=2.0, gt=0, allow_inf_nan=False, description="The pause before a notification's first retry; it doubles with each one."
+    )
+    notify_timeout_seconds: float = Field(default=5.0, gt=0, allow_inf_nan=False, description="The time one webhook request may take.")
     forwarded_allow_ips: str = Field(
         default="", description="Proxies (comma-separated addresses) whose X-Forwarded-* headers are trusted; none when empty."
     )
@@ -77,6 +91,19 @@ class Settings(BaseSettings):
                 "heartbeats do not lose a live worker its job"
             )
         return self
+
+    @field_validator("notify_urls")
+    @classmethod
+    def _webhooks_are_http(cls, value: str) -> str:
+        wrong = [u for u in _split(value) if urlsplit(u).scheme not in ("http", "https") or not urlsplit(u).netloc]
+        if wrong:
+            raise ValueError(f"MEGCAL_NOTIFY_URLS holds {', '.join(map(repr, wrong))}: each must be an http:// or https:// URL")
+        return value
+
+    @cached_property
+    def notify_targets(self) -> tuple[str, ...]:
+        """The webhooks of MEGCAL_NOTIFY_URLS, in order."""
+        return tuple(_split(self.notify_urls))
 
     @cached_property
     def sqlalchemy_url(self) -> str:

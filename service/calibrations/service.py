@@ -156,6 +156,12 @@ def active(db: Session | Connection, device_id: str) -> Representation:
     return _representation(row.version, "active", row.document, row.document_sha256)
 
 
+def active_document(db: Session, device_id: str) -> tuple[int, GeometryDocument] | None:
+    """The active version and its geometry document, or None while none is active."""
+    row = repository.active_version(db, device_id)
+    return None if row is None else (row.version, GeometryDocument.model_validate_json(row.document))
+
+
 def active_then(db: Session | Connection, device_id: str, at: datetime) -> Representation:
     """The representation of the version that was active at ``at`` (its status is the one it has now)."""
     version = active_at(db, device_id, at)

@@ -25,7 +25,9 @@ database's clock. ``cancel`` ends a queued or running job and refuses any
 other with a 409.
 
 Every transition records its audit record and commits; the worker
-(service/worker.py) only supervises processes and heartbeats.
+(service/worker.py) only supervises processes and heartbeats. After the
+commit, ``succeed`` and the failing transitions hand their events to the
+notifications room, which only queues them (service/notifications/).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from ..audit import service as audit
 from ..calibrations import service as calibrations
 from ..db import database_now, utcnow
 from ..exceptions import Conflict, NotFound
+from ..notifications import service as notifications
 from ..sessions import service as sessions
 from . import repository
 from .models import JobRow, JobStatus
@@ -77,6 +80,7 @@ def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) 
                 "before it finished (lease expired)",
             )
             db.commit()
+            notifications.job_failed(device=device_id, job=job.id, session=job.session_id, error=job.error)
             continue
         job.status, job.attempts, job.worker = JobStatus.running, job.attempts + 1, worker
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
@@ -124,7 +128,9 @@ def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:
         db.rollback()
         return False
     session = sessions.get_row(db, claim.session_id)
-    version, _ = calibrations.create_version(
+    # What the new version is compared with, read before it may replace it.
+    active = calibrations.active_document(db, claim.device_id) if notifications.enabled() else None
+    version, created = calibrations.create_version(
         db, device_id=claim.device_id, session_id=claim.session_id, job_id=claim.job_id,
         activate=session.activate, document=document,
     )
@@ -134,6 +140,11 @@ def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:
         details={"version": version, "passed": document.passed},
     )
     db.commit()
+    if created:  # a job run twice made its version once, and announces it once
+        notifications.version_made(
+            device=claim.device_id, version=version, job=claim.job_id, session=claim.session_id, document=document,
+            active=active,
+        )
     return True
 
 
@@ -158,6 +169,7 @@ def fail(db: Session, claim: Claim, error: str) -> bool:
         return False
     _to_failed(db, job, claim.device_id, claim.worker, error)
     db.commit()
+    notifications.job_failed(device=claim.device_id, job=claim.job_id, session=claim.session_id, error=error)
     return True
 
 

@@ -17,7 +17,7 @@ MAX_FUNCTION_LINES = 80
 # The domains from the bottom up: a domain's modules import only domains below
 # it. Routers are the HTTP edge: they may import auth (the guard on every route)
 # and the uploads room (which sits above the domains it records into).
-DOMAINS = ["audit", "auth", "calibrators", "devices", "calibrations", "sessions", "jobs", "reports", "web"]
+DOMAINS = ["audit", "auth", "calibrators", "devices", "calibrations", "sessions", "notifications", "jobs", "reports", "web"]
 EDGE_EXTRAS = {"auth", "uploads"}
 
 
