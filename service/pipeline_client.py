@@ -433,19 +433,16 @@ def _chosen_geometry(raw, calibration, *, device, version, at) -> tuple[dict, di
     device = device or str((raw.info.get("device_info") or {}).get("serial") or "")
     if not device:
         raise ValueError("name the device (device='...'): raw.info['device_info']['serial'] does not")
-    server = calibration.url
     if version is not None:
-        return _fetched(calibration.geometry(device, version), "version", None, server)
-    if at is None and raw.info["meas_date"] is None:
+        geometry, chosen_by, when = calibration.geometry(device, version), "version", None
+    elif at is None and raw.info["meas_date"] is None:
         warnings.warn("raw.info['meas_date'] is not set, so the calibration valid when these data were recorded is "
                       f"unknown: applying device {device!r}'s active calibration of now", UserWarning, stacklevel=3)
-        return _fetched(calibration.active_geometry(device), "active", None, server)
-    chosen_by, when = ("at", at) if at is not None else ("meas_date", raw.info["meas_date"])
-    return _fetched(calibration.geometry_at(device, when), chosen_by, when, server)
-
-
-def _fetched(geometry: dict, chosen_by: str, when: datetime | None, server: str) -> tuple[dict, dict]:
-    return geometry, _record_of(geometry, chosen_by, when, server)
+        geometry, chosen_by, when = calibration.active_geometry(device), "active", None
+    else:
+        chosen_by, when = ("at", at) if at is not None else ("meas_date", raw.info["meas_date"])
+        geometry = calibration.geometry_at(device, when)
+    return geometry, _record_of(geometry, chosen_by, when, calibration.url)
 
 
 def _record_of(geometry: dict, chosen_by: str, when: datetime | None, server: str | None) -> dict:

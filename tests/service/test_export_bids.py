@@ -26,11 +26,20 @@ def _export(server, token: str, root: Path, device: str, *extra: str, check: boo
     return done
 
 
-def test_export_between_two_activations_into_an_empty_bids_root(three_activations, server, tokens, pipeline, tmp_path):
+@pytest.fixture(scope="module")
+def between(three_activations, server, tokens, tmp_path_factory):
+    """(BIDS root, the command's output) of an export at an instant between the second and third activations."""
     device, _, activations = three_activations
-    (_, t1), (_, t2), (_, t3) = activations
-    root = tmp_path / "bids"
+    t2, t3 = activations[1][1], activations[2][1]
+    root = tmp_path_factory.mktemp("between") / "bids"
     out = _export(server, tokens["pipeline"], root, device, "--session", "cal", "--at", (t2 + (t3 - t2) / 2).isoformat())
+    return root, out
+
+
+def test_export_between_two_activations_into_an_empty_bids_root(between, three_activations, server, pipeline):
+    device, _, activations = three_activations
+    t2, t3 = activations[1][1], activations[2][1]
+    root, out = between
     assert "acq-calibration_meg.dat" in out.stdout
 
     fpath = BIDSPath(subject="01", session="cal", root=root).meg_calibration_fpath
@@ -73,11 +82,11 @@ def test_export_of_the_active_one_is_open_ended_and_a_time_before_the_first_is_r
     assert naive.returncode == 2 and "has no time zone" in naive.stderr
 
 
-def test_the_schema_refuses_what_the_sidecar_must_not_be(three_activations, server, tokens, tmp_path):
-    """The schema can fail: a missing version, a short hash, a naive time are each refused."""
-    _export(server, tokens["pipeline"], tmp_path, three_activations[0])
-    good = json.loads((tmp_path / "sub-01/meg/sub-01_acq-calibration_megcal.json").read_text())
+def test_the_schema_refuses_what_the_sidecar_must_not_be(between):
+    """The schema can fail: a missing version, a short hash, a time without its zone, an unknown key are each refused."""
+    good = json.loads((between[0] / "sub-01/ses-cal/meg/sub-01_ses-cal_acq-calibration_megcal.json").read_text())
     validator = jsonschema.Draft202012Validator(SCHEMA)
+    validator.validate(good)
     for bad in ({k: v for k, v in good.items() if k != "Version"}, good | {"DocumentSha256": "abc"},
                 good | {"ValidFrom": "2026-03-01T10:00:00"}, good | {"Extra": 1}):
         with pytest.raises(jsonschema.ValidationError):
