@@ -402,13 +402,18 @@ def _aware_datetime(text: str) -> datetime:
 
 
 def _export_bids(args) -> int:
-    from .bids_export import export_bids
+    import httpx
+
+    from .bids_export import ExportError, export_bids
     from .pipeline_client import Client
 
     with Client(args.server, args.token) as client:
-        dat, sidecar = export_bids(
-            client, args.device, args.bids_root, subject=args.subject, session=args.session, at=args.at
-        )
+        try:
+            dat, sidecar = export_bids(
+                client, args.device, args.bids_root, subject=args.subject, session=args.session, at=args.at
+            )
+        except httpx.TransportError as exc:
+            raise ExportError(f"cannot reach the server at {client.url} ({exc or type(exc).__name__})") from exc
     print(f"wrote {dat}")
     print(f"wrote {sidecar}")
     return 0

@@ -93,5 +93,12 @@ def test_the_schema_refuses_what_the_sidecar_must_not_be(between):
             validator.validate(bad)
 
 
+def test_a_server_that_cannot_be_reached_is_named(server, tmp_path):
+    r = server.megcal("export-bids", "--server", "http://127.0.0.1:9", "--token", "mgc_x", "--device", "d",
+                      "--bids-root", str(tmp_path / "bids"), "--subject", "01", check=False)
+    assert r.returncode == 1 and "cannot reach the server at http://127.0.0.1:9" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "bids").exists()
+
+
 def _instant(text: str | None) -> datetime | None:
     return None if text is None else datetime.fromisoformat(text)
