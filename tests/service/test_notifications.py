@@ -187,3 +187,31 @@ def test_webhooks_that_fail_are_retried_with_backoff_and_never_hold_up_the_worke
                      timeout=3 * (TIMEOUT + HOLD))
     assert holding[0]["id"] == holding[1]["id"]  # the same event again, after its timeout
     assert "failed (ConnectError" in log.read_text()  # the webhook where nothing listens, retried
+
+
+def test_a_full_queue_drops_the_event_at_once_and_says_so(caplog):
+    """submit never waits: with the thread held by a slow webhook and ``capacity`` events waiting, the next is refused."""
+    from service.notifications.sender import Webhook
+
+    slow = Receiver(hold=1.0)
+    try:
+        webhook = Webhook(slow.url, attempts=1, backoff=BACKOFF, timeout=TIMEOUT, capacity=2)
+        assert webhook.submit({"event": "e", "id": "1"})
+        _until(lambda: slow.events(), "the first event to be in flight", timeout=10)
+        started = time.monotonic()
+        accepted = [webhook.submit({"event": "e", "id": str(k)}) for k in (2, 3, 4)]
+        assert accepted == [True, True, False] and time.monotonic() - started < 0.1
+        assert "notification e 4 to 127.0.0.1" in caplog.text and "dropped" in caplog.text
+        assert webhook.host == slow.url.removeprefix("http://").removesuffix("/hook")  # logs never show the path
+    finally:
+        slow.close()
+
+
+def test_a_webhook_that_is_not_an_http_url_is_refused_at_start():
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    assert Settings(notify_urls=" http://a.example/x ,https://b.example ").notify_targets == ("http://a.example/x", "https://b.example")
+    with pytest.raises(ValidationError, match="MEGCAL_NOTIFY_URLS holds 'ftp://c.example'.*http:// or https://"):
+        Settings(notify_urls="http://a.example,ftp://c.example")
