@@ -127,3 +127,8 @@ _ACTIVE_POINTER = select(DeviceRow.active_version).where(DeviceRow.id == bindpar
 def active_pointer(db: Session | Connection, device_id: str) -> int | None:
     """The device's active version number (None if none, or no such device): one primary-key read."""
     return db.execute(_ACTIVE_POINTER, {"device_id": device_id}).scalar()
+
+
+def first_activation_at(db: Session | Connection, device_id: str) -> datetime | None:
+    """When the device's first version was made active, or None if none ever was."""
+    return db.scalar(select(func.min(ActivationRow.activated_at)).where(ActivationRow.device_id == device_id))

@@ -14,7 +14,8 @@ from ..auth.permissions import V1
 from ..bodies import JSON_BODY
 from ..dependencies import AppSettings, Db, ReadDB, WriteDB
 from . import finecal, service
-from .schemas import Activation, ActivateBody, CalibrationPage, VersionNumber
+from .diff import Diff
+from .schemas import Activation, ActivateBody, ActivationHistory, ActivationItem, CalibrationPage, DiffOut, VersionNumber
 
 router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["calibrations"])
 
@@ -23,8 +24,13 @@ router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=["cal
 CACHE_CONTROL = "no-cache"
 
 
+# The full sha256 of the stored geometry document (the ETag carries 40 hex of it
+# and the status), for clients that record which document they applied.
+DOCUMENT_SHA256 = "Megcal-Document-Sha256"
+
+
 def _conditional(request: Request, rep: service.Representation) -> Response:
-    headers = {"ETag": rep.etag, "Cache-Control": CACHE_CONTROL}
+    headers = {"ETag": rep.etag, "Cache-Control": CACHE_CONTROL, DOCUMENT_SHA256: rep.document_sha256}
     if_none_match = request.headers.get("if-none-match")
     if if_none_match is not None:
         # Weak comparison (RFC 9110, 13.1.2): W/ is ignored for If-None-Match.
@@ -93,11 +99,52 @@ async def get_active_calibration(device_id: str, request: Request) -> Response:
     return _conditional(request, representation)
 
 
+@router.get("/activations")
+def list_activations(device_id: str, db: ReadDB) -> ActivationHistory:
+    """Every move of the active pointer, oldest first: a version is valid from its activation to the next one."""
+    items = [
+        ActivationItem(version=a.version, activated_at=a.at, activated_by=a.by, reason=a.reason, replaced=a.replaced)
+        for a in service.activation_history(db, device_id)
+    ]
+    return ActivationHistory(device=device_id, items=items)
+
+
 @router.get("/{version}", responses={200: {"description": "The geometry document with version and status"}})
 async def get_calibration(device_id: str, version: VersionNumber, request: Request, db: Db) -> Response:
     with db.engine.connect() as connection:
         representation = service.one_version(connection, device_id, version)
     return _conditional(request, representation)
+
+
+Floor = Annotated[float | None, Query(ge=0, allow_inf_nan=False)]
+
+
+@router.get("/{version}/diff")
+def diff_calibrations(
+    device_id: str,
+    version: VersionNumber,
+    db: ReadDB,
+    settings: AppSettings,
+    against: Annotated[int, Query(ge=1, le=2**31 - 1, description="The version to compare with.")],
+    z_threshold: Annotated[float | None, Query(gt=0, allow_inf_nan=False, description="Default MEGCAL_DIFF_Z_THRESHOLD.")] = None,
+    position_floor: Annotated[Floor, Query(description="m; default MEGCAL_DIFF_POSITION_FLOOR.")] = None,
+    normal_floor: Annotated[Floor, Query(description="rad; default MEGCAL_DIFF_NORMAL_FLOOR.")] = None,
+    gain_floor: Annotated[Floor, Query(description="relative; default MEGCAL_DIFF_GAIN_FLOOR.")] = None,
+) -> DiffOut:
+    """Per channel, what changed from version ``against`` to this one, the sd of each change and whether it moved."""
+    threshold, floors = service.diff_criteria(
+        settings, z_threshold=z_threshold, position=position_floor, normal=normal_floor, gain=gain_floor
+    )
+    return diff_out(device_id, version, against, service.diff(db, device_id, version, against, z_threshold=threshold, floors=floors))
+
+
+def diff_out(device_id: str, version: int, against: int, d: Diff) -> DiffOut:
+    """The API's body of a diff (the domain object's fields, as they are)."""
+    return DiffOut.model_validate(
+        {"device": device_id, "version": version, "against": against, "z_threshold": d.z_threshold, "floors": d.floors,
+         "summary": d.summary, "channels": list(d.channels), "excluded": list(d.excluded)},
+        from_attributes=True,
+    )
 
 
 @router.post("/{version}/activate", **JSON_BODY)
