@@ -176,6 +176,9 @@ def _render_pdf(subject: Subject) -> bytes:
         ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
+    if subject.previous:  # the diff's verdict, as on the page and in the timeline
+        overview += [["moved since the previous", ", ".join(summary.moved_from_previous) or "none"],
+                     ["left out (flagged in either)", ", ".join(summary.excluded_from_previous) or "none"]]
     pages = [
         *plots.text_pages(
             f"Calibration report: {subject.heading}",

@@ -132,6 +132,8 @@ def test_the_trend_names_the_drifting_sensor_and_not_the_jumps(world, reader):
     svg = reader.get(body["svg"])
     assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
     assert f"{drift['name']} drifts v3\u2013v5" in svg.text and svg.text.count("<rect") >= 306 * 4
+    missing = reader.get("/v1/devices/no-such-helmet/trend")
+    assert missing.status_code == 404 and "no-such-helmet" in missing.json()["detail"]
 
 
 def test_the_report_and_timeline_count_moves_without_flagged_channels(world, reader):
