@@ -18,6 +18,7 @@ from databases import fresh_database
 from history_docs import DRIFT, DRIFTING, FLAGGED, JUMP, JUMPED, cooldown, five_cooldowns, helmet, store
 from inprocess import start_api, stop_api
 
+from megcal_core.contract import GeometryDocument
 from service.calibrations.diff import Floors, diff_documents
 from service.reports import trend
 from service.settings import Settings
@@ -159,13 +160,14 @@ def test_the_compare_figures_draw_z_and_the_change(world, reader):
     assert r.status_code == 404 and "1..5" in r.json()["detail"]
 
 
-TREND_SECONDS = 2.0  # the bound for 50 cooldowns x 306 sensors; bench/report.py measures it
+TREND_SECONDS = 2.0  # the bound, CPU; about 0.5 s here (bench/report.py), so 4x room for a slower machine
 
 
 def test_the_trend_of_50_cooldowns_of_306_sensors_renders_in_under_2_s():
     device = helmet("trend-50")
-    versions = [(k + 1, cooldown(device, k, seed=2000 + k)) for k in range(50)]
+    stored = [(k + 1, cooldown(device, k, seed=2000 + k).model_dump_json()) for k in range(50)]  # as the database holds them
     start = time.process_time()  # CPU time: this machine is shared, wall time is noisy
+    versions = [(v, GeometryDocument.model_validate_json(body)) for v, body in stored]
     t = trend.trend(versions, z_threshold=5.0, floors=Floors())
     body = trend.svg(t, device.id)
     seconds = time.process_time() - start
