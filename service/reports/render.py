@@ -74,7 +74,7 @@ def _warm() -> None:
 
     from matplotlib.figure import Figure
 
-    from . import plots  # noqa: F401  (its rcParams)
+    from . import service  # noqa: F401  (the figures, their rcParams, and what a PDF's drawing unpickles)
 
     fig = Figure(figsize=(2, 2))
     ax = fig.add_subplot()
