@@ -306,7 +306,7 @@
         const whenCell = el("td", { text: when(r.at) });
         const what = el("td", { text: r.action === "recording.uploaded" ? `1 recording by ${r.actor}` : r.action });
         tbody.append(el("tr", {}, whenCell, el("td", { text: r.actor }), what,
-          el("td", { class: "mono", text: r.subject || dash }), el("td", { text: r.reason || dash })));
+          el("td", { class: "mono", text: r.subject || dash }), el("td", { class: "wrap", text: r.reason || dash })));
         fold = r.action === "recording.uploaded"
           ? { subject: r.subject, actor: r.actor, count: 1, newest: when(r.at), when: whenCell, what } : null;
       }
