@@ -23,7 +23,7 @@ from .bodies import BodyGuard, client_gone
 from .errors import PROBLEM_RESPONSES, install_error_handlers
 from .fif_cage import sweep_spools
 from .jobs.router import router as jobs_router
-from .reports.render import renderer
+from .reports.service import start_rendering, stop_rendering
 from .reports.router import router as reports_router
 from .sessions.router import router as sessions_router
 from .settings import Settings
@@ -49,9 +49,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.store.sweep_partial()  # uploads cut off by a kill of this server
         sweep_spools(app.state.store)  # and FIF spools
-        renderer.start(settings.render_processes, wait=False)  # the report figures' processes, warming meanwhile
+        start_rendering(settings.render_processes)  # the report figures' processes, warming meanwhile
         yield
-        renderer.stop()
+        stop_rendering()
         app.state.db.dispose()
 
     app = FastAPI(title="megcal", version="0.1.0", description=description, lifespan=lifespan, redirect_slashes=False)

@@ -68,13 +68,13 @@ class _Cache:
             self._items.clear()
 
 
-def _warm() -> None:
-    """Import matplotlib and draw a little in a new render process (fonts, text caches) before its first figure."""
+def warm() -> None:
+    """Draw a little in a new render process (matplotlib's fonts and text caches) before its first figure."""
     import io
 
     from matplotlib.figure import Figure
 
-    from . import service  # noqa: F401  (the figures, their rcParams, and what a PDF's drawing unpickles)
+    from . import plots  # noqa: F401  (its rcParams)
 
     fig = Figure(figsize=(2, 2))
     ax = fig.add_subplot()
@@ -93,8 +93,8 @@ class Renderer:
         self._inflight: dict[tuple, Future] = {}
         self._lock = threading.Lock()
 
-    def start(self, processes: int = DEFAULT_PROCESSES, *, wait: bool = True) -> None:
-        """Start (or restart with ``processes``) the pool and warm each process, so the first report is not slower.
+    def start(self, processes: int = DEFAULT_PROCESSES, *, warm=warm, wait: bool = True) -> None:
+        """Start (or restart with ``processes``) the pool and run ``warm`` in each, so the first report is not slower.
 
         With ``wait=False`` the processes warm in the background (a server's start-up does not wait for matplotlib).
         """
@@ -102,7 +102,7 @@ class Renderer:
         with self._lock:
             self._processes = processes
             pool = self._pool_locked()
-        warming = [pool.submit(_warm) for _ in range(processes)]
+        warming = [pool.submit(warm) for _ in range(processes)]
         if wait:
             for future in warming:
                 future.result()

@@ -27,7 +27,7 @@ from ..calibrations.service import activation_history, status_of
 from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound
 from . import plots, repository, trend
-from .render import renderer
+from .render import renderer, warm
 from .compare import Comparison, compare, movement_summary, worst_first
 from .schemas import (
     Activation,
@@ -132,6 +132,19 @@ def load(db: Session, device_id: str, version: int, *, against: int | None = Non
 def comparison(subject: Subject) -> Comparison:
     z_threshold, floors = subject.criteria
     return compare(subject.document, subject.device, subject.previous_document, z_threshold=z_threshold, floors=floors)
+
+
+def start_rendering(processes: int) -> None:
+    """Start the render processes; each imports this module (what a PDF's drawing unpickles) as it warms."""
+    renderer.start(processes, warm=_warm, wait=False)
+
+
+def stop_rendering() -> None:
+    renderer.stop()
+
+
+def _warm() -> None:
+    warm()
 
 
 async def plot_svg(subject: Subject, name: str) -> bytes:
