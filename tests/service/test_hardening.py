@@ -305,25 +305,20 @@ def test_mathtext_in_channel_names_draws_as_text(tech, session_dir):
     assert r.status_code == 200 and r.content.startswith(b"%PDF"), r.text[:200]
 
 
-def _failing_render(calls: str) -> bytes:
-    """A figure that cannot be drawn; it notes the process that tried, in the file ``calls``."""
-    with open(calls, "a") as f:
-        f.write(f"{os.getpid()}\n")
-    time.sleep(1.0)
-    raise ValueError("a figure that cannot be drawn")
-
-
 def test_a_failed_render_is_cached_and_waiting_blocks_nothing(tmp_path):
     import asyncio
+
+    from failing_render import failing_render
 
     from service.exceptions import RenderFailed
     from service.reports.render import renderer
 
     calls = tmp_path / "calls"
     key = ("test-device", 1, None, f"failing-{os.getpid()}")
+    renderer.start(2)  # as a server's start-up does: the processes are up before the first figure is asked for
 
     async def attack() -> tuple[list, float]:
-        renders = [asyncio.ensure_future(renderer.rendered(key, _failing_render, str(calls))) for _ in range(48)]
+        renders = [asyncio.ensure_future(renderer.rendered(key, failing_render, str(calls))) for _ in range(48)]
         start = time.monotonic()
         await asyncio.sleep(0.01)  # the loop still turns while 48 requests wait for one render
         loop_latency = time.monotonic() - start
@@ -337,7 +332,7 @@ def test_a_failed_render_is_cached_and_waiting_blocks_nothing(tmp_path):
     assert loop_latency < 0.5
     # The failure is cached: asked again, it is refused without another drawing.
     with pytest.raises(RenderFailed, match="quote reference"):
-        asyncio.run(renderer.rendered(key, _failing_render, str(calls)))
+        asyncio.run(renderer.rendered(key, failing_render, str(calls)))
     assert len(calls.read_text().split()) == 1
 
 
