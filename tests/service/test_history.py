@@ -173,3 +173,21 @@ def test_the_trend_of_50_cooldowns_of_306_sensors_renders_in_under_2_s():
     seconds = time.process_time() - start
     assert t.z.shape == (306, 49) and body.count(b"<rect") >= 306 * 49
     assert seconds < TREND_SECONDS, seconds
+
+
+def test_a_channel_absent_from_one_version_or_without_sd_is_never_called_moved():
+    device = helmet("edge-12", 12)
+    older = cooldown(device, 1, seed=1)
+    channels = [c.model_dump() for c in cooldown(device, 2, seed=2).channels]
+    channels[0]["position"] = tuple(p + 0.01 for p in channels[0]["position"])  # 10 mm, but no sd to judge it by
+    channels[0]["position_sd"] = None
+    newer = older.model_copy(update={"channels": [type(older.channels[0]).model_validate(c) for c in channels[:-1]]})
+    d = diff_documents(newer, older, labels=("v2", "v1"))
+    assert [(e.name, e.reasons) for e in d.excluded] == [(device.channels[-1].name, ("absent from v2",))]
+    first = d.channels[0]
+    assert first.displacement > 0.0099 and first.displacement_sd is None and first.displacement_z is None
+    assert not first.moved and d.summary.n_moved == 0 and d.summary.n_compared == 11
+    with pytest.raises(ValueError, match="z_threshold"):
+        diff_documents(newer, older, z_threshold=-1)
+    with pytest.raises(ValueError, match="position floor"):
+        Floors(position=float("nan"))
