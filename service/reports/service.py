@@ -28,7 +28,7 @@ from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound
 from ..sessions.service import how_driven
 from . import plots, repository, trend
-from .render import renderer
+from .render import renderer, warm
 from .compare import Comparison, compare, movement_summary, worst_first
 from .schemas import (
     Activation,
@@ -137,6 +137,19 @@ def comparison(subject: Subject) -> Comparison:
     return compare(subject.document, subject.device, subject.previous_document, z_threshold=z_threshold, floors=floors)
 
 
+def start_rendering(processes: int) -> None:
+    """Start the render processes; each imports this module (what a PDF's drawing unpickles) as it warms."""
+    renderer.start(processes, warm=_warm, wait=False)
+
+
+def stop_rendering() -> None:
+    renderer.stop()
+
+
+def _warm() -> None:
+    warm()
+
+
 async def plot_svg(subject: Subject, name: str) -> bytes:
     """One figure of the report as SVG, drawn in a render process."""
     return await renderer.rendered((*subject.key, name), plots.svg, name, comparison(subject), subject.heading)
@@ -179,6 +192,9 @@ def _render_pdf(subject: Subject) -> bytes:
         ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
+    if subject.previous:  # the diff's verdict, as on the page and in the timeline
+        overview += [["moved since the previous", ", ".join(summary.moved_from_previous) or "none"],
+                     ["left out (flagged in either)", ", ".join(summary.excluded_from_previous) or "none"]]
     pages = [
         *plots.text_pages(
             f"Calibration report: {subject.heading}",

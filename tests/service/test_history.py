@@ -18,6 +18,7 @@ from databases import fresh_database
 from history_docs import DRIFT, DRIFTING, FLAGGED, JUMP, JUMPED, cooldown, five_cooldowns, helmet, store
 from inprocess import start_api, stop_api
 
+from megcal_core.contract import GeometryDocument
 from service.calibrations.diff import Floors, diff_documents
 from service.reports import trend
 from service.settings import Settings
@@ -132,6 +133,8 @@ def test_the_trend_names_the_drifting_sensor_and_not_the_jumps(world, reader):
     svg = reader.get(body["svg"])
     assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
     assert f"{drift['name']} drifts v3\u2013v5" in svg.text and svg.text.count("<rect") >= 306 * 4
+    missing = reader.get("/v1/devices/no-such-helmet/trend")
+    assert missing.status_code == 404 and "no-such-helmet" in missing.json()["detail"]
 
 
 def test_the_report_and_timeline_count_moves_without_flagged_channels(world, reader):
@@ -157,15 +160,34 @@ def test_the_compare_figures_draw_z_and_the_change(world, reader):
     assert r.status_code == 404 and "1..5" in r.json()["detail"]
 
 
-TREND_SECONDS = 2.0  # the bound for 50 cooldowns x 306 sensors; bench/report.py measures it
+TREND_SECONDS = 2.0  # the bound, CPU; about 0.5 s here (bench/report.py), so 4x room for a slower machine
 
 
 def test_the_trend_of_50_cooldowns_of_306_sensors_renders_in_under_2_s():
     device = helmet("trend-50")
-    versions = [(k + 1, cooldown(device, k, seed=2000 + k)) for k in range(50)]
+    stored = [(k + 1, cooldown(device, k, seed=2000 + k).model_dump_json()) for k in range(50)]  # as the database holds them
     start = time.process_time()  # CPU time: this machine is shared, wall time is noisy
+    versions = [(v, GeometryDocument.model_validate_json(body)) for v, body in stored]
     t = trend.trend(versions, z_threshold=5.0, floors=Floors())
     body = trend.svg(t, device.id)
     seconds = time.process_time() - start
     assert t.z.shape == (306, 49) and body.count(b"<rect") >= 306 * 49
     assert seconds < TREND_SECONDS, seconds
+
+
+def test_a_channel_absent_from_one_version_or_without_sd_is_never_called_moved():
+    device = helmet("edge-12", 12)
+    older = cooldown(device, 1, seed=1)
+    channels = [c.model_dump() for c in cooldown(device, 2, seed=2).channels]
+    channels[0]["position"] = tuple(p + 0.01 for p in channels[0]["position"])  # 10 mm, but no sd to judge it by
+    channels[0]["position_sd"] = None
+    newer = older.model_copy(update={"channels": [type(older.channels[0]).model_validate(c) for c in channels[:-1]]})
+    d = diff_documents(newer, older, labels=("v2", "v1"))
+    assert [(e.name, e.reasons) for e in d.excluded] == [(device.channels[-1].name, ("absent from v2",))]
+    first = d.channels[0]
+    assert first.displacement > 0.0099 and first.displacement_sd is None and first.displacement_z is None
+    assert not first.moved and d.summary.n_moved == 0 and d.summary.n_compared == 11
+    with pytest.raises(ValueError, match="z_threshold"):
+        diff_documents(newer, older, z_threshold=-1)
+    with pytest.raises(ValueError, match="position floor"):
+        Floors(position=float("nan"))
