@@ -96,6 +96,7 @@ def calibrate(
     session_id: str = "",
     loss: str = "huber",
     accuracy: str = "accurate",
+    imbalance_terms: int = 3,
     limits: QualityLimits | None = None,
     progress: Progress | None = None,
 ) -> CalibrationResult:
@@ -114,6 +115,11 @@ def calibrate(
         Robust loss of the ``lm`` fit on whitened residuals.
     accuracy : {"accurate", "normal", "point"}
         Which of MNE's integration points model channels with a ``coil_type``.
+    imbalance_terms : {3, 1, 0}
+        Imbalance terms of each planar gradiometer to fit where the data
+        determine them: MaxFilter's 3-term model (the field along the
+        gradiometer's ``ex``, ``ey``, ``ez``), its 1-term model (``ex``) or
+        none. See ``docs/fine-calibration.md``.
     limits : QualityLimits | None
         Flag and gate thresholds.
     progress : callable(stage, fraction) | None
@@ -122,7 +128,10 @@ def calibrate(
     -------
     result : CalibrationResult
     """
-    options = check_options(device, calibrator, method=method, loss=loss, accuracy=accuracy, limits=limits, session_id=session_id)
+    options = check_options(
+        device, calibrator, method=method, loss=loss, accuracy=accuracy, limits=limits, session_id=session_id,
+        imbalance_terms=imbalance_terms,
+    )
     _validate_type(session, Session, "session", "a megcal_core.contract.Session")
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable(stage, fraction) or None; got {type(progress).__name__}")
@@ -157,6 +166,7 @@ def calibrate_amplitudes(
     session_id: str = "",
     loss: str = "huber",
     accuracy: str = "accurate",
+    imbalance_terms: int = 3,
     limits: QualityLimits | None = None,
     progress: Progress | None = None,
     lockins: list | None = None,
@@ -173,7 +183,7 @@ def calibrate_amplitudes(
         sign is then resolved per coil.
     channel_flags : list of list of str | None
         Flags found in the recordings; flagged channels are left out.
-    method, session_id, loss, accuracy, limits, progress
+    method, session_id, loss, accuracy, imbalance_terms, limits, progress
         As in :func:`calibrate`.
     lockins : list of LockIn | None
         Kept in the result.
@@ -182,7 +192,10 @@ def calibrate_amplitudes(
     -------
     result : CalibrationResult
     """
-    options = check_options(device, calibrator, method=method, loss=loss, accuracy=accuracy, limits=limits, session_id=session_id)
+    options = check_options(
+        device, calibrator, method=method, loss=loss, accuracy=accuracy, limits=limits, session_id=session_id,
+        imbalance_terms=imbalance_terms,
+    )
     prepared = prepare(
         device, calibrator, amplitudes, sigma, channel_flags=channel_flags, phase_known=phase_known,
         lockins=lockins, options=options,

@@ -369,10 +369,15 @@ class ChannelGeometry(_Model):
     covariance, the RMS length of the position error; ``normal_sd`` (rad) is
     the RMS angle of the normal's error; ``gain_sd`` is dimensionless;
     ``twist_sd`` (rad) is the sd of the rotation about the normal, given when
-    the twist was fitted. ``fitted`` names what the data determined and the
-    fit estimated (``position``, ``normal``, ``twist``, ``gain``); the rest
-    kept its nominal value. A flagged channel that kept its nominal geometry
-    has none.
+    the twist was fitted. ``imbalance`` is a planar gradiometer's response
+    to the field at its origin along its own ``ex``, ``ey``, ``ez`` (3 terms)
+    or ``ex`` alone (1 term), in MaxFilter's units (the reading gains
+    ``gain * 100 m^-1 * imbalance . B``, B in T; see
+    ``docs/fine-calibration.md``); ``imbalance_sd`` gives each term's sd,
+    None for a term the data did not determine (held at 0). ``fitted`` names
+    what the data determined and the fit estimated (``position``,
+    ``normal``, ``twist``, ``gain``, ``imbalance``); the rest kept its
+    nominal value. A flagged channel that kept its nominal geometry has none.
     """
 
     name: str
@@ -387,8 +392,18 @@ class ChannelGeometry(_Model):
     normal_sd: FiniteFloat | None
     gain_sd: FiniteFloat | None
     twist_sd: FiniteFloat | None = None
-    fitted: list[Literal["position", "normal", "twist", "gain"]] = Field(default_factory=list)
+    imbalance: list[FiniteFloat] | None = Field(default=None, min_length=1, max_length=3)
+    imbalance_sd: list[FiniteFloat | None] | None = None
+    fitted: list[Literal["position", "normal", "twist", "gain", "imbalance"]] = Field(default_factory=list)
     flags: list[str] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _imbalance_terms(self):
+        if self.imbalance is not None and len(self.imbalance) == 2:
+            raise ValueError("imbalance holds 1 term (ex) or 3 (ex, ey, ez); got 2")
+        if self.imbalance_sd is not None and len(self.imbalance_sd) != len(self.imbalance or ()):
+            raise ValueError("imbalance_sd must give one sd per imbalance term")
+        return self
 
 
 class CoilGeometry(_Model):
@@ -491,6 +506,8 @@ class GeometryDocument(_Model):
     fit: FitSummary
     lockin: LockInSummary | None = None
     gates: list[Gate] = Field(default_factory=list)
+    # channels a pipeline must treat as bad: flagged, and kept at their nominal geometry
+    bads: list[str] = Field(default_factory=list)
 
     @property
     def passed(self) -> bool:

@@ -10,8 +10,14 @@ field at ``x`` is
 :func:`coil_fields` evaluates the reading of every sensor (see
 :mod:`megcal_core.sensors`) for every coil at once, and optionally its exact
 derivatives with respect to the sensor position, a rotation of the sensor
-about its own local axes, the coil centre and the coil moment. Derivatives
-with respect to log-gain and log-intensity are the reading itself.
+about its own local axes, the coil centre, the coil moment and a planar
+gradiometer's imbalance. Derivatives with respect to log-gain and
+log-intensity are the reading itself.
+
+A gradiometer's imbalance is read by three point magnetometers at its
+origin along its own ``ex, ey, ez``, weighted by ``100 b`` (MaxFilter's and
+MNE's convention, :data:`megcal_core.sensors.IMBALANCE_SCALE`), and scaled by
+the gain like the rest of the reading.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sensors import SensorArray
+from .sensors import IMBALANCE_SCALE, SensorArray
 
 MU0_OVER_4PI = 1e-7  # T m / A
 
@@ -42,12 +48,16 @@ class CoilFields:
         Derivative with respect to the coil moment (T / A m^2): the lead field
         of a dipole at the coil centre. The derivative with respect to the
         coil centre is ``-d_position``.
+    d_imbalance : ndarray, shape (n_sensors, n_coils, 3) | None
+        Derivative with respect to the three imbalance terms (T/m per unit);
+        zero for sensors that carry none (see :attr:`SensorArray.imbalanced`).
     """
 
     value: np.ndarray
     d_position: np.ndarray | None = None
     d_rotation: np.ndarray | None = None
     d_moment: np.ndarray | None = None
+    d_imbalance: np.ndarray | None = None
 
 
 def _geometry(sensors: SensorArray, centers):
@@ -61,7 +71,7 @@ def _geometry(sensors: SensorArray, centers):
 
 
 def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = False) -> CoilFields:
-    """Readings of every sensor for every coil dipole.
+    """Readings of every sensor for every coil dipole, imbalance included.
 
     Parameters
     ----------
@@ -78,6 +88,40 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
     -------
     fields : CoilFields
     """
+    fields = _balanced_fields(sensors, centers, moments, jacobian)
+    imbalanced = sensors.imbalanced
+    if not imbalanced.any():
+        return fields
+    sub = sensors.subset(imbalanced)
+    # the pickups' readings per unit imbalance: 100 gain (R^T B(r)), T/m
+    B = dipole_field(sub.positions, centers, moments)  # (n, K, 3)
+    per_term = IMBALANCE_SCALE * sub.gains[:, None, None] * np.einsum("nab,nka->nkb", sub.rotations, B)
+    value = fields.value.copy()
+    value[imbalanced] += np.einsum("nkb,nb->nk", per_term, sub.imbalance)
+    if not jacobian:
+        return CoilFields(value)
+    d_imbalance = np.zeros(value.shape + (3,))
+    d_imbalance[imbalanced] = per_term
+    out = [fields.d_position.copy(), fields.d_rotation.copy(), fields.d_moment.copy()]
+    if np.any(sub.imbalance):
+        pickups = _balanced_fields(_pickups(sub), centers, moments, True)
+        for total, part in zip(out, (pickups.d_position, pickups.d_rotation, pickups.d_moment)):
+            total[imbalanced] += part
+    return CoilFields(value, *out, d_imbalance)
+
+
+def _pickups(sensors: SensorArray) -> SensorArray:
+    """Each sensor's imbalance as point magnetometers at its origin along ex, ey, ez, weighted ``100 b``."""
+    n = len(sensors)
+    return sensors.replace(
+        points=np.zeros((n, 3, 3)),
+        directions=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
+        weights=IMBALANCE_SCALE * sensors.imbalance,
+    )
+
+
+def _balanced_fields(sensors: SensorArray, centers, moments, jacobian: bool) -> CoilFields:
+    """The readings through the integration points alone, and their derivatives."""
     q = np.asarray(moments, float)
     d, u, inv_r3, inv_r5, ud, r2 = _geometry(sensors, centers)
     w = sensors.weights[:, :, None] * sensors.gains[:, None, None]  # (N, P, 1)
@@ -141,4 +185,8 @@ def dipole_leadfield(sensors: SensorArray, centers) -> np.ndarray:
     d, u, inv_r3, inv_r5, ud, _ = _geometry(sensors, centers)
     w = sensors.weights[:, :, None] * sensors.gains[:, None, None]
     lead = 3 * (ud * inv_r5)[..., None] * d - inv_r3[..., None] * u[:, :, None, :]
-    return MU0_OVER_4PI * np.einsum("npk,npkc->knc", w, lead)
+    leadfield = MU0_OVER_4PI * np.einsum("npk,npkc->knc", w, lead)
+    imbalanced = sensors.imbalanced & np.any(sensors.imbalance != 0, axis=1)
+    if imbalanced.any():
+        leadfield[:, imbalanced] += dipole_leadfield(_pickups(sensors.subset(imbalanced)), centers)
+    return leadfield

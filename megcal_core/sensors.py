@@ -5,8 +5,10 @@ ez`` in the helmet frame, ``ez`` along the normal) plus a set of integration
 points, each with a local position ``p_j`` (m), a local direction ``v_j`` and
 a weight ``w_j``, as MNE-Python's ``coil_def.dat`` defines them. Its reading is
 
-    y = gain * sum_j w_j (R v_j) . B(r + R p_j)
+    y = gain * (sum_j w_j (R v_j) . B(r + R p_j) + 100 b . (R^T B(r)))
 
+where ``b`` is a planar gradiometer's imbalance (zero for other sensors, see
+:data:`IMBALANCE_SCALE`).
 A point magnetometer is one point at the origin along ``ez``. A planar
 gradiometer's weights are +-1/baseline, so it reads T/m. Sensors of different
 shapes share one array: shorter point lists are padded with zero weights.
@@ -33,6 +35,13 @@ from .contract import COIL_TYPES, FRAMED_KINDS, Device
 from .frames import frame_from_normal
 
 ACCURACIES = {"point": 0, "normal": 1, "accurate": 2}
+
+# m^-1. A planar gradiometer with imbalance ``b`` (3 values) reads, besides its
+# gradient, ``IMBALANCE_SCALE * b . (R^T B(r))``: three point magnetometers at
+# its origin along its own ex, ey, ez, weighted by 100, as MNE's maxwell_filter
+# builds them (``_get_grad_point_coilsets``, ``_sss_basis_point`` with
+# ``mag_scale=100``). A 1-term file carries the ex term alone.
+IMBALANCE_SCALE = 100.0
 
 
 @dataclass(frozen=True)
@@ -125,6 +134,10 @@ class SensorArray:
         :class:`SensorShape`).
     kinds : tuple of str
     coil_types : tuple of (int | None)
+    imbalance : ndarray, shape (n_sensors, 3)
+        A planar gradiometer's response to the field at its own origin along
+        its local ``ex, ey, ez``, in MaxFilter's convention (see
+        :data:`IMBALANCE_SCALE`); zero for every other sensor and by default.
     """
 
     names: tuple[str, ...]
@@ -137,6 +150,16 @@ class SensorArray:
     twist: np.ndarray
     kinds: tuple[str, ...]
     coil_types: tuple
+    imbalance: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.imbalance is None:  # balanced: the default of every constructor
+            object.__setattr__(self, "imbalance", np.zeros((len(self.names), 3)))
+
+    @property
+    def imbalanced(self) -> np.ndarray:
+        """Which sensors can carry an imbalance: the planar gradiometers (MNE's "grad")."""
+        return np.array([k == "planar_gradiometer" for k in self.kinds], bool)
 
     @property
     def normals(self) -> np.ndarray:
@@ -195,20 +218,22 @@ class SensorArray:
 
         The initial scans use ``"point"``: cheap, and close enough to start from.
         """
-        return SensorArray.from_shapes(
+        shaped = SensorArray.from_shapes(
             self.names, self.positions, self.rotations, self.gains, _shapes(self.coil_types, accuracy), self.coil_types
         )
+        return shaped.replace(imbalance=self.imbalance)
 
     def replace(self, **changes) -> SensorArray:
         return replace(self, **changes)
 
     def where(self, mask, other: SensorArray) -> SensorArray:
-        """Geometry and gain of ``self`` where ``mask`` is true, of ``other`` elsewhere."""
+        """Geometry, gain and imbalance of ``self`` where ``mask`` is true, of ``other`` elsewhere."""
         m = np.asarray(mask, bool)
         return self.replace(
             positions=np.where(m[:, None], self.positions, other.positions),
             rotations=np.where(m[:, None, None], self.rotations, other.rotations),
             gains=np.where(m, self.gains, other.gains),
+            imbalance=np.where(m[:, None], self.imbalance, other.imbalance),
         )
 
     def subset(self, mask) -> SensorArray:

@@ -24,7 +24,7 @@ from .frames import euler_to_matrix, rotation_between, rotvec_to_matrix, spheric
 from .initial import fit_sphere
 from .io import write_session_dir
 from .model import CalibratorModel, Geometry, Pose, predict
-from .sensors import SensorArray
+from .sensors import IMBALANCE_SCALE, SensorArray
 
 
 def helmet_positions(n_sensors: int, radius: float = 0.11, max_polar: float = np.deg2rad(105)) -> np.ndarray:
@@ -192,6 +192,7 @@ def simulate_session(
     device: Device | None = None,
     accuracy: str = "accurate",
     gradiometer_noise: float | None = None,
+    imbalance: tuple[float, float] | None = None,
 ) -> SimulatedSession:
     """Simulate one calibration session.
 
@@ -233,6 +234,11 @@ def simulate_session(
     gradiometer_noise : float | None
         White noise per sample of planar gradiometers (T/m); by default 60x
         ``noise``, as 3 fT/cm/sqrt(Hz) stands to 5 fT/sqrt(Hz).
+    imbalance : (float, float) | None
+        Plant imbalances in all three terms of every planar gradiometer, each
+        of a random sign and a size uniform in this range of the
+        gradiometer's response to a homogeneous field through one pickup loop
+        (see :func:`plant_imbalance`); e.g. ``(1e-3, 1e-2)``. None: balanced.
 
     Returns
     -------
@@ -279,6 +285,8 @@ def simulate_session(
         rotations=true_rot,
         gains=nominal.gains * (1 + rng.uniform(-gain_spread, gain_spread, n_sensors)),
     )
+    if imbalance is not None:  # its own random stream: the rest of the truth stays that of the seed
+        sensors = sensors.replace(imbalance=plant_imbalance(sensors, np.random.default_rng([seed, 13]), imbalance))
     helmet_center, _ = fit_sphere(nominal.positions)
     pose = Pose(
         euler_to_matrix(*rng.uniform(-pose_angle, pose_angle, 3)),
@@ -290,6 +298,28 @@ def simulate_session(
     grad_noise = 60 * noise if gradiometer_noise is None else gradiometer_noise
     channel_noise = np.where(np.array(nominal.kinds) == "planar_gradiometer", grad_noise, noise)
     return SimulatedSession(device, calibrator, session, truth, amplitudes, channel_noise, duration, drive_phase, faults, seed)
+
+
+def plant_imbalance(sensors: SensorArray, rng, fraction=(1e-3, 1e-2), terms: int = 3) -> np.ndarray:
+    """Random imbalances of the planar gradiometers, in MaxFilter's units.
+
+    Each of the first ``terms`` terms has a random sign and a size uniform in
+    ``fraction`` of what one of the gradiometer's pickup loops reads of a
+    homogeneous field (the sum of its positive weights, 1/baseline: 59.5 per
+    metre for a Vectorview gradiometer), divided by the convention's 100 per
+    metre (:data:`~megcal_core.sensors.IMBALANCE_SCALE`). For a Vectorview,
+    0.1-1% is 6e-4 to 6e-3.
+
+    Returns
+    -------
+    imbalance : ndarray, shape (n_sensors, 3)
+        Zero for every sensor but the planar gradiometers.
+    """
+    loop = np.sum(np.clip(sensors.weights, 0.0, None), axis=1)  # 1/m
+    size = rng.uniform(*fraction, (len(sensors), 3)) * rng.choice([-1.0, 1.0], (len(sensors), 3))
+    out = size * (loop / IMBALANCE_SCALE)[:, None]
+    out[:, terms:] = 0.0
+    return np.where(sensors.imbalanced[:, None], out, 0.0)
 
 
 def write_simulated(path, sim: SimulatedSession, dtype=np.float64) -> Path:

@@ -16,6 +16,13 @@ Vectorview MNE's default head origin, (0, 0, 40) mm in device coordinates), main
 harmonics, 1/f noise, a drive clock offset and no line frequency given. The
 recordings are synthesised here too, not by ``megcal_core.simulate``.
 
+On request the planar gradiometers are imbalanced in all three terms, as
+MNE's ``maxwell_filter`` models it: three point magnetometers (MNE's coil
+type 2000, integrated by MNE) at the gradiometer's true ``loc[:3]`` along its
+true ``ex``, ``ey``, ``ez``, weighted by ``100 * imbalance`` and scaled by
+the channel's gain. Only the imbalances' sizes come from megcal_core
+(:func:`megcal_core.simulate.plant_imbalance`).
+
 megcal_core is used only for what a lab hands megcal, the nominal
 :class:`Device` (from MNE's canonical layout) and the :class:`Calibrator`
 definition (the coil layout of ``megcal_core.simulate``), and for the truth
@@ -36,7 +43,7 @@ from megcal_core.contract import Calibrator, Coil, Session
 from megcal_core.fif import canonical_device
 from megcal_core.model import Geometry, Pose
 from megcal_core.sensors import SensorArray
-from megcal_core.simulate import calibrator_positions
+from megcal_core.simulate import calibrator_positions, plant_imbalance
 
 # m, device frame: where a head sits. For a Vectorview MNE's default head origin; a CTF helmet
 # sits lower on the head in its device frame, and at (0, 0, 40) mm the calibrator would touch it
@@ -135,11 +142,14 @@ def make_world(
     noise: float = 1.1e-13,
     gradiometer_noise: float = 6.6e-12,
     n_coils: int = 31,
+    imbalance: tuple[float, float] | None = None,
 ) -> World:
     """One session of ``system`` (``neuromag`` or ``ctf275``) in the independent world.
 
     ``noise`` (T) and ``gradiometer_noise`` (T/m) are white noise per sample:
-    5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz.
+    5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz. ``imbalance``: a range of
+    fractions of a pickup loop's response (e.g. ``(1e-3, 1e-2)``), as
+    :func:`megcal_core.simulate.plant_imbalance` takes it; None: balanced.
     """
     rng = np.random.default_rng(seed)
     lab = lab or Lab()
@@ -156,9 +166,39 @@ def make_world(
     fields = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(picks))
     amplitudes = gains[:, None] * np.einsum("kdc,kd->ck", fields, moments)
     truth = _truth(device, true_info, picks, gains, pose, n_coils)
+    if imbalance is not None:
+        b = plant_imbalance(truth.sensors, np.random.default_rng([seed, 13]), imbalance)
+        truth = Geometry(truth.sensors.replace(imbalance=b), pose, truth.intensities)
+        amplitudes = amplitudes + gains[:, None] * _imbalance_readings([true_info["chs"][i] for i in picks], b, centres, moments)
     noise_level = np.where([c.resolved_kind == "planar_gradiometer" for c in device.channels], gradiometer_noise, noise)
     session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, drive_frequency=drive_frequency, drive_phase=0.4)
     return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed)
+
+
+def pickup_chs(chs, term: int) -> list[dict]:
+    """MNE point magnetometers at each channel's ``loc[:3]`` along its ``ex``, ``ey`` or ``ez`` (term 0, 1, 2).
+
+    The pickups of MNE's ``_get_grad_point_coilsets``: the frame is turned so
+    that the point magnetometer's normal is the chosen axis.
+    """
+    out = []
+    for ch in chs:
+        ch = {**ch, "loc": ch["loc"].copy(), "coil_type": mne.io.constants.FIFF.FIFFV_COIL_POINT_MAGNETOMETER}
+        frame = [ch["loc"][3:6].copy(), ch["loc"][6:9].copy(), ch["loc"][9:12].copy()]
+        ch["loc"][9:12] = frame[term]
+        ch["loc"][3 + 3 * term : 6 + 3 * term] = frame[2] if term < 2 else frame[term]
+        out.append(ch)
+    return out
+
+
+def _imbalance_readings(chs, imbalance, centres, moments) -> np.ndarray:
+    """``100 imbalance . (field along ex, ey, ez at loc[:3])`` of every channel for every coil, by MNE."""
+    total = np.zeros((len(chs), len(centres)))
+    for term in range(3):
+        coils = _create_meg_coils(pickup_chs(chs, term), "accurate")
+        field = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(chs))
+        total += 100.0 * imbalance[:, term, None] * np.einsum("kdc,kd->ck", field, moments)
+    return total
 
 
 def _truth(device, true_info, picks, gains, pose, n_coils) -> Geometry:

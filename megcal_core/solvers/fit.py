@@ -37,9 +37,10 @@ class FitStatus(str, enum.Enum):
         return self is not FitStatus.ITERATION_LIMIT
 
 
-def sensor_parameters(twist) -> np.ndarray:
-    """Free parameters of each sensor: position (3), two tilts of the normal, gain, and its twist if fitted."""
-    return 6 + np.asarray(twist, int)
+def sensor_parameters(twist, imbalance=None) -> np.ndarray:
+    """Free parameters of each sensor: position (3), two tilts of the normal, gain, its twist and imbalance terms if fitted."""
+    n = 6 + np.asarray(twist, int)
+    return n if imbalance is None else n + np.sum(imbalance, axis=-1, dtype=int)
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,9 @@ class Problem:
         Channels and coils usable after the data checks and initialisation.
     loss : str
     limits : QualityLimits
+    imbalance_terms : {0, 1, 3}
+        Imbalance terms to fit for each planar gradiometer where the data
+        determine them: none, MaxFilter's 1-term (``ex``) or 3-term model.
     """
 
     amplitudes: np.ndarray
@@ -71,6 +75,7 @@ class Problem:
     coil_mask: np.ndarray
     loss: str
     limits: QualityLimits
+    imbalance_terms: int = 3
 
 
 @dataclass(frozen=True)
@@ -101,6 +106,11 @@ class Fit:
     iterations : int
     status : FitStatus
     message : str
+    imbalance_fitted : ndarray of bool, shape (n_channels, 3) | None
+        Imbalance terms the fit estimated (the others held at 0); None for a
+        solver that fits none.
+    imbalance_sd : ndarray, shape (n_channels, 3) | None
+        Their standard deviations (MaxFilter's units); NaN where held.
     """
 
     geometry: Geometry
@@ -119,6 +129,8 @@ class Fit:
     iterations: int
     status: FitStatus
     message: str
+    imbalance_fitted: np.ndarray | None = None
+    imbalance_sd: np.ndarray | None = None
 
     @property
     def success(self) -> bool:
@@ -128,7 +140,8 @@ class Fit:
     @property
     def n_parameters(self) -> int:
         """Free parameters of the final fit, with the intensities' one fixed gauge."""
-        return int(np.sum(sensor_parameters(self.twist[self.in_fit]))) + int(self.coil_mask.sum()) - 1
+        imbalance = None if self.imbalance_fitted is None else self.imbalance_fitted[self.in_fit]
+        return int(np.sum(sensor_parameters(self.twist[self.in_fit], imbalance))) + int(self.coil_mask.sum()) - 1
 
 
 class Solver(Protocol):

@@ -7,7 +7,8 @@ misfit channels a second start and leaves out what the model cannot explain.
 
 Each residual ``(M[i, k] - model[i, k]) / sigma[i, k]`` depends on the seven
 parameters of sensor ``i`` (position, three rotations of its frame, log-gain;
-the twist about the normal is held where the data do not determine it)
+the twist about the normal is held where the data do not determine it),
+on a planar gradiometer's three imbalance terms where they are fitted,
 and on the intensity of coil ``k``. The normal matrix is therefore block-arrow
 shaped: one small block per sensor and one dense block for the intensities.
 Each step eliminates the sensor blocks (Schur complement) and solves only the
@@ -72,6 +73,9 @@ class LMResult:
     message : str
     twist : ndarray of bool, shape (n_sensors,)
         Sensors whose twist about the normal was fitted.
+    imbalance : ndarray of bool, shape (n_sensors, 3)
+        Imbalance terms fitted; where any is, ``sensor_covariance`` has ten
+        parameters, the last three the imbalance (MaxFilter's units).
     """
 
     geometry: Geometry
@@ -85,6 +89,7 @@ class LMResult:
     status: FitStatus
     message: str
     twist: np.ndarray
+    imbalance: np.ndarray
 
     @property
     def chi2_per_dof(self) -> float:
@@ -130,15 +135,25 @@ def _robust_cost(e, loss, f_scale):
 
 LOSSES = ("linear", "huber", "cauchy")
 TWIST = 5  # the parameter of the rotation about the normal
+IMBALANCE = slice(7, 10)  # the imbalance terms, where any is fitted
 
 
-def _jacobian_columns(fields, twist):
+def _no_imbalance(n):
+    return np.zeros((n, 3), bool)
+
+
+def _jacobian_columns(fields, twist, imbalance=None):
     """Per sensor and coil, the derivative with respect to the tangent parameters.
 
-    The twist column is zero for sensors that cannot see a twist.
+    The twist column is zero for sensors that cannot see a twist. The three
+    imbalance columns are there only where some term is fitted (ten
+    parameters), zero for the terms held.
     """
     d_rotation = fields.d_rotation * np.stack([np.ones_like(twist), np.ones_like(twist), twist], axis=-1)[:, None, :]
-    return np.concatenate([fields.d_position, d_rotation, fields.value[..., None]], axis=-1)
+    columns = [fields.d_position, d_rotation, fields.value[..., None]]
+    if imbalance is not None and imbalance.any():
+        columns.append(fields.d_imbalance * imbalance[:, None, :])
+    return np.concatenate(columns, axis=-1)
 
 
 def _normal_blocks(J, y, r, sw, basis):
@@ -151,17 +166,20 @@ def _normal_blocks(J, y, r, sw, basis):
     return U, W, V, g_s, g_z
 
 
-def _regularise(U, sensor_mask, twist):
+def _regularise(U, sensor_mask, twist, imbalance=None):
     """Keep sensor blocks invertible.
 
-    Identity for sensors out of the fit and for unobservable twists (their
-    steps are then exactly zero), and a tiny ridge otherwise.
+    Identity for sensors out of the fit and for unobservable twists and held
+    imbalance terms (their steps are then exactly zero), and a tiny ridge otherwise.
     """
     p = U.shape[-1]
     scale = np.trace(U, axis1=1, axis2=2) / p
     ridge = 1e-12 * np.where(scale > 0, scale, 1.0)
     U = U + ridge[:, None, None] * np.eye(p)
     U[~twist, TWIST, TWIST] = 1.0
+    if p > IMBALANCE.start:
+        for j in range(3):
+            U[~imbalance[:, j], IMBALANCE.start + j, IMBALANCE.start + j] = 1.0
     U[~sensor_mask] = np.eye(p)
     return U
 
@@ -202,15 +220,21 @@ def schur_covariance(U, W, V):
 
 
 def _apply_step(geometry, ds, dz, basis, sensor_mask):
-    sensors = geometry.sensors
-    ds = np.where(sensor_mask[:, None], ds, 0.0)
-    sensors = sensors.replace(
+    sensors = _moved(geometry.sensors, np.where(sensor_mask[:, None], ds, 0.0))
+    intensities = geometry.intensities * np.exp(basis @ dz)
+    return replace(geometry, sensors=sensors, intensities=intensities)
+
+
+def _moved(sensors, ds):
+    """The sensors after a tangent step: on the manifold for frame and gain, linear in the imbalance."""
+    changes = dict(
         positions=sensors.positions + ds[:, :3],
         rotations=sensors.rotations @ rotvec_to_matrix(ds[:, 3:6]),
         gains=sensors.gains * np.exp(ds[:, 6]),
     )
-    intensities = geometry.intensities * np.exp(basis @ dz)
-    return replace(geometry, sensors=sensors, intensities=intensities)
+    if ds.shape[1] > IMBALANCE.start:
+        changes["imbalance"] = sensors.imbalance + ds[:, IMBALANCE]
+    return sensors.replace(**changes)
 
 
 def _limit_step(ds, max_translation, max_rotation):
@@ -231,6 +255,7 @@ def solve_lm(
     coil_mask=None,
     fit_intensities: bool = True,
     twist=None,
+    imbalance=None,
     loss: str = "linear",
     f_scale: float = 3.0,
     max_iterations: int = 100,
@@ -258,6 +283,8 @@ def solve_lm(
     twist : ndarray of bool, shape (n_sensors,) | None
         Sensors whose twist about the normal is fitted; by default those whose
         shape is built to see it (``init.sensors.twist``).
+    imbalance : ndarray of bool, shape (n_sensors, 3) | None
+        Imbalance terms fitted (planar gradiometers only); by default none.
     loss : {"linear", "huber", "cauchy"}
         Applied to whitened residuals by iterative reweighting; ``f_scale`` is
         the whitened residual where it departs from least squares.
@@ -288,15 +315,16 @@ def solve_lm(
     data_mask = sensor_mask[:, None] & coil_mask[None, :]
     inv_sigma = np.where(data_mask, 1.0 / np.where(data_mask, sigma, 1.0), 0.0)
     twist = init.sensors.twist if twist is None else np.asarray(twist, bool)
+    imbalance = _no_imbalance(N) if imbalance is None else np.asarray(imbalance, bool) & init.sensors.imbalanced[:, None]
     basis = _intensity_basis(coil_mask, fit_intensities)
-
     limits = (max_translation, max_rotation)
     if basis.shape[1] == 0:  # nothing shared: every sensor is its own problem
         geometry, fields, e, stop = _solve_separately(
-            M, inv_sigma, calibrator, init, sensor_mask, twist, (loss, f_scale), limits, (xtol, ftol, stol), max_iterations
+            M, inv_sigma, calibrator, init, sensor_mask, (twist, imbalance), (loss, f_scale), limits,
+            (xtol, ftol, stol), max_iterations,
         )
         return _lm_result(
-            geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale,
+            geometry, calibrator, sigma, fields, e, data_mask, (twist, imbalance), basis, loss, f_scale,
             (sensor_mask, coil_mask, fit_intensities), stop,
         )
     geometry = init
@@ -309,9 +337,9 @@ def solve_lm(
         rw = _robust_weights(e, loss, f_scale)
         cost = _robust_cost(e, loss, f_scale)
         sw = rw * inv_sigma**2
-        J = _jacobian_columns(fields, twist)
+        J = _jacobian_columns(fields, twist, imbalance)
         U, W, V, g_s, g_z = _normal_blocks(J, fields.value, M - fields.value, sw, basis)
-        U = _regularise(U, sensor_mask, twist)
+        U = _regularise(U, sensor_mask, twist, imbalance)
         step_of = partial(_step, geometry, (U, W, V, g_s, g_z), basis, sensor_mask, limits)
         while True:  # raise the damping until a step decreases the cost, or give up
             ds, trial = step_of(lam)
@@ -336,12 +364,12 @@ def solve_lm(
             break
 
     return _lm_result(
-        geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale,
+        geometry, calibrator, sigma, fields, e, data_mask, (twist, imbalance), basis, loss, f_scale,
         (sensor_mask, coil_mask, fit_intensities), (nit, nfev, status, message),
     )
 
 
-def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, twist, robust, limits, tolerances, max_iterations):
+def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, free, robust, limits, tolerances, max_iterations):
     """Levenberg-Marquardt for sensors that share no parameter, each with its own damping.
 
     With the intensities held, a sensor's residuals depend on its own
@@ -354,7 +382,7 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, twist, robust
     residuals there (every sensor), and ``(nit, nfev, status, message)``.
     """
     loss, f_scale = robust
-    xtol, ftol, stol = tolerances
+    (twist, imbalance), (xtol, ftol, stol) = free, tolerances
     geometry, N = init, len(init.sensors)
     fields, e = _evaluate_rows(geometry, calibrator, M, inv_sigma)
     lam, active, stalled = np.full(N, 1e-3), sensor_mask.copy(), np.zeros(N, bool)
@@ -363,19 +391,14 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, twist, robust
         if not active.any():
             break
         sub = active.copy()  # the sensors still moving; ``active`` is updated below
-        J = _jacobian_columns(_rows(fields, sub), twist[sub])
+        J = _jacobian_columns(_rows(fields, sub), twist[sub], imbalance[sub] if imbalance.any() else None)
         sw = _robust_weights(e[sub], loss, f_scale) * inv_sigma[sub] ** 2
         Jw = J * sw[..., None]
-        U = _regularise(Jw.transpose(0, 2, 1) @ J, np.ones(sub.sum(), bool), twist[sub])
+        U = _regularise(Jw.transpose(0, 2, 1) @ J, np.ones(sub.sum(), bool), twist[sub], imbalance[sub])
         Ul = U + lam[sub, None, None] * np.einsum("npp->np", U)[..., None] * np.eye(U.shape[-1])
         g = np.sum(Jw * (M[sub] - fields.value[sub])[..., None], axis=1)
         ds = _limit_step(np.linalg.solve(Ul, g[..., None])[..., 0], *limits)
-        trial = geometry.sensors.subset(sub)
-        trial = trial.replace(
-            positions=trial.positions + ds[:, :3],
-            rotations=trial.rotations @ rotvec_to_matrix(ds[:, 3:6]),
-            gains=trial.gains * np.exp(ds[:, 6]),
-        )
+        trial = _moved(geometry.sensors.subset(sub), ds)
         trial_fields, trial_e = _evaluate_rows(replace(geometry, sensors=trial), calibrator, M[sub], inv_sigma[sub])
         nfev += 1
         cost, trial_cost = _robust_cost_rows(e[sub], loss, f_scale), _robust_cost_rows(trial_e, loss, f_scale)
@@ -405,22 +428,32 @@ def _evaluate_rows(geometry, calibrator, M, inv_sigma):
     return fields, (M - fields.value) * inv_sigma
 
 
+FITTED_ROWS = ("value", "d_position", "d_rotation", "d_imbalance")  # what the separate fits read of the model
+SENSOR_ROWS = ("positions", "rotations", "gains", "imbalance")  # and change of the sensors
+
+
 def _rows(fields, rows):
-    return CoilFields(fields.value[rows], fields.d_position[rows], fields.d_rotation[rows])
+    return CoilFields(**{k: _take(getattr(fields, k), rows) for k in FITTED_ROWS})
+
+
+def _take(a, rows):
+    return None if a is None else a[rows]
 
 
 def _accept_rows(geometry, fields, e, idx, trial, trial_fields, trial_e, better):
     """``geometry``, ``fields`` and ``e`` with the rows ``idx`` taken from the trial's rows ``better``."""
     sensors = geometry.sensors
-    positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
-    positions[idx], rotations[idx], gains[idx] = trial.positions[better], trial.rotations[better], trial.gains[better]
-    value, d_position, d_rotation, e = fields.value.copy(), fields.d_position.copy(), fields.d_rotation.copy(), e.copy()
-    value[idx], d_position[idx], d_rotation[idx] = (
-        trial_fields.value[better], trial_fields.d_position[better], trial_fields.d_rotation[better]
-    )
+    changed = {k: getattr(sensors, k).copy() for k in SENSOR_ROWS}
+    for k in SENSOR_ROWS:
+        changed[k][idx] = getattr(trial, k)[better]
+    model = {k: _take(getattr(fields, k), slice(None)) for k in FITTED_ROWS}
+    for k in FITTED_ROWS:
+        if model[k] is not None:
+            model[k] = model[k].copy()
+            model[k][idx] = getattr(trial_fields, k)[better]
+    e = e.copy()
     e[idx] = trial_e[better]
-    sensors = sensors.replace(positions=positions, rotations=rotations, gains=gains)
-    return replace(geometry, sensors=sensors), CoilFields(value, d_position, d_rotation), e
+    return replace(geometry, sensors=sensors.replace(**changed)), CoilFields(**model), e
 
 
 def _step(geometry, blocks, basis, sensor_mask, limits, lam):
@@ -433,16 +466,17 @@ def _step(geometry, blocks, basis, sensor_mask, limits, lam):
     return ds, _apply_step(geometry, ds, dz, basis, sensor_mask)
 
 
-def _lm_result(geometry, calibrator, sigma, fields, e, data_mask, twist, basis, loss, f_scale, masks, stop) -> LMResult:
+def _lm_result(geometry, calibrator, sigma, fields, e, data_mask, free, basis, loss, f_scale, masks, stop) -> LMResult:
     """Covariance, chi2 and degrees of freedom at the solution."""
     sensor_mask, coil_mask, fit_intensities = masks
+    twist, imbalance = free
     weights = _robust_weights(e, loss, f_scale)
     blocks, log_intensity_cov = covariance(
         geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask,
-        fit_intensities=fit_intensities, weights=weights, fields=fields, twist=twist,
+        fit_intensities=fit_intensities, weights=weights, fields=fields, twist=twist, imbalance=imbalance,
     )
     chi2 = float(np.sum((e * data_mask) ** 2))
-    n_params = int(np.sum(sensor_parameters(twist[sensor_mask]))) + basis.shape[1]
+    n_params = int(np.sum(sensor_parameters(twist[sensor_mask], imbalance[sensor_mask]))) + basis.shape[1]
     dof = int(data_mask.sum()) - n_params
     # never report less uncertainty than the noise implies; inflate when the model fits worse
     blocks = blocks * max(1.0, chi2 / max(dof, 1))
@@ -459,6 +493,7 @@ def _lm_result(geometry, calibrator, sigma, fields, e, data_mask, twist, basis, 
         status=status,
         message=message,
         twist=twist,
+        imbalance=imbalance,
     )
 
 
@@ -473,6 +508,7 @@ def covariance(
     weights=None,
     fields=None,
     twist=None,
+    imbalance=None,
 ):
     """Covariance of the sensor parameters and log-intensities in the solver's gauge.
 
@@ -493,6 +529,8 @@ def covariance(
         The model at ``geometry`` with its Jacobian, if already computed.
     twist : ndarray of bool | None
         Sensors whose twist is a parameter; by default ``geometry.sensors.twist``.
+    imbalance : ndarray of bool, shape (n_sensors, 3) | None
+        Imbalance terms that are parameters; by default none.
 
     Returns
     -------
@@ -511,9 +549,10 @@ def covariance(
         fields = predict(geometry, calibrator, jacobian=True)
     basis = _intensity_basis(coil_mask, fit_intensities)
     twist = geometry.sensors.twist if twist is None else np.asarray(twist, bool)
-    J = _jacobian_columns(fields, twist)
+    imbalance = _no_imbalance(N) if imbalance is None else np.asarray(imbalance, bool) & geometry.sensors.imbalanced[:, None]
+    J = _jacobian_columns(fields, twist, imbalance)
     U, W, V, _, _ = _normal_blocks(J, fields.value, np.zeros_like(fields.value), sw, basis)
-    blocks, Sinv = schur_covariance(_regularise(U, sensor_mask, twist), W, V)
+    blocks, Sinv = schur_covariance(_regularise(U, sensor_mask, twist, imbalance), W, V)
     blocks[~sensor_mask] = np.nan
     return blocks, basis @ Sinv @ basis.T
 
@@ -574,6 +613,46 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
     return np.asarray(sensor_mask, bool) & seen, np.where(sensor_mask, sd, np.nan)
 
 
+MAX_IMBALANCE_SD = 3e-3  # MaxFilter's units, half a 1% imbalance: a term known worse is held at 0 (see observable_imbalance)
+
+
+def observable_imbalance(
+    geometry: Geometry, calibrator: CalibratorModel, sigma, candidate, *, sensor_mask, coil_mask, twist,
+    max_sd: float = MAX_IMBALANCE_SD,
+):
+    """Which imbalance terms the data determine, from the Fisher information.
+
+    Every ``candidate`` term is made a parameter beside the sensor's geometry,
+    gain and ``twist``, and the intensities. A term is fitted where its sd
+    is at most ``max_sd`` (a typical imbalance is 6e-4 to 6e-3, MaxFilter's
+    units: 0.1-1% of one pickup loop's response to a homogeneous field) and
+    where its information with everything else known is not mostly shared
+    with the other parameters (the marginal sd is then ill-posed).
+
+    Returns
+    -------
+    imbalance : ndarray of bool, shape (n_sensors, 3)
+    imbalance_sd : ndarray, shape (n_sensors, 3)
+        The sd each candidate term would have; NaN elsewhere.
+    """
+    candidate = np.asarray(candidate, bool) & np.asarray(sensor_mask, bool)[:, None]
+    if not candidate.any():
+        return candidate, np.full(candidate.shape, np.nan)
+    fields = predict(geometry, calibrator, jacobian=True)
+    blocks, _ = covariance(
+        geometry, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask, fields=fields,
+        twist=twist, imbalance=candidate,
+    )
+    variance = np.diagonal(blocks[:, IMBALANCE, IMBALANCE], axis1=1, axis2=2)
+    data = (np.asarray(sensor_mask, bool)[:, None] & np.asarray(coil_mask, bool)[None, :]).astype(float)
+    weight = data / np.where(data > 0, np.asarray(sigma, float), 1.0) ** 2
+    own = np.einsum("nk,nkj->nj", weight, fields.d_imbalance**2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.where(variance > 0, np.sqrt(np.abs(variance)), np.inf)
+        seen = candidate & (sd <= max_sd) & (sd * np.sqrt(own) >= 1 - 1e-9)
+    return seen, np.where(candidate, sd, np.nan)
+
+
 def fit_lm(problem: Problem) -> Fit:
     """The joint fit as a :class:`~.fit.Solver`: starts, misfits, restarts, and the twists the data see.
 
@@ -605,9 +684,8 @@ def fit_lm(problem: Problem) -> Fit:
     # the scan's linearised start may turn a frame about its normal; a twist held stays nominal
     starts = _nominal_twist(starts, nominal, ~nominal.twist)
     first_guess = replace(p.start, sensors=starts.where(channel_mask, nominal))
-    solve = partial(solve_lm, M, S, cal, twist=nominal.twist, loss=p.loss)
-    first_guess, twist = _refine_alone(problem, first_guess, coil_mask)
-    solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
+    first_guess, twist, imbalance = _refine_alone(problem, first_guess, coil_mask)
+    solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
     result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
     bad_coils = misfit_coils(result.residual, channel_mask, coil_mask, limits)
     if bad_coils:  # leave them out and fit again, once
@@ -618,10 +696,10 @@ def fit_lm(problem: Problem) -> Fit:
         result.geometry, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
     )
     if np.any(twist != result.twist):
-        solve = partial(solve_lm, M, S, cal, twist=twist, loss=p.loss)
+        solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
         held = replace(result.geometry, sensors=_nominal_twist(result.geometry.sensors, nominal, ~twist))
         result = solve(held, sensor_mask=channel_mask, coil_mask=coil_mask)
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist), limits)
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist, imbalance), limits)
     # what the model cannot explain must not weigh on the rest: leave it out and fit again;
     # misfits at most channels accuse the model instead, and the chi2 gate says so
     in_fit = channel_mask.copy()
@@ -641,32 +719,39 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     held at a twist its data contradict would make the joint fit crawl by
     robust reweighting towards a minimum that explains nothing.
 
+    The planar gradiometers' imbalance terms (``problem.imbalance_terms``)
+    are fitted from the start, since a 1% imbalance is a misfit of many
+    sigma; those the Fisher information does not determine
+    (:func:`observable_imbalance`) are then held at 0.
+
     Channels still unexplained get a second start (:func:`_restart_misfits`).
-    Returns the refined geometry and the twists to fit.
+    Returns the refined geometry, the twists and the imbalance terms to fit.
     """
     p = problem
     nominal, mask = p.start.sensors, p.channel_mask
+    candidate = nominal.imbalanced[:, None] & (np.arange(3) < p.imbalance_terms)
     # least squares, not the robust loss: at the start's pose and intensities every residual may lie
     # far out in the robust loss's linear part, whose reweighting stalls; the joint fit is robust
     solve = partial(solve_lm, p.amplitudes, p.sigma, p.calibrator, sensor_mask=mask, coil_mask=coil_mask)
     # near home is enough here: a channel held at a twist its data see only crawls on
-    alone = solve(start, twist=nominal.twist, fit_intensities=False, max_iterations=10)
-    twist, _ = observable_twist(
-        alone.geometry, p.calibrator, p.sigma, sensor_mask=mask, coil_mask=coil_mask, max_sd=p.limits.max_twist_sd
-    )
-    solve = partial(solve, twist=twist, fit_intensities=False)
-    if np.any(twist != alone.twist):
-        alone = solve(alone.geometry)
-    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist), p.limits)
+    alone = solve(start, twist=nominal.twist, imbalance=candidate, fit_intensities=False, max_iterations=10)
+    seen = dict(sensor_mask=mask, coil_mask=coil_mask)
+    twist, _ = observable_twist(alone.geometry, p.calibrator, p.sigma, max_sd=p.limits.max_twist_sd, **seen)
+    imbalance, _ = observable_imbalance(alone.geometry, p.calibrator, p.sigma, candidate, twist=twist, **seen)
+    solve = partial(solve, twist=twist, imbalance=imbalance, fit_intensities=False)
+    if np.any(twist != alone.twist) or np.any(imbalance != alone.imbalance):
+        sensors = alone.geometry.sensors
+        alone = solve(replace(alone.geometry, sensors=sensors.replace(imbalance=np.where(imbalance, sensors.imbalance, 0.0))))
+    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist, imbalance), p.limits)
     if len(misfit) > mask.sum() / 3:  # misfits at most channels accuse the start's pose and intensities
-        return alone.geometry, twist
+        return alone.geometry, twist, imbalance
     # a start in another basin (the scan judges extended coils as points) gets its second start here,
     # where a fit costs one sensor, rather than after a joint fit that it holds back; by least squares
     # (which the start's systematic error cannot stall), then robustly (a channel far from home may
     # have coils it cannot explain yet); each second start is kept only where it fits better
     for loss in dict.fromkeys(("linear", p.loss)):
         alone = _restart_misfits(problem, alone, partial(solve, loss=loss), coil_mask)
-    return alone.geometry, twist
+    return alone.geometry, twist, imbalance
 
 
 def _nominal_twist(sensors, nominal, mask):
@@ -685,6 +770,11 @@ def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, b
     g = result.geometry
     position_sd, normal_sd, gain_sd = standard_deviations(result.sensor_covariance, g.sensors.gains)
     twist_sd = np.where(result.twist & in_fit, _root(result.sensor_covariance[:, TWIST, TWIST]), np.nan)
+    imbalance = result.imbalance & in_fit[:, None]
+    imbalance_sd = np.full(imbalance.shape, np.nan)
+    if imbalance.any():
+        variance = np.diagonal(result.sensor_covariance[:, IMBALANCE, IMBALANCE], axis1=1, axis2=2)
+        imbalance_sd = np.where(imbalance, _root(variance), np.nan)
     return Fit(
         geometry=g,
         coil_centers=g.coil_centers(cal),
@@ -702,6 +792,8 @@ def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, b
         iterations=result.nit,
         status=result.status,
         message=result.message,
+        imbalance_fitted=imbalance,
+        imbalance_sd=imbalance_sd,
     )
 
 
@@ -715,7 +807,8 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g = result.geometry
     sensors = g.sensors
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(result.twist), problem.limits)
+    free = sensor_parameters(result.twist, result.imbalance)
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, free, problem.limits)
     if not misfit:
         return result
     suspects = np.zeros(len(sensors), bool)

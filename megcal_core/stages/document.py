@@ -63,12 +63,17 @@ def document(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InH
             success=fit.success,
         ),
         gates=list(judgement.gates),
+        bads=[name for name, flags in zip(nominal.names, framed.channel_flags) if flags],
     )
 
 
 def _channel(i: int, name: str, prepared: Prepared, fit: Fit, framed: InHelmetFrame) -> ChannelGeometry:
     sensors, calibrated = framed.geometry.sensors, bool(framed.calibrated[i])
     twisted = calibrated and bool(fit.twist[i])
+    imbalance, imbalance_sd = _imbalance(i, prepared, fit, framed)
+    fitted = (["position", "normal", "twist", "gain"] if twisted else ["position", "normal", "gain"]) if calibrated else []
+    if imbalance_sd is not None and any(sd is not None for sd in imbalance_sd):
+        fitted.append("imbalance")
     return ChannelGeometry(
         name=name,
         position=tuple(sensors.positions[i]),
@@ -82,9 +87,22 @@ def _channel(i: int, name: str, prepared: Prepared, fit: Fit, framed: InHelmetFr
         normal_sd=_finite_or_none(fit.normal_sd[i]) if calibrated else None,
         gain_sd=_finite_or_none(framed.gain_sd[i]) if calibrated else None,
         twist_sd=_finite_or_none(fit.twist_sd[i]) if twisted else None,
-        fitted=(["position", "normal", "twist", "gain"] if twisted else ["position", "normal", "gain"]) if calibrated else [],
+        imbalance=imbalance,
+        imbalance_sd=imbalance_sd,
+        fitted=fitted,
         flags=list(framed.channel_flags[i]),
     )
+
+
+def _imbalance(i: int, prepared: Prepared, fit: Fit, framed: InHelmetFrame):
+    """A planar gradiometer's imbalance terms and their sd (None where held at 0), or None for other channels."""
+    terms = prepared.options.imbalance_terms
+    if not terms or not framed.geometry.sensors.imbalanced[i]:
+        return None, None
+    values = [float(b) for b in framed.geometry.sensors.imbalance[i, :terms]]
+    if not framed.calibrated[i] or fit.imbalance_sd is None:
+        return values, [None] * terms
+    return values, [_finite_or_none(sd) for sd in fit.imbalance_sd[i, :terms]]
 
 
 def _finite_or_none(x) -> float | None:

@@ -26,5 +26,6 @@ def fit(prepared: Prepared, initialised: Initialised) -> Fit:
         coil_mask=initialised.coil_mask,
         loss=prepared.options.loss,
         limits=prepared.options.limits,
+        imbalance_terms=prepared.options.imbalance_terms,
     )
     return SOLVERS[prepared.options.method](problem)

@@ -19,6 +19,7 @@ from ..sensors import ACCURACIES, SensorArray
 from ..solvers.lm import LOSSES
 
 METHODS = ("lm", "simplex")
+IMBALANCE_TERMS = (3, 1, 0)  # MaxFilter's 3-term and 1-term models, or none
 # The accuracy the model attains, relative to a channel's RMS amplitude over the coils.
 # The solver stops at sensor steps of 1e-10 m (``solve_lm``'s xtol), which change a
 # reading 5 cm from a coil by ~1e-8 of itself; MNE's and megcal's sums of the same
@@ -37,6 +38,7 @@ class Options:
     accuracy: str
     limits: QualityLimits
     session_id: str
+    imbalance_terms: int = 3
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,7 @@ class Prepared:
         return self.channel_mask & ~self.reference
 
 
-def check_options(device, calibrator, *, method, loss, accuracy, limits, session_id) -> Options:
+def check_options(device, calibrator, *, method, loss, accuracy, limits, session_id, imbalance_terms=3) -> Options:
     """Validate the arguments of :func:`megcal_core.calibrate.calibrate` up front."""
     _validate_type(device, Device, "device", "a megcal_core.contract.Device")
     _validate_type(calibrator, Calibrator, "calibrator", "a megcal_core.contract.Calibrator")
@@ -82,7 +84,8 @@ def check_options(device, calibrator, *, method, loss, accuracy, limits, session
     _check_option("accuracy", accuracy, tuple(ACCURACIES))
     limits = QualityLimits() if limits is None else _validate_type(limits, QualityLimits, "limits", "a QualityLimits")
     _validate_type(session_id, str, "session_id", "a string")
-    return Options(method, loss, accuracy, limits, session_id)
+    _check_option("imbalance_terms", imbalance_terms, IMBALANCE_TERMS)
+    return Options(method, loss, accuracy, limits, session_id, imbalance_terms)
 
 
 def prepare(
