@@ -365,12 +365,15 @@ def split_fif_session(
 # Fine calibration out
 
 
-def fine_calibration(document: GeometryDocument) -> dict:
+def fine_calibration(document: GeometryDocument, *, gains_applied: bool = False) -> dict:
     """The calibrated geometry as MNE's fine-calibration dict.
 
     Parameters
     ----------
     document : GeometryDocument
+    gains_applied : bool
+        For data whose gains are already corrected (the pipeline client's
+        ``apply_to_raw``): every magnetometer coefficient is then 1.
 
     Returns
     -------
@@ -383,12 +386,16 @@ def fine_calibration(document: GeometryDocument) -> dict:
         ``1 / gain``: :func:`mne.preprocessing.maxwell_filter` divides the
         magnetometer rows of its basis by it, and megcal's gain multiplies
         the field to give the reading. A planar gradiometer (T/m, MNE's
-        "grad") carries one imbalance term, 0: megcal does not estimate
-        imbalance, and a file has no place for a gradiometer's gain.
-        Positions are written, though ``maxwell_filter`` ignores them.
+        "grad") carries its imbalance: three terms (a 16-field line) when
+        any gradiometer of the document has three, one (``ex``, 14 fields)
+        otherwise, 0 where the document has none; a file has no place for a
+        gradiometer's gain. Positions are written, though ``maxwell_filter``
+        ignores them.
     """
+    planar = [COIL_TYPES.get(ch.coil_type, "magnetometer") == "planar_gradiometer" for ch in document.channels]
+    terms = max((len(ch.imbalance or ()) for ch, p in zip(document.channels, planar) if p), default=1)
     names, locs, imb_cals = [], [], []
-    for ch in document.channels:
+    for ch, is_planar in zip(document.channels, planar):
         ez = np.asarray(ch.normal, float)
         if ch.ex is not None and ch.ey is not None:
             ex, ey = np.asarray(ch.ex, float), np.asarray(ch.ey, float)
@@ -398,12 +405,19 @@ def fine_calibration(document: GeometryDocument) -> dict:
         # as ``113``); MNE matches them to ``info`` with spaces removed
         names.append(ch.name.replace(" ", ""))
         locs.append(np.concatenate([ch.position, ex, ey, ez]))
-        kind = COIL_TYPES.get(ch.coil_type, "magnetometer")
-        imb_cals.append(np.array([0.0 if kind == "planar_gradiometer" else 1.0 / ch.gain]))
+        imb_cals.append(_imbalance_terms(ch, terms) if is_planar else np.array([1.0 if gains_applied else 1.0 / ch.gain]))
     return {"ch_names": names, "locs": np.array(locs), "imb_cals": imb_cals}
 
 
-def write_fine_calibration(fname, document: GeometryDocument) -> Path:
+def _imbalance_terms(channel, terms: int) -> np.ndarray:
+    """A gradiometer's ``terms`` imbalance values; a 1-term channel in a 3-term file has no ey, ez terms (0)."""
+    out = np.zeros(terms)
+    given = np.asarray(channel.imbalance or (), float)[:terms]
+    out[: len(given)] = given
+    return out
+
+
+def write_fine_calibration(fname, document: GeometryDocument, *, gains_applied: bool = False) -> Path:
     """Write the calibrated geometry as a MaxFilter/MNE fine-calibration ``.dat`` file.
 
     Parameters
@@ -411,6 +425,8 @@ def write_fine_calibration(fname, document: GeometryDocument) -> Path:
     fname : path-like
         Must end in ``.dat``.
     document : GeometryDocument
+    gains_applied : bool
+        As for :func:`fine_calibration`.
 
     Returns
     -------
@@ -428,5 +444,5 @@ def write_fine_calibration(fname, document: GeometryDocument) -> Path:
     fname = Path(fname)
     if fname.suffix != ".dat":
         raise ValueError(f"a fine-calibration file must end in .dat; got {fname.name!r}")
-    mne.preprocessing.write_fine_calibration(fname, fine_calibration(document))
+    mne.preprocessing.write_fine_calibration(fname, fine_calibration(document, gains_applied=gains_applied))
     return fname

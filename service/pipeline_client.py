@@ -109,10 +109,21 @@ class Client:
         _write_cache(path, {"etag": response.headers.get("etag"), "geometry": geometry})
         return geometry
 
-    def fine_calibration(self, device: str, version: int, fname) -> Path:
-        """Download a version's MNE fine-calibration file to ``fname`` (``.dat``)."""
+    def fine_calibration(self, device: str, version: int, fname, *, gains_applied: bool = False) -> Path:
+        """Download a version's MNE fine-calibration file to ``fname`` (``.dat``).
+
+        ``gains_applied=True`` for data :func:`apply_to_raw` has corrected:
+        the file's magnetometer coefficients are then 1, so that
+        ``maxwell_filter`` does not correct the gains a second time, while
+        the gradiometers keep their imbalance. The version's bad channels
+        come as the response's ``Megcal-Bads`` header; :func:`apply_to_info`
+        takes them from the geometry.
+        """
         _check_id(device)
-        response = self._http.get(f"/v1/devices/{device}/calibrations/{int(version)}/fine-calibration.dat")
+        response = self._http.get(
+            f"/v1/devices/{device}/calibrations/{int(version)}/fine-calibration.dat",
+            params={"gains_applied": "true"} if gains_applied else None,
+        )
         _raise_for(response)
         fname = Path(fname)
         fname.write_bytes(response.content)
@@ -143,6 +154,8 @@ class ApplyReport:
         ``force=True`` overrode them).
     gains : dict
         With :func:`apply_to_raw`: the gain each channel's data was divided by.
+    bads : list of str
+        The geometry's flagged channels added to ``info["bads"]`` (Info names).
     """
 
     matched: list[str] = field(default_factory=list)
@@ -150,6 +163,7 @@ class ApplyReport:
     missing_in_info: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     gains: dict[str, float] = field(default_factory=dict)
+    bads: list[str] = field(default_factory=list)
 
 
 # MNE's FIFFV_COIL_POINT_MAGNETOMETER: what a geometry channel without coil_type is.
@@ -159,7 +173,7 @@ POINT_MAGNETOMETER = 1
 MAGNETOMETER_COILS = frozenset({1, 3022, 3023, 3024, 4001, 8001, 8002, 8101, 8201})
 
 
-def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool = False) -> ApplyReport:
+def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool = False, bads: bool = True) -> ApplyReport:
     """Write the calibrated positions and frames into ``info["chs"][i]["loc"]``, in place.
 
     Before writing anything it checks that the geometry is this Info's
@@ -183,6 +197,10 @@ def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool =
     force : bool
         Apply despite the problems above, with a :class:`UserWarning` naming
         them; they are also kept in ``report.problems``.
+    bads : bool
+        Add the geometry's ``bads`` (channels megcal flagged and left at their
+        nominal geometry) to ``info["bads"]``, so that ``maxwell_filter`` and
+        the rest of a pipeline leave them out; ``False`` to opt out.
 
     Returns
     -------
@@ -215,6 +233,10 @@ def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool =
                       + "; ".join(report.problems), UserWarning, stacklevel=2)
     for ch, cal in pairs:
         ch["loc"] = _calibrated_loc(np.array(ch["loc"], dtype=np.float64), cal)
+    if bads:
+        flagged = {name.replace(" ", "") for name in geometry.get("bads", ())}
+        report.bads = [ch["ch_name"] for ch, _ in pairs if ch["ch_name"].replace(" ", "") in flagged]
+        info["bads"] = list(dict.fromkeys([*info["bads"], *report.bads]))
     return report
 
 
@@ -283,7 +305,7 @@ def _calibrated_loc(loc: np.ndarray, cal: dict) -> np.ndarray:
     return loc
 
 
-def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = False) -> ApplyReport:
+def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = False, bads: bool = True) -> ApplyReport:
     """Apply the geometry to ``raw.info`` and correct every matched channel's gain, in place.
 
     Parameters
@@ -293,8 +315,9 @@ def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = F
         idempotent.
     geometry : dict
         As :meth:`Client.active_geometry` returns it.
-    min_match, force
-        As for :func:`apply_to_info`, which refuses a geometry of another device.
+    min_match, force, bads
+        As for :func:`apply_to_info`, which refuses a geometry of another
+        device and by default adds the flagged channels to ``info["bads"]``.
 
     Returns
     -------
@@ -308,12 +331,15 @@ def apply_to_raw(raw, geometry: dict, *, min_match: float = 0.9, force: bool = F
     :meth:`mne.io.Raw.apply_function`), after which they are the field in
     T (or T/m). ``info["chs"][i]["cal"]`` is left alone: it is the file's
     own integer-to-unit factor and changing it would not change loaded data.
-    Do not also give ``maxwell_filter`` megcal's fine-calibration file: its
-    magnetometer coefficients would correct the gains a second time.
+    Give ``maxwell_filter`` the fine-calibration file for corrected gains
+    (:meth:`Client.fine_calibration` with ``gains_applied=True``), whose
+    magnetometer coefficients are 1 and whose gradiometer imbalances then
+    hold exactly; the plain file's coefficients would correct the
+    magnetometer gains a second time.
     """
     if not raw.preload:
         raise ValueError("apply_to_raw needs loaded data: raw.load_data() first")
-    report = apply_to_info(raw.info, geometry, min_match=min_match, force=force)
+    report = apply_to_info(raw.info, geometry, min_match=min_match, force=force, bads=bads)
     gains = {c["name"].replace(" ", ""): float(c["gain"]) for c in geometry["channels"]}
     picks = [raw.ch_names.index(n) for n in report.matched]
     g = np.array([gains[raw.ch_names[p].replace(" ", "")] for p in picks])

@@ -206,3 +206,37 @@ def _truth(device, true_info, picks, gains, pose, n_coils) -> Geometry:
     locs = np.array([true_info["chs"][i]["loc"] for i in picks])
     rotations = np.stack([locs[:, 3:6], locs[:, 6:9], locs[:, 9:12]], axis=2)
     return Geometry(nominal.replace(positions=locs[:, :3], rotations=rotations, gains=nominal.gains * gains), pose, np.ones(n_coils))
+
+
+def interference(world: World, n_times: int = 200, *, seed: int = 0, n_dipoles: int = 6, homogeneous: float = 1e-9) -> np.ndarray:
+    """External interference on the true sensors, by MNE: far dipoles and homogeneous fields.
+
+    ``n_dipoles`` random dipoles 2-5 m away with random time courses (1 A m^2
+    scale) and a homogeneous field of random direction with a random time
+    course of ``homogeneous`` T scale, read by MNE's accurate integration
+    points at the true ``loc``, with the true gains and (through MNE point
+    magnetometers, :func:`pickup_chs`) the true imbalances.
+
+    Returns
+    -------
+    data : ndarray, shape (n_channels, n_times)
+        T or T/m, in the order of ``world.device.channels``.
+    """
+    rng = np.random.default_rng([world.seed, 77, seed])
+    picks = [world.true_info.ch_names.index(c.name) for c in world.device.channels]
+    chs = [world.true_info["chs"][i] for i in picks]
+    direction = rng.standard_normal((n_dipoles, 3))
+    centres = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(2, 5, (n_dipoles, 1))
+    courses = rng.standard_normal((n_dipoles, 3, n_times))
+    field = rng.standard_normal((3, n_times)) * homogeneous
+    sensors = world.truth.sensors
+    coil_sets = [(_create_meg_coils(chs, "accurate"), None)]
+    coil_sets += [(_create_meg_coils(pickup_chs(chs, term), "accurate"), 100.0 * sensors.imbalance[:, term]) for term in range(3)]
+    data = np.zeros((len(chs), n_times))
+    for coils, weight in coil_sets:
+        lead = _magnetic_dipole_field_vec(centres, coils).reshape(n_dipoles, 3, len(chs))
+        part = np.einsum("dcn,dct->nt", lead, courses)
+        # a homogeneous field: each channel reads the sum over its points of weight * direction . B
+        part += np.array([np.sum(c["w"][:, None] * c["cosmag"], axis=0) for c in coils]) @ field
+        data += part if weight is None else weight[:, None] * part
+    return sensors.gains[:, None] * data

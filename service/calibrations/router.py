@@ -91,14 +91,26 @@ def activate_calibration(
     response_class=Response,
     responses={200: {"content": {"text/plain": {}}, "description": "MNE/MaxFilter fine-calibration file"}},
 )
-def get_fine_calibration(device_id: str, version: VersionNumber, db: ReadDB) -> Response:
-    """The version as ``mne.preprocessing.maxwell_filter(calibration=...)`` reads it; see docs/fine-calibration.md."""
-    content, etag = finecal.fine_calibration(db, device_id, version)
+def get_fine_calibration(
+    device_id: str,
+    version: VersionNumber,
+    db: ReadDB,
+    gains_applied: Annotated[
+        bool, Query(description="Data already divided by megcal's gains (apply_to_raw): magnetometer coefficients 1.")
+    ] = False,
+) -> Response:
+    """The version as ``mne.preprocessing.maxwell_filter(calibration=...)`` reads it; see docs/fine-calibration.md.
+
+    ``Megcal-Bads`` lists the flagged channels (comma-separated, empty when none): the file writes them at their
+    nominal geometry, so a pipeline must mark them bad.
+    """
+    content, etag, bads = finecal.fine_calibration(db, device_id, version, gains_applied=gains_applied)
     return Response(
         content,
         media_type="text/plain; charset=us-ascii",
         headers={
             "ETag": etag,
             "Content-Disposition": f'attachment; filename="{device_id}-v{version}-sss_cal.dat"',
+            "Megcal-Bads": ", ".join(bads),
         },
     )

@@ -1,0 +1,153 @@
+"""Gradiometer imbalance (issue 13): recovered at the Cramer-Rao bound, written in full, used by maxwell_filter.
+
+Room of the house: the acceptance tests of the imbalance fit and of flagged channels in a pipeline.
+
+One Vectorview session of the independent world (``tests/mne_world.py``,
+MNE's coil definitions and field code): positions within +-5 mm, frames
+within 4 degrees, gains within +-3%, and imbalances in all three terms of
+every planar gradiometer (0.1-1% of a pickup loop's response to a
+homogeneous field). Amplitudes are the world's, with Gaussian noise of the
+lock-in's sd (5 fT/sqrt(Hz), 3 fT/cm/sqrt(Hz), 10 s per coil); one
+gradiometer is flagged before the fit, as the data checks would flag a
+flat channel. One calibration serves every test here.
+"""
+
+import json
+
+import mne
+import numpy as np
+import pytest
+
+from megcal_core.calibrate import calibrate_amplitudes
+from megcal_core.fif import write_fine_calibration
+from megcal_core.model import CalibratorModel
+from megcal_core.solvers.lm import IMBALANCE, covariance
+from mne_world import interference, make_world
+from service.pipeline_client import apply_to_raw
+
+FLAGGED = "MEG 1712"  # a gradiometer, flagged before the fit
+ORIGIN = (0.0, 0.0, 0.04)  # m, device frame: the expansion origin of maxwell_filter, inside the helmet
+
+
+@pytest.fixture(scope="module")
+def session():
+    world = make_world("neuromag", seed=1, imbalance=(1e-3, 1e-2))
+    n = int(round(world.duration * world.session.sfreq))
+    sigma = np.broadcast_to((world.noise * np.sqrt(2 / n))[:, None], world.amplitudes.shape).copy()
+    M = world.amplitudes + np.random.default_rng(5).normal(0.0, sigma)
+    names = [c.name for c in world.device.channels]
+    flags = [["flat: no signal"] if name == FLAGGED else [] for name in names]
+    result = calibrate_amplitudes(world.device, world.calibrator, M, sigma, channel_flags=flags)
+    return world, sigma, result
+
+
+@pytest.fixture(scope="module")
+def files(session, tmp_path_factory):
+    world, _, result = session
+    tmp = tmp_path_factory.mktemp("imbalance")
+    truth = _truth_document(result.document, world.truth.sensors)
+    return {
+        "megcal": write_fine_calibration(tmp / "megcal.dat", result.document),
+        "truth": write_fine_calibration(tmp / "truth.dat", truth),
+        "balanced": write_fine_calibration(tmp / "balanced.dat", _truth_document(result.document, world.truth.sensors, 0)),
+        "megcal_applied": write_fine_calibration(tmp / "applied.dat", result.document, gains_applied=True),
+        "truth_applied": write_fine_calibration(tmp / "truth_applied.dat", truth, gains_applied=True),
+    }
+
+
+def _truth_document(document, sensors, scale=1.0):
+    """The document with the true geometry, gains and (times ``scale``) imbalances."""
+    chs = []
+    for c, p, R, g, b in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains, sensors.imbalance):
+        update = {"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)}
+        if c.imbalance is not None:
+            update["imbalance"] = [float(x) for x in scale * b]
+        chs.append(c.model_copy(update=update))
+    return document.model_copy(update={"channels": chs})
+
+
+def _grads(world):
+    return world.truth.sensors.imbalanced & np.array([c.name != FLAGGED for c in world.device.channels])
+
+
+def test_imbalances_are_recovered_at_the_cramer_rao_bound_with_honest_sd(session):
+    world, sigma, result = session
+    doc = result.document
+    assert doc.passed, [g.message for g in doc.gates if not g.passed]
+    grads = _grads(world)
+    est = np.array([c.imbalance for c, g in zip(doc.channels, grads) if g])
+    sd = np.array([c.imbalance_sd for c, g in zip(doc.channels, grads) if g], float)
+    assert est.shape == (203, 3) and np.all(np.isfinite(sd))
+    assert all("imbalance" in c.fitted for c, g in zip(doc.channels, grads) if g)
+    err = est - world.truth.sensors.imbalance[grads]
+    cal = CalibratorModel.from_contract(world.calibrator)
+    free = np.broadcast_to(grads[:, None], grads.shape + (3,))
+    blocks, _ = covariance(world.truth, cal, sigma, sensor_mask=grads | ~world.truth.sensors.imbalanced,
+                           twist=world.truth.sensors.twist, imbalance=free)
+    crb = np.sqrt(np.diagonal(blocks[:, IMBALANCE, IMBALANCE], axis1=1, axis2=2))[grads]
+    ratio = np.sqrt(np.mean(err**2)) / np.sqrt(np.mean(crb**2))
+    z = np.sqrt(np.mean((err / sd) ** 2))
+    # 609 terms: the RMS of their errors scatters by ~3%; the issue's bounds. Measured (seed 1): 0.93, 0.97
+    assert ratio <= 1.3, ratio
+    assert 0.7 <= z <= 1.4, z
+    # what was planted is far above what the session resolves: the fit sees imbalance, not noise
+    assert np.sqrt(np.mean(world.truth.sensors.imbalance[grads] ** 2)) > 5 * np.sqrt(np.mean(crb**2))
+
+
+def test_the_file_carries_three_terms_that_mne_reads_back(session, files):
+    world, _, result = session
+    lines = files["megcal"].read_text().splitlines()
+    grads = world.truth.sensors.imbalanced
+    assert [len(line.split()) for line in lines] == [16 if g else 14 for g in grads]
+    cal = mne.preprocessing.read_fine_calibration(files["megcal"])
+    written = np.array([imb for imb, g in zip(cal["imb_cals"], grads) if g])
+    # six decimals in the file: 5e-7 absolute
+    np.testing.assert_allclose(written, [c.imbalance for c, g in zip(result.document.channels, grads) if g], atol=5.1e-7)
+
+
+def _shielding(raw, calibration):
+    out = mne.preprocessing.maxwell_filter(
+        raw, origin=ORIGIN, coord_frame="meg", calibration=calibration, regularize=None, verbose="error"
+    ).get_data()
+    y = raw.get_data()
+    good = ~np.isin(raw.ch_names, raw.info["bads"])
+    kinds = np.array(raw.get_channel_types())
+    return {k: np.linalg.norm(y[(kinds == k) & good]) / np.linalg.norm(out[(kinds == k) & good]) for k in ("mag", "grad")}
+
+
+@pytest.fixture(scope="module")
+def interfered(session):
+    world, _, _ = session
+    return mne.io.RawArray(interference(world), world.info.copy(), verbose="error")  # the nominal info, as a lab's files
+
+
+def test_maxwell_filter_shields_with_our_file_as_well_as_with_the_truth(session, files, interfered):
+    raw = interfered.copy()
+    raw.info["bads"] = [FLAGGED]
+    ours, truth, balanced = (_shielding(raw, files[k]) for k in ("megcal", "truth", "balanced"))
+    # measured (seed 1), mag / grad: ours ~ truth; the truth without its imbalances shields the grads far worse
+    for kind in ("mag", "grad"):
+        assert ours[kind] >= 0.9 * truth[kind], (kind, ours, truth)
+    assert truth["grad"] > 3 * balanced["grad"], (truth, balanced)
+
+
+def test_flagged_channels_reach_info_bads_and_maxwell_filter_leaves_them_out(session, files, interfered):
+    world, _, result = session
+    doc = result.document
+    assert doc.bads == [FLAGGED]
+    geometry = json.loads(doc.model_dump_json())
+    raw = interfered.copy()
+    report = apply_to_raw(raw, geometry)
+    assert report.bads == [FLAGGED] and raw.info["bads"] == [FLAGGED]
+    kept = interfered.copy()
+    apply_to_raw(kept, geometry, bads=False)
+    assert kept.info["bads"] == []  # the opt-out
+    clean = mne.preprocessing.maxwell_filter(raw, origin=ORIGIN, coord_frame="meg", calibration=files["megcal_applied"],
+                                             regularize=None, verbose="error").get_data()
+    # the flagged channel's data do not reach the other channels' output: spoil them and nothing changes
+    spoiled = raw.copy()
+    spoiled._data[raw.ch_names.index(FLAGGED)] += 1e-9
+    out = mne.preprocessing.maxwell_filter(spoiled, origin=ORIGIN, coord_frame="meg", calibration=files["megcal_applied"],
+                                           regularize=None, verbose="error").get_data()
+    others = np.arange(len(raw.ch_names)) != raw.ch_names.index(FLAGGED)
+    np.testing.assert_allclose(out[others], clean[others], rtol=0, atol=1e-9 * np.abs(clean[others]).max())
