@@ -117,6 +117,7 @@ def _pickups(sensors: SensorArray) -> SensorArray:
         points=np.zeros((n, 3, 3)),
         directions=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
         weights=IMBALANCE_SCALE * sensors.imbalance,
+        imbalance=np.zeros((n, 3)),  # the pickups are balanced point magnetometers
     )
 
 

@@ -240,3 +240,17 @@ def interference(world: World, n_times: int = 200, *, seed: int = 0, n_dipoles: 
         part += np.array([np.sum(c["w"][:, None] * c["cosmag"], axis=0) for c in coils]) @ field
         data += part if weight is None else weight[:, None] * part
     return sensors.gains[:, None] * data
+
+
+def truth_document(document, sensors: SensorArray, imbalance_scale: float = 1.0):
+    """``document`` with the true geometry, gains and (times ``imbalance_scale``) imbalances of ``sensors``.
+
+    What a fine-calibration file written from the truth holds; ``imbalance_scale=0`` is the truth balanced.
+    """
+    chs = []
+    for c, p, R, g, b in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains, sensors.imbalance):
+        update = {"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)}
+        if c.imbalance is not None:
+            update["imbalance"] = [float(x) for x in imbalance_scale * b[: len(c.imbalance)]]
+        chs.append(c.model_copy(update=update))
+    return document.model_copy(update={"channels": chs, "bads": []})

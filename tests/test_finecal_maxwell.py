@@ -1,14 +1,17 @@
 """megcal's fine-calibration file, as MNE reads it and as maxwell_filter uses it.
 
 A Vectorview helmet with a perturbed truth (1 mm cube, 0.1 rad spread of the
-normal's angles and of the gradiometers' twist, 5% gains) sees distant
+normal's angles and of the gradiometers' twist, 5% gains, 3-term gradiometer
+imbalances of 0.1-1% of a pickup loop's response) sees distant
 interference (dipoles 2-5 m away), simulated with the true geometry and MNE's
 accurate integration points. The data carry the nominal geometry in their
 info, as a lab's files do. maxwell_filter should remove all of it: the
 shielding factor (input norm over output norm) measures how well it does
 with the nominal geometry, with megcal's fine-calibration file, and with a
 file written from the truth (the best a fine-calibration file can do: it
-cannot carry positions or gradiometer gains).
+cannot carry positions or gradiometer gains). The same comparison with
+megcal-independent physics (MNE's coil definitions and field code) is in
+``tests/test_imbalance.py``.
 """
 
 import mne
@@ -26,7 +29,7 @@ ORIGIN = (0.0, 0.0, 0.04)  # m, device frame: inside the helmet
 @pytest.fixture(scope="module")
 def setting(tmp_path_factory):
     device = canonical_device("neuromag", "vectorview")
-    sim = simulate_session(device=device, seed=3, displacement=0.001, angle_spread=0.1, gain_spread=0.05)
+    sim = simulate_session(device=device, seed=3, displacement=0.001, angle_spread=0.1, gain_spread=0.05, imbalance=(1e-3, 1e-2))
     M, S = sim.noisy_amplitudes(1)
     document = calibrate_amplitudes(device, sim.calibrator, M, S).document
     tmp = tmp_path_factory.mktemp("finecal")
@@ -40,7 +43,7 @@ def setting(tmp_path_factory):
     rng = np.random.default_rng(0)
     direction = rng.standard_normal((6, 3))
     centers = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(2, 5, (6, 1))
-    lead = dipole_leadfield(sim.truth.sensors, centers)  # true positions, frames, gains
+    lead = dipole_leadfield(sim.truth.sensors, centers)  # true positions, frames, gains, imbalances
     data = np.einsum("snc,sct->nt", lead, rng.standard_normal((6, 3, 200)))
     raw = mne.io.RawArray(data, info, verbose="error")
     return sim, document, truth, files, raw, tmp
@@ -48,8 +51,9 @@ def setting(tmp_path_factory):
 
 def _with_geometry(document, sensors):
     chs = [
-        c.model_copy(update={"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)})
-        for c, p, R, g in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains)
+        c.model_copy(update={"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)}
+                     | ({"imbalance": [float(x) for x in b]} if c.imbalance is not None else {}))
+        for c, p, R, g, b in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains, sensors.imbalance)
     ]
     return document.model_copy(update={"channels": chs})
 
@@ -69,10 +73,13 @@ def test_mne_reads_back_what_megcal_means(setting):
     assert cal["ch_names"][0] == "MEG0113"  # MaxFilter's bare "113", renamed by MNE's reader
     gains = np.array([c.gain for c in document.channels])
     kinds = np.array(raw.get_channel_types())
-    imb = np.concatenate(cal["imb_cals"])
+    imb = np.array([c[0] for c in cal["imb_cals"]])
     # six decimals in the file: 5e-7 absolute
     np.testing.assert_allclose(imb[kinds == "mag"], 1 / gains[kinds == "mag"], atol=5.1e-7)
-    np.testing.assert_array_equal(imb[kinds == "grad"], 0.0)
+    grads = kinds == "grad"
+    assert all(len(cal["imb_cals"][i]) == 3 for i in np.flatnonzero(grads))  # 16-field lines
+    written = np.array([cal["imb_cals"][i] for i in np.flatnonzero(grads)])
+    np.testing.assert_allclose(written, [document.channels[i].imbalance for i in np.flatnonzero(grads)], atol=5.1e-7)
     locs = np.array([[*c.position, *c.ex, *c.ey, *c.normal] for c in document.channels])
     np.testing.assert_allclose(cal["locs"], locs, atol=5.1e-7)
     # the dict route writes the same thing

@@ -22,7 +22,7 @@ from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.fif import write_fine_calibration
 from megcal_core.model import CalibratorModel
 from megcal_core.solvers.lm import IMBALANCE, covariance
-from mne_world import interference, make_world
+from mne_world import interference, make_world, truth_document
 from service.pipeline_client import apply_to_raw
 
 FLAGGED = "MEG 1712"  # a gradiometer, flagged before the fit
@@ -45,25 +45,14 @@ def session():
 def files(session, tmp_path_factory):
     world, _, result = session
     tmp = tmp_path_factory.mktemp("imbalance")
-    truth = _truth_document(result.document, world.truth.sensors)
+    truth = truth_document(result.document, world.truth.sensors)
     return {
         "megcal": write_fine_calibration(tmp / "megcal.dat", result.document),
         "truth": write_fine_calibration(tmp / "truth.dat", truth),
-        "balanced": write_fine_calibration(tmp / "balanced.dat", _truth_document(result.document, world.truth.sensors, 0)),
+        "balanced": write_fine_calibration(tmp / "balanced.dat", truth_document(result.document, world.truth.sensors, 0)),
         "megcal_applied": write_fine_calibration(tmp / "applied.dat", result.document, gains_applied=True),
         "truth_applied": write_fine_calibration(tmp / "truth_applied.dat", truth, gains_applied=True),
     }
-
-
-def _truth_document(document, sensors, scale=1.0):
-    """The document with the true geometry, gains and (times ``scale``) imbalances."""
-    chs = []
-    for c, p, R, g, b in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains, sensors.imbalance):
-        update = {"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)}
-        if c.imbalance is not None:
-            update["imbalance"] = [float(x) for x in scale * b]
-        chs.append(c.model_copy(update=update))
-    return document.model_copy(update={"channels": chs})
 
 
 def _grads(world):
