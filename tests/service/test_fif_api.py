@@ -229,4 +229,13 @@ def test_fine_calibration_route_is_a_pipeline_read(npy_and_fif, pipeline):
     assert r.status_code == 200 and r.headers["etag"].endswith('.dat"')
     lines = r.text.splitlines()
     assert len(lines) == 40 and all(len(line.split()) == 14 for line in lines)
+    # no channel flagged in this session: the header is there, and empty
+    assert r.headers["megcal-bads"] == ""
+    applied = pipeline.get(
+        f"/v1/devices/{device_id}/calibrations/{versions['npy']}/fine-calibration.dat", params={"gains_applied": "true"}
+    )
+    assert applied.status_code == 200 and applied.headers["etag"].endswith('.gains-applied.dat"')
+    # for data apply_to_raw corrected: every magnetometer coefficient 1, the geometry unchanged
+    assert [line.split()[:13] for line in applied.text.splitlines()] == [line.split()[:13] for line in lines]
+    assert {line.split()[13] for line in applied.text.splitlines()} == {"1.000000"}
     assert_problem(pipeline.get(f"/v1/devices/{device_id}/calibrations/999/fine-calibration.dat"), 404, "no calibration version 999")
