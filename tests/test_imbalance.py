@@ -13,14 +13,16 @@ flat channel. One calibration serves every test here.
 """
 
 import json
+from dataclasses import replace
 
 import mne
 import numpy as np
 import pytest
 
 from megcal_core.calibrate import calibrate_amplitudes
-from megcal_core.fif import write_fine_calibration
-from megcal_core.model import CalibratorModel
+from megcal_core.fif import canonical_device, write_fine_calibration
+from megcal_core.model import CalibratorModel, predict
+from megcal_core.simulate import simulate_session
 from megcal_core.solvers.lm import IMBALANCE, covariance
 from mne_world import interference, make_world, truth_document
 from service.pipeline_client import apply_to_raw
@@ -140,3 +142,23 @@ def test_flagged_channels_reach_info_bads_and_maxwell_filter_leaves_them_out(ses
                                            regularize=None, verbose="error").get_data()
     others = np.arange(len(raw.ch_names)) != raw.ch_names.index(FLAGGED)
     np.testing.assert_allclose(out[others], clean[others], rtol=0, atol=1e-9 * np.abs(clean[others]).max())
+
+
+def test_the_one_term_model_fits_ex_alone_and_writes_14_field_lines(tmp_path):
+    """MaxFilter's 1-term model: megcal's own forward here (the 3-term test above has the independent physics)."""
+    sim = simulate_session(device=canonical_device("neuromag", "vectorview"), seed=2, displacement=0.002,
+                           angle_spread=0.05, gain_spread=0.03, imbalance=(1e-3, 1e-2))
+    b = sim.truth.sensors.imbalance * [1.0, 0.0, 0.0]  # the ex term alone
+    truth = replace(sim.truth, sensors=sim.truth.sensors.replace(imbalance=b))
+    _, sigma = sim.noisy_amplitudes(1)
+    M = predict(truth, CalibratorModel.from_contract(sim.calibrator)).value + np.random.default_rng(2).normal(0.0, sigma)
+    doc = calibrate_amplitudes(sim.device, sim.calibrator, M, sigma, imbalance_terms=1).document
+    grads = sim.truth.sensors.imbalanced
+    assert doc.passed and all(len(c.imbalance) == 1 for c, g in zip(doc.channels, grads) if g)
+    z = np.array([(c.imbalance[0] - t) / c.imbalance_sd[0] for c, t, g in zip(doc.channels, b[:, 0], grads) if g])
+    # 204 terms: a z-RMS scatters by ~5%; the issue's band
+    assert 0.7 <= np.sqrt(np.mean(z**2)) <= 1.4
+    path = write_fine_calibration(tmp_path / "one.dat", doc)
+    assert {len(line.split()) for line in path.read_text().splitlines()} == {14}
+    cal = mne.preprocessing.read_fine_calibration(path)
+    assert all(len(cal["imb_cals"][i]) == 1 for i in np.flatnonzero(grads))
