@@ -111,13 +111,19 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
 
 
 def _pickups(sensors: SensorArray) -> SensorArray:
-    """Each sensor's imbalance as point magnetometers at its origin along ex, ey, ez, weighted ``100 b``."""
+    """Each sensor's imbalance as one point pickup at its origin.
+
+    The three point magnetometers along ``ex, ey, ez``, weighted ``100 b``, sit
+    at one point, so together they read ``100 (R b) . B``: one point along the
+    (not unit) local direction ``b``, weighted 100. Every formula of
+    :func:`_balanced_fields` is linear in a point's direction.
+    """
     n = len(sensors)
     return sensors.replace(
-        points=np.zeros((n, 3, 3)),
-        directions=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
-        weights=IMBALANCE_SCALE * sensors.imbalance,
-        imbalance=np.zeros((n, 3)),  # the pickups are balanced point magnetometers
+        points=np.zeros((n, 1, 3)),
+        directions=sensors.imbalance[:, None, :].copy(),
+        weights=np.full((n, 1), IMBALANCE_SCALE),
+        imbalance=np.zeros((n, 3)),  # the pickup itself is balanced
     )
 
 

@@ -21,7 +21,10 @@ import pytest
 
 from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.fif import canonical_device, write_fine_calibration
+from megcal_core.forward import coil_fields
+from megcal_core.frames import rotvec_to_matrix
 from megcal_core.model import CalibratorModel, predict
+from megcal_core.sensors import SensorArray
 from megcal_core.simulate import simulate_session
 from megcal_core.solvers.lm import IMBALANCE, covariance
 from mne_world import interference, make_world, truth_document
@@ -162,3 +165,29 @@ def test_the_one_term_model_fits_ex_alone_and_writes_14_field_lines(tmp_path):
     assert {len(line.split()) for line in path.read_text().splitlines()} == {14}
     cal = mne.preprocessing.read_fine_calibration(path)
     assert all(len(cal["imb_cals"][i]) == 1 for i in np.flatnonzero(grads))
+
+
+def test_the_imbalance_s_derivatives_match_central_differences():
+    """With the pickups at work: position, rotation, moment and imbalance derivatives of a Vectorview gradiometer."""
+    rng = np.random.default_rng(4)
+    sensors = SensorArray.from_device(canonical_device("neuromag", "vectorview")).subset(np.arange(306) < 6)
+    sensors = sensors.replace(imbalance=np.where(sensors.imbalanced[:, None], rng.uniform(-6e-3, 6e-3, (6, 3)), 0.0))
+    c, q = rng.normal(size=(4, 3)) * 0.02 + [0, 0, 0.04], rng.normal(size=(4, 3)) * 1e-7
+    exact = coil_fields(sensors, c, q, jacobian=True)
+
+    def central(f, h):
+        return (f(h) - f(-h)) / (2 * h)
+
+    # as in test_forward.py: O(h^2) truncation and O(eps/h) rounding both below 1e-7 relative
+    for a in range(3):
+        e = np.eye(3)[a]
+        checks = [
+            (lambda h: coil_fields(sensors.replace(positions=sensors.positions + h * e), c, q).value, 1e-6, exact.d_position),
+            (lambda h: coil_fields(sensors.replace(rotations=sensors.rotations @ rotvec_to_matrix(h * e)), c, q).value, 1e-6,
+             exact.d_rotation),
+            (lambda h: coil_fields(sensors, c, q + h * e).value, 1e-13, exact.d_moment),
+            (lambda h: coil_fields(sensors.replace(imbalance=sensors.imbalance + h * e), c, q).value, 1e-6, exact.d_imbalance),
+        ]
+        for f, h, d in checks:
+            np.testing.assert_allclose(central(f, h), d[..., a], atol=1e-7 * np.abs(d).max())
+    assert np.all(exact.d_imbalance[~sensors.imbalanced] == 0) and np.any(exact.d_imbalance[sensors.imbalanced])
