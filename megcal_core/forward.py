@@ -22,7 +22,7 @@ the gain like the rest of the reading.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -90,8 +90,8 @@ def coil_fields(sensors: SensorArray, centers, moments, *, jacobian: bool = Fals
     """
     fields = _balanced_fields(sensors, centers, moments, jacobian)
     imbalanced = sensors.imbalanced
-    if not imbalanced.any():
-        return fields
+    if not imbalanced.any():  # every Jacobian has the same parts, whichever sensors it is of
+        return replace(fields, d_imbalance=np.zeros(fields.value.shape + (3,))) if jacobian else fields
     sub = sensors.subset(imbalanced)
     # the pickups' readings per unit imbalance: 100 gain (R^T B(r)), T/m
     B = dipole_field(sub.positions, centers, moments)  # (n, K, 3)
