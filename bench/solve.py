@@ -93,7 +93,8 @@ def bench_head_position(repeat, seed=0):
     from test_head_position_vectorview import head_position_vectorview
 
     device, calibrator, truth, M, S = head_position_vectorview(seed)
-    seconds, result = _timed(lambda: calibrate_amplitudes(device, calibrator, M, S), repeat)
+    # balanced gradiometers, as tests/test_head_position_vectorview.py fits them; bench/finecal.py has the imbalance fit
+    seconds, result = _timed(lambda: calibrate_amplitudes(device, calibrator, M, S, imbalance_terms=0), repeat)
     crb = cramer_rao(truth, CalibratorModel.from_contract(calibrator), S)
     err = sensor_errors(result.fitted, truth)
     doc = result.document

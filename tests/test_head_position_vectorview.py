@@ -59,7 +59,9 @@ def test_head_position_vectorview_converges_in_few_iterations_at_the_cramer_rao_
 
     solve_lm = lm.solve_lm
     monkeypatch.setattr(lm, "solve_lm", counted)
-    result = calibrate_amplitudes(device, calibrator, M, S)
+    # balanced gradiometers (megcal's forward, no imbalance planted): the solver's path to the minimum of the
+    # issue-11 model; fitting 3 imbalance terms as well doubles the gradiometers' position CRB here (68 -> 131 um)
+    result = calibrate_amplitudes(device, calibrator, M, S, imbalance_terms=0)
     doc = result.document
     assert doc.passed, [g.message for g in doc.gates if not g.passed]
     assert not [i for i, c in enumerate(doc.channels) if c.flags]
