@@ -72,7 +72,9 @@ class CramerRaoBound:
         return float(np.sqrt(np.mean(self.position[sel] ** 2)))
 
 
-def cramer_rao(truth: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask=None, coil_mask=None) -> CramerRaoBound:
+def cramer_rao(
+    truth: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask=None, coil_mask=None, imbalance_terms: int = 0
+) -> CramerRaoBound:
     """The Cramer-Rao bound of the joint fit at the true geometry.
 
     Parameters
@@ -82,10 +84,14 @@ def cramer_rao(truth: Geometry, calibrator: CalibratorModel, sigma, *, sensor_ma
     sigma : ndarray, shape (n_sensors, n_coils)
         Standard errors of the amplitudes (T).
     sensor_mask, coil_mask : ndarray of bool | None
+    imbalance_terms : {0, 1, 3}
+        Imbalance terms of each planar gradiometer that the fit estimates too
+        (``calibrate(..., imbalance_terms=...)``): the bound of that model.
 
     Returns
     -------
     bound : CramerRaoBound
     """
-    blocks, _ = covariance(truth, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask)
+    imbalance = truth.sensors.imbalanced[:, None] & (np.arange(3) < imbalance_terms)
+    blocks, _ = covariance(truth, calibrator, sigma, sensor_mask=sensor_mask, coil_mask=coil_mask, imbalance=imbalance)
     return CramerRaoBound(*standard_deviations(blocks, truth.sensors.gains))

@@ -43,7 +43,8 @@ def test_magnetometers_and_gradiometers_reach_the_cramer_rao_bound(vectorview):
     device, sim, M, S = vectorview
     result = calibrate_amplitudes(device, sim.calibrator, M, S)
     err = sensor_errors(result.fitted, sim.truth)
-    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S)
+    # the bound of the model fitted: 3 imbalance terms per gradiometer besides its geometry and gain
+    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S, imbalance_terms=3)
     kinds = np.array(sim.truth.sensors.kinds)
     for kind in ("magnetometer", "planar_gradiometer"):
         m = kinds == kind
@@ -87,7 +88,8 @@ def test_axial_gradiometers_and_opms_reach_the_cramer_rao_bound(make_device):
     M, S = sim.noisy_amplitudes(2)
     result = calibrate_amplitudes(device, sim.calibrator, M, S)
     err = sensor_errors(result.fitted, sim.truth)
-    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S)
+    # the bound of the model fitted: 3 imbalance terms per gradiometer besides its geometry and gain
+    crb = cramer_rao(sim.truth, CalibratorModel.from_contract(sim.calibrator), S, imbalance_terms=3)
     # 100-274 sensors: the RMS of 3-D errors scatters by ~4%; 1.5 is the bound
     assert np.sqrt(np.mean(err.position**2)) / crb.rms_position() < 1.5
     assert not SensorArray.from_device(device).twist.any()  # symmetric about their normal
