@@ -393,7 +393,7 @@ def fine_calibration(document: GeometryDocument, *, gains_applied: bool = False)
         ignores them.
     """
     planar = [COIL_TYPES.get(ch.coil_type, "magnetometer") == "planar_gradiometer" for ch in document.channels]
-    terms = max((len(ch.imbalance or ()) for ch, p in zip(document.channels, planar) if p), default=1)
+    terms = 3 if any(len(ch.imbalance or ()) == 3 for ch, p in zip(document.channels, planar) if p) else 1
     names, locs, imb_cals = [], [], []
     for ch, is_planar in zip(document.channels, planar):
         ez = np.asarray(ch.normal, float)

@@ -191,3 +191,14 @@ def test_the_imbalance_s_derivatives_match_central_differences():
         for f, h, d in checks:
             np.testing.assert_allclose(central(f, h), d[..., a], atol=1e-7 * np.abs(d).max())
     assert np.all(exact.d_imbalance[~sensors.imbalanced] == 0) and np.any(exact.d_imbalance[sensors.imbalanced])
+
+
+def test_a_document_without_imbalance_writes_one_zero_term(session, tmp_path):
+    """A calibration with ``imbalance_terms=0`` (or an older document): 14-field lines, imbalance 0."""
+    _, _, result = session
+    chs = [c.model_copy(update={"imbalance": None, "imbalance_sd": None}) for c in result.document.channels]
+    path = write_fine_calibration(tmp_path / "none.dat", result.document.model_copy(update={"channels": chs}))
+    cal = mne.preprocessing.read_fine_calibration(path)
+    grads = np.array([c.imbalance is not None for c in result.document.channels])
+    assert {len(line.split()) for line in path.read_text().splitlines()} == {14}
+    assert all(cal["imb_cals"][i].tolist() == [0.0] for i in np.flatnonzero(grads))

@@ -24,7 +24,8 @@ pytestmark = pytest.mark.slow
 
 
 def _calibrated(world):
-    return calibrate(world.device, world.calibrator, world.session, world.recordings())
+    # these worlds' gradiometers are balanced: the issue-11 model; tests/test_imbalance.py fits imbalanced ones
+    return calibrate(world.device, world.calibrator, world.session, world.recordings(), imbalance_terms=0)
 
 
 def _true_sigma(world):
