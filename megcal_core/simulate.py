@@ -145,7 +145,8 @@ class SimulatedSession:
         return {
             "channels": [
                 {"name": n, "position": p.tolist(), "normal": r[:, 2].tolist(), "gain": float(g)}
-                for n, p, r, g in zip(s.names, s.positions, s.rotations, s.gains)
+                | ({"imbalance": b.tolist()} if imbalanced else {})
+                for n, p, r, g, b, imbalanced in zip(s.names, s.positions, s.rotations, s.gains, s.imbalance, s.imbalanced)
             ],
             "calibrator_pose": {
                 "rotation": self.truth.pose.rotation.tolist(),

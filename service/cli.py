@@ -450,6 +450,9 @@ def _add_simulate(commands) -> None:
     p.add_argument("--drive-frequency", type=float, default=12.5, help="Hz")
     p.add_argument("--unknown-phase", action="store_true", help="leave drive_phase out of session.json")
     p.add_argument("--float64", action="store_true", help="write float64 recordings (default float32, half the size)")
+    p.add_argument("--imbalance", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="plant 3-term gradiometer imbalances, sized LOW..HIGH of a pickup loop's response "
+                        "to a homogeneous field (e.g. 0.001 0.01)")
     p.set_defaults(func=_simulate)
 
 
@@ -463,6 +466,7 @@ def _simulate(args) -> int:
     sim = simulate_session(
         n_sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
         drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase, device=device,
+        imbalance=tuple(args.imbalance) if args.imbalance else None,
     )
     dtype = np.dtype(np.float64 if args.float64 else np.float32)
     n_coils, n_times = len(sim.calibrator.coils), int(round(args.duration * args.sfreq))
