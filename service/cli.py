@@ -556,6 +556,9 @@ def _add_simulate(commands) -> None:
     faults.add_argument("--noisy-channel", type=_index_factor, action="append", default=[], metavar="I:FACTOR",
                         help="a channel with FACTOR times the noise, e.g. 20:100 (repeatable)")
     faults.add_argument("--jump-channel", type=int, action="append", default=[], metavar="I", help="a channel with a 0.1 nT flux jump mid-record (repeatable)")
+    p.add_argument("--imbalance", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="plant 3-term gradiometer imbalances, sized LOW..HIGH of a pickup loop's response "
+                        "to a homogeneous field (e.g. 0.001 0.01)")
     p.set_defaults(func=_simulate)
 
 
@@ -592,7 +595,7 @@ def _simulate(args) -> int:
         sim = simulate_session(
             n_sensors, noise=args.noise, seed=args.seed, duration=args.duration, sfreq=args.sfreq,
             drive_frequency=args.drive_frequency, phase_known=not args.unknown_phase, device=device,
-            faults=faults, blocks=_simulated_blocks(args),
+            faults=faults, blocks=_simulated_blocks(args), imbalance=tuple(args.imbalance) if args.imbalance else None,
         )
     except ValueError as exc:  # a design that does not cover the calibrator, or that the session refuses
         raise SessionError(f"simulate: {exc}") from None

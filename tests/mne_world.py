@@ -16,6 +16,13 @@ Vectorview MNE's default head origin, (0, 0, 40) mm in device coordinates), main
 harmonics, 1/f noise, a drive clock offset and no line frequency given. The
 recordings are synthesised here too, not by ``megcal_core.simulate``.
 
+On request the planar gradiometers are imbalanced in all three terms, as
+MNE's ``maxwell_filter`` models it: three point magnetometers (MNE's coil
+type 2000, integrated by MNE) at the gradiometer's true ``loc[:3]`` along its
+true ``ex``, ``ey``, ``ez``, weighted by ``100 * imbalance`` and scaled by
+the channel's gain. Only the imbalances' sizes come from megcal_core
+(:func:`megcal_core.simulate.plant_imbalance`).
+
 megcal_core is used only for what a lab hands megcal, the nominal
 :class:`Device` (from MNE's canonical layout) and the :class:`Calibrator`
 definition (the coil layout of ``megcal_core.simulate``), and for the truth
@@ -36,7 +43,7 @@ from megcal_core.contract import Calibrator, Coil, Session
 from megcal_core.fif import canonical_device
 from megcal_core.model import Geometry, Pose
 from megcal_core.sensors import SensorArray
-from megcal_core.simulate import calibrator_positions
+from megcal_core.simulate import calibrator_positions, plant_imbalance
 
 # m, device frame: where a head sits. For a Vectorview MNE's default head origin; a CTF helmet
 # sits lower on the head in its device frame, and at (0, 0, 40) mm the calibrator would touch it
@@ -135,11 +142,14 @@ def make_world(
     noise: float = 1.1e-13,
     gradiometer_noise: float = 6.6e-12,
     n_coils: int = 31,
+    imbalance: tuple[float, float] | None = None,
 ) -> World:
     """One session of ``system`` (``neuromag`` or ``ctf275``) in the independent world.
 
     ``noise`` (T) and ``gradiometer_noise`` (T/m) are white noise per sample:
-    5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz.
+    5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz. ``imbalance``: a range of
+    fractions of a pickup loop's response (e.g. ``(1e-3, 1e-2)``), as
+    :func:`megcal_core.simulate.plant_imbalance` takes it; None: balanced.
     """
     rng = np.random.default_rng(seed)
     lab = lab or Lab()
@@ -156,9 +166,39 @@ def make_world(
     fields = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(picks))
     amplitudes = gains[:, None] * np.einsum("kdc,kd->ck", fields, moments)
     truth = _truth(device, true_info, picks, gains, pose, n_coils)
+    if imbalance is not None:
+        b = plant_imbalance(truth.sensors, np.random.default_rng([seed, 13]), imbalance)
+        truth = Geometry(truth.sensors.replace(imbalance=b), pose, truth.intensities)
+        amplitudes = amplitudes + gains[:, None] * _imbalance_readings([true_info["chs"][i] for i in picks], b, centres, moments)
     noise_level = np.where([c.resolved_kind == "planar_gradiometer" for c in device.channels], gradiometer_noise, noise)
     session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, drive_frequency=drive_frequency, drive_phase=0.4)
     return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed)
+
+
+def pickup_chs(chs, term: int) -> list[dict]:
+    """MNE point magnetometers at each channel's ``loc[:3]`` along its ``ex``, ``ey`` or ``ez`` (term 0, 1, 2).
+
+    The pickups of MNE's ``_get_grad_point_coilsets``: the frame is turned so
+    that the point magnetometer's normal is the chosen axis.
+    """
+    out = []
+    for ch in chs:
+        ch = {**ch, "loc": ch["loc"].copy(), "coil_type": mne.io.constants.FIFF.FIFFV_COIL_POINT_MAGNETOMETER}
+        frame = [ch["loc"][3:6].copy(), ch["loc"][6:9].copy(), ch["loc"][9:12].copy()]
+        ch["loc"][9:12] = frame[term]
+        ch["loc"][3 + 3 * term : 6 + 3 * term] = frame[2] if term < 2 else frame[term]
+        out.append(ch)
+    return out
+
+
+def _imbalance_readings(chs, imbalance, centres, moments) -> np.ndarray:
+    """``100 imbalance . (field along ex, ey, ez at loc[:3])`` of every channel for every coil, by MNE."""
+    total = np.zeros((len(chs), len(centres)))
+    for term in range(3):
+        coils = _create_meg_coils(pickup_chs(chs, term), "accurate")
+        field = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(chs))
+        total += 100.0 * imbalance[:, term, None] * np.einsum("kdc,kd->ck", field, moments)
+    return total
 
 
 def _truth(device, true_info, picks, gains, pose, n_coils) -> Geometry:
@@ -166,3 +206,51 @@ def _truth(device, true_info, picks, gains, pose, n_coils) -> Geometry:
     locs = np.array([true_info["chs"][i]["loc"] for i in picks])
     rotations = np.stack([locs[:, 3:6], locs[:, 6:9], locs[:, 9:12]], axis=2)
     return Geometry(nominal.replace(positions=locs[:, :3], rotations=rotations, gains=nominal.gains * gains), pose, np.ones(n_coils))
+
+
+def interference(world: World, n_times: int = 200, *, seed: int = 0, n_dipoles: int = 6, homogeneous: float = 1e-9) -> np.ndarray:
+    """External interference on the true sensors, by MNE: far dipoles and homogeneous fields.
+
+    ``n_dipoles`` random dipoles 2-5 m away with random time courses (1 A m^2
+    scale) and a homogeneous field of random direction with a random time
+    course of ``homogeneous`` T scale, read by MNE's accurate integration
+    points at the true ``loc``, with the true gains and (through MNE point
+    magnetometers, :func:`pickup_chs`) the true imbalances.
+
+    Returns
+    -------
+    data : ndarray, shape (n_channels, n_times)
+        T or T/m, in the order of ``world.device.channels``.
+    """
+    rng = np.random.default_rng([world.seed, 77, seed])
+    picks = [world.true_info.ch_names.index(c.name) for c in world.device.channels]
+    chs = [world.true_info["chs"][i] for i in picks]
+    direction = rng.standard_normal((n_dipoles, 3))
+    centres = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(2, 5, (n_dipoles, 1))
+    courses = rng.standard_normal((n_dipoles, 3, n_times))
+    field = rng.standard_normal((3, n_times)) * homogeneous
+    sensors = world.truth.sensors
+    coil_sets = [(_create_meg_coils(chs, "accurate"), None)]
+    coil_sets += [(_create_meg_coils(pickup_chs(chs, term), "accurate"), 100.0 * sensors.imbalance[:, term]) for term in range(3)]
+    data = np.zeros((len(chs), n_times))
+    for coils, weight in coil_sets:
+        lead = _magnetic_dipole_field_vec(centres, coils).reshape(n_dipoles, 3, len(chs))
+        part = np.einsum("dcn,dct->nt", lead, courses)
+        # a homogeneous field: each channel reads the sum over its points of weight * direction . B
+        part += np.array([np.sum(c["w"][:, None] * c["cosmag"], axis=0) for c in coils]) @ field
+        data += part if weight is None else weight[:, None] * part
+    return sensors.gains[:, None] * data
+
+
+def truth_document(document, sensors: SensorArray, imbalance_scale: float = 1.0):
+    """``document`` with the true geometry, gains and (times ``imbalance_scale``) imbalances of ``sensors``.
+
+    What a fine-calibration file written from the truth holds; ``imbalance_scale=0`` is the truth balanced.
+    """
+    chs = []
+    for c, p, R, g, b in zip(document.channels, sensors.positions, sensors.rotations, sensors.gains, sensors.imbalance):
+        update = {"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)}
+        if c.imbalance is not None:
+            update["imbalance"] = [float(x) for x in imbalance_scale * b[: len(c.imbalance)]]
+        chs.append(c.model_copy(update=update))
+    return document.model_copy(update={"channels": chs, "bads": []})
