@@ -80,9 +80,10 @@ FAST_SERVICE := tests/service/test_house_service.py tests/service/test_migration
 FAST_SKIP := --deselect tests/service/test_reupload.py::test_of_two_concurrent_puts_of_one_coil_exactly_one_wins \
 	--deselect tests/test_mne_sensors.py::test_a_point_model_of_the_same_data_does_measurably_worse
 
-# 74 s of CPU, nearly all single-threaded fitting: two workers halve its wall time on two cores.
+# One process: 79 s wall, 59 s CPU on the loaded machine; two xdist workers took 93 s there
+# (the second worker's collection costs 10 s of CPU), so it stays one.
 test-fast: install
-	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" tests/test_*.py $(FAST_SERVICE) $(FAST_SKIP)
+	MEGCAL_TEST_DATABASE_URL= $(PY) -m pytest -q -m "not slow" tests/test_*.py $(FAST_SERVICE) $(FAST_SKIP)
 
 bench: install
 	$(PY) bench/solve.py
