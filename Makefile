@@ -35,7 +35,8 @@ run: $(RUN_STAMP)
 	$(VENV)/bin/megcal serve --host $(HOST) --port $(PORT) --print-admin-token
 
 # The whole suite on SQLite, spread over two pytest workers (pytest-xdist, one test file per worker
-# at a time, so that module-scoped servers and MNE worlds are made once), and beside it, in a third
+# at a time, so that module-scoped servers and MNE worlds are made once; five service files took
+# 116 s in one process and 88 s on two workers, for 14 % more CPU), and beside it, in a third
 # process, the database tests again on PostgreSQL when MEGCAL_TEST_DATABASE_URL is set or a server
 # answers at 127.0.0.1:5432 (each test server gets a fresh database there, dropped after; see
 # tests/service/databases.py). The PostgreSQL pass's output follows the SQLite pass's.
