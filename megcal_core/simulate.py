@@ -319,16 +319,20 @@ def simulate_session(
     amplitudes = predict(truth, CalibratorModel.from_contract(calibrator)).value
     grad_noise = 60 * noise if gradiometer_noise is None else gradiometer_noise
     channel_noise = np.where(np.array(nominal.kinds) == "planar_gradiometer", grad_noise, noise)
-    if blocks is None:
-        design = tuple(Block(coils=[k], frequencies=[drive_frequency], phases=[drive_phase], duration=duration) for k in range(n_coils))
-        drive = dict(drive_frequency=drive_frequency, drive_phase=drive_phase if phase_known else None)
-    else:
-        design = tuple(_true_block(b, duration, rng) for b in blocks)
-        given = [t if phase_known or b.phases is not None else t.model_copy(update={"phases": None}) for b, t in zip(blocks, design)]
-        drive = dict(blocks=given)
+    design, drive = _drive_design(blocks, n_coils, drive_frequency, drive_phase, phase_known, duration, rng)
     session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, label=f"simulated cooldown, seed {seed}", **drive)
     session.design(n_coils)  # every coil in exactly one block
     return SimulatedSession(device, calibrator, session, truth, amplitudes, channel_noise, duration, drive_phase, faults, seed, design)
+
+
+def _drive_design(blocks, n_coils, drive_frequency, drive_phase, phase_known, duration, rng) -> tuple[tuple, dict]:
+    """The true design (every phase known) and the session's drive fields (phases left out when unknown)."""
+    if blocks is None:
+        design = tuple(Block(coils=[k], frequencies=[drive_frequency], phases=[drive_phase], duration=duration) for k in range(n_coils))
+        return design, dict(drive_frequency=drive_frequency, drive_phase=drive_phase if phase_known else None)
+    design = tuple(_true_block(b, duration, rng) for b in blocks)
+    given = [t if phase_known or b.phases is not None else t.model_copy(update={"phases": None}) for b, t in zip(blocks, design)]
+    return design, dict(blocks=given)
 
 
 def _true_block(block: Block, duration: float, rng) -> Block:
