@@ -31,6 +31,7 @@ from megcal_core.simulate import simulate_session
 from service.calibrations.models import CalibrationVersion
 from service.reports import plots, service, trend
 from service.reports.render import renderer
+from service.reports.schemas import Report
 
 TARGET_SECONDS = 2.0
 
@@ -86,7 +87,7 @@ def _cold_report(subject) -> float:
     """Seconds for the tables and the four figures, requested at once, from an empty cache."""
     service.cache.clear()
     start = time.perf_counter()
-    service.report(subject)
+    Report.from_domain(service.report(subject))  # the tables as the API answers them
 
     async def figures():
         return await asyncio.gather(*(service.plot_svg(subject, name) for name in plots.PLOTS))
@@ -111,7 +112,7 @@ def _critical_path(subject) -> float:
     """
     service.cache.clear()
     start = time.process_time()
-    service.report(subject)
+    Report.from_domain(service.report(subject))  # the tables as the API answers them
     c = service.comparison(subject)
     tables = time.process_time() - start
 

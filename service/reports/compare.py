@@ -143,9 +143,17 @@ def worst_first(comparison: Comparison) -> np.ndarray:
     return np.lexsort((-comparison.displacement, -sd, ~flagged))
 
 
-def movement_summary(values: np.ndarray | None) -> dict[str, float] | None:
+@dataclass(frozen=True)
+class Movement:
+    """Median and maximum of a per-channel movement, in its own unit (m or rad)."""
+
+    median: float
+    max: float
+
+
+def movement_summary(values: np.ndarray | None) -> Movement | None:
     """Median and maximum of a per-channel movement, ignoring unknowns; None when there is none."""
     if values is None or not np.isfinite(values).any():
         return None
     finite = values[np.isfinite(values)]
-    return {"median": float(np.median(finite)), "max": float(np.max(finite))}
+    return Movement(median=float(np.median(finite)), max=float(np.max(finite)))

@@ -58,13 +58,13 @@ async def _load(db, device_id: str, version: int, settings, against: int | None 
 @router.get("/reports/devices")
 def devices_overview(db: ReadDB) -> Overview:
     """Every device with its active version, its last cooldown and its newest version's status."""
-    return service.overview(db)
+    return Overview.from_domain(service.overview(db))
 
 
 @router.get("/devices/{device_id}/history")
 def device_history(device_id: str, db: ReadDB, settings: AppSettings) -> History:
     """Every calibration version, newest first: who activated it, its flags, how far it moved."""
-    return service.history(db, device_id, diff_criteria(settings))
+    return History.from_domain(service.history(db, device_id, diff_criteria(settings)))
 
 
 @router.get("/devices/{device_id}/trend")
@@ -94,7 +94,7 @@ def device_trend_svg(device_id: str, db: ReadDB, settings: AppSettings) -> Respo
 @router.get(f"{VERSION}/report")
 def calibration_report(device_id: str, version: VersionNumber, db: ReadDB, settings: AppSettings) -> Report:
     """The report's tables (SI units), and where its figures and PDF are."""
-    return service.report(service.load(db, device_id, version, criteria=diff_criteria(settings)))
+    return Report.from_domain(service.report(service.load(db, device_id, version, criteria=diff_criteria(settings))))
 
 
 @router.get(

@@ -1,18 +1,33 @@
-"""Report bodies. Lengths in metres, angles in radians, gains as relative changes, as everywhere in the API."""
+"""Report bodies. Lengths in metres, angles in radians, gains as relative changes, as everywhere in the API.
+
+Room of the house: the reports room's HTTP edge. Each body is built by its
+``from_domain`` from the service's domain objects (service.py).
+"""
 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, Field
 
 from ..calibrations.schemas import Status
 
+if TYPE_CHECKING:
+    from megcal_core.contract import CoilGeometry
+
+    from ..calibrations.service import ActivationRecord
+    from .compare import Movement as MovementSummary
+    from .service import DeviceGlance, DeviceHistory, HistoryStep, LabelledGate, ReportTables, Sensor
+
 
 class Movement(BaseModel):
     median: float
     max: float
+
+    @classmethod
+    def from_domain(cls, movement: MovementSummary | None) -> Movement | None:
+        return None if movement is None else cls(median=movement.median, max=movement.max)
 
 
 class SensorRow(BaseModel):
@@ -27,10 +42,22 @@ class SensorRow(BaseModel):
     gain_sd: float | None
     flags: list[str]
 
+    @classmethod
+    def from_domain(cls, s: Sensor) -> SensorRow:
+        return cls(
+            name=s.name, displacement=s.displacement, displacement_previous=s.displacement_previous, rotation=s.rotation,
+            rotation_previous=s.rotation_previous, gain_change=s.gain_change, position_sd=s.position_sd,
+            normal_sd=s.normal_sd, gain_sd=s.gain_sd, flags=s.flags,
+        )
+
 
 class FlaggedCoil(BaseModel):
     index: int
     flags: list[str]
+
+    @classmethod
+    def from_domain(cls, coil: CoilGeometry) -> FlaggedCoil:
+        return cls(index=coil.index, flags=list(coil.flags))
 
 
 class GateOut(BaseModel):
@@ -41,6 +68,10 @@ class GateOut(BaseModel):
     limit: float
     passed: bool
     message: str
+
+    @classmethod
+    def from_domain(cls, g: LabelledGate) -> GateOut:
+        return cls(name=g.name, label=g.label, unit=g.unit, value=g.value, limit=g.limit, passed=g.passed, message=g.message)
 
 
 class PlotRef(BaseModel):
@@ -76,11 +107,39 @@ class Report(BaseModel):
     plots: list[PlotRef]
     pdf: str
 
+    @classmethod
+    def from_domain(cls, tables: ReportTables) -> Report:
+        """The tables as the API sends them, with the addresses of the figures and the PDF."""
+        subject = tables.subject
+        doc, row, device_id = subject.document, subject.row, subject.device.id
+        base = f"/v1/devices/{device_id}/calibrations/{row.version}"
+        return cls(
+            device=device_id, version=row.version, status=subject.status, session=row.session_id, driven=subject.driven,
+            created_at=row.created_at, method=doc.method, frame=doc.frame, n_channels=len(doc.channels),
+            previous=subject.previous, fit=doc.fit.model_dump(),
+            gates=[GateOut.from_domain(g) for g in tables.gates],
+            from_nominal=Movement.from_domain(tables.from_nominal),
+            from_previous=Movement.from_domain(tables.from_previous),
+            moved_from_previous=tables.moved_from_previous,
+            excluded_from_previous=tables.excluded_from_previous,
+            rotation=Movement.from_domain(tables.rotation),
+            rotation_previous=Movement.from_domain(tables.rotation_previous),
+            worst=[SensorRow.from_domain(s) for s in tables.worst],
+            flagged_channels=[SensorRow.from_domain(s) for s in tables.flagged_channels],
+            flagged_coils=[FlaggedCoil.from_domain(k) for k in tables.flagged_coils],
+            plots=[PlotRef(name=p.name, title=p.title, url=f"{base}/plots/{p.name}.svg") for p in tables.figures],
+            pdf=f"{base}/report.pdf",
+        )
+
 
 class Activation(BaseModel):
     at: datetime
     actor: str
     reason: str | None
+
+    @classmethod
+    def from_domain(cls, a: ActivationRecord) -> Activation:
+        return cls(at=a.at, actor=a.by, reason=a.reason)
 
 
 class HistoryItem(BaseModel):
@@ -99,6 +158,18 @@ class HistoryItem(BaseModel):
     moved: list[str] = Field(description="Channels that moved since the version before, by the diff's verdict.")
     activations: list[Activation] = Field(description="Every time this version was made active, oldest first.")
 
+    @classmethod
+    def from_domain(cls, step: HistoryStep) -> HistoryItem:
+        row = step.row
+        return cls(
+            version=row.version, session=row.session_id, created_at=row.created_at, status=step.status,
+            active=step.active, passed=row.passed, reasons=row.reasons,
+            n_flagged_channels=step.n_flagged_channels, n_flagged_coils=step.n_flagged_coils,
+            from_nominal=Movement.from_domain(step.from_nominal), before=step.before,
+            from_before=Movement.from_domain(step.from_before), moved=step.moved,
+            activations=[Activation.from_domain(a) for a in step.activations],
+        )
+
 
 class History(BaseModel):
     device: str
@@ -107,6 +178,13 @@ class History(BaseModel):
     last_cooldown: datetime | None = Field(description="When the device's newest calibrated session was registered.")
     uploading: bool = Field(description="Whether a newer session is still open: uploading, or not calibrated yet.")
     items: list[HistoryItem] = Field(description="Newest first.")
+
+    @classmethod
+    def from_domain(cls, h: DeviceHistory) -> History:
+        return cls(
+            device=h.device.id, name=h.device.name, active_version=h.device.active_version,
+            last_cooldown=h.last_cooldown, uploading=h.uploading, items=[HistoryItem.from_domain(i) for i in h.items],
+        )
 
 
 class DeviceOverview(BaseModel):
@@ -118,9 +196,21 @@ class DeviceOverview(BaseModel):
     newest_version: int | None
     newest_status: Status | None
 
+    @classmethod
+    def from_domain(cls, g: DeviceGlance) -> DeviceOverview:
+        device = g.device
+        return cls(
+            id=device.id, name=device.name, n_channels=device.n_channels, active_version=device.active_version,
+            last_cooldown=g.last_cooldown, newest_version=g.newest_version, newest_status=g.newest_status,
+        )
+
 
 class Overview(BaseModel):
     items: list[DeviceOverview]
+
+    @classmethod
+    def from_domain(cls, devices: list[DeviceGlance]) -> Overview:
+        return cls(items=[DeviceOverview.from_domain(g) for g in devices])
 
 
 class DriftOut(BaseModel):

@@ -14,38 +14,28 @@ the helmet was calibrated as before this cooldown.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import datetime
 from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy.orm import Session
 
-from megcal_core.contract import Device, GeometryDocument
+from megcal_core.contract import CoilGeometry, Device, GeometryDocument
 
 from ..calibrations import repository as versions
 from ..calibrations.diff import Z_THRESHOLD, Floors
-from ..calibrations.service import activation_history, status_of
+from ..calibrations.schemas import Status
+from ..calibrations.service import ActivationRecord, activation_history, status_of
 from ..devices.service import get_row as get_device_row
 from ..exceptions import NotFound
 from ..sessions.service import how_driven
 from . import plots, repository, trend
 from .render import renderer, warm
-from .compare import Comparison, compare, movement_summary, worst_first
-from .schemas import (
-    Activation,
-    DeviceOverview,
-    FlaggedCoil,
-    GateOut,
-    History,
-    HistoryItem,
-    Movement,
-    Overview,
-    PlotRef,
-    Report,
-    SensorRow,
-)
+from .compare import Comparison, Movement, compare, movement_summary, worst_first
 
-if TYPE_CHECKING:  # versions arrive from the calibrations room's repository; only their type is named here
+if TYPE_CHECKING:  # rows arrive from the calibrations and devices rooms; only their types are named here
     from ..calibrations.models import CalibrationVersion
+    from ..devices.models import DeviceRow
 
 # Each gate of megcal_core.quality for people: its label and what its value is in.
 GATE_LABELS = {
@@ -98,11 +88,11 @@ def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersio
     return row
 
 
-def _activations(db: Session, device_id: str) -> dict[int, list[Activation]]:
+def _activations(db: Session, device_id: str) -> dict[int, list[ActivationRecord]]:
     """Every activation of the device's versions, by version, oldest first."""
-    out: dict[int, list[Activation]] = {}
+    out: dict[int, list[ActivationRecord]] = {}
     for a in activation_history(db, device_id):
-        out.setdefault(a.version, []).append(Activation(at=a.at, actor=a.by, reason=a.reason))
+        out.setdefault(a.version, []).append(a)
     return out
 
 
@@ -187,9 +177,10 @@ def _render_pdf(subject: Subject) -> bytes:
     flagged = [[s.name, "; ".join(s.flags)] for s in summary.flagged_channels]
     coils = [[str(k.index), "; ".join(k.flags)] for k in summary.flagged_coils]
     overview = [
-        ["device", subject.device.id], ["version", str(subject.row.version)], ["status", summary.status],
-        ["session", summary.session], ["driven", summary.driven], ["created", f"{summary.created_at:%Y-%m-%d %H:%M:%S} UTC"],
-        ["method", doc.method], ["frame", doc.frame], ["channels", str(summary.n_channels)],
+        ["device", subject.device.id], ["version", str(subject.row.version)], ["status", subject.status],
+        ["session", subject.row.session_id], ["driven", subject.driven],
+        ["created", f"{subject.row.created_at:%Y-%m-%d %H:%M:%S} UTC"],
+        ["method", doc.method], ["frame", doc.frame], ["channels", str(len(doc.channels))],
         ["compared with", f"v{subject.previous}" if subject.previous else "no previous active version"],
     ]
     if subject.previous:  # the diff's verdict, as on the page and in the timeline
@@ -239,7 +230,7 @@ def _quantity(value: float, unit: str) -> str:
     return f"{value / scale:.3g} {prefix}{unit}"
 
 
-def _sensor_cells(s: SensorRow) -> list[str]:
+def _sensor_cells(s: Sensor) -> list[str]:
     return [
         s.name, _number(s.displacement, 1e3, 3), _number(s.displacement_previous, 1e3, 3),
         _number(None if s.rotation is None else float(np.rad2deg(s.rotation)), 1, 3), _number(s.gain_change, 100, 3),
@@ -252,8 +243,8 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def _sensor(c: Comparison, i: int) -> SensorRow:
-    return SensorRow(
+def _sensor(c: Comparison, i: int) -> Sensor:
+    return Sensor(
         name=c.names[i],
         displacement=float(c.displacement[i]),
         displacement_previous=None if c.displacement_previous is None else _finite(c.displacement_previous[i]),
@@ -267,92 +258,149 @@ def _sensor(c: Comparison, i: int) -> SensorRow:
     )
 
 
-def _movement(values: np.ndarray | None) -> Movement | None:
-    summary = movement_summary(values)
-    return None if summary is None else Movement(**summary)
+@dataclass(frozen=True)
+class Sensor:
+    """One channel's line of the report's tables: SI units (m, rad), gains relative; None where unknown."""
+
+    name: str
+    displacement: float  # from nominal
+    displacement_previous: float | None  # from the previous active version; None where the diff excluded it
+    rotation: float  # between the calibrated and the nominal normal
+    rotation_previous: float | None
+    gain_change: float  # gain / nominal gain - 1
+    position_sd: float | None
+    normal_sd: float | None
+    gain_sd: float | None
+    flags: list[str]
 
 
-def report(subject: Subject, c: Comparison | None = None) -> Report:
-    """The report's tables and figures' addresses, for the page and the PDF."""
+@dataclass(frozen=True)
+class LabelledGate:
+    """A document's quality gate with its label for people and what its value and limit are in (GATE_LABELS)."""
+
+    name: str
+    label: str
+    unit: str  # "m", "fraction" or "" (a plain number)
+    value: float
+    limit: float
+    passed: bool
+    message: str
+
+
+@dataclass(frozen=True)
+class ReportTables:
+    """A version's report: its subject and the tables that the JSON, the page and the PDF all show."""
+
+    subject: Subject
+    gates: list[LabelledGate]
+    from_nominal: Movement  # m
+    from_previous: Movement | None  # m, over the channels the diff compared
+    moved_from_previous: list[str]  # the diff's verdict, largest z first
+    excluded_from_previous: list[str]  # flagged in either version
+    rotation: Movement  # rad
+    rotation_previous: Movement | None  # rad
+    worst: list[Sensor]  # flagged first, then by position uncertainty
+    flagged_channels: list[Sensor]
+    flagged_coils: list[CoilGeometry]
+    figures: list[plots.PlotSpec]  # the report's figures, each drawn on request
+
+
+def report(subject: Subject, c: Comparison | None = None) -> ReportTables:
+    """The report's tables, for the page, the JSON and the PDF."""
     c = c or comparison(subject)
-    doc, device_id, version = subject.document, subject.device.id, subject.row.version
-    base = f"/v1/devices/{device_id}/calibrations/{version}"
-    return Report(
-        device=device_id,
-        version=version,
-        status=subject.status,
-        session=subject.row.session_id,
-        driven=subject.driven,
-        created_at=subject.row.created_at,
-        method=doc.method,
-        frame=doc.frame,
-        n_channels=len(doc.channels),
-        previous=subject.previous,
-        fit=doc.fit.model_dump(),
-        gates=[_gate_out(g) for g in doc.gates],
-        from_nominal=_movement(c.displacement),
-        from_previous=_movement(c.displacement_previous),
+    return ReportTables(
+        subject=subject,
+        gates=[_labelled(g) for g in subject.document.gates],
+        from_nominal=movement_summary(c.displacement),
+        from_previous=movement_summary(c.displacement_previous),
         moved_from_previous=[] if c.diff is None else list(c.diff.summary.moved),
         excluded_from_previous=[] if c.diff is None else [e.name for e in c.diff.excluded],
-        rotation=_movement(c.rotation),
-        rotation_previous=_movement(c.rotation_previous),
+        rotation=movement_summary(c.rotation),
+        rotation_previous=movement_summary(c.rotation_previous),
         worst=[_sensor(c, int(i)) for i in worst_first(c)[:WORST_ROWS]],
         flagged_channels=[_sensor(c, i) for i, f in enumerate(c.flags) if f],
-        flagged_coils=[FlaggedCoil(index=k.index, flags=list(k.flags)) for k in doc.coils if k.flags],
-        plots=[PlotRef(name=s.name, title=s.title, url=f"{base}/plots/{s.name}.svg") for s in plots.PLOTS.values()],
-        pdf=f"{base}/report.pdf",
+        flagged_coils=[k for k in subject.document.coils if k.flags],
+        figures=list(plots.PLOTS.values()),
     )
 
 
-def _gate_out(gate) -> GateOut:
+def _labelled(gate) -> LabelledGate:
     label, unit = GATE_LABELS.get(gate.name, (gate.name.replace("_", " ").capitalize(), ""))
-    return GateOut(**gate.model_dump(), label=label, unit=unit)
+    return LabelledGate(**gate.model_dump(), label=label, unit=unit)
 
 
-def history(db: Session, device_id: str, criteria: tuple[float, Floors] = (Z_THRESHOLD, Floors())) -> History:
+@dataclass(frozen=True)
+class HistoryStep:
+    """One version in a device's history: its verdict, how far it moved, and every time it was activated."""
+
+    row: CalibrationVersion
+    status: Status
+    active: bool
+    n_flagged_channels: int
+    n_flagged_coils: int
+    from_nominal: Movement  # m
+    before: int | None  # the version before this one, which from_before compares against
+    from_before: Movement | None  # m, over the channels the diff compared
+    moved: list[str]  # since the version before, by the diff's verdict
+    activations: list[ActivationRecord]  # oldest first
+
+
+@dataclass(frozen=True)
+class DeviceHistory:
+    """A device's versions, newest first, and its cooldowns' state."""
+
+    device: DeviceRow
+    last_cooldown: datetime | None  # when its newest calibrated session was registered
+    uploading: bool  # whether a newer session is still open
+    items: list[HistoryStep]
+
+
+def history(db: Session, device_id: str, criteria: tuple[float, Floors] = (Z_THRESHOLD, Floors())) -> DeviceHistory:
     """Every version of a device, newest first, with how far it moved and who activated it."""
     device_row = get_device_row(db, device_id)
     device = Device.model_validate_json(device_row.document)
     rows = versions.all_oldest_first(db, device_id)
     activations = _activations(db, device_id)
-    items: list[HistoryItem] = []
+    items: list[HistoryStep] = []
     before: GeometryDocument | None = None
     before_version: int | None = None
     for row in rows:
         document = GeometryDocument.model_validate_json(row.document)
         c = compare(document, device, before, z_threshold=criteria[0], floors=criteria[1])
-        items.append(HistoryItem(
-            version=row.version,
-            session=row.session_id,
-            created_at=row.created_at,
+        items.append(HistoryStep(
+            row=row,
             status=status_of(active=row.version == device_row.active_version, passed=row.passed),
             active=row.version == device_row.active_version,
-            passed=row.passed,
-            reasons=row.reasons,
             n_flagged_channels=sum(1 for f in c.flags if f),
             n_flagged_coils=sum(1 for f in c.coil_flags if f),
-            from_nominal=_movement(c.displacement),
+            from_nominal=movement_summary(c.displacement),
             before=before_version,
-            from_before=_movement(c.displacement_previous),
+            from_before=movement_summary(c.displacement_previous),
             moved=[] if c.diff is None else list(c.diff.summary.moved),
             activations=activations.get(row.version, []),
         ))
         before, before_version = document, row.version
     items.reverse()
     last, uploading = repository.last_cooldown(db, device_id)
-    return History(
-        device=device_id, name=device_row.name, active_version=device_row.active_version,
-        last_cooldown=last, uploading=uploading, items=items,
-    )
+    return DeviceHistory(device=device_row, last_cooldown=last, uploading=uploading, items=items)
 
 
-def overview(db: Session) -> Overview:
-    """Every device with its active version, its last cooldown and its newest version's status."""
-    items = []
-    for device, version, passed, at in repository.overview_rows(db):
-        status = None if version is None else status_of(active=device.active_version == version, passed=passed)
-        items.append(DeviceOverview(
-            id=device.id, name=device.name, n_channels=device.n_channels, active_version=device.active_version,
-            last_cooldown=at, newest_version=version, newest_status=status,
-        ))
-    return Overview(items=items)
+@dataclass(frozen=True)
+class DeviceGlance:
+    """A device at a glance: its row, its newest version and that version's status, its last cooldown."""
+
+    device: DeviceRow
+    newest_version: int | None
+    newest_status: Status | None
+    last_cooldown: datetime | None  # when its newest calibrated session was registered
+
+
+def overview(db: Session) -> list[DeviceGlance]:
+    """Every device, by id, with its active version, its last cooldown and its newest version's status."""
+    return [
+        DeviceGlance(
+            device=device, newest_version=version, last_cooldown=at,
+            newest_status=None if version is None else status_of(active=device.active_version == version, passed=passed),
+        )
+        for device, version, passed, at in repository.overview_rows(db)
+    ]

@@ -257,11 +257,6 @@ def test_the_query_rules_see_a_violation():
     assert _foreign_models("service.jobs.service", typed, modules) == []
 
 
-# The reports room's tables (Report, History, Overview) are its product: the page, the PDF and the
-# JSON are rendered from the same objects, so its service builds them itself for now.
-RESPONSE_BUILDERS = {"service.reports.service"}
-
-
 def _response_classes() -> set[type]:
     """Every pydantic model a route answers with, and every model nested in one: the shapes of the HTTP edge."""
     import importlib
@@ -315,7 +310,7 @@ def test_domain_services_return_domain_objects_not_response_schemas():
     found = {
         name: _responses_imported(name, _tree(path), responses)
         for name, path in _modules().items()
-        if path.name == "service.py" and name not in RESPONSE_BUILDERS
+        if path.name == "service.py"
     }
     assert {name: r for name, r in found.items() if r} == {}
 

@@ -23,6 +23,7 @@ from service.calibrations.models import ActivationRow
 from service.calibrations.service import activate, active_at, activation_history
 from service.db import Database, run_migrations
 from service.models import metadata
+from service.reports.schemas import History
 from service.reports.service import history
 
 pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
@@ -63,7 +64,7 @@ def _reading(database: Database) -> dict:
     out = {}
     with database.read() as db:
         for device in DEVICES:
-            h = history(db, device)
+            h = History.from_domain(history(db, device))  # as the API answers it
             out[device] = {
                 "active_version": h.active_version,
                 "activations": sorted(
