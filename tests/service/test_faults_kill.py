@@ -88,8 +88,11 @@ def test_server_killed_mid_upload_keeps_what_came_before(make_service, session_d
         for k in (0, 1):
             assert after[str(k)]["sha256"] == hashlib.sha256(coils[k].read_bytes()).hexdigest()
         # The files on disk are exactly the recorded ones, and intact.
-        on_disk = {hashlib.sha256(p.read_bytes()).hexdigest() for p in (service.server.data_dir / "blobs").iterdir()}
+        blobs = service.server.data_dir / "blobs"
+        on_disk = {hashlib.sha256(p.read_bytes()).hexdigest() for p in blobs.glob("*.npy")}
         assert on_disk == {after["0"]["sha256"], after["1"]["sha256"]}
+        # beside them at most their lock-in statistics, never another's
+        assert {p.name for p in blobs.iterdir()} <= {f"{p.stem}{x}" for p in blobs.glob("*.npy") for x in (".npy", ".stats.npz")}
         r = upload(client, session_id, 2, coils[2].read_bytes())
         assert r.status_code == 201, r.text
         assert r.json()["sha256"] == hashlib.sha256(coils[2].read_bytes()).hexdigest()
@@ -220,7 +223,9 @@ def test_disk_full_during_an_upload_is_a_507_and_leaves_nothing(make_service, se
         r = upload(client, session_id, 2, coils[2].read_bytes())
         assert_problem(r, 507, "full", "upload again")
         assert _partial_files(service.server.data_dir) == []
-        assert len(list((service.server.data_dir / "blobs").iterdir())) == 2
+        blobs = service.server.data_dir / "blobs"
+        assert len(list(blobs.glob("*.npy"))) == 2  # beside them at most their own lock-in statistics
+        assert {p.name for p in blobs.iterdir()} <= {f"{p.stem}{x}" for p in blobs.glob("*.npy") for x in (".npy", ".stats.npz")}
         assert set(client.get(f"/v1/sessions/{session_id}").json()["recordings"]) == {"0", "1"}
 
         subprocess.run(["mount", "-o", "remount,size=16m", str(small_disk)], check=True)  # space freed

@@ -183,9 +183,12 @@ def test_webhooks_that_fail_are_retried_with_backoff_and_never_hold_up_the_worke
     assert len(first) == 3  # 503, 503, then taken
     assert first[1] - first[0] >= BACKOFF and first[2] - first[1] >= 2 * BACKOFF  # the pause doubles
     assert sorted(body["event"] for _, body in flaky).count("calibration.needs_review") == 1
-    holding = _until(lambda: r if len(r := receivers["holding"].events()) >= 2 else None, "a retry at the holding webhook",
-                     timeout=3 * (TIMEOUT + HOLD))
-    assert holding[0]["id"] == holding[1]["id"]  # the same event again, after its timeout
+    # the same event again after its timeout (another event may have been sent between the two tries)
+    def retried():
+        ids = [body["id"] for body in receivers["holding"].events()]
+        return next((i for i in ids if ids.count(i) >= 2), None)
+
+    assert _until(retried, "a retry at the holding webhook", timeout=3 * (TIMEOUT + HOLD))
     assert "failed (ConnectError" in log.read_text()  # the webhook where nothing listens, retried
 
 

@@ -15,6 +15,7 @@ from http_helpers import assert_problem, device_of, register, upload_all, wait_f
 from sqlalchemy import event
 
 from service.db import run_migrations
+from service.jobs import queue
 from service.settings import Settings
 from service.worker import Worker
 
@@ -30,7 +31,9 @@ def test_claims_take_the_lock_each_database_needs(database_url, tmp_path):
     sent: list[str] = []
     event.listen(worker.db.engine, "before_cursor_execute", lambda _c, _cur, sql, *_a: sent.append(sql))
     try:
-        assert worker.claim() is None  # an empty queue: the claim's query still runs
+        # the claim's own transaction (an idle Worker.claim asks queue.claimable first, a plain read)
+        with worker.db.write() as db:
+            assert queue.claim(db, worker="w", lease_seconds=30, max_attempts=3) is None
     finally:
         worker.db.dispose()
     sql = " ".join(sent).upper()
