@@ -38,13 +38,13 @@ HOLD = 3.0
 class Receiver:
     """A webhook on a free loopback port: keeps (arrival time, JSON body) of every POST.
 
-    It answers each request with the next of ``answers`` (then 200), after
-    holding it ``hold`` s.
+    It answers each try of an event (by its id) with the next of ``answers``
+    (then 200), after holding it ``hold`` s.
     """
 
     def __init__(self, *, answers: tuple[int, ...] = (), hold: float = 0.0) -> None:
         self.requests: list[tuple[float, dict]] = []
-        self._answers, self._lock = list(answers), threading.Lock()
+        self._answers, self._tries, self._lock = answers, {}, threading.Lock()
         receiver = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -52,7 +52,8 @@ class Receiver:
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
                 with receiver._lock:
                     receiver.requests.append((time.monotonic(), body))
-                    status = receiver._answers.pop(0) if receiver._answers else 200
+                    tried = receiver._tries[body.get("id")] = receiver._tries.get(body.get("id"), 0) + 1
+                    status = receiver._answers[tried - 1] if tried <= len(receiver._answers) else 200
                 time.sleep(hold)
                 self.send_response(status)
                 self.send_header("Content-Length", "0")
@@ -178,11 +179,16 @@ def test_webhooks_that_fail_are_retried_with_backoff_and_never_hold_up_the_worke
     # The one worker claimed the second job at once, though a webhook held each request for TIMEOUT s.
     gap = (_when(jobs["review"], "started_at") - _when(jobs["failed"], "finished_at")).total_seconds()
     assert gap < TIMEOUT, gap
-    flaky = _until(lambda: r if len(r := list(receivers["flaky"].requests)) >= 5 else None, "flaky deliveries")
-    first = [t for t, body in flaky if body["event"] == "job.failed"]
-    assert len(first) == 3  # 503, 503, then taken
-    assert first[1] - first[0] >= BACKOFF and first[2] - first[1] >= 2 * BACKOFF  # the pause doubles
-    assert sorted(body["event"] for _, body in flaky).count("calibration.needs_review") == 1
+    def delivered():  # each event's three tries, in whatever order the two events interleave
+        r = list(receivers["flaky"].requests)
+        events = [body["event"] for _, body in r]
+        return r if events.count("job.failed") >= 3 and events.count("calibration.needs_review") >= 3 else None
+
+    flaky = _until(delivered, "flaky deliveries")
+    for name in ("job.failed", "calibration.needs_review"):
+        tries = [t for t, body in flaky if body["event"] == name]
+        assert len(tries) == 3  # 503, 503, then taken, and never sent again
+        assert tries[1] - tries[0] >= BACKOFF and tries[2] - tries[1] >= 2 * BACKOFF  # the pause doubles
     # the same event again after its timeout (another event may have been sent between the two tries)
     def retried():
         ids = [body["id"] for body in receivers["holding"].events()]
