@@ -164,6 +164,12 @@ class _Design:
     def duration(self) -> float:
         return self.n_times / self.sfreq
 
+    @property
+    def centre(self) -> float:
+        """The frequency (Hz) the one segment series is demodulated at: the middle drive's, so
+        that every drive's offset from it is a difference of drive frequencies (a grid's)."""
+        return sorted(fam.frequency for fam in self.drives)[len(self.drives) // 2]
+
     def base(self, dtype) -> np.ndarray:
         """Columns ``u**i sin(w t')``, ``u**i cos(w t')`` of one chunk, ``t'`` from its start, ``u = t' / chunk``."""
         return _base(self, np.dtype(dtype))
@@ -243,8 +249,8 @@ class _Stats:
     design: _Design
     XtX: np.ndarray  # (n_columns, n_columns)
     XtY: np.ndarray  # (n_columns, n_channels)
-    Z: np.ndarray  # (n_drives + 1, n_segments, n_channels) complex: segment sums of the data
-    S: np.ndarray  # (n_drives + 1, n_segments, n_columns) complex: the design's columns likewise
+    Z: np.ndarray  # (2, n_segments, n_channels) complex: segment sums of the data at the centre, and plain
+    S: np.ndarray  # (2, n_segments, n_columns) complex: the design's columns likewise
     lo: np.ndarray
     hi: np.ndarray
     ZF: tuple = ()  # per drive, (n_bins, n_channels) complex: Z's spectrum on the noise band's bins
@@ -252,18 +258,18 @@ class _Stats:
 
 @functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
-    """Kernels ``exp(-i w t')`` over one segment for each drive, then a plain sum (w = 0).
+    """Kernels ``exp(-i w t')`` over one segment at the design's centre, then a plain sum (w = 0).
 
-    Returns the kernels, shape (L, n_drives + 1), and the design's columns
-    summed against them for each segment slot of a chunk, shape
-    (n_drives + 1, n_segments_per_chunk, n_columns); both referred to the
-    start of the chunk.
+    Returns the kernels, shape (L, 2), and the design's columns summed
+    against them for each segment slot of a chunk, shape
+    (2, n_segments_per_chunk, n_columns); both referred to the start of the
+    chunk.
     """
     L, base = design.segment, design.base(np.float64)
     t = np.arange(L) / design.sfreq
     n_seg = design.chunk // L
     kernels, design_sums = [], []
-    for f in [fam.frequency for fam in design.drives] + [0.0]:
+    for f in _kernel_frequencies(design):
         e = np.exp(-2j * np.pi * f * t)
         kernels.append(e)
         rot = np.exp(-2j * np.pi * f * np.arange(n_seg) * L / design.sfreq)
@@ -291,11 +297,11 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums ``S``, (n_drives + 1, n_segments, n_columns) complex, and the
-    same as stacked real and imaginary parts (2, ...), for real products."""
+    """The design's segment sums ``S``, (2, n_segments, n_columns) complex, and the same as
+    stacked real and imaginary parts (2, 2, ...), for real products."""
     _, seg_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
-    freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+    freqs = np.array(_kernel_frequencies(design))
     S = np.zeros((len(freqs), n // L, design.n_columns), complex)
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
@@ -315,7 +321,7 @@ class _Pass:
 
     def __init__(self, design: _Design, n_channels: int, dtype) -> None:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
-        nk = len(design.drives) + 1
+        nk = len(_kernel_frequencies(design))
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
         # products are); every segment is written, since chunks hold whole segments
@@ -339,7 +345,7 @@ class _Pass:
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
         nk, n_ch = parts.shape[3], parts.shape[0]
-        freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+        freqs = np.array(_kernel_frequencies(design))
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
         rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
         Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
@@ -347,7 +353,7 @@ class _Pass:
         by_segment = np.ascontiguousarray(parts.transpose(1, 2, 3, 0))  # (n_segments, 2, nk, n_channels)
         Z.real, Z.imag = by_segment[:, 0].transpose(1, 0, 2), by_segment[:, 1].transpose(1, 0, 2)
         Z *= rot[..., None]
-        ZF = tuple(kernel.T @ Z[d] for d, (_, kernel, _) in enumerate(_noise_bins(design)))
+        ZF = _band_spectra(design, Z[0])
         XtX, (S, _) = _design_gram(design, self.dtype), _design_segments(design)
         return _Stats(design, XtX, self.XtY, Z, S, self.lo, self.hi, ZF)
 
@@ -360,26 +366,66 @@ def _accumulate(data, design: _Design) -> _Stats:
     return one.stats()
 
 
+def _kernel_frequencies(design: _Design) -> list[float]:
+    """The segment kernels' frequencies (Hz): the centre, then 0 for the plain sums.
+
+    One series serves every drive: drive ``d``'s segment spectrum is the
+    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
+    of DC and of the mirrors clear of the highest drive's band keeps them clear
+    of every drive's band about any centre among the drives (an image lands at
+    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
+    the sums shrink by the number of drives.
+    """
+    return [design.centre, 0.0]
+
+
+@functools.lru_cache(maxsize=8)
+def _band_grid(design: _Design):
+    """The FFT length of the centre's segment series, and per drive the indices of its noise
+    band's bins in that FFT and their offsets ``nu`` (Hz) from the drive.
+
+    The bins are those of the segment count's FFT about each drive, excluding
+    ``EXCLUDE_BINS`` about it; the FFT is padded (by 1, 2 or 4) until every
+    drive's offset from the centre falls on its grid, else each drive takes the
+    nearest bin of the 4-fold grid, an eighth of a bin from its own.
+    """
+    L, sf = design.segment, design.sfreq
+    n_seg = design.n_times // L
+    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
+    nu = np.fft.fftfreq(n_fft, L / sf)
+    gap = (EXCLUDE_BINS - 0.5) * sf / (n_seg * L)
+    bins = np.flatnonzero((np.abs(nu) <= _noise_band(design.duration)) & (np.abs(nu) >= gap))
+    signed = np.where(bins < (n_fft + 1) // 2, bins, bins - n_fft)
+    offsets = np.array([fam.frequency - design.centre for fam in design.drives])
+    for pad in (1, 2, 4):
+        shift = offsets * pad * n_fft * L / sf
+        if np.all(np.abs(shift - np.round(shift)) < 1e-6):
+            break
+    n_big, shift = pad * n_fft, np.round(shift).astype(int)
+    grid = tuple(
+        (nu[bins] + (m * sf / (n_big * L) - off), (pad * signed + m) % n_big) for off, m in zip(offsets, shift)
+    )
+    return n_big, grid
+
+
+def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
+    """Per drive, the spectrum of a centre's segment series (n_segments, ...) on its noise band's bins."""
+    n_big, grid = _band_grid(design)
+    spectrum = scipy.fft.fft(series, n=n_big, axis=0)
+    return tuple(spectrum[index] for _, index in grid)
+
+
 @functools.lru_cache(maxsize=8)
 def _noise_bins(design: _Design) -> tuple:
-    """Per drive, the noise band's bins of the segment spectrum: offsets ``nu`` (Hz), their DFT
-    kernel (n_segments, n_bins) and the design's segment sums transformed, (n_bins, n_columns).
+    """Per drive, the noise band's offsets ``nu`` (Hz) from the drive and the design's segment
+    sums transformed there, stacked real and imaginary parts (2, n_bins, n_columns).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
     S, _ = _design_segments(design)
-    n_seg = S.shape[1]
-    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
-    nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
-    gap = (EXCLUDE_BINS - 0.5) * design.sfreq / (n_seg * design.segment)
-    bins = np.flatnonzero((np.abs(nu) <= _noise_band(design.duration)) & (np.abs(nu) >= gap))
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_seg), bins) / n_fft)
-    out = []
-    for d in range(len(design.drives)):
-        SF = kernel.T @ S[d]
-        out.append((nu[bins], kernel, np.stack([SF.real, SF.imag])))
-    return tuple(out)
+    _, grid = _band_grid(design)
+    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S[0])))
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -478,25 +524,28 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
 
-def _residual_segments(stats: _Stats, coef: np.ndarray, d: int) -> np.ndarray:
-    """(n_segments, n_channels): the residual's segment sums against kernel ``d`` (the last is the plain sum)."""
+def _residual_segments(stats: _Stats, coef: np.ndarray, k: int) -> np.ndarray:
+    """(n_segments, n_channels): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
     _, S_parts = _design_segments(stats.design)
-    fitted = S_parts[0, d] @ coef + 1j * (S_parts[1, d] @ coef)  # real GEMMs: a quarter of a complex one
-    return stats.Z[d] - fitted
+    fitted = S_parts[0, k] @ coef + 1j * (S_parts[1, k] @ coef)  # real GEMMs: a quarter of a complex one
+    return stats.Z[k] - fitted
 
 
 def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
     """The residual's complex spectrum about drive ``d`` at the offsets ``nu`` (Hz) that ``keep`` selects.
 
-    The grid is the FFT's of the segment sums; only the few bins wanted are
-    computed, as one product with their DFT kernel. Returns ``nu`` kept and
-    the spectrum there, (n_channels, n_nu).
+    The grid is the FFT's of the segment sums, about the drive; only the few
+    bins wanted are computed, as one product with their DFT kernel, which
+    shifts the centre's series to the drive. Returns ``nu`` kept and the
+    spectrum there, (n_channels, n_nu).
     """
-    r = _residual_segments(stats, coef, d)
+    r = _residual_segments(stats, coef, 0)
+    design = stats.design
     n_fft = scipy.fft.next_fast_len(r.shape[0])  # a length of small primes: segment counts need not be
-    nu = np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq)
+    nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
     bins = np.flatnonzero(keep(nu))
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft)
+    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(r.shape[0]) * design.segment / design.sfreq)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft) * shift[:, None]
     return nu[bins], r.T @ kernel
 
 
@@ -522,7 +571,7 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
         return ok
 
     if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, _, SF = _noise_bins(stats.design)[d]
+        nu, SF = _noise_bins(stats.design)[d]
         ZF = stats.ZF[d]
         ok = clear(nu)
         R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
@@ -547,37 +596,47 @@ def _narrowband_lines(stats: _Stats, coef) -> list[float]:
     """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
     The strongest peak about any drive is located, its line fitted and
-    subtracted from every drive's segment sums, and the search repeated: a
-    line's sidelobes stand above the noise far from it, also about the other
-    drives of a block, and must not count as lines of their own.
+    subtracted from the segment sums, and the search repeated: a line's
+    sidelobes stand above the noise far from it, also about the other drives
+    of a block, and must not count as lines of their own.
     """
     found: list[float] = []
+    r = _residual_segments(stats, coef, 0)
     for _ in range(MAX_LINES):
-        peaks = [p for d in range(len(stats.design.drives)) if (p := _strongest_line(stats, coef, d, found)) is not None]
-        if not peaks:
+        peak = _strongest_line(stats, r, found)
+        if peak is None:
             break
-        found.append(max(peaks)[1])
+        found.append(peak[1])
     return found
 
 
-def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[float, float] | None:
-    """The strongest line (its z score and frequency, Hz) about drive ``d`` once the ``known``
-    lines are subtracted, or None when none stands ``DETECT_Z`` sd above the noise."""
-    dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
-    band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
-    r = _residual_segments(stats, coef, d)
+def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
+    """Which offsets ``nu`` (Hz) from the centre the line search looks at: within the band of
+    some drive, clear of every drive and of the ``known`` lines' sidelobes."""
+    dur, fc = design.duration, design.centre
+    near, clear = np.zeros(nu.size, bool), np.ones(nu.size, bool)
+    for fam in design.drives:
+        off = np.abs(nu - (fam.frequency - fc))
+        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - EXCLUDE_BINS / dur)
+        clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
+    for f in known:  # a line's own sidelobes are not lines
+        clear &= np.abs(nu - (f - fc)) > 2 * EXCLUDE_BINS / dur
+    return near & clear
+
+
+def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about the drives in the residual's
+    segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
+    ``DETECT_Z`` sd above the noise."""
+    dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     if known:
-        # a real line at f is also at -f, -f0 - f from the drive, which the segment sums
+        # a real line at f is also at -f, -fc - f from the centre, which the segment sums
         # alias into the band: subtract both
-        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - f0, -f0 - f)]))
+        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
     nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
-    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
-    for i, fam in enumerate(stats.design.drives):  # the block's other drives: fitted, they leave the residual empty about them
-        keep &= (i == d) | (np.abs(nu - (fam.frequency - f0)) >= EXCLUDE_BINS / dur)
-    for f in known:  # a line's own sidelobes are not lines
-        keep &= np.abs(nu - (f - f0)) > 2 * EXCLUDE_BINS / dur
+    keep = _search_bins(stats.design, nu, known)
     if not np.any(keep):
         return None
     # along the segments (no transposed copy), in single precision: the residual is already
@@ -590,7 +649,7 @@ def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[fl
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), f0 + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
+    return float(z), fc + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -754,7 +813,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 2  # of the statistics and their file; a file of another version is not read
+STATISTICS_VERSION = 3  # of the statistics and their file; a file of another version is not read
 
 
 def _drive_key(drives) -> tuple:
@@ -863,7 +922,7 @@ class RecordingStatistics:
             ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
         n_ch = arrays["XtY"].shape[-1]
         S, _ = _design_segments(design)
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (len(drives) + 1, S.shape[1], n_ch):
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, S.shape[1], n_ch):
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
         stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], S, arrays["lo"], arrays["hi"], ZF)
         return cls(
