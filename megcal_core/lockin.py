@@ -686,10 +686,10 @@ def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
     return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
 
 
-def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
-    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad)."""
-    n_red = beta.shape[0]
-    C = scipy.linalg.cho_solve(cho, np.eye(n_red))[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
+def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):
+    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad);
+    ``Ainv`` is the inverse of the reduced normal matrix."""
+    C = Ainv[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
     ab = beta[2 * d : 2 * d + 2].T  # (n_ch, 2): sin and cos components
     Cinv = np.linalg.inv(C)
     delta = 0.0
@@ -704,10 +704,10 @@ def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
     return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
 
 
-def _line_coefficients(stats: _Stats, cho, beta) -> dict:
+def _line_coefficients(stats: _Stats, Ainv, beta) -> dict:
     """Per line of the design: its (sin, cos) coefficients (2, n_channels) and their variance per unit noise^2."""
     design = stats.design
-    Ainv = np.diag(scipy.linalg.cho_solve(cho, np.eye(beta.shape[0])))
+    Ainv = np.diag(Ainv)
     col = 2 * len(design.drives) + 2  # reduced drives, then DC and drift
     out = {}
     for fam in design.families[len(design.drives) + 1 :]:
@@ -1050,13 +1050,14 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
     """Per drive of one recording, from its statistics alone: amplitudes at ``offset``, noise, steps."""
     design = stats.design
     T, cho, beta = _reduced(stats, offset)
-    floor = NOISE_FLOOR * (stats.hi - stats.lo)
-    max_step, robust = _steps(stats, T @ beta)
+    Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
+    floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
+    max_step, robust = _steps(stats, coef)
     extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
     out = []
     for d, fam in enumerate(design.drives):
-        level = np.maximum(_noise_at_drive(stats, T @ beta, d, extra) if noise is None else noise[d], floor)
-        amplitude, unit_sd, delta = _drive_amplitude(cho, beta, level, d, phases[d] is not None)
+        level = np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor)
+        amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
         out.append(
             LockIn(
                 amplitude=amplitude,
@@ -1069,13 +1070,13 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
                 phase_estimated=phases[d] is None,
                 n_times=design.n_times,
                 frequency=fam.frequency * (1 + offset),
-                lines=tuple(_removed_lines(stats, cho, beta, level, T @ beta)),
+                lines=tuple(_removed_lines(stats, Ainv, beta, level, coef)),
             )
         )
     return out
 
 
-def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
+def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
 
     A harmonic is judged against the noise at the drive; a narrowband line,
@@ -1088,7 +1089,7 @@ def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
     harmonics = set(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
-    for f, (b, var) in _line_coefficients(stats, cho, beta).items():
+    for f, (b, var) in _line_coefficients(stats, Ainv, beta).items():
         narrow = f not in harmonics
         level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
         ok = level > 0  # a flat channel says nothing about a line
