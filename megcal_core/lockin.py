@@ -13,10 +13,12 @@ Every family is closed under a shift in time, so one precomputed design chunk
 serves the whole recording: a chunk's columns are the base chunk times a small
 mixing matrix, and the data meet only GEMMs in their own dtype (float32 stays
 float32; no float64 copy of the data). Beside the normal equations the same
-pass sums each short segment of L samples against ``exp(-2 pi i f t)`` for
-each drive frequency, and plainly. The segment rate keeps the images of DC
-and of the drive's mirror outside a +-10 Hz band about each drive, in which
-the residual's spectrum, on the fixed grid of 1/T, gives
+pass sums each short segment of L samples against ``exp(-2 pi i f_c t)``, at
+the middle drive frequency ``f_c``, and plainly: one series for every drive of
+a block, each drive's spectrum the same series shifted by ``f - f_c``. The
+segment rate keeps the images of DC and of the drives' mirrors outside a
++-10 Hz band about each drive, in which the residual's spectrum, on the fixed
+grid of 1/T, gives
 
 - the noise AT the drive frequency, hence every standard error (coloured
   noise: a 1/f part below the drive does not enter), pooled over a session's
@@ -825,7 +827,7 @@ class RecordingStatistics:
     """The lock-in's sufficient statistics of one recording, for one design.
 
     Everything the lock-in needs after its pass over the samples: the normal
-    equations, the segment sums about each drive (the residual spectrum on the
+    equations, the segment sums at the middle drive (every drive's residual spectrum on the
     fixed grid of 1/T), the range. :func:`lock_in_session` takes it in place
     of a recording's samples. Made by :class:`Accumulator` or
     :func:`recording_statistics`; written and read by :meth:`save` and
