@@ -216,3 +216,29 @@ def test_plan_drive_then_simulate_then_calibrate_on_the_command_line(tmp_path):
     assert [b.coils for b in doc.lockin.blocks] == [b["coils"] for b in json.loads(plan.stdout)["blocks"]]
     bad = megcal("simulate", "b", "--design", "plan.json", "--sensors", "60", "--sfreq", "10")
     assert bad.returncode == 1 and "Nyquist" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_block_keeps_one_segment_series_and_measures_the_noise_at_every_drive():
+    from megcal_core.lockin import recording_statistics
+
+    # 8 drives over 40 Hz, far from the middle one the shared series is shifted most
+    freqs, n_ch, sigma = [20.0, 23.35, 27.1, 31.45, 38.2, 44.05, 52.9, 59.3], 20, 1e-13
+    rng = np.random.default_rng(4)
+    t = np.arange(int(DURATION * SFREQ)) / SFREQ
+    amps = rng.normal(size=(n_ch, len(freqs))) * 1e-11
+    x = amps @ np.sin(2 * np.pi * np.outer(freqs, t)) + sigma * rng.standard_normal((n_ch, t.size))
+    block = recording_statistics(x, SFREQ, [(f, 0.0) for f in freqs])
+    alone = recording_statistics(x, SFREQ, [(freqs[-1], 0.0)])  # the highest sets the segment length
+    # the segment sums no longer grow with the drives: one series at the middle drive, one plain
+    assert block._stats.Z.shape == alone._stats.Z.shape
+    blocks = [Block(coils=list(range(len(freqs))), frequencies=freqs, phases=[0.0] * len(freqs))]
+    session = simulate_session(n_ch, n_coils=len(freqs), seed=SEED).session
+    session = session.model_copy(update={"drive_frequency": None, "drive_phase": None, "blocks": blocks})
+    result = lock_in_session(session, [block], n_channels=n_ch)
+    noise = np.array([li.noise for li in result.lockins])  # (drives, channels)
+    # white noise: each drive's band (about 70 degrees of freedom a channel, 20 channels) reads
+    # sigma to ~2% sd; 8% is 4 sd, and a shift of the series that missed its drive by a bin, or
+    # a band taken from an alias, would read the drive's leakage or the wrong density
+    np.testing.assert_allclose(noise.mean(axis=1), sigma, rtol=0.08)
+    z = (result.amplitudes - amps) / result.sigma
+    assert abs(np.std(z) - 1) < 0.15  # 160 amplitudes: the sds are honest to ~6% (1 sd)
