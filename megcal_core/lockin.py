@@ -413,8 +413,19 @@ def _band_grid(design: _Design):
 def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
     """Per drive, the spectrum of a centre's segment series (n_segments, ...) on its noise band's bins."""
     n_big, grid = _band_grid(design)
+    if len(grid) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
+        return (_band_kernel(design).T @ series,)
     spectrum = scipy.fft.fft(series, n=n_big, axis=0)
     return tuple(spectrum[index] for _, index in grid)
+
+
+@functools.lru_cache(maxsize=8)
+def _band_kernel(design: _Design) -> np.ndarray:
+    """The DFT kernel (n_segments, n_bins) of the one drive's noise band bins."""
+    n_big, ((_, index),) = _band_grid(design)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(design.n_times // design.segment), index) / n_big)
+    kernel.flags.writeable = False
+    return kernel
 
 
 @functools.lru_cache(maxsize=8)
