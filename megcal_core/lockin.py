@@ -1089,6 +1089,12 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _design_harmonics(design: _Design) -> frozenset:
+    """The mains harmonics a design's lines are judged as: once per design, not once per drive."""
+    return frozenset(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
+
+
 def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
 
@@ -1099,7 +1105,7 @@ def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     design = stats.design
     f0 = design.drives[0].frequency
     extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
-    harmonics = set(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
+    harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
     for f, (b, var) in _line_coefficients(stats, Ainv, beta).items():
