@@ -13,10 +13,12 @@ Every family is closed under a shift in time, so one precomputed design chunk
 serves the whole recording: a chunk's columns are the base chunk times a small
 mixing matrix, and the data meet only GEMMs in their own dtype (float32 stays
 float32; no float64 copy of the data). Beside the normal equations the same
-pass sums each short segment of L samples against ``exp(-2 pi i f t)`` for
-each drive frequency, and plainly. The segment rate keeps the images of DC
-and of the drive's mirror outside a +-10 Hz band about each drive, in which
-the residual's spectrum, on the fixed grid of 1/T, gives
+pass sums each short segment of L samples against ``exp(-2 pi i f_c t)``, at
+the middle drive frequency ``f_c``, and plainly: one series for every drive of
+a block, each drive's spectrum the same series shifted by ``f - f_c``. The
+segment rate keeps the images of DC and of the drives' mirrors outside a
++-10 Hz band about each drive, in which the residual's spectrum, on the fixed
+grid of 1/T, gives
 
 - the noise AT the drive frequency, hence every standard error (coloured
   noise: a 1/f part below the drive does not enter), pooled over a session's
@@ -164,6 +166,12 @@ class _Design:
     def duration(self) -> float:
         return self.n_times / self.sfreq
 
+    @property
+    def centre(self) -> float:
+        """The frequency (Hz) the one segment series is demodulated at: the middle drive's, so
+        that every drive's offset from it is a difference of drive frequencies (a grid's)."""
+        return sorted(fam.frequency for fam in self.drives)[len(self.drives) // 2]
+
     def base(self, dtype) -> np.ndarray:
         """Columns ``u**i sin(w t')``, ``u**i cos(w t')`` of one chunk, ``t'`` from its start, ``u = t' / chunk``."""
         return _base(self, np.dtype(dtype))
@@ -243,8 +251,8 @@ class _Stats:
     design: _Design
     XtX: np.ndarray  # (n_columns, n_columns)
     XtY: np.ndarray  # (n_columns, n_channels)
-    Z: np.ndarray  # (n_drives + 1, n_segments, n_channels) complex: segment sums of the data
-    S: np.ndarray  # (n_drives + 1, n_segments, n_columns) complex: the design's columns likewise
+    Z: np.ndarray  # (2, n_segments, n_channels) complex: segment sums of the data at the centre, and plain
+    S: np.ndarray  # (2, n_segments, n_columns) complex: the design's columns likewise
     lo: np.ndarray
     hi: np.ndarray
     ZF: tuple = ()  # per drive, (n_bins, n_channels) complex: Z's spectrum on the noise band's bins
@@ -252,18 +260,18 @@ class _Stats:
 
 @functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
-    """Kernels ``exp(-i w t')`` over one segment for each drive, then a plain sum (w = 0).
+    """Kernels ``exp(-i w t')`` over one segment at the design's centre, then a plain sum (w = 0).
 
-    Returns the kernels, shape (L, n_drives + 1), and the design's columns
-    summed against them for each segment slot of a chunk, shape
-    (n_drives + 1, n_segments_per_chunk, n_columns); both referred to the
-    start of the chunk.
+    Returns the kernels, shape (L, 2), and the design's columns summed
+    against them for each segment slot of a chunk, shape
+    (2, n_segments_per_chunk, n_columns); both referred to the start of the
+    chunk.
     """
     L, base = design.segment, design.base(np.float64)
     t = np.arange(L) / design.sfreq
     n_seg = design.chunk // L
     kernels, design_sums = [], []
-    for f in [fam.frequency for fam in design.drives] + [0.0]:
+    for f in _kernel_frequencies(design):
         e = np.exp(-2j * np.pi * f * t)
         kernels.append(e)
         rot = np.exp(-2j * np.pi * f * np.arange(n_seg) * L / design.sfreq)
@@ -291,11 +299,11 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums ``S``, (n_drives + 1, n_segments, n_columns) complex, and the
-    same as stacked real and imaginary parts (2, ...), for real products."""
+    """The design's segment sums ``S``, (2, n_segments, n_columns) complex, and the same as
+    stacked real and imaginary parts (2, 2, ...), for real products."""
     _, seg_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
-    freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+    freqs = np.array(_kernel_frequencies(design))
     S = np.zeros((len(freqs), n // L, design.n_columns), complex)
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
@@ -315,7 +323,7 @@ class _Pass:
 
     def __init__(self, design: _Design, n_channels: int, dtype) -> None:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
-        nk = len(design.drives) + 1
+        nk = len(_kernel_frequencies(design))
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
         # products are); every segment is written, since chunks hold whole segments
@@ -339,7 +347,7 @@ class _Pass:
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
         nk, n_ch = parts.shape[3], parts.shape[0]
-        freqs = np.array([fam.frequency for fam in design.drives] + [0.0])
+        freqs = np.array(_kernel_frequencies(design))
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
         rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
         Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
@@ -347,7 +355,7 @@ class _Pass:
         by_segment = np.ascontiguousarray(parts.transpose(1, 2, 3, 0))  # (n_segments, 2, nk, n_channels)
         Z.real, Z.imag = by_segment[:, 0].transpose(1, 0, 2), by_segment[:, 1].transpose(1, 0, 2)
         Z *= rot[..., None]
-        ZF = tuple(kernel.T @ Z[d] for d, (_, kernel, _) in enumerate(_noise_bins(design)))
+        ZF = _band_spectra(design, Z[0])
         XtX, (S, _) = _design_gram(design, self.dtype), _design_segments(design)
         return _Stats(design, XtX, self.XtY, Z, S, self.lo, self.hi, ZF)
 
@@ -360,26 +368,77 @@ def _accumulate(data, design: _Design) -> _Stats:
     return one.stats()
 
 
+def _kernel_frequencies(design: _Design) -> list[float]:
+    """The segment kernels' frequencies (Hz): the centre, then 0 for the plain sums.
+
+    One series serves every drive: drive ``d``'s segment spectrum is the
+    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
+    of DC and of the mirrors clear of the highest drive's band keeps them clear
+    of every drive's band about any centre among the drives (an image lands at
+    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
+    the sums shrink by the number of drives.
+    """
+    return [design.centre, 0.0]
+
+
+@functools.lru_cache(maxsize=8)
+def _band_grid(design: _Design):
+    """The FFT length of the centre's segment series, and per drive the indices of its noise
+    band's bins in that FFT and their offsets ``nu`` (Hz) from the drive.
+
+    The bins are those of the segment count's FFT about each drive, excluding
+    ``EXCLUDE_BINS`` about it; the FFT is padded (by 1, 2 or 4) until every
+    drive's offset from the centre falls on its grid, else each drive takes the
+    nearest bin of the 4-fold grid, an eighth of a bin from its own.
+    """
+    L, sf = design.segment, design.sfreq
+    n_seg = design.n_times // L
+    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
+    nu = np.fft.fftfreq(n_fft, L / sf)
+    gap = (EXCLUDE_BINS - 0.5) * sf / (n_seg * L)
+    bins = np.flatnonzero((np.abs(nu) <= _noise_band(design.duration)) & (np.abs(nu) >= gap))
+    signed = np.where(bins < (n_fft + 1) // 2, bins, bins - n_fft)
+    offsets = np.array([fam.frequency - design.centre for fam in design.drives])
+    for pad in (1, 2, 4):
+        shift = offsets * pad * n_fft * L / sf
+        if np.all(np.abs(shift - np.round(shift)) < 1e-6):
+            break
+    n_big, shift = pad * n_fft, np.round(shift).astype(int)
+    grid = tuple(
+        (nu[bins] + (m * sf / (n_big * L) - off), (pad * signed + m) % n_big) for off, m in zip(offsets, shift)
+    )
+    return n_big, grid
+
+
+def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
+    """Per drive, the spectrum of a centre's segment series (n_segments, ...) on its noise band's bins."""
+    n_big, grid = _band_grid(design)
+    if len(grid) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
+        return (_band_kernel(design).T @ series,)
+    spectrum = scipy.fft.fft(series, n=n_big, axis=0)
+    return tuple(spectrum[index] for _, index in grid)
+
+
+@functools.lru_cache(maxsize=8)
+def _band_kernel(design: _Design) -> np.ndarray:
+    """The DFT kernel (n_segments, n_bins) of the one drive's noise band bins."""
+    n_big, ((_, index),) = _band_grid(design)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(design.n_times // design.segment), index) / n_big)
+    kernel.flags.writeable = False
+    return kernel
+
+
 @functools.lru_cache(maxsize=8)
 def _noise_bins(design: _Design) -> tuple:
-    """Per drive, the noise band's bins of the segment spectrum: offsets ``nu`` (Hz), their DFT
-    kernel (n_segments, n_bins) and the design's segment sums transformed, (n_bins, n_columns).
+    """Per drive, the noise band's offsets ``nu`` (Hz) from the drive and the design's segment
+    sums transformed there, stacked real and imaginary parts (2, n_bins, n_columns).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
     S, _ = _design_segments(design)
-    n_seg = S.shape[1]
-    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
-    nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
-    gap = (EXCLUDE_BINS - 0.5) * design.sfreq / (n_seg * design.segment)
-    bins = np.flatnonzero((np.abs(nu) <= _noise_band(design.duration)) & (np.abs(nu) >= gap))
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_seg), bins) / n_fft)
-    out = []
-    for d in range(len(design.drives)):
-        SF = kernel.T @ S[d]
-        out.append((nu[bins], kernel, np.stack([SF.real, SF.imag])))
-    return tuple(out)
+    _, grid = _band_grid(design)
+    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S[0])))
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -478,25 +537,28 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
 
-def _residual_segments(stats: _Stats, coef: np.ndarray, d: int) -> np.ndarray:
-    """(n_segments, n_channels): the residual's segment sums against kernel ``d`` (the last is the plain sum)."""
+def _residual_segments(stats: _Stats, coef: np.ndarray, k: int) -> np.ndarray:
+    """(n_segments, n_channels): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
     _, S_parts = _design_segments(stats.design)
-    fitted = S_parts[0, d] @ coef + 1j * (S_parts[1, d] @ coef)  # real GEMMs: a quarter of a complex one
-    return stats.Z[d] - fitted
+    fitted = S_parts[0, k] @ coef + 1j * (S_parts[1, k] @ coef)  # real GEMMs: a quarter of a complex one
+    return stats.Z[k] - fitted
 
 
 def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
     """The residual's complex spectrum about drive ``d`` at the offsets ``nu`` (Hz) that ``keep`` selects.
 
-    The grid is the FFT's of the segment sums; only the few bins wanted are
-    computed, as one product with their DFT kernel. Returns ``nu`` kept and
-    the spectrum there, (n_channels, n_nu).
+    The grid is the FFT's of the segment sums, about the drive; only the few
+    bins wanted are computed, as one product with their DFT kernel, which
+    shifts the centre's series to the drive. Returns ``nu`` kept and the
+    spectrum there, (n_channels, n_nu).
     """
-    r = _residual_segments(stats, coef, d)
+    r = _residual_segments(stats, coef, 0)
+    design = stats.design
     n_fft = scipy.fft.next_fast_len(r.shape[0])  # a length of small primes: segment counts need not be
-    nu = np.fft.fftfreq(n_fft, stats.design.segment / stats.design.sfreq)
+    nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
     bins = np.flatnonzero(keep(nu))
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft)
+    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(r.shape[0]) * design.segment / design.sfreq)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft) * shift[:, None]
     return nu[bins], r.T @ kernel
 
 
@@ -522,7 +584,7 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
         return ok
 
     if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, _, SF = _noise_bins(stats.design)[d]
+        nu, SF = _noise_bins(stats.design)[d]
         ZF = stats.ZF[d]
         ok = clear(nu)
         R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
@@ -547,37 +609,47 @@ def _narrowband_lines(stats: _Stats, coef) -> list[float]:
     """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
     The strongest peak about any drive is located, its line fitted and
-    subtracted from every drive's segment sums, and the search repeated: a
-    line's sidelobes stand above the noise far from it, also about the other
-    drives of a block, and must not count as lines of their own.
+    subtracted from the segment sums, and the search repeated: a line's
+    sidelobes stand above the noise far from it, also about the other drives
+    of a block, and must not count as lines of their own.
     """
     found: list[float] = []
+    r = _residual_segments(stats, coef, 0)
     for _ in range(MAX_LINES):
-        peaks = [p for d in range(len(stats.design.drives)) if (p := _strongest_line(stats, coef, d, found)) is not None]
-        if not peaks:
+        peak = _strongest_line(stats, r, found)
+        if peak is None:
             break
-        found.append(max(peaks)[1])
+        found.append(peak[1])
     return found
 
 
-def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[float, float] | None:
-    """The strongest line (its z score and frequency, Hz) about drive ``d`` once the ``known``
-    lines are subtracted, or None when none stands ``DETECT_Z`` sd above the noise."""
-    dur, f0, L, sf = stats.design.duration, stats.design.drives[d].frequency, stats.design.segment, stats.design.sfreq
-    band = min(SEGMENT_BAND * 0.8, f0 - EXCLUDE_BINS / dur)
-    r = _residual_segments(stats, coef, d)
+def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
+    """Which offsets ``nu`` (Hz) from the centre the line search looks at: within the band of
+    some drive, clear of every drive and of the ``known`` lines' sidelobes."""
+    dur, fc = design.duration, design.centre
+    near, clear = np.zeros(nu.size, bool), np.ones(nu.size, bool)
+    for fam in design.drives:
+        off = np.abs(nu - (fam.frequency - fc))
+        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - EXCLUDE_BINS / dur)
+        clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
+    for f in known:  # a line's own sidelobes are not lines
+        clear &= np.abs(nu - (f - fc)) > 2 * EXCLUDE_BINS / dur
+    return near & clear
+
+
+def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about the drives in the residual's
+    segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
+    ``DETECT_Z`` sd above the noise."""
+    dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
     tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
     if known:
-        # a real line at f is also at -f, -f0 - f from the drive, which the segment sums
+        # a real line at f is also at -f, -fc - f from the centre, which the segment sums
         # alias into the band: subtract both
-        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - f0, -f0 - f)]))
+        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
         r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
     nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
-    keep = (np.abs(nu) >= EXCLUDE_BINS / dur) & (np.abs(nu) <= band)
-    for i, fam in enumerate(stats.design.drives):  # the block's other drives: fitted, they leave the residual empty about them
-        keep &= (i == d) | (np.abs(nu - (fam.frequency - f0)) >= EXCLUDE_BINS / dur)
-    for f in known:  # a line's own sidelobes are not lines
-        keep &= np.abs(nu - (f - f0)) > 2 * EXCLUDE_BINS / dur
+    keep = _search_bins(stats.design, nu, known)
     if not np.any(keep):
         return None
     # along the segments (no transposed copy), in single precision: the residual is already
@@ -590,7 +662,7 @@ def _strongest_line(stats: _Stats, coef, d: int, known: list[float]) -> tuple[fl
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), f0 + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
+    return float(z), fc + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
 
 
 def _local_level(P: np.ndarray, width: int) -> np.ndarray:
@@ -627,10 +699,10 @@ def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
     return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
 
 
-def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
-    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad)."""
-    n_red = beta.shape[0]
-    C = scipy.linalg.cho_solve(cho, np.eye(n_red))[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
+def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):
+    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad);
+    ``Ainv`` is the inverse of the reduced normal matrix."""
+    C = Ainv[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
     ab = beta[2 * d : 2 * d + 2].T  # (n_ch, 2): sin and cos components
     Cinv = np.linalg.inv(C)
     delta = 0.0
@@ -645,10 +717,10 @@ def _drive_amplitude(cho, beta, noise, d: int, phase_given: bool):
     return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
 
 
-def _line_coefficients(stats: _Stats, cho, beta) -> dict:
+def _line_coefficients(stats: _Stats, Ainv, beta) -> dict:
     """Per line of the design: its (sin, cos) coefficients (2, n_channels) and their variance per unit noise^2."""
     design = stats.design
-    Ainv = np.diag(scipy.linalg.cho_solve(cho, np.eye(beta.shape[0])))
+    Ainv = np.diag(Ainv)
     col = 2 * len(design.drives) + 2  # reduced drives, then DC and drift
     out = {}
     for fam in design.families[len(design.drives) + 1 :]:
@@ -754,7 +826,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 2  # of the statistics and their file; a file of another version is not read
+STATISTICS_VERSION = 3  # of the statistics and their file; a file of another version is not read
 
 
 def _drive_key(drives) -> tuple:
@@ -766,7 +838,7 @@ class RecordingStatistics:
     """The lock-in's sufficient statistics of one recording, for one design.
 
     Everything the lock-in needs after its pass over the samples: the normal
-    equations, the segment sums about each drive (the residual spectrum on the
+    equations, the segment sums at the middle drive (every drive's residual spectrum on the
     fixed grid of 1/T), the range. :func:`lock_in_session` takes it in place
     of a recording's samples. Made by :class:`Accumulator` or
     :func:`recording_statistics`; written and read by :meth:`save` and
@@ -863,7 +935,7 @@ class RecordingStatistics:
             ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
         n_ch = arrays["XtY"].shape[-1]
         S, _ = _design_segments(design)
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (len(drives) + 1, S.shape[1], n_ch):
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, S.shape[1], n_ch):
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
         stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], S, arrays["lo"], arrays["hi"], ZF)
         return cls(
@@ -991,13 +1063,14 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
     """Per drive of one recording, from its statistics alone: amplitudes at ``offset``, noise, steps."""
     design = stats.design
     T, cho, beta = _reduced(stats, offset)
-    floor = NOISE_FLOOR * (stats.hi - stats.lo)
-    max_step, robust = _steps(stats, T @ beta)
+    Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
+    floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
+    max_step, robust = _steps(stats, coef)
     extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
     out = []
     for d, fam in enumerate(design.drives):
-        level = np.maximum(_noise_at_drive(stats, T @ beta, d, extra) if noise is None else noise[d], floor)
-        amplitude, unit_sd, delta = _drive_amplitude(cho, beta, level, d, phases[d] is not None)
+        level = np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor)
+        amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
         out.append(
             LockIn(
                 amplitude=amplitude,
@@ -1010,13 +1083,19 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
                 phase_estimated=phases[d] is None,
                 n_times=design.n_times,
                 frequency=fam.frequency * (1 + offset),
-                lines=tuple(_removed_lines(stats, cho, beta, level, T @ beta)),
+                lines=tuple(_removed_lines(stats, Ainv, beta, level, coef)),
             )
         )
     return out
 
 
-def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
+@functools.lru_cache(maxsize=8)
+def _design_harmonics(design: _Design) -> frozenset:
+    """The mains harmonics a design's lines are judged as: once per design, not once per drive."""
+    return frozenset(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
+
+
+def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
 
     A harmonic is judged against the noise at the drive; a narrowband line,
@@ -1026,10 +1105,10 @@ def _removed_lines(stats: _Stats, cho, beta, noise, coef) -> list[RemovedLine]:
     design = stats.design
     f0 = design.drives[0].frequency
     extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
-    harmonics = set(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
+    harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
-    for f, (b, var) in _line_coefficients(stats, cho, beta).items():
+    for f, (b, var) in _line_coefficients(stats, Ainv, beta).items():
         narrow = f not in harmonics
         level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
         ok = level > 0  # a flat channel says nothing about a line
