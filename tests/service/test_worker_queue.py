@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
 import threading
@@ -121,10 +120,10 @@ def test_a_crashed_solver_leaves_the_worker_standing_and_the_job_queued(settings
     runner = threading.Thread(target=worker.run, args=(claim,))
     runner.start()
     deadline = time.monotonic() + 30
-    while not multiprocessing.active_children() and time.monotonic() < deadline:
+    # this worker's solver (other tests in this process may have children of their own)
+    while worker.solver.pid is None and time.monotonic() < deadline:
         time.sleep(0.01)
-    [child] = multiprocessing.active_children()
-    os.kill(child.pid, signal.SIGKILL)  # as the OOM killer would
+    os.kill(worker.solver.pid, signal.SIGKILL)  # as the OOM killer would
     runner.join(30)
     job = _job(settings, job_id)
     assert job.status == "queued" and job.attempts == 1 and "killed by signal 9" in job.error
@@ -192,7 +191,7 @@ def test_the_solver_stays_warm_across_jobs_and_is_replaced_after_max_jobs(tmp_pa
         assert _job(settings, first).status == "succeeded" and solver_pid is not None and alive(solver_pid)
         worker.run(worker.claim())
         assert _job(settings, second).status == "succeeded"
-        assert worker.solver.pid is None and not multiprocessing.active_children()  # retired after its 2nd job
+        assert worker.solver.pid is None and not alive(solver_pid)  # retired after its 2nd job
     finally:
         worker.close()
 
