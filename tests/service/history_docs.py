@@ -54,7 +54,8 @@ def cooldown(device: Device, index: int, seed: int, *, offsets: dict[int, np.nda
              flagged: dict[int, str] | None = None) -> GeometryDocument:
     """Cooldown ``index``: nominal + ``offsets`` (channel -> (3,) m) + noise of the stated sds.
 
-    A channel in ``flagged`` kept its nominal geometry and has no sds, as the engine leaves a flagged channel.
+    A channel in ``flagged`` kept its nominal geometry and has no sds, and is listed in ``bads``, as the engine
+    leaves a flagged channel.
     """
     rng = np.random.default_rng(seed)
     n = len(device.channels)
@@ -77,7 +78,7 @@ def cooldown(device: Device, index: int, seed: int, *, offsets: dict[int, np.nda
                                  fitted=["position", "normal", "gain"]))
     return GeometryDocument.model_validate(dict(
         device=device.id, session=f"cooldown-{index}", method="lm", created_at=START + timedelta(days=30 * index),
-        frame="helmet", channels=channels, coils=[],
+        frame="helmet", channels=channels, coils=[], bads=[device.channels[i].name for i in sorted(flagged)],
         calibrator_pose=dict(rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)), translation=(0, 0, 0)),
         fit=dict(residual_rms=5e-15, chi2_per_dof=1.0, seconds=1.0, iterations=10),
     ))

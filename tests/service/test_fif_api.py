@@ -9,12 +9,14 @@ import os
 import mne
 import numpy as np
 import pytest
+from history_docs import cooldown, helmet, store
 from http_helpers import DURATION, N_SENSORS, assert_problem, calibrate, coil_paths, device_of, register, upload, upload_all
 
 from megcal_core.contract import Device, Session
 from megcal_core.fif import canonical_device
 from megcal_core.io import write_json
 from megcal_core.simulate import simulate_session, write_simulated
+from service.db import Database
 from service.pipeline_client import Client, apply_to_info
 
 SFREQ = 1000.0
@@ -239,3 +241,30 @@ def test_fine_calibration_route_is_a_pipeline_read(npy_and_fif, pipeline):
     assert [line.split()[:13] for line in applied.text.splitlines()] == [line.split()[:13] for line in lines]
     assert {line.split()[13] for line in applied.text.splitlines()} == {"1.000000"}
     assert_problem(pipeline.get(f"/v1/devices/{device_id}/calibrations/999/fine-calibration.dat"), 404, "no calibration version 999")
+
+
+def test_a_flagged_channel_is_named_by_the_header_and_reaches_info_bads(server, tokens, tech, pipeline, tmp_path):
+    """A version with one flagged channel, stored through the real service: the .dat route's ``Megcal-Bads``
+    names exactly it, and the pipeline client's ``apply_to_info`` puts it in ``info["bads"]`` (opt-out kept)."""
+    device = helmet(f"fif-flagged-{os.getpid()}", n_channels=12)
+    flagged = device.channels[5].name
+    document = cooldown(device, 1, seed=3, flagged={5: "flat: no signal above the noise"})
+    database = Database(server.database_url)
+    try:
+        (version,) = store(tech, database, device, [document])
+    finally:
+        database.dispose()
+    r = pipeline.get(f"/v1/devices/{device.id}/calibrations/{version}/fine-calibration.dat")
+    assert r.status_code == 200, r.text
+    assert r.headers["megcal-bads"] == flagged
+    # the file itself still has a line for it (at nominal): only the header tells it apart
+    assert len(r.text.splitlines()) == len(device.channels)
+    with Client(server.url, tokens["pipeline"], cache_dir=tmp_path / "cache") as client:
+        geometry = client.geometry(device.id, version)
+    assert geometry["bads"] == [flagged]
+    info = _info(device)
+    info["bads"] = [device.channels[0].name]  # a bad the lab already had stays
+    report = apply_to_info(info, geometry)
+    assert report.bads == [flagged] and info["bads"] == [device.channels[0].name, flagged]
+    kept = _info(device)
+    assert apply_to_info(kept, geometry, bads=False).bads == [] and kept["bads"] == []
