@@ -18,8 +18,10 @@ parameters to each member's (``dp = dt + dw x (p - c)``, body rotation
 ``R^T dw``); the intensities stay common to both. Bounds are per channel:
 position sd (m, RMS length), normal sd (rad), gain sd, imbalance sd.
 
-The world plants disorder channel by channel, so its truth does not obey the
-shared model. The last section measures how far: the spread within each chip,
+Between the two, the chip pose plus small per-channel terms: each
+gradiometer's pose tied to its magnetometer's by a Gaussian prior of a given
+tolerance. The world plants disorder channel by channel, so its truth does
+not obey the shared model. The last section measures how far: the spread within each chip,
 and the bias of the shared model's (linearised) noise-free estimate, in units
 of its own bound.
 """
