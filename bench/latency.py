@@ -12,7 +12,10 @@ the solve alone (initialisation, fit and gates) beside the whole. The
 solver's CPU time per step is printed too: on a machine others share, the
 wall times of a solver at niceness 10 follow their load.
 
-    .venv/bin/python bench/latency.py [--duration 10] [--sensors 306]
+With ``--blocks 1`` the measured session is one 10 s recording driving all
+31 coils at once at the frequencies ``megcal plan-drive`` proposes.
+
+    .venv/bin/python bench/latency.py [--duration 10] [--sensors 306] [--blocks 1]
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import httpx
 import numpy as np
 from service_harness import register_session, start_service
 
+from megcal_core.plan import plan_drive
 from megcal_core.simulate import simulate_session
 
 TARGET_SECONDS = 1.0
@@ -37,7 +41,7 @@ TARGET_SECONDS = 1.0
 def _upload(tech: httpx.Client, sim) -> tuple[str, float]:
     """Register and upload a session; its id and the wall time of the last upload's answer."""
     session_id = register_session(tech, sim.device, sim.calibrator, sim.session)
-    for k in range(len(sim.calibrator.coils)):
+    for k in range(len(sim.design)):  # one recording per block (coil by coil: per coil)
         buffer = io.BytesIO()
         np.save(buffer, sim.recording(k, np.float32), allow_pickle=False)
         tech.put(f"/v1/sessions/{session_id}/recordings/{k}", content=buffer.getvalue()).raise_for_status()
@@ -98,13 +102,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0, help="s of drive per coil")
     parser.add_argument("--sensors", type=int, default=306)
+    parser.add_argument("--blocks", type=int, default=0,
+                        help="drive the 31 coils in this many blocks as plan-drive proposes (default 0: coil by coil)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="megcal-bench-latency-") as tmp:
         service = start_service(Path(tmp), workers="1")
         try:
             with service.client(timeout=120) as tech, service.client("pipeline", timeout=120) as pipeline:
                 _cooldown(tech, pipeline, simulate_session(args.sensors, seed=1, duration=1.0), version=1)
-                sim = simulate_session(args.sensors, seed=1, duration=args.duration)
+                blocks = plan_drive(31, 1000.0, args.duration, n_blocks=args.blocks) if args.blocks else None
+                sim = simulate_session(args.sensors, seed=1, duration=args.duration, blocks=blocks)
                 marks, job = _cooldown(tech, pipeline, sim, version=2)
             _print(marks, _timeline(Path(tmp) / "serve.log", job))
         finally:

@@ -304,13 +304,19 @@ class _StatisticsFeed:
             return None
 
 
+# A 31-drive 10 s block's statistics are 1.6x its float32 samples; a coil's, a few percent.
+STATISTICS_MAX_RATIO = 4
+
+
 def _land_statistics(store: BlobStore, blob: StoredBlob, stats: RecordingStatistics | None) -> None:
     """Store a landed blob's statistics beside it, with the one more pass a narrowband line found needs.
 
-    Not when they would outweigh the samples (a block of many drives at fast
-    segments): reading the blob again is then the cheaper way to them.
+    Not when they would outweigh the samples more than ``STATISTICS_MAX_RATIO``
+    times: reading them costs milliseconds where demodulating the blob again
+    costs ~0.2 s of CPU per 3 M samples, so they are worth some disk, but not
+    unbounded disk.
     """
-    if stats is None or stats.nbytes > blob.size:
+    if stats is None or stats.nbytes > STATISTICS_MAX_RATIO * blob.size:
         return
     if stats.pending_lines:
         stats = stats.completed(open_recording(store.path(blob.key)))
