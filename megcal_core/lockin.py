@@ -179,12 +179,16 @@ class _Design:
     def _base(self, dtype) -> np.ndarray:
         t = np.arange(self.chunk) / self.sfreq
         u = np.arange(self.chunk) / self.chunk
-        cols = []
+        powers = [u**i for i in range(max(fam.degree for fam in self.families) + 1)]
+        rows, r = np.empty((self.n_columns, self.chunk)), 0  # row-major, then one transpose: a block has ~270
         for fam in self.families:
             w = 2 * np.pi * fam.frequency
+            waves = None if fam.frequency == 0 else (np.sin(w * t), np.cos(w * t))  # once per family, not per power
             for i in range(fam.degree + 1):
-                cols += [u**i] if fam.frequency == 0 else [u**i * np.sin(w * t), u**i * np.cos(w * t)]
-        return np.ascontiguousarray(np.stack(cols, axis=1), dtype=dtype)
+                for wave in (None,) if waves is None else waves:
+                    np.multiply(powers[i], 1.0 if wave is None else wave, out=rows[r])
+                    r += 1
+        return np.ascontiguousarray(rows.T, dtype=dtype)
 
     def mixing(self, start: int) -> np.ndarray:
         """``M`` with global columns = ``base @ M`` for the chunk starting at sample ``start``."""
