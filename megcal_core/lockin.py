@@ -52,6 +52,7 @@ from threadpoolctl import threadpool_limits
 
 from .contract import Block, DrivenBlock, LockInSummary, RemovedLine, Session, check_resolved
 from .errors import SessionError
+from .io import recording_label
 
 CHI2_1_MEDIAN = 0.454936423119572  # scipy.stats.chi2.median(1), spelled out: scipy.stats costs 0.3 s of every start-up
 CHUNK_SAMPLES = 8192
@@ -1041,9 +1042,13 @@ class Accumulator:
 def recording_drives(session: Session, index: int) -> list[tuple[float, float]]:
     """The drives of a session's recording ``index`` (coil by coil, a coil; else a block): pairs of
     frequency (Hz) and reference phase (rad), 0 where the phase is to be estimated."""
-    block = session.blocks[index] if session.multiplexed else None
-    if block is None:
+    if not session.multiplexed:
         return [(float(session.drive_frequency), float(session.drive_phase or 0.0))]
+    return _block_drives(session.blocks[index])
+
+
+def _block_drives(block: Block) -> list[tuple[float, float]]:
+    """A block's (frequency Hz, reference phase rad) per coil, 0 where the phase is to be estimated."""
     return [(float(f), float(p)) for f, p in zip(block.frequencies, block.phases or [0.0] * len(block.coils))]
 
 
@@ -1070,7 +1075,7 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
     Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
     floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
     max_step, robust = _steps(stats, coef)
-    extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
+    extra = _design_lines(design)
     out = []
     for d, fam in enumerate(design.drives):
         level = np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor)
@@ -1108,7 +1113,7 @@ def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     """
     design = stats.design
     f0 = design.drives[0].frequency
-    extra = [f.frequency for f in design.families[len(design.drives) + 1 :]]
+    extra = _design_lines(design)
     harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
@@ -1256,13 +1261,9 @@ def _session_blocks(session: Session, n_recordings: int) -> list[Block]:
     return list(blocks)
 
 
-def _recording_name(session: Session, b: int, block: Block) -> str:
-    return f"block {b}" if session.multiplexed else f"coil {block.coils[0]}"
-
-
 def _check_recording(session: Session, b: int, block: Block, data, n_channels) -> None:
     """Refuse a recording of the wrong shape, or one too short to resolve its block's frequencies."""
-    what = _recording_name(session, b, block)
+    what = recording_label(session, b)
     if data.ndim != 2 or data.shape[0] != n_channels:
         raise SessionError(f"{what}: recording of shape {data.shape}; expected ({n_channels}, n_times)")
     try:
@@ -1274,11 +1275,9 @@ def _check_recording(session: Session, b: int, block: Block, data, n_channels) -
 
 def _block_stats(session: Session, b: int, block: Block, data, channel_names, line_frequencies) -> _Stats:
     """One recording's statistics, every refusal a SessionError naming the recording."""
-    what = _recording_name(session, b, block)
+    what = recording_label(session, b)
     try:
-        phases = block.phases or [0.0] * len(block.coils)
-        drives = [(float(f), float(p)) for f, p in zip(block.frequencies, phases)]
-        return _accumulate_recording(data, session.sfreq, drives, line_frequencies, CHUNK_SAMPLES)
+        return _accumulate_recording(data, session.sfreq, _block_drives(block), line_frequencies, CHUNK_SAMPLES)
     except NonFiniteSample as exc:
         name = f"{channel_names[exc.channel]} (index {exc.channel})" if channel_names is not None else f"index {exc.channel}"
         raise SessionError(f"{what}: non-finite sample in channel {name} at sample {exc.sample}") from None
@@ -1327,7 +1326,7 @@ def lock_in_session(
         raise ValueError(f"{len(channel_names)} channel names for {n_channels} channels")
     blocks = _session_blocks(session, len(recordings))
     line, source = _line_source(session, recordings)
-    line_frequencies = tuple(dict.fromkeys(LINE_FREQUENCIES + ((line,) if line else ())))
+    line_frequencies = session_line_frequencies(session, line)
     for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
         _check_recording(session, b, block, data, n_channels)
     all_stats, weights = [], []
@@ -1367,7 +1366,7 @@ def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.nd
     for stats in all_stats:
         T, _, beta = _reduced(stats, offset)
         drives = [f.frequency for f in stats.design.drives]
-        extra = [f.frequency for f in stats.design.families[len(drives) + 1 :]]
+        extra = _design_lines(stats.design)
         for d, f in enumerate(drives):
             noise = _noise_at_drive(stats, T @ beta, d, extra, drives=drives[:d] + drives[d + 1 :])
             if not np.all(np.isfinite(noise)):

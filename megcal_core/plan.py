@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from .contract import RESOLVE_CYCLES, Block, check_resolved
+from .contract import RESOLVE_CYCLES, Block
 
 ANTI_ALIAS_FRACTION = 0.25  # highest drive frequency, as a fraction of sfreq
 CORNER_FACTOR = 2.0  # lowest drive frequency, in multiples of the 1/f corner
@@ -128,9 +128,7 @@ def plan_drive(
     frequencies = _block_frequencies(per, sfreq, duration, lines, corner)
     groups = np.array_split(np.arange(n_coils), n_blocks)
     blocks = [Block(coils=g.tolist(), frequencies=frequencies[: len(g)], duration=duration) for g in groups]
-    for b, block in enumerate(blocks):
-        check_resolved(block.frequencies, duration, what=f"block {b}")
-    return blocks
+    return blocks  # each Block checked its frequencies resolve in duration
 
 
 def design_sigma(blocks, sfreq: float, noise) -> np.ndarray:

@@ -391,7 +391,7 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, free, robust,
         if not active.any():
             break
         sub = active.copy()  # the sensors still moving; ``active`` is updated below
-        J = _jacobian_columns(_rows(fields, sub), twist[sub], imbalance[sub] if imbalance.any() else None)
+        J = _jacobian_columns(_rows(fields, sub), twist[sub], imbalance[sub])
         sw = _robust_weights(e[sub], loss, f_scale) * inv_sigma[sub] ** 2
         Jw = J * sw[..., None]
         U = _regularise(Jw.transpose(0, 2, 1) @ J, np.ones(sub.sum(), bool), twist[sub], imbalance[sub])
