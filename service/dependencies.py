@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Query, Request
 from sqlalchemy.orm import Session
 
 from .db import Database
@@ -56,3 +56,7 @@ ReadDB = Annotated[Session, Depends(get_read_db)]
 WriteDB = Annotated[Session, Depends(get_write_db)]
 AppSettings = Annotated[Settings, Depends(get_settings)]
 Store = Annotated[BlobStore, Depends(get_store)]
+
+# The query of every paged list: the previous page's ``next``, and a page size (MEGCAL_PAGE_SIZE when absent).
+PageCursor = Annotated[str | None, Query(description="The 'next' of the previous page.")]
+PageLimit = Annotated[int | None, Query(ge=1, le=1000)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -19,6 +19,12 @@ class Page(Generic[T]):
 
     items: Sequence[T]
     next: str | None
+
+
+def page_of(rows: Sequence, limit: int, key: Callable[[object], int], wrap: Callable = lambda row: row) -> Page:
+    """The page of ``rows``, fetched one more than ``limit``: whether that one exists says whether a next page does."""
+    items = [wrap(row) for row in rows[:limit]]
+    return Page(items, encode_cursor(key(rows[limit - 1])) if len(rows) > limit else None)
 
 
 def encode_cursor(before: int) -> str:

@@ -258,17 +258,11 @@ class _StatisticsFeed:
     """
 
     def __init__(self, header: NpyHeader, design: tuple, name: str) -> None:
-        sfreq, drives, lines = design
         self._name, self._dtype, self._fortran = name, header.dtype, header.fortran_order
         self._shape = header.shape
         self._unit = (header.shape[0] if self._fortran else header.shape[1]) * header.dtype.itemsize
         self._pending = bytearray()
-        self._acc: Accumulator | None = None
-        try:
-            dtype = "float32" if header.dtype.itemsize == 4 else "float64"
-            self._acc = Accumulator(sfreq, *header.shape, drives, line_frequencies=lines, dtype=dtype)
-        except ValueError as exc:
-            log.info("%s: no lock-in statistics at upload: %s", name, exc)
+        self._acc = _accumulator(design, header.shape, "float32" if header.dtype.itemsize == 4 else "float64", name)
 
     def feed(self, data: bytes | memoryview) -> None:
         if self._acc is not None:
@@ -304,6 +298,17 @@ class _StatisticsFeed:
             return None
 
 
+def _accumulator(design: tuple, shape: tuple[int, int], dtype: str, name: str, *, line_frequency: float | None = None) -> Accumulator | None:
+    """The lock-in's accumulator for a recording of this design (sfreq, drives, line frequencies), or None,
+    logged, when the design cannot be accumulated: the upload goes on without statistics."""
+    sfreq, drives, lines = design
+    try:
+        return Accumulator(sfreq, *shape, drives, line_frequencies=lines, dtype=dtype, line_frequency=line_frequency)
+    except ValueError as exc:
+        log.info("%s: no lock-in statistics at upload: %s", name, exc)
+        return None
+
+
 # A 31-drive 10 s block's statistics are 1.6x its float32 samples; a coil's, a few percent.
 STATISTICS_MAX_RATIO = 4
 
@@ -327,7 +332,7 @@ def _all_finite(samples: np.ndarray) -> bool:
     # A float64 sum reads the batch once without a temporary array and is
     # finite whenever every sample is; only a non-finite sum (a NaN or an
     # infinity, or astronomically large values) needs the element-wise check.
-    return bool(np.isfinite(np.add.reduce(samples, dtype=np.float64)) or np.isfinite(samples).all())
+    return bool(np.isfinite(np.add.reduce(samples, axis=None, dtype=np.float64)) or np.isfinite(samples).all())
 
 
 # Containers that are refused by their first bytes, never opened: an archive
@@ -610,13 +615,9 @@ def convert_split(path: Path, target: SessionTarget, trigger: str, store: BlobSt
 def _store_npy(recording, store: BlobStore, name: str, max_bytes: int, design: tuple | None = None) -> StoredBlob:
     """Copy a FIF recording into an ``.npy`` blob, and its lock-in statistics beside it in the same pass."""
     n_ch, n_times = recording.shape
-    acc = None
-    if design is not None:
-        try:
-            acc = Accumulator(design[0], n_ch, n_times, design[1], line_frequencies=design[2], dtype="float64",
-                              line_frequency=getattr(recording, "line_frequency", None))
-        except ValueError as exc:
-            log.info("%s: no lock-in statistics at upload: %s", name, exc)
+    acc = None if design is None else _accumulator(
+        design, recording.shape, "float64", name, line_frequency=getattr(recording, "line_frequency", None)
+    )
     with store.writer() as writer:
         np.lib.format.write_array_header_1_0(
             writer, {"descr": np.lib.format.dtype_to_descr(np.dtype("<f8")), "fortran_order": True, "shape": (n_ch, n_times)}
@@ -624,7 +625,7 @@ def _store_npy(recording, store: BlobStore, name: str, max_bytes: int, design: t
         fif_cage.check_converted_size(writer.size + n_ch * n_times * 8, (n_ch, n_times), name, max_bytes)
         for start in range(0, n_times, CONVERT_CHUNK_SAMPLES):
             block = recording[:, start : min(start + CONVERT_CHUNK_SAMPLES, n_times)]
-            if not np.isfinite(block).all():
+            if not _all_finite(block):
                 raise Unprocessable(f"{name} holds NaN or infinite samples; expected finite values in tesla")
             # Fortran order of (n_ch, n) is C order of its transpose: time-major
             writer.write(np.ascontiguousarray(block.T, dtype="<f8").tobytes())

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 
 from ..auth.permissions import V1
-from ..dependencies import AppSettings, ReadDB
+from ..dependencies import AppSettings, PageCursor, PageLimit, ReadDB
 from . import service
 from .schemas import AuditPage
 
@@ -21,8 +21,8 @@ def audit_trail(
     action: Annotated[
         str | None, Query(max_length=64, description="Only records of this action, e.g. auth.failed.")
     ] = None,
-    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
-    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+    cursor: PageCursor = None,
+    limit: PageLimit = None,
 ) -> AuditPage:
     """The whole trail, newest first, for admins: failed authentication has no device and is read here."""
     page = service.trail(db, action=action, cursor=cursor, limit=limit or settings.page_size)

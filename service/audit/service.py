@@ -7,7 +7,7 @@ import time
 
 from sqlalchemy.orm import Session
 
-from ..pagination import Page, decode_cursor, encode_cursor
+from ..pagination import Page, decode_cursor, page_of
 from . import repository
 from .models import AuditRecord
 
@@ -88,5 +88,4 @@ def device_trail(db: Session, device: str, *, cursor: str | None, limit: int) ->
 def _page(db: Session, *, cursor: str | None, limit: int, action: str | None = None, device: str | None = None) -> Page[AuditRecord]:
     # One record more than the page: whether it exists says whether there is a next page.
     rows = repository.newest_first(db, action=action, device=device, before=decode_cursor(cursor), limit=limit + 1)
-    page = rows[:limit]
-    return Page(page, encode_cursor(page[-1].id) if len(rows) > limit else None)
+    return page_of(rows, limit, key=lambda row: row.id)

@@ -12,7 +12,7 @@ from pydantic import AwareDatetime, TypeAdapter, ValidationError
 from ..auth.dependencies import Caller, authorize
 from ..auth.permissions import V1
 from ..bodies import JSON_BODY
-from ..dependencies import AppSettings, Db, ReadDB, WriteDB
+from ..dependencies import AppSettings, Db, PageCursor, PageLimit, ReadDB, WriteDB
 from . import finecal, service
 from .diff import Diff
 from .schemas import Activation, ActivateBody, ActivationHistory, ActivationItem, CalibrationPage, DiffOut, VersionNumber
@@ -45,8 +45,8 @@ def list_calibrations(
     device_id: str,
     db: ReadDB,
     settings: AppSettings,
-    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
-    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+    cursor: PageCursor = None,
+    limit: PageLimit = None,
 ) -> CalibrationPage:
     page = service.list_versions(db, device_id, cursor=cursor, limit=limit or settings.page_size)
     return CalibrationPage.from_domain(page)

@@ -28,7 +28,7 @@ from ..db import utcnow
 from ..devices.service import get_row as get_device_row
 from ..devices.service import require as require_device
 from ..exceptions import Conflict, NotFound, PreconditionFailed, Problem, Unprocessable
-from ..pagination import Page, decode_cursor, encode_cursor
+from ..pagination import Page, decode_cursor, page_of
 from ..settings import Settings
 from . import repository
 from .diff import Diff, Floors, diff_documents
@@ -189,12 +189,17 @@ def _no_version(db: Session | Connection, device_id: str, version: int) -> NotFo
     return NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
 
 
-def document(db: Session, device_id: str, version: int) -> GeometryDocument:
-    """A version's geometry document; raises NotFound naming the versions the device has."""
+def version_row(db: Session, device_id: str, version: int) -> CalibrationVersion:
+    """A version's row; raises NotFound naming the versions the device has."""
     row = repository.version_row(db, device_id, version)
     if row is None:
         raise _no_version(db, device_id, version)
-    return GeometryDocument.model_validate_json(row.document)
+    return row
+
+
+def document(db: Session, device_id: str, version: int) -> GeometryDocument:
+    """A version's geometry document; raises NotFound naming the versions the device has."""
+    return GeometryDocument.model_validate_json(version_row(db, device_id, version).document)
 
 
 def diff_criteria(
@@ -231,15 +236,11 @@ def list_versions(db: Session, device_id: str, *, cursor: str | None, limit: int
     """Versions newest first, ``limit`` per page."""
     device = get_device_row(db, device_id)
     rows = repository.versions_before(db, device_id, decode_cursor(cursor), limit + 1)
-    items = [
-        VersionSummary(
-            r,
-            status_of(active=r.version == device.active_version, passed=r.passed),
-            r.version == device.active_version,
-        )
-        for r in rows[:limit]
-    ]
-    return Page(items, encode_cursor(items[-1].row.version) if len(rows) > limit else None)
+    def summary(r: CalibrationVersion) -> VersionSummary:
+        active = r.version == device.active_version
+        return VersionSummary(r, status_of(active=active, passed=r.passed), active)
+
+    return page_of(rows, limit, key=lambda r: r.version, wrap=summary)
 
 
 def _if_match(header: str, current_etag: str | None) -> bool:

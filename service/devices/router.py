@@ -12,7 +12,7 @@ from ..audit import service as audit
 from ..audit.schemas import AuditPage
 from ..auth.dependencies import Caller
 from ..auth.permissions import V1
-from ..dependencies import AppSettings, ReadDB, Store, WriteDB
+from ..dependencies import AppSettings, PageCursor, PageLimit, ReadDB, Store, WriteDB
 from ..errors import BadRequest, ContentTooLarge, invalid_body
 from ..fif_cage import CageLimits
 from ..uploads import device_from_fif, is_fif_body, sniff
@@ -98,8 +98,8 @@ def device_audit(
     device_id: str,
     db: ReadDB,
     settings: AppSettings,
-    cursor: Annotated[str | None, Query(description="The 'next' of the previous page.")] = None,
-    limit: Annotated[int | None, Query(ge=1, le=1000)] = None,
+    cursor: PageCursor = None,
+    limit: PageLimit = None,
 ) -> AuditPage:
     """Who did what to this device, when and why, newest first."""
     service.get_row(db, device_id)

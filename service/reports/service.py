@@ -25,9 +25,9 @@ from megcal_core.contract import CoilGeometry, Device, GeometryDocument
 from ..calibrations import repository as versions
 from ..calibrations.diff import Z_THRESHOLD, Floors
 from ..calibrations.schemas import Status
-from ..calibrations.service import ActivationRecord, activation_history, status_of
+from ..calibrations.service import ActivationRecord, activation_history, status_of, version_row
+from ..calibrations.service import document as stored_document  # "document" is a field name throughout this room
 from ..devices.service import get_row as get_device_row
-from ..exceptions import NotFound
 from ..sessions.service import how_driven
 from . import plots, repository, trend
 from .render import renderer, warm
@@ -79,15 +79,6 @@ class Subject:
 cache = renderer.cache
 
 
-def _version_row(db: Session, device_id: str, version: int) -> CalibrationVersion:
-    row = versions.version_row(db, device_id, version)
-    if row is None:
-        newest = versions.newest_version(db, device_id)
-        have = f"its versions are 1..{newest}" if newest else "it has no calibration versions yet"
-        raise NotFound(f"device {device_id!r} has no calibration version {version}; {have}")
-    return row
-
-
 def _activations(db: Session, device_id: str) -> dict[int, list[ActivationRecord]]:
     """Every activation of the device's versions, by version, oldest first."""
     out: dict[int, list[ActivationRecord]] = {}
@@ -103,13 +94,13 @@ def load(db: Session, device_id: str, version: int, *, against: int | None = Non
     That is ``against`` when given, else the previous active version (if any).
     """
     device_row = get_device_row(db, device_id)
-    row = _version_row(db, device_id, version)
+    row = version_row(db, device_id, version)
     previous = against
     if against is None:
         previous = max((v for v in _activations(db, device_id) if v < version), default=None)
     previous_document = None
     if previous is not None:
-        previous_document = GeometryDocument.model_validate_json(_version_row(db, device_id, previous).document)
+        previous_document = stored_document(db, device_id, previous)
     return Subject(
         device=Device.model_validate_json(device_row.document),
         row=row,
