@@ -15,6 +15,7 @@ from .auth.cache import KeyCache
 from .auth.dependencies import authorize
 from .auth.router import router as auth_router
 from .auth.permissions import V1, check_route_table
+from .calibrations.active_now import ActiveNowRoute
 from .calibrations.cache import ActiveCache
 from .calibrations.router import poll_router
 from .calibrations.router import router as calibrations_router
@@ -82,6 +83,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         web_router,
     ):
         app.include_router(router, dependencies=[Depends(authorize)], responses=PROBLEM_RESPONSES)
+    # Tried before every router: the poll without a query, without FastAPI's route handling (active_now.py).
+    app.router.routes.insert(0, ActiveNowRoute())
     install_error_handlers(app)
     app.add_exception_handler(ClientDisconnect, client_gone)
     app.add_middleware(BodyGuard, max_bytes=settings.max_body_bytes)

@@ -90,13 +90,20 @@ poll_router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=
 async def get_active_calibration(device_id: str, request: Request) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
     await authorize(request)
-    db = request.app.state.db  # not a dependency: see auth.dependencies.authorize
     at = _moment(request)
     if at is None:
-        return _conditional(request, request.app.state.active.active(db.engine, device_id))  # calibrations/cache.py
-    with db.engine.connect() as connection:
+        return active_now(request, device_id)
+    with request.app.state.db.engine.connect() as connection:  # not a dependency: see auth.dependencies.authorize
         representation = service.active_then(connection, device_id, at)
     return _conditional(request, representation)
+
+
+def active_now(request: Request, device_id: str) -> Response:
+    """The active version from memory (calibrations/cache.py), for a caller already authorised.
+
+    The route above without ``at=`` and, ahead of FastAPI, calibrations/active_now.py.
+    """
+    return _conditional(request, request.app.state.active.active(request.app.state.db.engine, device_id))
 
 
 @router.get("/activations")
