@@ -14,7 +14,7 @@ import time
 
 from sqlalchemy import Engine
 
-from .service import Principal, authenticate, token_digest
+from .service import Principal, principal_by_digest, token_digest
 
 # How long a key lookup is trusted (s): a revoked key is refused within this.
 KEY_CACHE_SECONDS = 0.5
@@ -31,14 +31,14 @@ class KeyCache:
         self._entries: dict[str, tuple[float, Principal]] = {}
 
     def authenticate(self, engine: Engine, authorization: str | None) -> Principal:
-        """:func:`~service.auth.service.authenticate`, reading the database only for a token not seen lately."""
+        """Who an ``Authorization`` header's token is, reading the database only for a token not seen lately."""
         digest = token_digest(authorization)  # a malformed header is refused here, every time
         now = time.monotonic()
         hit = self._entries.get(digest)
         if hit is not None and now < hit[0]:
             return hit[1]
         with engine.connect() as connection:  # one indexed read, on the loop: see dependencies.get_database
-            principal = authenticate(connection, authorization)
+            principal = principal_by_digest(connection, digest)
         if len(self._entries) >= MAX_ENTRIES:
             self._entries.clear()
         self._entries[digest] = (now + self.seconds, principal)

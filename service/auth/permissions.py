@@ -26,8 +26,11 @@ class Role(StrEnum):
     admin = "admin"  # all of that, and activates
 
     def allows(self, needed: Role) -> bool:
-        order = list(Role)
-        return order.index(self) >= order.index(needed)
+        return _RANK[self] >= _RANK[needed]
+
+
+# Each role's place in the order above, counted once: every authorised request asks.
+_RANK = {role: rank for rank, role in enumerate(Role)}
 
 
 @dataclass(frozen=True)

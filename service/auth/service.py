@@ -79,9 +79,8 @@ def token_digest(authorization: str | None) -> str:
     return hash_token(token)
 
 
-def authenticate(db: Session | Connection, authorization: str | None) -> Principal:
-    """Check an ``Authorization`` header and return its key's principal."""
-    digest = token_digest(authorization)
+def principal_by_digest(db: Session | Connection, digest: str) -> Principal:
+    """The principal of the live key whose token has this digest (:func:`token_digest`); Unauthorized if none."""
     row = repository.live_by_digest(db, digest)
     # The lookup is by hash already; the constant-time compare keeps it that way
     # should the query ever change to a prefix or name lookup.
