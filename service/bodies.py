@@ -35,14 +35,15 @@ def _is_json(content_type: str) -> bool:
     return message.get_content_maintype() == "application" and (subtype == "json" or subtype.endswith("+json"))
 
 
-def _has_body(headers: Headers) -> bool:
-    return headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
+def _has_body(raw_headers: list[tuple[bytes, bytes]]) -> bool:
+    """Whether a request's (lower-case, as ASGI gives them) headers announce a body; one pass, on every request."""
+    return any((name == b"content-length" and value != b"0") or name == b"transfer-encoding" for name, value in raw_headers)
 
 
 async def require_json(request: Request) -> None:
     """Refuse a body that is not labelled ``application/json`` with a 415 that says so."""
     content_type = request.headers.get("content-type")
-    if _has_body(request.headers) and not (content_type and _is_json(content_type)):
+    if _has_body(request.headers.raw) and not (content_type and _is_json(content_type)):
         got = f"Content-Type is {content_type!r}" if content_type else "there is no Content-Type"
         raise UnsupportedMediaType(f"this route takes a JSON body: send 'Content-Type: application/json' ({got})")
 
@@ -82,7 +83,7 @@ class BodyGuard:
         self.max_bytes = max_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not _has_body(Headers(scope=scope)):
+        if scope["type"] != "http" or not _has_body(scope["headers"]):
             return await self.app(scope, receive, send)
         route = route_of(scope["method"], scope["path"])
         if route is not None:
