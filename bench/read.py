@@ -106,6 +106,8 @@ def _side_by_side(megcal: tuple[str, int], bare: tuple[str, int], token: str, et
     Besides wrk's rate, each server's CPU time per request: on a machine
     others share, the rate follows their load, the CPU per request much less.
     """
+    # The machine's load beside the figures: on a shared machine the rates follow it.
+    print("load average (1, 5, 15 min) before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     print(f"| request ({args.clients} clients, wrk) | megcal req/s | p99 | CPU/req | bare req/s | p99 | CPU/req "
           "| ratio req/s | ratio CPU/req (bare/megcal) | target |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -117,6 +119,7 @@ def _side_by_side(megcal: tuple[str, int], bare: tuple[str, int], token: str, et
         print(f"| {label} | {ours[0]:,.0f} | {ours[1]:.1f} ms | {ours[2]:.3f} ms | {theirs[0]:,.0f} | {theirs[1]:.1f} ms "
               f"| {theirs[2]:.3f} ms | {ratio:.2f} | {theirs[2] / ours[2]:.2f} "
               f"| >= {MIN_RATIO}x, p99 < {MAX_P99_MS:g} ms: {'met' if met else 'NOT met'} |")
+    print("load average (1, 5, 15 min) after: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
 
 def _start_bare(tmp: Path, body: bytes, etag: str) -> tuple[subprocess.Popen, int]:
