@@ -4,11 +4,12 @@ What the pipelines poll is one route, and FastAPI's handling of a route
 (its request wrapper, the resolution of the endpoint's parameters, the walk
 through the included routers) cost more than the route's own work. So the
 app's router tries :class:`ActiveNowRoute` first: for exactly that method
-and path, with no query string, it runs the route's own answer
-(the same authorisation, then :func:`~.router.active_now`: the same cache,
-the same headers) as a bare ASGI handler. Anything else, ``?at=`` included, is not matched
-here and goes on to the FastAPI route, which stays in the OpenAPI document.
-Errors raised here reach the app's exception handlers as the route's do.
+and path, with no query string, it runs what the route runs (the same
+authorisation, then :func:`~.router.active_now`: the same cache, the same
+headers) as a bare ASGI handler. Anything else, ``?at=`` included, is not
+matched here and goes on to the FastAPI route, which stays in the OpenAPI
+document. Errors raised here reach the app's exception handlers as the
+route's do: this route sits where the FastAPI routes sit, inside them.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class ActiveNowRoute(BaseRoute):
     """A Starlette route for the active geometry now: a GET of :data:`PATH` with an empty query string."""
 
     def __init__(self) -> None:
-        self.path = PATH
+        self.path = self.path_format = PATH  # path_format: the template telemetry reports, as for any route
         self.path_regex = compile_path(PATH)[0]
 
     def matches(self, scope: Scope) -> tuple[Match, Scope]:

@@ -15,7 +15,7 @@ from http_helpers import assert_problem, cooldown, device_of, register, simulate
 from inprocess import InProcessClient
 
 from service.app import create_app
-from service.calibrations.active_now import ActiveNowRoute
+from service.calibrations.active_now import PATH, ActiveNowRoute
 from service.settings import Settings
 
 
@@ -88,7 +88,7 @@ def test_the_fast_path_answers_as_the_route_does(both, devices, tokens):
         assert _same(both, url, {"Authorization": f"Bearer {tokens[role]}"}).status_code == 200
 
 
-def test_what_the_fast_path_leaves_to_the_route(both, devices, tokens):
+def test_what_the_fast_path_leaves_to_the_route(server, both, devices, tokens):
     active, _ = devices
     url = f"/v1/devices/{active}/calibrations/active"
     reader = {"Authorization": f"Bearer {tokens['pipeline']}"}
@@ -114,6 +114,11 @@ def test_what_the_fast_path_leaves_to_the_route(both, devices, tokens):
     on_fast, _ = both
     allowed = on_fast.post(url, headers=reader)
     assert_problem(allowed, 405, "allowed: GET")
+    # The OpenAPI document still lists the route, with its at= parameter.
+    app = _app(server, fast_path=True)
+    operation = app.openapi()["paths"][PATH]["get"]
+    app.state.db.dispose()
+    assert [p["name"] for p in operation["parameters"]] == ["device_id", "at"]
 
 
 def test_a_refused_token_on_the_fast_path_is_audited(server, loop, devices, tokens):
