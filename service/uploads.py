@@ -316,6 +316,12 @@ STATISTICS_MAX_RATIO = 4
 def _land_statistics(store: BlobStore, blob: StoredBlob, stats: RecordingStatistics | None) -> None:
     """Store a landed blob's statistics beside it, with the one more pass a narrowband line found needs.
 
+    That pass runs here, before the upload answers, over the blob just
+    written (still in the page cache): 14 ms for a 306-channel 10 s float32
+    coil, 70 ms for a block of 31 drives. Queued instead, it would race the
+    calibrate a client may send the moment the last upload answers, and a
+    lock-in given pending statistics demodulates the whole blob again.
+
     Not when they would outweigh the samples more than ``STATISTICS_MAX_RATIO``
     times: reading them costs milliseconds where demodulating the blob again
     costs ~0.2 s of CPU per 3 M samples, so they are worth some disk, but not

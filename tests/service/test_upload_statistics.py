@@ -4,12 +4,14 @@ through the service (issue 11): the real server, its worker and the blob store o
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import mne
 import numpy as np
 from http_helpers import calibrate, coil_paths, device_of, register, upload, upload_all
 
 from megcal_core.contract import Device, Session
+from megcal_core.simulate import Faults
 from megcal_core.lockin import (
     STATISTICS_VERSION,
     RecordingStatistics,
@@ -141,3 +143,45 @@ def test_a_fif_files_line_frequency_reaches_the_document(session_dir, tech, serv
     assert {RecordingStatistics.load(p).line_frequency for p in files} == {60.0}
     doc = _document(tech, calibrate(tech, sid), directory)
     assert (doc["lockin"]["line_frequency"], doc["lockin"]["line_frequency_source"]) == (60.0, "fif")
+
+
+def _fif_bytes(samples: np.ndarray, device: Device, sfreq: float, path) -> bytes:
+    info = mne.create_info([c.name for c in device.channels], sfreq, "mag")
+    mne.io.RawArray(samples, info, verbose="error").save(path, fmt="double", verbose="error")
+    return path.read_bytes()
+
+
+def test_an_upload_completes_the_statistics_of_a_line_it_finds_and_calibrate_needs_no_samples(
+    session_dir, tech, server, tmp_path
+):
+    # rail traction at 16.7 Hz beside the 12.5 Hz drive; 3 s, the shortest in which the search
+    # places it within 0.05 Hz on this 40-channel helmet (at 2 s it finds 16.8 Hz)
+    directory = session_dir(faults=Faults(lines=((16.7, 1e-11),)), duration=3.0)
+    device = Device.model_validate_json((directory / "device.json").read_bytes())
+    session = Session.model_validate_json((directory / "session.json").read_bytes())
+    sid = register(tech, directory, activate=False)
+    blobs_before = set((server.data_dir / "blobs").glob("blob_*.npy"))
+    stats_before = _statistics_files(server)
+    for k, path in enumerate(coil_paths(directory)):
+        # coil 0 as FIF: the conversion's statistics are completed as the .npy upload's are
+        data = _fif_bytes(np.load(path), device, session.sfreq, tmp_path / "coil_0_raw.fif") if k == 0 else path.read_bytes()
+        r = upload(tech, sid, k, data)
+        assert r.status_code == 201, r.text
+    files = _landed_statistics(server, stats_before)
+    assert len(files) == len(coil_paths(directory))
+    for path in files:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+        assert meta["pending_lines"] == [], path.name  # nothing left for calibrate to pass over the samples for
+        assert any(abs(line - 16.7) < 0.05 for line in meta["design_lines"]), meta["design_lines"]
+
+    # the samples zeroed under the stored statistics: a lock-in reading them would find no
+    # drive at all, so a succeeded job that removed the line was solved from the statistics alone
+    for blob in set((server.data_dir / "blobs").glob("blob_*.npy")) - blobs_before:
+        samples = np.load(blob, mmap_mode="r+")
+        samples[:] = 0
+        samples.flush()
+        del samples
+    doc = _document(tech, calibrate(tech, sid), directory)
+    narrowband = [line["frequency"] for line in doc["lockin"]["lines_removed"] if line["kind"] == "narrowband"]
+    assert any(abs(f - 16.7) < 0.05 for f in narrowband), doc["lockin"]["lines_removed"]
