@@ -205,6 +205,23 @@ def parse_repr_digest(value: str | None) -> bytes | None:
     raise BadRequest("Repr-Digest must carry sha-256 as a byte sequence, e.g. 'sha-256=:<base64 of 32 bytes>:'")
 
 
+def _size_limit(what: str, max_bytes: int, content_length: int | None) -> str:
+    """The refusal of a body longer than ``max_bytes``; raised at once when its Content-Length says so."""
+    too_large = f"{what} may be at most {max_bytes} bytes (MEGCAL_MAX_UPLOAD_BYTES)"
+    if content_length is not None and content_length > max_bytes:
+        raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
+    return too_large
+
+
+def _check_digest(name: str, digest: bytes, expected: bytes | None) -> None:
+    """Refuse a body whose sha-256 ``digest`` is not the one its Repr-Digest gave (``expected``)."""
+    if expected is not None and digest != expected:
+        raise BadRequest(
+            f"{name}: the body's sha-256 is {base64.b64encode(digest).decode()}, "
+            f"Repr-Digest says {base64.b64encode(expected).decode()}; the upload was damaged or mislabelled"
+        )
+
+
 class _SampleCheck:
     """Checks the data part of a recording as it streams: count and finiteness."""
 
@@ -396,9 +413,7 @@ async def receive(
     Raises a 4xx :class:`~service.errors.Problem` and keeps nothing if any
     check fails.
     """
-    too_large = f"a recording may be at most {max_bytes} bytes (MEGCAL_MAX_UPLOAD_BYTES)"
-    if content_length is not None and content_length > max_bytes:
-        raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
+    too_large = _size_limit("a recording", max_bytes, content_length)
     expected_digest = parse_repr_digest(repr_digest)
     header_window = MAX_HEADER_BYTES + 16
     loop = asyncio.get_running_loop()
@@ -436,11 +451,7 @@ async def receive(
             if in_flight is not None:  # never discard the file under a thread still writing it
                 await asyncio.wait([in_flight])
         check.finish()
-        if expected_digest is not None and writer.digest() != expected_digest:
-            raise BadRequest(
-                f"{target.name}: the body's sha-256 is {base64.b64encode(writer.digest()).decode()}, "
-                f"Repr-Digest says {base64.b64encode(expected_digest).decode()}; the upload was damaged or mislabelled"
-            )
+        _check_digest(target.name, writer.digest(), expected_digest)
         blob = await run_in_threadpool(writer.commit)
     feed = check.statistics
     try:
@@ -550,9 +561,7 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
     it finds nothing beside it; the caller removes the directory (_spooled).
     """
     content_length = body.content_length
-    too_large = f"{name} may be at most {max_bytes} bytes (MEGCAL_MAX_UPLOAD_BYTES)"
-    if content_length is not None and content_length > max_bytes:
-        raise ContentTooLarge(f"{too_large}; Content-Length is {content_length}")
+    too_large = _size_limit(name, max_bytes, content_length)
     expected = parse_repr_digest(body.repr_digest)
     directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
     path = directory / "upload_raw.fif"
@@ -567,11 +576,7 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
                 f.write(chunk)
         if content_length is not None and size != content_length:
             raise BadRequest(f"{name}: {size} bytes arrived; Content-Length says {content_length}")
-        if expected is not None and sha.digest() != expected:
-            raise BadRequest(
-                f"{name}: the body's sha-256 is {base64.b64encode(sha.digest()).decode()}, "
-                f"Repr-Digest says {base64.b64encode(expected).decode()}; the upload was damaged or mislabelled"
-            )
+        _check_digest(name, sha.digest(), expected)
     except BaseException:
         shutil.rmtree(directory, ignore_errors=True)
         raise

@@ -14,9 +14,9 @@ import pytest
 from http_helpers import assert_problem, calibrate, coil_paths, register, upload
 from sqlalchemy import create_engine, text
 
-from service.errors import ContentTooLarge
+from service.errors import BadRequest, ContentTooLarge
 from service.storage import BlobStore
-from service.uploads import UploadTarget, receive
+from service.uploads import Body, UploadTarget, receive, spool
 
 pytestmark = pytest.mark.database  # run again on PostgreSQL by make test (see the Makefile)
 
@@ -134,6 +134,30 @@ def test_too_large_while_streaming(tmp_path):
     with pytest.raises(ContentTooLarge, match="at most 1000 bytes"):
         asyncio.run(receive(chunks(), target, store, content_length=None, repr_digest=None, max_bytes=1000))
     assert list(store.blob_dir.iterdir()) == [] and list(store.tmp_dir.iterdir()) == []
+
+
+def test_a_spooled_body_is_held_to_its_content_length_and_repr_digest(tmp_path):
+    """A FIF body is spooled before it is read: the same two checks as an .npy's, and nothing is left behind."""
+    store = BlobStore(tmp_path)
+    data = b"FIF body " * 1000
+
+    async def spool_it(content_length=None, repr_digest=None, max_bytes=10**6):
+        async def chunks():
+            yield data
+
+        return await spool(Body(chunks(), content_length, repr_digest), store, max_bytes=max_bytes, name="coil 0")
+
+    with pytest.raises(ContentTooLarge, match="coil 0 may be at most 1000 bytes.*Content-Length is 9000"):
+        asyncio.run(spool_it(content_length=len(data), max_bytes=1000))
+    wrong = base64.b64encode(hashlib.sha256(b"other").digest()).decode()
+    with pytest.raises(BadRequest, match="Repr-Digest says"):
+        asyncio.run(spool_it(repr_digest=f"sha-256=:{wrong}:"))
+    with pytest.raises(BadRequest, match="9000 bytes arrived; Content-Length says 9001"):
+        asyncio.run(spool_it(content_length=len(data) + 1))
+    assert list(store.tmp_dir.iterdir()) == []
+    good = base64.b64encode(hashlib.sha256(data).digest()).decode()
+    path, size, sha256 = asyncio.run(spool_it(content_length=len(data), repr_digest=f"sha-256=:{good}:"))
+    assert (path.read_bytes(), size, sha256) == (data, len(data), hashlib.sha256(data).hexdigest())
 
 
 def test_unknown_session_and_coil(tech, fresh):
