@@ -64,12 +64,7 @@ class BlobWriter:
 
     def __init__(self, store: BlobStore) -> None:
         self._store = store
-        prefix = f"upload.{socket.gethostname()}.{os.getpid()}."
-        try:
-            fd, name = tempfile.mkstemp(dir=store.tmp_dir, prefix=prefix, suffix=PARTIAL_SUFFIX)
-        except OSError as exc:
-            raise _full(exc) if exc.errno in _FULL else exc
-        self._tmp_path = Path(name)
+        fd, self._tmp_path = store.partial_file()
         self._file = os.fdopen(fd, "wb", buffering=1024 * 1024)
         self._sha256 = hashlib.sha256()
         self.size = 0
@@ -125,6 +120,19 @@ class BlobStore:
     def writer(self) -> BlobWriter:
         return BlobWriter(self)
 
+    def partial_file(self) -> tuple[int, Path]:
+        """A new temporary file for a writer to land by rename: its descriptor and path.
+
+        Named after this host and process, for :meth:`sweep_partial`; a full
+        file system (no space, or no inode left) is a 507 here too.
+        """
+        prefix = f"upload.{socket.gethostname()}.{os.getpid()}."
+        try:
+            fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix=prefix, suffix=PARTIAL_SUFFIX)
+        except OSError as exc:
+            raise _full(exc) if exc.errno in _FULL else exc
+        return fd, Path(name)
+
     def path(self, key: str) -> Path:
         if not BLOB_KEY.fullmatch(key):
             raise ValueError(f"not a blob key: {key!r}")
@@ -142,8 +150,7 @@ class BlobStore:
 
     def save_statistics(self, key: str, stats) -> None:
         """Write a blob's lock-in statistics beside it: written whole, fsynced, then renamed into place."""
-        fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix=f"upload.{socket.gethostname()}.{os.getpid()}.", suffix=PARTIAL_SUFFIX)
-        tmp = Path(name)
+        fd, tmp = self.partial_file()
         try:
             with os.fdopen(fd, "wb") as f:
                 stats.save(f)

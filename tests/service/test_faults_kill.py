@@ -6,6 +6,7 @@ data dir and database (a SQLite file, or PostgreSQL when the suite runs there).
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import shutil
@@ -196,17 +197,30 @@ def test_worker_killed_mid_job_lease_expires_then_max_attempts_fail_it(make_serv
 
 
 @pytest.fixture
-def small_disk(tmp_path):
-    """A 800 KiB tmpfs: room for two recordings of this suite's size, not three."""
+def tmpfs(tmp_path):
+    """tmpfs(options) -> the mount point of a fresh tmpfs mounted with these options, unmounted after the test."""
     if os.geteuid() != 0 or shutil.which("mount") is None:
         pytest.skip("mounting a tmpfs needs root (CI and this machine run as root)")
-    mount = tmp_path / "small-disk"
-    mount.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=800k", "tmpfs", str(mount)], check=True)
+    mounts = []
+
+    def mount(options: str):
+        point = tmp_path / f"tmpfs-{len(mounts)}"
+        point.mkdir()
+        subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)], check=True)
+        mounts.append(point)
+        return point
+
     try:
         yield mount
     finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
+        for point in mounts:
+            subprocess.run(["umount", "-l", str(point)], check=False)
+
+
+@pytest.fixture
+def small_disk(tmpfs):
+    """A 800 KiB tmpfs: room for two recordings of this suite's size, not three."""
+    return tmpfs("size=800k")
 
 
 def test_disk_full_during_an_upload_is_a_507_and_leaves_nothing(make_service, session_dir, small_disk, tmp_path):
@@ -232,3 +246,31 @@ def test_disk_full_during_an_upload_is_a_507_and_leaves_nothing(make_service, se
         r = upload(client, session_id, 2, coils[2].read_bytes())
         assert r.status_code == 201, r.text
         assert set(client.get(f"/v1/sessions/{session_id}").json()["recordings"]) == {"0", "1", "2"}
+
+
+def test_no_file_left_for_the_statistics_is_a_507_and_leaves_nothing(make_service, session_dir, tmpfs, tmp_path):
+    # Space aplenty but inodes few: the statistics' temporary file is an upload's second new
+    # file, after the blob's, so with one inode free the blob lands and the statistics cannot start.
+    disk = tmpfs("size=16m,nr_inodes=64")
+    elsewhere = {} if on_postgres() else {"database_url": sqlite_url(tmp_path)}
+    service = make_service(workers="0", data_dir=str(disk / "data"), **elsewhere)
+    path = session_dir()
+    blobs = service.server.data_dir / "blobs"
+    with service.client() as client:
+        session_id = register(client, path)
+        filler = disk / "filler"
+        filler.mkdir()
+        with pytest.raises(OSError) as full:
+            for n in range(64):
+                (filler / str(n)).touch()
+        assert full.value.errno == errno.ENOSPC
+        (filler / "0").unlink()  # one inode free: the blob's
+        r = upload(client, session_id, 0, coil_paths(path)[0].read_bytes())
+        assert_problem(r, 507, "full", "upload again")
+        assert _partial_files(service.server.data_dir) == [] and list(blobs.iterdir()) == []
+        assert client.get(f"/v1/sessions/{session_id}").json()["recordings"] == {}
+
+        shutil.rmtree(filler)  # inodes freed
+        r = upload(client, session_id, 0, coil_paths(path)[0].read_bytes())
+        assert r.status_code == 201, r.text
+        assert len(list(blobs.glob("*.stats.npz"))) == 1
