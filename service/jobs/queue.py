@@ -123,9 +123,7 @@ def _update_if_held(db: Session, claim: Claim, **values) -> bool:
 
 def _held_row(db: Session, claim: Claim) -> JobRow | None:
     # Locked (PostgreSQL): no other worker can reclaim the job, nor anyone cancel it, before the commit.
-    job = repository.get(db, claim.job_id, for_update=True)
-    held = job is not None and job.status == JobStatus.running and job.worker == claim.worker
-    return job if held and job.attempts == claim.attempt else None
+    return repository.held_for_update(db, claim.job_id, worker=claim.worker, attempt=claim.attempt)
 
 
 def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:

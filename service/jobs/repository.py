@@ -54,12 +54,22 @@ def oldest_claimable(db: Session, now: datetime, *, skip_locked: bool) -> JobRow
     return db.scalar(query)
 
 
-def update_if_held(db: Session, job_id: str, *, worker: str, attempt: int, **values) -> bool:
-    """Set ``values`` on the job only if it is running under this worker's attempt; whether it was."""
-    held = and_(
+def _held(job_id: str, worker: str, attempt: int):
+    """The guard of every worker transition: the job is running under this worker's attempt."""
+    return and_(
         JobRow.id == job_id, JobRow.status == JobStatus.running, JobRow.worker == worker, JobRow.attempts == attempt,
     )
-    return bool(db.execute(update(JobRow).where(held).values(**values)).rowcount)
+
+
+def update_if_held(db: Session, job_id: str, *, worker: str, attempt: int, **values) -> bool:
+    """Set ``values`` on the job only if it is running under this worker's attempt; whether it was."""
+    return bool(db.execute(update(JobRow).where(_held(job_id, worker, attempt)).values(**values)).rowcount)
+
+
+def held_for_update(db: Session, job_id: str, *, worker: str, attempt: int) -> JobRow | None:
+    """The job's row, locked (PostgreSQL) and re-read, if it is running under this worker's attempt; else None."""
+    query = select(JobRow).where(_held(job_id, worker, attempt)).with_for_update()
+    return db.scalar(query.execution_options(populate_existing=True))
 
 
 def status(db: Session, job_id: str) -> str | None:
