@@ -17,9 +17,7 @@ from .models import LOCKING_STATUSES, JobRow, JobStatus
 
 def get(db: Session, job_id: str, *, for_update: bool = False) -> JobRow | None:
     """The job's row or None; ``for_update`` locks it (PostgreSQL) and re-reads it, whatever the session holds."""
-    if for_update:
-        return db.get(JobRow, job_id, with_for_update=True, populate_existing=True)
-    return db.get(JobRow, job_id)
+    return db.get(JobRow, job_id, with_for_update=for_update, populate_existing=for_update)
 
 
 def of_session(db: Session, session_id: str) -> list[JobRow]:

@@ -14,9 +14,7 @@ from .models import RecordingRow, SessionRow
 
 def get(db: Session, session_id: str, *, for_update: bool = False) -> SessionRow | None:
     """The session's row or None; ``for_update`` locks it until the transaction ends (PostgreSQL) and re-reads it."""
-    if for_update:
-        return db.get(SessionRow, session_id, with_for_update=True, populate_existing=True)
-    return db.get(SessionRow, session_id)
+    return db.get(SessionRow, session_id, with_for_update=for_update, populate_existing=for_update)
 
 
 def recordings(db: Session, session_id: str) -> list[RecordingRow]:
