@@ -40,6 +40,7 @@ from .db import DATABASE_UNAVAILABLE, Database
 from .devices import service as devices
 from .jobs import queue
 from .jobs.queue import Claim
+from .notifications.service import Notifier
 from .sessions import service as sessions
 from .settings import Settings
 from .solver import SolverProcess
@@ -81,6 +82,7 @@ class Worker:
         self.store = BlobStore(settings.data_dir)
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
         self._stop = threading.Event()
+        self.notifier = Notifier(settings)
         self.solver = SolverProcess(max_jobs=settings.solver_max_jobs, max_rss_bytes=settings.solver_max_rss_mb * 2**20)
         # A worker dropped without close() (a test's) must not leave its solver behind.
         weakref.finalize(self, self.solver.kill)
@@ -127,7 +129,8 @@ class Worker:
                 return None
         with self.db.write() as db:
             return queue.claim(
-                db, worker=self.name, lease_seconds=self.settings.lease_seconds, max_attempts=self.settings.max_attempts
+                db, worker=self.name, lease_seconds=self.settings.lease_seconds, max_attempts=self.settings.max_attempts,
+                notifier=self.notifier,
             )
 
     # ------------------------------------------------------------------ run
@@ -267,11 +270,11 @@ class Worker:
             if outcome.abandoned:
                 queue.requeue(db, claim)  # stopping: hand the job back rather than wait for the lease to run out
             elif outcome.document is not None:
-                queue.succeed(db, claim, outcome.document)
+                queue.succeed(db, claim, outcome.document, notifier=self.notifier)
             elif outcome.retry and claim.attempt < self.settings.max_attempts:
                 queue.requeue(db, claim, error=outcome.error)
             else:
-                queue.fail(db, claim, outcome.error or "failed")
+                queue.fail(db, claim, outcome.error or "failed", notifier=self.notifier)
 
 
 class _Heartbeat(threading.Thread):

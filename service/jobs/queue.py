@@ -27,7 +27,7 @@ other with a 409.
 Every transition records its audit record and commits; the worker
 (service/worker.py) only supervises processes and heartbeats. After the
 commit, ``succeed`` and the failing transitions hand their events to the
-notifications room, which only queues them (service/notifications/).
+worker's notifier, which only queues them (service/notifications/).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from ..audit import service as audit
 from ..calibrations import service as calibrations
 from ..db import database_now, utcnow
 from ..exceptions import Conflict, NotFound
-from ..notifications import service as notifications
+from ..notifications.service import Notifier
 from ..sessions import service as sessions
 from . import repository
 from .models import JobRow, JobStatus
@@ -67,7 +67,7 @@ def claimable(db: Session) -> bool:
     return found
 
 
-def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) -> Claim | None:
+def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int, notifier: Notifier) -> Claim | None:
     """queued (or running with its lease run out) -> running: the oldest claimable job, or None.
 
     A job whose attempts are used up (each time its worker vanished) is failed
@@ -87,7 +87,7 @@ def claim(db: Session, *, worker: str, lease_seconds: float, max_attempts: int) 
                 "before it finished (lease expired)",
             )
             db.commit()
-            notifications.job_failed(device=device_id, job=job.id, session=job.session_id, error=job.error)
+            notifier.job_failed(device=device_id, job=job.id, session=job.session_id, error=job.error)
             continue
         job.status, job.attempts, job.worker = JobStatus.running, job.attempts + 1, worker
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
@@ -126,7 +126,7 @@ def _held_row(db: Session, claim: Claim) -> JobRow | None:
     return repository.held_for_update(db, claim.job_id, worker=claim.worker, attempt=claim.attempt)
 
 
-def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:
+def succeed(db: Session, claim: Claim, document: GeometryDocument, *, notifier: Notifier) -> bool:
     """running -> succeeded: the document becomes the device's next version (once per session)."""
     job = _held_row(db, claim)
     if job is None:
@@ -134,7 +134,7 @@ def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:
         return False
     session = sessions.get_row(db, claim.session_id)
     # What the new version is compared with, read before it may replace it.
-    active = calibrations.active_document(db, claim.device_id) if notifications.enabled() else None
+    active = calibrations.active_document(db, claim.device_id) if notifier.enabled else None
     version, created = calibrations.create_version(
         db, device_id=claim.device_id, session_id=claim.session_id, job_id=claim.job_id,
         activate=session.activate, document=document,
@@ -146,7 +146,7 @@ def succeed(db: Session, claim: Claim, document: GeometryDocument) -> bool:
     )
     db.commit()
     if created:  # a job run twice made its version once, and announces it once
-        notifications.version_made(
+        notifier.version_made(
             device=claim.device_id, version=version, job=claim.job_id, session=claim.session_id, document=document,
             active=active,
         )
@@ -166,7 +166,7 @@ def requeue(db: Session, claim: Claim, *, error: str | None = None) -> bool:
     return True
 
 
-def fail(db: Session, claim: Claim, error: str) -> bool:
+def fail(db: Session, claim: Claim, error: str, *, notifier: Notifier) -> bool:
     """running -> failed, with a plain message of why."""
     job = _held_row(db, claim)
     if job is None:
@@ -174,7 +174,7 @@ def fail(db: Session, claim: Claim, error: str) -> bool:
         return False
     _to_failed(db, job, claim.device_id, claim.worker, error)
     db.commit()
-    notifications.job_failed(device=claim.device_id, job=claim.job_id, session=claim.session_id, error=error)
+    notifier.job_failed(device=claim.device_id, job=claim.job_id, session=claim.session_id, error=error)
     return True
 
 

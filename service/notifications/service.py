@@ -13,19 +13,17 @@ retry, for a receiver to drop a repeat), ``at`` (UTC, ISO 8601) and
   (per sensor: displacement m, rotation rad, relative gain change, and z).
 
 ``service/jobs/queue.py`` calls these after the transition has committed, in
-the worker process, so an event is announced once per transition. They only
-queue the event on this process's :class:`~.sender.Webhook` of each URL (made
-on first use from this process's MEGCAL_NOTIFY_* settings); nothing here raises into
-a job or waits on a webhook.
+the worker process, so an event is announced once per transition, through
+the worker's :class:`Notifier` (made from the worker's settings). It only
+queues the event on its :class:`~.sender.Webhook` of each MEGCAL_NOTIFY_URLS
+URL (made on first use); nothing here raises into a job or waits on a webhook.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import uuid
-from functools import cache
 
 from megcal_core.contract import GeometryDocument
 
@@ -37,74 +35,66 @@ from .sender import Webhook
 
 log = logging.getLogger("megcal.notifications")
 
-_webhooks: dict[int, tuple[Webhook, ...]] = {}  # by process id: a forked process starts threads of its own
-_webhooks_lock = threading.Lock()
 
+class Notifier:
+    """One worker's announcements, to the webhooks its settings' MEGCAL_NOTIFY_* name."""
 
-@cache
-def _settings() -> Settings:
-    return Settings()
+    def __init__(self, settings: Settings) -> None:
+        self._settings = settings
+        self._webhooks: tuple[Webhook, ...] | None = None  # made at the first event: each starts a thread
+        self._lock = threading.Lock()
 
+    @property
+    def enabled(self) -> bool:
+        """Whether MEGCAL_NOTIFY_URLS names any webhook."""
+        return bool(self._settings.notify_targets)
 
-def enabled() -> bool:
-    """Whether MEGCAL_NOTIFY_URLS names any webhook (False, logged, if the settings do not read)."""
-    try:
-        return bool(_settings().notify_targets)
-    except Exception:
-        log.exception("notifications are off: the MEGCAL_NOTIFY_* settings do not read")
-        return False
+    def _each_webhook(self) -> tuple[Webhook, ...]:
+        settings = self._settings
+        with self._lock:
+            if self._webhooks is None:
+                self._webhooks = tuple(
+                    Webhook(url, attempts=settings.notify_attempts, backoff=settings.notify_backoff_seconds,
+                            timeout=settings.notify_timeout_seconds)
+                    for url in settings.notify_targets
+                )
+            return self._webhooks
 
+    def _publish(self, kind: str, device: str, **fields) -> None:
+        """Queue one event for every webhook; never raises."""
+        if not self.enabled:
+            return
+        try:
+            event = {"event": kind, "id": uuid.uuid4().hex, "at": utcnow().isoformat(), "device": device, **fields}
+            for webhook in self._each_webhook():
+                webhook.submit(event)
+        except Exception:
+            log.exception("notification %s of device %s not queued", kind, device)
 
-def _this_process_webhooks() -> tuple[Webhook, ...]:
-    settings = _settings()
-    with _webhooks_lock:
-        webhooks = _webhooks.get(os.getpid())
-        if webhooks is None:
-            webhooks = _webhooks[os.getpid()] = tuple(
-                Webhook(url, attempts=settings.notify_attempts, backoff=settings.notify_backoff_seconds,
-                        timeout=settings.notify_timeout_seconds)
-                for url in settings.notify_targets
-            )
-        return webhooks
+    def job_failed(self, *, device: str, job: str, session: str, error: str) -> None:
+        self._publish("job.failed", device, job=job, session=session, error=error)
 
-
-def _publish(kind: str, device: str, **fields) -> None:
-    """Queue one event for every webhook; never raises."""
-    if not enabled():
-        return
-    try:
-        event = {"event": kind, "id": uuid.uuid4().hex, "at": utcnow().isoformat(), "device": device, **fields}
-        for webhook in _this_process_webhooks():
-            webhook.submit(event)
-    except Exception:
-        log.exception("notification %s of device %s not queued", kind, device)
-
-
-def job_failed(*, device: str, job: str, session: str, error: str) -> None:
-    _publish("job.failed", device, job=job, session=session, error=error)
-
-
-def version_made(
-    *, device: str, version: int, job: str, session: str, document: GeometryDocument,
-    active: tuple[int, GeometryDocument] | None,
-) -> None:
-    """Announce what a new version needs: review (a gate failed), a look at sensors that moved against ``active``."""
-    if not document.passed:
-        reasons = [g.message for g in document.gates if not g.passed]
-        _publish("calibration.needs_review", device, version=version, job=job, session=session, reasons=reasons)
-    if active is None or not enabled():
-        return
-    try:
-        z_threshold, floors = diff_criteria(_settings())
-        against, older = active
-        diff = diff_documents(document, older, z_threshold=z_threshold, floors=floors, labels=(f"v{version}", f"v{against}"))
-    except Exception:
-        log.exception("version %d of device %s not compared with version %s for notification", version, device, active[0])
-        return
-    if diff.summary.n_moved:
-        moved = [{"name": c.name, "displacement": c.displacement, "displacement_z": c.displacement_z,
-                  "rotation": c.rotation, "rotation_z": c.rotation_z, "gain_change": c.gain_change, "gain_z": c.gain_z}
-                 for c in diff.moved]
-        summary = {"n_compared": diff.summary.n_compared, "n_moved": diff.summary.n_moved,
-                   "n_excluded": diff.summary.n_excluded, "z_threshold": z_threshold}
-        _publish("calibration.moved_sensors", device, version=version, against=against, summary=summary, moved=moved)
+    def version_made(
+        self, *, device: str, version: int, job: str, session: str, document: GeometryDocument,
+        active: tuple[int, GeometryDocument] | None,
+    ) -> None:
+        """Announce what a new version needs: review (a gate failed), a look at sensors that moved against ``active``."""
+        if not document.passed:
+            reasons = [g.message for g in document.gates if not g.passed]
+            self._publish("calibration.needs_review", device, version=version, job=job, session=session, reasons=reasons)
+        if active is None or not self.enabled:
+            return
+        try:
+            z_threshold, floors = diff_criteria(self._settings)
+            against, older = active
+            diff = diff_documents(document, older, z_threshold=z_threshold, floors=floors, labels=(f"v{version}", f"v{against}"))
+        except Exception:
+            log.exception("version %d of device %s not compared with version %s for notification", version, device, active[0])
+            return
+        if diff.summary.n_moved:
+            moved = [{"name": c.name, "displacement": c.displacement, "displacement_z": c.displacement_z,
+                      "rotation": c.rotation, "rotation_z": c.rotation_z, "gain_change": c.gain_change, "gain_z": c.gain_z}
+                     for c in diff.moved]
+            summary = {"n_compared": diff.summary.n_compared, "n_moved": diff.summary.n_moved,
+                       "n_excluded": diff.summary.n_excluded, "z_threshold": z_threshold}
+            self._publish("calibration.moved_sensors", device, version=version, against=against, summary=summary, moved=moved)

@@ -22,6 +22,8 @@ from megcal_core.simulate import calibrator_positions, helmet_positions
 from service.ids import new_id
 from service.jobs import queue
 from service.jobs.models import JobRow, JobStatus
+from service.notifications.service import Notifier
+from service.settings import Settings
 
 # The sd of one version's position (RMS length, m): a difference of two versions
 # then has sd 30 um, so that 0.3 mm is 10 sd, as the acceptance puts it.
@@ -101,6 +103,7 @@ def store(client, database, device: Device, documents: list[GeometryDocument]) -
     for path, body in (("/v1/calibrators", CALIBRATOR), ("/v1/devices", device.model_dump(mode="json"))):
         r = client.post(path, json=body)
         assert r.status_code in (200, 201), r.text
+    silent = Notifier(Settings(notify_urls=""))  # stored as a worker would, announced to no one
     out = []
     for document in documents:
         r = client.post(f"/v1/devices/{device.id}/sessions",
@@ -113,7 +116,7 @@ def store(client, database, device: Device, documents: list[GeometryDocument]) -
             db.add(job)
             db.commit()
             claim = queue.Claim(job.id, session_id, device.id, 1, "history-tests")
-            assert queue.succeed(db, claim, document.model_copy(update={"session": session_id}))
+            assert queue.succeed(db, claim, document.model_copy(update={"session": session_id}), notifier=silent)
         out.append(client.get(f"/v1/devices/{device.id}/calibrations", params={"limit": 1}).json()["items"][0]["version"])
     return out
 

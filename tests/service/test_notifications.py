@@ -224,3 +224,21 @@ def test_a_webhook_that_is_not_an_http_url_is_refused_at_start():
     assert Settings(notify_urls=" http://a.example/x ,https://b.example ").notify_targets == ("http://a.example/x", "https://b.example")
     with pytest.raises(ValidationError, match="MEGCAL_NOTIFY_URLS holds 'ftp://c.example'.*http:// or https://"):
         Settings(notify_urls="http://a.example,ftp://c.example")
+
+
+def test_a_notifier_sends_to_the_webhooks_of_the_settings_it_is_given(monkeypatch):
+    """The worker's own settings, not this process's environment, say where events go."""
+    from service.notifications.service import Notifier
+    from service.settings import Settings
+
+    monkeypatch.delenv("MEGCAL_NOTIFY_URLS", raising=False)
+    receiver = Receiver()
+    try:
+        assert not Notifier(Settings(notify_urls="")).enabled
+        notifier = Notifier(Settings(notify_urls=receiver.url, notify_attempts=1))
+        assert notifier.enabled
+        notifier.job_failed(device="dev-1", job="job_1", session="ses_1", error="why")
+        (event,) = _until(receiver.events, "the event at the webhook", timeout=10)
+        assert (event["event"], event["device"], event["job"], event["error"]) == ("job.failed", "dev-1", "job_1", "why")
+    finally:
+        receiver.close()

@@ -33,7 +33,7 @@ def test_claims_take_the_lock_each_database_needs(database_url, tmp_path):
     try:
         # the claim's own transaction (an idle Worker.claim asks queue.claimable first, a plain read)
         with worker.db.write() as db:
-            assert queue.claim(db, worker="w", lease_seconds=30, max_attempts=3) is None
+            assert queue.claim(db, worker="w", lease_seconds=30, max_attempts=3, notifier=worker.notifier) is None
     finally:
         worker.db.dispose()
     sql = " ".join(sent).upper()

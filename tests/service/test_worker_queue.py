@@ -21,6 +21,7 @@ from service.devices import service as devices
 from service.jobs import service as jobs
 from service.jobs.models import JobRow
 from service.models import metadata
+from service.notifications.service import Notifier
 from service.sessions import service as sessions
 from service.sessions.models import RecordingRow
 from service.sessions.schemas import SessionCreate
@@ -201,20 +202,20 @@ def test_each_transition_checks_the_state_it_leaves(settings, job_id):
     from service.errors import Conflict
     from service.jobs import queue
 
-    db = Database(settings.sqlalchemy_url)
+    db, notifier = Database(settings.sqlalchemy_url), Notifier(settings)
     try:
         with db.write() as s:
-            claim = queue.claim(s, worker="a", lease_seconds=30, max_attempts=2)
+            claim = queue.claim(s, worker="a", lease_seconds=30, max_attempts=2, notifier=notifier)
         stale = queue.Claim(claim.job_id, claim.session_id, claim.device_id, claim.attempt, "b")  # not b's job
         with db.write() as s:
             assert not queue.renew(s, stale, lease_seconds=30)
             assert not queue.progress(s, stale, stage="solve", value=0.5)
-            assert not queue.requeue(s, stale) and not queue.fail(s, stale, "b's error")
+            assert not queue.requeue(s, stale) and not queue.fail(s, stale, "b's error", notifier=notifier)
             assert queue.progress(s, claim, stage="solve", value=0.5) and queue.renew(s, claim, lease_seconds=30)
         with db.write() as s:
             queue.cancel(s, job_id, actor="t")
         with db.write() as s:  # cancelled: the worker's transitions are refused, and so is a second cancel
-            assert not queue.renew(s, claim, lease_seconds=30) and not queue.fail(s, claim, "late")
+            assert not queue.renew(s, claim, lease_seconds=30) and not queue.fail(s, claim, "late", notifier=notifier)
             assert queue.is_cancelled(s, job_id)
             with pytest.raises(Conflict, match="has finished \\(cancelled\\)"):
                 queue.cancel(s, job_id, actor="t")
