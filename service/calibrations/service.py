@@ -133,6 +133,11 @@ class ActivationRecord:
 def activation_history(db: Session, device_id: str) -> list[ActivationRecord]:
     """Every activation of the device's versions, oldest first; raises NotFound for an unknown device."""
     get_device_row(db, device_id)
+    return activations(db, device_id)
+
+
+def activations(db: Session, device_id: str) -> list[ActivationRecord]:
+    """Every activation of the versions of a device the caller has read already, oldest first."""
     return [
         ActivationRecord(r.version, r.activated_at, r.activated_by, r.reason, r.replaced_version)
         for r in repository.activations(db, device_id)

@@ -25,7 +25,7 @@ from megcal_core.contract import CoilGeometry, Device, GeometryDocument
 from ..calibrations import repository as versions
 from ..calibrations.diff import Z_THRESHOLD, Floors
 from ..calibrations.schemas import Status
-from ..calibrations.service import ActivationRecord, activation_history, status_of, version_row
+from ..calibrations.service import ActivationRecord, activations, status_of, version_row
 from ..calibrations.service import document as stored_document  # "document" is a field name throughout this room
 from ..devices.service import get_row as get_device_row
 from ..sessions.service import how_driven
@@ -80,9 +80,9 @@ cache = renderer.cache
 
 
 def _activations(db: Session, device_id: str) -> dict[int, list[ActivationRecord]]:
-    """Every activation of the device's versions, by version, oldest first."""
+    """Every activation of the device's versions, by version, oldest first (its row read already)."""
     out: dict[int, list[ActivationRecord]] = {}
-    for a in activation_history(db, device_id):
+    for a in activations(db, device_id):
         out.setdefault(a.version, []).append(a)
     return out
 
@@ -351,7 +351,7 @@ def history(db: Session, device_id: str, criteria: tuple[float, Floors] = (Z_THR
     device_row = get_device_row(db, device_id)
     device = Device.model_validate_json(device_row.document)
     rows = versions.all_oldest_first(db, device_id)
-    activations = _activations(db, device_id)
+    by_version = _activations(db, device_id)
     items: list[HistoryStep] = []
     before: GeometryDocument | None = None
     before_version: int | None = None
@@ -368,7 +368,7 @@ def history(db: Session, device_id: str, criteria: tuple[float, Floors] = (Z_THR
             before=before_version,
             from_before=movement_summary(c.displacement_previous),
             moved=[] if c.diff is None else list(c.diff.summary.moved),
-            activations=activations.get(row.version, []),
+            activations=by_version.get(row.version, []),
         ))
         before, before_version = document, row.version
     items.reverse()

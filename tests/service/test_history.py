@@ -191,3 +191,28 @@ def test_a_channel_absent_from_one_version_or_without_sd_is_never_called_moved()
         diff_documents(newer, older, z_threshold=-1)
     with pytest.raises(ValueError, match="position floor"):
         Floors(position=float("nan"))
+
+
+def test_a_report_and_the_history_read_the_device_row_once(world):
+    from sqlalchemy import event
+
+    from service.reports import service as reports
+
+    api, device = world[0], world[1]
+    database = api.app.state.db
+    sent: list[str] = []
+
+    def keep(_conn, _cursor, sql, *_args) -> None:
+        sent.append(" ".join(sql.split()).lower())
+
+    event.listen(database.engine, "before_cursor_execute", keep)
+    try:
+        with database.read() as db:
+            subject = reports.load(db, device.id, 3)
+            assert subject.previous == 2  # the activations still give the version before
+            assert sum(" from devices" in sql for sql in sent) == 1
+            sent.clear()
+            assert [step.row.version for step in reports.history(db, device.id).items] == [5, 4, 3, 2, 1]
+            assert sum(" from devices" in sql for sql in sent) == 1
+    finally:
+        event.remove(database.engine, "before_cursor_execute", keep)
