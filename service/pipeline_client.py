@@ -108,14 +108,11 @@ class Client:
         """
         _check_id(device)
         if not cache:
-            response = self._http.get(f"/v1/devices/{device}/calibrations/active")
-            self.last_status = response.status_code
-            return _geometry_of(response)
+            return _geometry_of(self._get(f"/v1/devices/{device}/calibrations/active"))
         path = self.cache_dir / f"{device}.active.json"
         cached = _read_cache(path)
         headers = {"If-None-Match": cached["etag"]} if cached else {}
-        response = self._http.get(f"/v1/devices/{device}/calibrations/active", headers=headers)
-        self.last_status = response.status_code
+        response = self._get(f"/v1/devices/{device}/calibrations/active", headers=headers)
         if response.status_code == 304 and cached:
             return cached["geometry"]
         geometry = _geometry_of(response)
@@ -131,16 +128,18 @@ class Client:
         _check_id(device)
         if not isinstance(at, datetime) or at.tzinfo is None:
             raise ValueError(f"at must be a timezone-aware datetime, e.g. datetime.now(timezone.utc); got {at!r}")
-        response = self._http.get(f"/v1/devices/{device}/calibrations/active", params={"at": at.isoformat()})
-        self.last_status = response.status_code
-        return _geometry_of(response)
+        return _geometry_of(self._get(f"/v1/devices/{device}/calibrations/active", params={"at": at.isoformat()}))
 
     def geometry(self, device: str, version: int) -> dict:
         """One version's geometry, as :meth:`active_geometry`."""
         _check_id(device)
-        response = self._http.get(f"/v1/devices/{device}/calibrations/{int(version)}")
+        return _geometry_of(self._get(f"/v1/devices/{device}/calibrations/{int(version)}"))
+
+    def _get(self, path: str, **options) -> httpx.Response:
+        """A geometry request; its status becomes :attr:`last_status`."""
+        response = self._http.get(path, **options)
         self.last_status = response.status_code
-        return _geometry_of(response)
+        return response
 
     def activations(self, device: str) -> list[dict]:
         """Every activation of the device, oldest first: ``version``, ``activated_at`` (ISO 8601, UTC),
