@@ -258,11 +258,14 @@ def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool =
     to float32 (about 1e-8 m), so keep the geometry document, not a saved
     file, as the reference.
     """
+    import mne
+
     if not 0 <= min_match <= 1:
         raise ValueError(f"min_match is a share of channels, between 0 and 1; got {min_match!r}")
     by_name = {ch["name"].replace(" ", ""): ch for ch in geometry["channels"]}
-    report, pairs = _match(info, by_name)
-    report.problems = _mismatches(info, geometry, pairs, report, min_match)
+    meg = set(mne.pick_types(info, meg=True, ref_meg=False, exclude=()).tolist())  # the Info's MEG channels
+    report, pairs = _match(info, by_name, meg)
+    report.problems = _mismatches(info, geometry, pairs, report, min_match, n_meg=len(meg))
     if report.problems and not force:
         raise GeometryMismatch(
             "this geometry does not look like the Info's device, so nothing was written: "
@@ -280,11 +283,8 @@ def apply_to_info(info, geometry: dict, *, min_match: float = 0.9, force: bool =
     return report
 
 
-def _match(info, by_name: dict) -> tuple[ApplyReport, list]:
-    """Pair the Info's channels with the geometry's by name, spaces ignored."""
-    import mne
-
-    meg = set(mne.pick_types(info, meg=True, ref_meg=False, exclude=()).tolist())
+def _match(info, by_name: dict, meg: set[int]) -> tuple[ApplyReport, list]:
+    """Pair the Info's channels with the geometry's by name, spaces ignored; ``meg`` indexes its MEG channels."""
     report, pairs, seen = ApplyReport(), [], set()
     for i, ch in enumerate(info["chs"]):
         key = ch["ch_name"].replace(" ", "")
@@ -300,10 +300,8 @@ def _match(info, by_name: dict) -> tuple[ApplyReport, list]:
     return report, pairs
 
 
-def _mismatches(info, geometry: dict, pairs: list, report: ApplyReport, min_match: float) -> list[str]:
-    """Why ``geometry`` is not this Info's device, one plain sentence each."""
-    import mne
-
+def _mismatches(info, geometry: dict, pairs: list, report: ApplyReport, min_match: float, *, n_meg: int) -> list[str]:
+    """Why ``geometry`` is not this Info's device (of ``n_meg`` MEG channels), one plain sentence each."""
     problems = []
     wrong = [f"{ch['ch_name']} is coil type {int(ch['coil_type'])} in the Info but "
              f"{cal.get('coil_type') or f'{POINT_MAGNETOMETER} (a point magnetometer)'} in the geometry"
@@ -314,7 +312,6 @@ def _mismatches(info, geometry: dict, pairs: list, report: ApplyReport, min_matc
     serial = str((info.get("device_info") or {}).get("serial") or "")
     if serial and serial != geometry.get("device"):
         problems.append(f"the Info says it was recorded on device {serial!r}, the geometry is of {geometry.get('device')!r}")
-    n_meg = len(mne.pick_types(info, meg=True, ref_meg=False, exclude=()))
     n_matched = n_meg - len(report.missing_in_geometry)
     if n_meg and n_matched < min_match * n_meg:
         problems.append(f"only {n_matched} of the Info's {n_meg} MEG channels are in the geometry "
