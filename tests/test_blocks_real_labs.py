@@ -10,15 +10,18 @@ against the Cramer-Rao bound of its own design (:meth:`World.amplitude_sigma`:
 each block's regression, the 1/f noise at each coil's own frequency).
 
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
-compare. Module runtime: about 35 s on one core, most of it the three
-calibrations (coil by coil about 12 s, each block design 4-5 s).
+compare, and the one block is driven off by up to twice the drivers' 1e-4
+clock specification. Module runtime: about 27 s of CPU on one core
+(``taskset -c 0``, one BLAS thread), nearly all of it the five calibrations:
+coil by coil about 12 s, each block session about 4 s.
 """
 
 import numpy as np
 import pytest
-from mne_world import Lab, make_world
-from test_real_labs import _calibrated, _problems
+from mne_world import Lab, make_world, truth_document
+from test_real_labs import _calibrated, _far_field, _problems, _shielding
 
+from megcal_core.fif import write_fine_calibration
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.plan import plan_drive
@@ -108,6 +111,34 @@ def test_no_line_is_reported_that_the_lab_does_not_have(blocks, request):
             "in every block. lockin.py is being rewritten; diagnosis and proposed fix in the mneblocks report")))
     narrow = [(ln.frequency, ln.amplitude) for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
     assert not narrow, narrow  # the lab has mains and its harmonics only
+
+
+def test_the_fine_calibration_shields_as_well_as_the_truth(blocks, tmp_path):
+    # issue 11's bound: 0.9x the shielding of a file written from the truth, on far-field interference
+    world, result, _ = blocks
+    raw = _far_field(world, world.info)  # the nominal geometry in the file, as a lab's
+    served = _shielding(raw, write_fine_calibration(tmp_path / "served.dat", result.document))
+    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_document(result.document, world.truth.sensors)))
+    for kind in ("mag", "grad"):
+        assert served[kind] >= 0.9 * truth[kind], (kind, served, truth)
+
+
+@pytest.mark.parametrize("offset", [
+    pytest.param(1e-4, id="1e-4"),  # the drivers' specification
+    pytest.param(2e-4, id="2e-4", marks=pytest.mark.xfail(strict=True, reason=(
+        "lock-in: _drive_transform's degree-3 expansion of the offset's phase drift, x = eps 2 pi f T / 2, "
+        "is 0.53 rad at 84 Hz over 10 s: the offset comes out 5.7 sd low and the gains' z-RMS is 2.3; "
+        "diagnosis and proposed fix in the mneblocks report"))),
+])
+def test_one_block_holds_up_to_the_clock_specification(offset):
+    # the one block's drives are the highest of any design (42-84 Hz): the phase drift is largest there.
+    # 2e-4 is beyond the drivers' specification but inside the lock-in's search (MAX_CLOCK_OFFSET 3e-4),
+    # which then must not serve a biased answer
+    world, result, problems = _session(make_world(
+        "neuromag", seed=SEED, lab=Lab(clock_offset=offset), blocks=plan_drive(N_COILS, SFREQ, DURATION), duration=DURATION))
+    s = result.document.lockin
+    assert abs(s.drive_clock_offset - offset) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)
+    assert not problems, problems
 
 
 def _bound_units_rms(world, result):
