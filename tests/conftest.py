@@ -25,7 +25,13 @@ def rng():
 
 # The longest test files, started first: `make test` spreads files over two workers in
 # collection order, and a long file taken last would run alone at the end.
-LONG_FILES_FIRST = ("walkthrough/test_readme.py", "test_real_labs.py", "web/test_browser.py", "service/test_hardening.py")
+LONG_FILES_FIRST = (
+    "walkthrough/test_readme.py",
+    "test_real_labs.py",
+    "web/test_browser.py",
+    "service/test_hardening.py",
+    "test_blocks_real_labs.py",
+)
 
 
 def pytest_collection_modifyitems(items):
