@@ -256,11 +256,12 @@ class _Stats:
     design: _Design
     XtX: np.ndarray  # (n_columns, n_columns)
     XtY: np.ndarray  # (n_columns, n_channels)
-    Z: np.ndarray  # (2, n_segments, n_channels) complex: segment sums of the data at the centre, and plain
-    S: np.ndarray  # (2, n_segments, n_columns) complex: the design's columns likewise
+    # (2, n_channels, n_segments) complex: segment sums of the data at the centre, and plain;
+    # channel-major, so that every product and spectrum runs along contiguous rows
+    Z: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
-    ZF: tuple = ()  # per drive, (n_bins, n_channels) complex: Z's spectrum on the noise band's bins
+    ZF: tuple = ()  # per drive, (n_channels, n_bins) complex: Z's spectrum on the noise band's bins
 
 
 @functools.lru_cache(maxsize=8)
@@ -304,7 +305,7 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums ``S``, (2, n_segments, n_columns) complex, and the same as
+    """The design's segment sums ``S``, (2, n_columns, n_segments) complex, and the same as
     stacked real and imaginary parts (2, 2, ...), for real products."""
     _, seg_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
@@ -313,6 +314,7 @@ def _design_segments(design: _Design):
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
         S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
+    S = np.ascontiguousarray(S.transpose(0, 2, 1))
     parts = np.stack([S.real, S.imag])
     for a in (S, parts):
         a.flags.writeable = False
@@ -331,8 +333,9 @@ class _Pass:
         nk = len(_kernel_frequencies(design))
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
-        # products are); every segment is written, since chunks hold whole segments
-        self.parts = np.empty((n_channels, design.n_times // design.segment, 2, nk), self.dtype)
+        # products are), (2, kernels, channels, segments); every segment is written, since chunks
+        # hold whole segments
+        self.parts = np.empty((2, nk, n_channels, design.n_times // design.segment), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
 
     def add(self, chunk, start: int) -> None:
@@ -346,23 +349,19 @@ class _Pass:
         self.XtY += M.T @ (y @ design.base(self.dtype)[:m]).astype(np.float64).T
         k, s0 = m // L, start // L
         if k:
-            nk = self.parts.shape[3]
-            self.parts[:, s0 : s0 + k] = (_segments_view(y, k, L) @ _real_kernels(design, self.dtype)).reshape(n_ch, k, 2, nk)
+            nk = self.parts.shape[1]
+            sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 2 nk)
+            self.parts[..., s0 : s0 + k] = sums.transpose(2, 0, 1).reshape(2, nk, n_ch, k)
 
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
-        nk, n_ch = parts.shape[3], parts.shape[0]
         freqs = np.array(_kernel_frequencies(design))
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-        rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
-        Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
-        # segment-major first: a transpose straight to drive-major gathers every element from afar (3x slower)
-        by_segment = np.ascontiguousarray(parts.transpose(1, 2, 3, 0))  # (n_segments, 2, nk, n_channels)
-        Z.real, Z.imag = by_segment[:, 0].transpose(1, 0, 2), by_segment[:, 1].transpose(1, 0, 2)
-        Z *= rot[..., None]
-        ZF = _band_spectra(design, Z[0])
-        XtX, (S, _) = _design_gram(design, self.dtype), _design_segments(design)
-        return _Stats(design, XtX, self.XtY, Z, S, self.lo, self.hi, ZF)
+        rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[3]) * L) / design.sfreq)  # (nk, n_segments)
+        Z = np.empty(parts.shape[1:], complex)
+        Z.real, Z.imag = parts[0], parts[1]
+        Z *= rot[:, None, :]
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, self.lo, self.hi, _band_spectra(design, Z[0]))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -416,12 +415,12 @@ def _band_grid(design: _Design):
 
 
 def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
-    """Per drive, the spectrum of a centre's segment series (n_segments, ...) on its noise band's bins."""
+    """Per drive, the spectrum of a centre's segment series (..., n_segments) on its noise band's bins (..., n_bins)."""
     n_big, grid = _band_grid(design)
     if len(grid) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
-        return (_band_kernel(design).T @ series,)
-    spectrum = scipy.fft.fft(series, n=n_big, axis=0)
-    return tuple(spectrum[index] for _, index in grid)
+        return (series @ _band_kernel(design),)
+    spectrum = scipy.fft.fft(series, n=n_big, axis=-1)
+    return tuple(spectrum[..., index] for _, index in grid)
 
 
 @functools.lru_cache(maxsize=8)
@@ -436,7 +435,7 @@ def _band_kernel(design: _Design) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def _noise_bins(design: _Design) -> tuple:
     """Per drive, the noise band's offsets ``nu`` (Hz) from the drive and the design's segment
-    sums transformed there, stacked real and imaginary parts (2, n_bins, n_columns).
+    sums transformed there, stacked real and imaginary parts (2, n_columns, n_bins).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
@@ -484,19 +483,23 @@ def _raise_non_finite(y: np.ndarray, start: int):
 
 def _drive_transform(design: _Design, offset: float) -> np.ndarray:
     """(n_columns, n_reduced): the drives' degree-3 blocks to (sin, cos) at ``f (1 + offset)``."""
-    blocks, half = [], max((design.n_times - 1) / 2, 1.0) / design.sfreq
-    for fam in design.drives:
-        x = offset * 2 * np.pi * fam.frequency * half  # phase drift over half the record (rad)
-        c = [1.0, 0.0, -(x**2) / 2, 0.0]  # sin(theta + x tau) = s (1 - x^2 tau^2/2) + c (x tau - x^3 tau^3/6)
-        s = [0.0, x, 0.0, -(x**3) / 6]
-        T = np.zeros((2 * (DRIVE_DEGREE + 1), 2))
-        T[0::2, 0], T[1::2, 0] = c, s  # the sin reference in (tau^j sin, tau^j cos)
-        T[0::2, 1], T[1::2, 1] = [-v for v in s], c  # the cos reference
-        # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
-        # at t = 0 is what the session gives
-        blocks.append(T @ np.array([[np.cos(x), -np.sin(x)], [np.sin(x), np.cos(x)]]))
-    rest = design.n_columns - sum(f.n_columns for f in design.drives)
-    return scipy.linalg.block_diag(*blocks, np.eye(rest))
+    half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
+    x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
+    zero, one = np.zeros_like(x), np.ones_like(x)
+    c = np.stack([one, zero, -(x**2) / 2, zero], axis=1)  # sin(theta + x tau) = s (1 - x^2 tau^2/2) + c (x tau - x^3 tau^3/6)
+    s = np.stack([zero, x, zero, -(x**3) / 6], axis=1)
+    B = np.empty((x.size, DRIVE_DEGREE + 1, 2, 2))  # drive, power, (tau^j sin, tau^j cos), (sin, cos) reference
+    B[:, :, 0, 0], B[:, :, 1, 0], B[:, :, 0, 1], B[:, :, 1, 1] = c, s, -s, c
+    # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
+    # at t = 0 is what the session gives
+    turn = np.stack([np.stack([np.cos(x), -np.sin(x)], axis=1), np.stack([np.sin(x), np.cos(x)], axis=1)], axis=1)
+    B = B.reshape(x.size, -1, 2) @ turn
+    n_drive = B.shape[1] * x.size
+    T = np.zeros((design.n_columns, 2 * x.size + design.n_columns - n_drive))
+    d = np.arange(x.size)[:, None, None]
+    T[B.shape[1] * d + np.arange(B.shape[1])[:, None], 2 * d + np.arange(2)] = B
+    T[n_drive:, 2 * x.size :] = np.eye(design.n_columns - n_drive)
+    return T
 
 
 def _reduced(stats: _Stats, offset: float):
@@ -543,10 +546,12 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
 
 
 def _residual_segments(stats: _Stats, coef: np.ndarray, k: int) -> np.ndarray:
-    """(n_segments, n_channels): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
+    """(n_channels, n_segments): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
     _, S_parts = _design_segments(stats.design)
-    fitted = S_parts[0, k] @ coef + 1j * (S_parts[1, k] @ coef)  # real GEMMs: a quarter of a complex one
-    return stats.Z[k] - fitted
+    r = stats.Z[k].copy()
+    r.real -= coef.T @ S_parts[0, k]  # real GEMMs: a quarter of a complex one
+    r.imag -= coef.T @ S_parts[1, k]
+    return r
 
 
 def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
@@ -558,13 +563,13 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     spectrum there, (n_channels, n_nu).
     """
     r = _residual_segments(stats, coef, 0)
-    design = stats.design
-    n_fft = scipy.fft.next_fast_len(r.shape[0])  # a length of small primes: segment counts need not be
+    design, n_seg = stats.design, r.shape[1]
+    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
     nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
     bins = np.flatnonzero(keep(nu))
-    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(r.shape[0]) * design.segment / design.sfreq)
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft) * shift[:, None]
-    return nu[bins], r.T @ kernel
+    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(n_seg) * design.segment / design.sfreq)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_seg), bins) / n_fft) * shift[:, None]
+    return nu[bins], r @ kernel
 
 
 def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None, drives=()) -> np.ndarray:
@@ -576,7 +581,7 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
     (Hz: the recording's other drives, whose fitted sine and cosine empty the
     residual within about a bin of them) by one bin.
     """
-    n_used = stats.Z.shape[1] * stats.design.segment
+    n_used = stats.Z.shape[2] * stats.design.segment
     gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
     f0 = stats.design.drives[d].frequency
 
@@ -592,8 +597,8 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
         nu, SF = _noise_bins(stats.design)[d]
         ZF = stats.ZF[d]
         ok = clear(nu)
-        R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
-        return np.sqrt(np.mean(R_re**2 + R_im**2, axis=0) / n_used)
+        R_re, R_im = ZF.real[:, ok] - coef.T @ SF[0][:, ok], ZF.imag[:, ok] - coef.T @ SF[1][:, ok]
+        return np.sqrt(np.mean(R_re**2 + R_im**2, axis=1) / n_used)
     half_width = _noise_band(stats.design.duration) if half_width is None else half_width
 
     def keep(nu):
@@ -647,20 +652,20 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
     ``DETECT_Z`` sd above the noise."""
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
-    tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
+    tc = (np.arange(r.shape[1]) * L + (L - 1) / 2) / sf
     if known:
         # a real line at f is also at -f, -fc - f from the centre, which the segment sums
         # alias into the band: subtract both
         E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-        r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
-    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
+        r = r - np.linalg.lstsq(E, r.T, rcond=None)[0].T @ E.T
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1]), L / sf)  # half-bin grid; refined after
     keep = _search_bins(stats.design, nu, known)
     if not np.any(keep):
         return None
-    # along the segments (no transposed copy), in single precision: the residual is already
-    # formed in double, and a peak 12 sd above the noise does not need 16 digits
-    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
-    P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
+    # along each channel's row, in single precision: the residual is already formed in double,
+    # and a peak 12 sd above the noise does not need 16 digits
+    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, keep]
+    P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
@@ -687,18 +692,19 @@ def _local_level(P: np.ndarray, width: int) -> np.ndarray:
 
 
 def _median_last(x: np.ndarray) -> np.ndarray:
-    """``np.median(x, axis=-1)`` by one partition about the middle: np.median's checks and copies
-    cost as much as the partition itself on the short rows here."""
+    """``np.median(x, axis=-1)`` by one partition about the middle, its lower neighbour the
+    largest below it: a partition about two indices costs 4-5x one (measured on 306 x 452)."""
     n = x.shape[-1]
-    p = np.partition(x, [(n - 1) // 2, n // 2], axis=-1)
-    return 0.5 * (p[..., (n - 1) // 2] + p[..., n // 2])
+    p = np.partition(x, n // 2, axis=-1)
+    upper = p[..., n // 2]
+    return upper if n % 2 else 0.5 * (p[..., : n // 2].max(axis=-1) + upper)
 
 
 def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
     """The offset (Hz) near ``nu0`` where the power of the segment sums ``r`` over channels peaks."""
 
     def minus_power(nu):
-        return -float(np.sum(np.abs(np.exp(-2j * np.pi * nu * tc) @ r) ** 2 / level))
+        return -float(np.sum(np.abs(r @ np.exp(-2j * np.pi * nu * tc)) ** 2 / level))
 
     bounds = (nu0 - 0.5 / dur, nu0 + 0.5 / dur)
     return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
@@ -748,10 +754,10 @@ def _steps(stats: _Stats, coef: np.ndarray):
     """
     L = stats.design.segment
     _, S_parts = _design_segments(stats.design)
-    means = (stats.Z[-1].real - S_parts[0, -1] @ coef) / L  # the plain sums are real
-    if means.shape[0] < 4:
+    means = (stats.Z[-1].real - coef.T @ S_parts[0, -1]) / L  # the plain sums are real
+    if means.shape[1] < 4:
         return None, None
-    d2 = np.ascontiguousarray(np.diff(means, n=2, axis=0).T)  # channel-major: the median partitions rows
+    d2 = np.diff(means, n=2, axis=1)  # channel-major: the median partitions rows
     robust = np.sqrt(_median_last(d2**2) / CHI2_1_MEDIAN * L / 6)
     return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
 
@@ -831,7 +837,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 3  # of the statistics and their file; a file of another version is not read
+STATISTICS_VERSION = 4  # of the statistics and their file; a file of another version is not read
 
 
 def _drive_key(drives) -> tuple:
@@ -940,9 +946,9 @@ class RecordingStatistics:
             ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
         n_ch = arrays["XtY"].shape[-1]
         S, _ = _design_segments(design)
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, S.shape[1], n_ch):
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, n_ch, S.shape[2]):
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
-        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], S, arrays["lo"], arrays["hi"], ZF)
+        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], arrays["lo"], arrays["hi"], ZF)
         return cls(
             float(meta["sfreq"]), drives, tuple(meta["line_frequencies"]), dtype.name, tuple(meta["pending_lines"]),
             stats, meta["line_frequency"], samples,
@@ -1029,9 +1035,9 @@ class Accumulator:
         elif self._groups and self._rows == self._n_channels:
             g = self._groups
             stats = replace(
-                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g], axis=2),
+                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g], axis=1),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
-                ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=1) for d in range(len(g[0].ZF))),
+                ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=0) for d in range(len(g[0].ZF))),
             )
         else:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")
@@ -1068,17 +1074,20 @@ def recording_statistics(data, sfreq, drives, *, line_frequencies=LINE_FREQUENCI
     return RecordingStatistics(float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)), dtype, (), stats, line_frequency)
 
 
-def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:
-    """Per drive of one recording, from its statistics alone: amplitudes at ``offset``, noise, steps."""
+def _solve_recording(stats: _Stats, reduced, offset: float, phases, noise=None) -> list[LockIn]:
+    """Per drive of one recording, from its statistics and their fit ``reduced`` at ``offset``
+    alone: amplitudes, noise, steps."""
     design = stats.design
-    T, cho, beta = _reduced(stats, offset)
+    T, cho, beta = reduced
     Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
     floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
     max_step, robust = _steps(stats, coef)
     extra = _design_lines(design)
+    levels = [np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor) for d in range(len(design.drives))]
+    # the recording's lines, judged against the noise at its first drive: one verdict for every drive
+    lines = tuple(_removed_lines(stats, Ainv, beta, levels[0], coef))
     out = []
-    for d, fam in enumerate(design.drives):
-        level = np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor)
+    for d, (fam, level) in enumerate(zip(design.drives, levels)):
         amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
         out.append(
             LockIn(
@@ -1092,7 +1101,7 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
                 phase_estimated=phases[d] is None,
                 n_times=design.n_times,
                 frequency=fam.frequency * (1 + offset),
-                lines=tuple(_removed_lines(stats, Ainv, beta, level, coef)),
+                lines=lines,
             )
         )
     return out
@@ -1172,7 +1181,7 @@ def lock_in(
     if clock_offset is None:
         T, _, beta = _reduced(stats, 0.0)
         clock_offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
-    return _solve_recording(stats, clock_offset, [phase])[0]
+    return _solve_recording(stats, _reduced(stats, clock_offset), clock_offset, [phase])[0]
 
 
 # --------------------------------------------------------------------------
@@ -1338,11 +1347,12 @@ def lock_in_session(
         weights.append(_weights(stats, T @ beta))
         report(0.5 * (b + 1) / len(recordings))
     offset, offset_sd = _fit_offset(all_stats, weights)
-    noise = _pooled_noise(all_stats, offset)
+    fits = [_reduced(stats, offset) for stats in all_stats]
+    noise = _pooled_noise(all_stats, fits)
     by_coil: dict[int, LockIn] = {}
-    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+    for b, (block, stats, fit) in enumerate(zip(blocks, all_stats, fits)):
         phases = block.phases or [None] * len(block.coils)
-        by_coil.update(zip(block.coils, _solve_recording(stats, offset, phases, noise[b])))
+        by_coil.update(zip(block.coils, _solve_recording(stats, fit, offset, phases, noise[b])))
         report(0.5 + 0.5 * (b + 1) / len(recordings))
     lockins = [by_coil[k] for k in sorted(by_coil)]
     recorded = [(s.design.n_times, by_coil[block.coils[0]].lines) for block, s in zip(blocks, all_stats)]
@@ -1351,9 +1361,9 @@ def lock_in_session(
     return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, blocks, recorded, offset, offset_sd))
 
 
-def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.ndarray]]:
+def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.ndarray]]:
     """Per recording and drive, each channel's noise at the drive frequency, pooled over the
-    recordings that drive the same frequency.
+    recordings that drive the same frequency; ``fits`` are the recordings' :func:`_reduced` fits.
 
     A channel's noise is a property of the channel at that frequency, not of the coil
     driven; pooling gives its sd from every such recording's band instead of one's ~70
@@ -1363,12 +1373,11 @@ def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.nd
     """
     power: dict[float, list[np.ndarray]] = {}
     per: list[list[float]] = []
-    for stats in all_stats:
-        T, _, beta = _reduced(stats, offset)
-        drives = [f.frequency for f in stats.design.drives]
+    for stats, (T, _, beta) in zip(all_stats, fits):
+        drives, coef = [f.frequency for f in stats.design.drives], T @ beta
         extra = _design_lines(stats.design)
         for d, f in enumerate(drives):
-            noise = _noise_at_drive(stats, T @ beta, d, extra, drives=drives[:d] + drives[d + 1 :])
+            noise = _noise_at_drive(stats, coef, d, extra, drives=drives[:d] + drives[d + 1 :])
             if not np.all(np.isfinite(noise)):
                 raise SessionError(
                     f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "
