@@ -256,9 +256,10 @@ class _Stats:
     design: _Design
     XtX: np.ndarray  # (n_columns, n_columns)
     XtY: np.ndarray  # (n_columns, n_channels)
-    # (2, n_channels, n_segments) complex: segment sums of the data at the centre, and plain;
-    # channel-major, so that every product and spectrum runs along contiguous rows
+    # segment sums of the data, (n_channels, n_segments), channel-major so that every product and
+    # spectrum runs along contiguous rows: against the centre's exp(-i w t), complex, and plainly
     Z: np.ndarray
+    plain: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
     ZF: tuple = ()  # per drive, (n_channels, n_bins) complex: Z's spectrum on the noise band's bins
@@ -266,23 +267,23 @@ class _Stats:
 
 @functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
-    """Kernels ``exp(-i w t')`` over one segment at the design's centre, then a plain sum (w = 0).
+    """The kernel ``exp(-i w t')`` over one segment at the design's centre, shape (L,), and the
+    design's columns summed against it and plainly for each segment slot of a chunk, shape
+    (n_segments_per_chunk, n_columns), complex and real; referred to the start of the chunk.
 
-    Returns the kernels, shape (L, 2), and the design's columns summed
-    against them for each segment slot of a chunk, shape
-    (2, n_segments_per_chunk, n_columns); both referred to the start of the
-    chunk.
+    One series serves every drive: drive ``d``'s segment spectrum is the
+    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
+    of DC and of the mirrors clear of the highest drive's band keeps them clear
+    of every drive's band about any centre among the drives (an image lands at
+    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
+    the sums shrink by the number of drives.
     """
     L, base = design.segment, design.base(np.float64)
-    t = np.arange(L) / design.sfreq
     n_seg = design.chunk // L
-    kernels, design_sums = [], []
-    for f in _kernel_frequencies(design):
-        e = np.exp(-2j * np.pi * f * t)
-        kernels.append(e)
-        rot = np.exp(-2j * np.pi * f * np.arange(n_seg) * L / design.sfreq)
-        design_sums.append(rot[:, None] * np.einsum("slc,l->sc", base.reshape(n_seg, L, -1), e))
-    return np.stack(kernels, axis=1), np.stack(design_sums)
+    e = np.exp(-2j * np.pi * design.centre * np.arange(L) / design.sfreq)
+    rot = np.exp(-2j * np.pi * design.centre * np.arange(n_seg) * L / design.sfreq)
+    slots = base.reshape(n_seg, L, -1)
+    return e, rot[:, None] * np.einsum("slc,l->sc", slots, e), slots.sum(axis=1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -305,20 +306,21 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums ``S``, (2, n_columns, n_segments) complex, and the same as
-    stacked real and imaginary parts (2, 2, ...), for real products."""
-    _, seg_sums = _segment_kernels(design)
+    """The design's segment sums at the centre ``S``, (n_columns, n_segments) complex, the same as
+    stacked real and imaginary parts (2, n_columns, n_segments) for real products, and its
+    plain segment sums (n_columns, n_segments)."""
+    _, centre_sums, plain_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
-    freqs = np.array(_kernel_frequencies(design))
-    S = np.zeros((len(freqs), n // L, design.n_columns), complex)
+    S, P = np.zeros((n // L, design.n_columns), complex), np.zeros((n // L, design.n_columns))
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
-        S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
-    S = np.ascontiguousarray(S.transpose(0, 2, 1))
+        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * (centre_sums[:k] @ M)
+        P[s0 : s0 + k] = plain_sums[:k] @ M
+    S, P = np.ascontiguousarray(S.T), np.ascontiguousarray(P.T)
     parts = np.stack([S.real, S.imag])
-    for a in (S, parts):
+    for a in (S, parts, P):
         a.flags.writeable = False
-    return S, parts
+    return S, parts, P
 
 
 class _Pass:
@@ -330,12 +332,11 @@ class _Pass:
 
     def __init__(self, design: _Design, n_channels: int, dtype) -> None:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
-        nk = len(_kernel_frequencies(design))
         self.XtY = np.zeros((design.n_columns, n_channels))
-        # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
-        # products are), (2, kernels, channels, segments); every segment is written, since chunks
-        # hold whole segments
-        self.parts = np.empty((2, nk, n_channels, design.n_times // design.segment), self.dtype)
+        # per segment: the real and imaginary sums at the centre, referred to the segment's start,
+        # and the plain sum, in the data's dtype (the products are), (3, channels, segments);
+        # every segment is written, since chunks hold whole segments
+        self.parts = np.empty((3, n_channels, design.n_times // design.segment), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
 
     def add(self, chunk, start: int) -> None:
@@ -349,19 +350,17 @@ class _Pass:
         self.XtY += M.T @ (y @ design.base(self.dtype)[:m]).astype(np.float64).T
         k, s0 = m // L, start // L
         if k:
-            nk = self.parts.shape[1]
-            sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 2 nk)
-            self.parts[..., s0 : s0 + k] = sums.transpose(2, 0, 1).reshape(2, nk, n_ch, k)
+            sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 3)
+            self.parts[..., s0 : s0 + k] = sums.transpose(2, 0, 1)
 
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
-        freqs = np.array(_kernel_frequencies(design))
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-        rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[3]) * L) / design.sfreq)  # (nk, n_segments)
         Z = np.empty(parts.shape[1:], complex)
         Z.real, Z.imag = parts[0], parts[1]
-        Z *= rot[:, None, :]
-        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, self.lo, self.hi, _band_spectra(design, Z[0]))
+        Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq)
+        plain = parts[2].astype(np.float64)
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -370,19 +369,6 @@ def _accumulate(data, design: _Design) -> _Stats:
     for start in range(0, design.n_times, design.chunk):
         one.add(data[:, start : start + design.chunk], start)
     return one.stats()
-
-
-def _kernel_frequencies(design: _Design) -> list[float]:
-    """The segment kernels' frequencies (Hz): the centre, then 0 for the plain sums.
-
-    One series serves every drive: drive ``d``'s segment spectrum is the
-    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
-    of DC and of the mirrors clear of the highest drive's band keeps them clear
-    of every drive's band about any centre among the drives (an image lands at
-    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
-    the sums shrink by the number of drives.
-    """
-    return [design.centre, 0.0]
 
 
 @functools.lru_cache(maxsize=8)
@@ -440,9 +426,9 @@ def _noise_bins(design: _Design) -> tuple:
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
-    S, _ = _design_segments(design)
+    S, _, _ = _design_segments(design)
     _, grid = _band_grid(design)
-    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S[0])))
+    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S)))
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -454,9 +440,9 @@ def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _real_kernels(design: _Design, dtype) -> np.ndarray:
-    """The segment kernels' real parts, then their imaginary parts, in the data's dtype: (L, 2 (n_drives + 1))."""
-    kern, _ = _segment_kernels(design)
-    out = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
+    """The centre's kernel, real and imaginary part, and ones (the plain sum), in the data's dtype: (L, 3)."""
+    e, _, _ = _segment_kernels(design)
+    out = np.ascontiguousarray(np.stack([e.real, e.imag, np.ones(e.size)], axis=1), dtype=dtype)
     out.flags.writeable = False
     return out
 
@@ -545,12 +531,12 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
 
-def _residual_segments(stats: _Stats, coef: np.ndarray, k: int) -> np.ndarray:
-    """(n_channels, n_segments): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
-    _, S_parts = _design_segments(stats.design)
-    r = stats.Z[k].copy()
-    r.real -= coef.T @ S_parts[0, k]  # real GEMMs: a quarter of a complex one
-    r.imag -= coef.T @ S_parts[1, k]
+def _residual_segments(stats: _Stats, coef: np.ndarray) -> np.ndarray:
+    """(n_channels, n_segments) complex: the residual's segment sums at the centre."""
+    _, S_parts, _ = _design_segments(stats.design)
+    r = stats.Z.copy()
+    r.real -= coef.T @ S_parts[0]  # real GEMMs: a quarter of a complex one
+    r.imag -= coef.T @ S_parts[1]
     return r
 
 
@@ -562,7 +548,7 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     shifts the centre's series to the drive. Returns ``nu`` kept and the
     spectrum there, (n_channels, n_nu).
     """
-    r = _residual_segments(stats, coef, 0)
+    r = _residual_segments(stats, coef)
     design, n_seg = stats.design, r.shape[1]
     n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
     nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
@@ -581,7 +567,7 @@ def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, 
     (Hz: the recording's other drives, whose fitted sine and cosine empty the
     residual within about a bin of them) by one bin.
     """
-    n_used = stats.Z.shape[2] * stats.design.segment
+    n_used = stats.Z.shape[1] * stats.design.segment
     gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
     f0 = stats.design.drives[d].frequency
 
@@ -624,7 +610,7 @@ def _narrowband_lines(stats: _Stats, coef) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
-    r = _residual_segments(stats, coef, 0)
+    r = _residual_segments(stats, coef)
     for _ in range(MAX_LINES):
         peak = _strongest_line(stats, r, found)
         if peak is None:
@@ -753,13 +739,17 @@ def _steps(stats: _Stats, coef: np.ndarray):
     without a pass over the data.
     """
     L = stats.design.segment
-    _, S_parts = _design_segments(stats.design)
-    means = (stats.Z[-1].real - coef.T @ S_parts[0, -1]) / L  # the plain sums are real
-    if means.shape[1] < 4:
+    _, _, P = _design_segments(stats.design)
+    if P.shape[1] < 4:
         return None, None
-    d2 = np.diff(means, n=2, axis=1)  # channel-major: the median partitions rows
-    robust = np.sqrt(_median_last(d2**2) / CHI2_1_MEDIAN * L / 6)
-    return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
+    means = stats.plain - coef.T @ P
+    means /= L
+    d2 = means[:, 2:] - means[:, 1:-1]  # second differences along each channel's row, in place
+    d2 -= means[:, 1:-1]
+    d2 += means[:, :-2]
+    largest = np.maximum(d2.max(axis=1), -d2.min(axis=1))
+    robust = np.sqrt(_median_last(np.square(d2, out=d2)) / CHI2_1_MEDIAN * L / 6)
+    return largest * np.sqrt(L / 3), robust
 
 
 # --------------------------------------------------------------------------
@@ -898,7 +888,7 @@ class RecordingStatistics:
     def nbytes(self) -> int:
         """Bytes of the statistics' arrays, as :meth:`save` writes them."""
         st = self._stats
-        return sum(a.nbytes for a in (st.XtY, st.Z, st.lo, st.hi, *st.ZF))
+        return sum(a.nbytes for a in (st.XtY, st.Z, st.plain, st.lo, st.hi, *st.ZF))
 
     def matches(self, sfreq, drives, line_frequencies) -> bool:
         """Whether these statistics were computed for this design."""
@@ -925,7 +915,7 @@ class RecordingStatistics:
             "dtype": self.dtype, "pending_lines": self.pending_lines, "line_frequency": self.line_frequency,
         }
         arrays = {f"ZF{d}": zf for d, zf in enumerate(st.ZF)}
-        arrays |= {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "lo": st.lo, "hi": st.hi}
+        arrays |= {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "plain": st.plain, "lo": st.lo, "hi": st.hi}
         if hasattr(path, "write"):  # an open binary file
             np.savez(path, **arrays)
             return
@@ -942,13 +932,13 @@ class RecordingStatistics:
             drives = _drive_key(meta["drives"])
             design = _make_design(meta["sfreq"], meta["n_times"], drives, meta["design_lines"], meta["chunk"])
             dtype = np.dtype(meta["dtype"])
-            arrays = {k: f[k] for k in ("XtY", "Z", "lo", "hi")}
+            arrays = {k: f[k] for k in ("XtY", "Z", "plain", "lo", "hi")}
             ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
         n_ch = arrays["XtY"].shape[-1]
-        S, _ = _design_segments(design)
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, n_ch, S.shape[2]):
+        n_seg = design.n_times // design.segment
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or not arrays["Z"].shape == arrays["plain"].shape == (n_ch, n_seg):
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
-        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], arrays["lo"], arrays["hi"], ZF)
+        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], arrays["plain"], arrays["lo"], arrays["hi"], ZF)
         return cls(
             float(meta["sfreq"]), drives, tuple(meta["line_frequencies"]), dtype.name, tuple(meta["pending_lines"]),
             stats, meta["line_frequency"], samples,
@@ -1035,7 +1025,8 @@ class Accumulator:
         elif self._groups and self._rows == self._n_channels:
             g = self._groups
             stats = replace(
-                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g], axis=1),
+                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g]),
+                plain=np.concatenate([s.plain for s in g]),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
                 ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=0) for d in range(len(g[0].ZF))),
             )
