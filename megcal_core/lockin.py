@@ -262,7 +262,7 @@ class _Stats:
     plain: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
-    ZF: tuple = ()  # per drive, (n_channels, n_bins) complex: Z's spectrum on the noise band's bins
+    ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
 
 
 @functools.lru_cache(maxsize=8)
@@ -373,8 +373,9 @@ def _accumulate(data, design: _Design) -> _Stats:
 
 @functools.lru_cache(maxsize=8)
 def _band_grid(design: _Design):
-    """The FFT length of the centre's segment series, and per drive the indices of its noise
-    band's bins in that FFT and their offsets ``nu`` (Hz) from the drive.
+    """The FFT length of the centre's segment series, the indices in that FFT of every drive's
+    noise band bins, drive after drive, and per drive their offsets ``nu`` (Hz) from the drive
+    and its slice of those indices.
 
     The bins are those of the segment count's FFT about each drive, excluding
     ``EXCLUDE_BINS`` about it; the FFT is padded (by 1, 2 or 4) until every
@@ -394,41 +395,44 @@ def _band_grid(design: _Design):
         if np.all(np.abs(shift - np.round(shift)) < 1e-6):
             break
     n_big, shift = pad * n_fft, np.round(shift).astype(int)
-    grid = tuple(
-        (nu[bins] + (m * sf / (n_big * L) - off), (pad * signed + m) % n_big) for off, m in zip(offsets, shift)
-    )
-    return n_big, grid
+    bands, at = [], 0
+    for off, m in zip(offsets, shift):
+        bands.append((nu[bins] + (m * sf / (n_big * L) - off), slice(at, at + bins.size)))
+        at += bins.size
+    index = np.concatenate([(pad * signed + m) % n_big for m in shift])
+    return n_big, index, tuple(bands)
 
 
-def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
-    """Per drive, the spectrum of a centre's segment series (..., n_segments) on its noise band's bins (..., n_bins)."""
-    n_big, grid = _band_grid(design)
-    if len(grid) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
-        return (series @ _band_kernel(design),)
-    spectrum = scipy.fft.fft(series, n=n_big, axis=-1)
-    return tuple(spectrum[..., index] for _, index in grid)
+def _band_spectra(design: _Design, series: np.ndarray) -> np.ndarray:
+    """The spectrum of a centre's segment series (..., n_segments) on every drive's noise band bins (..., n_band_bins)."""
+    n_big, index, bands = _band_grid(design)
+    if len(bands) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
+        return series @ _band_kernel(design)
+    return scipy.fft.fft(series, n=n_big, axis=-1)[..., index]
 
 
 @functools.lru_cache(maxsize=8)
 def _band_kernel(design: _Design) -> np.ndarray:
     """The DFT kernel (n_segments, n_bins) of the one drive's noise band bins."""
-    n_big, ((_, index),) = _band_grid(design)
+    n_big, index, _ = _band_grid(design)
     kernel = np.exp(-2j * np.pi * np.outer(np.arange(design.n_times // design.segment), index) / n_big)
     kernel.flags.writeable = False
     return kernel
 
 
 @functools.lru_cache(maxsize=8)
-def _noise_bins(design: _Design) -> tuple:
-    """Per drive, the noise band's offsets ``nu`` (Hz) from the drive and the design's segment
-    sums transformed there, stacked real and imaginary parts (2, n_columns, n_bins).
+def _noise_bins(design: _Design) -> np.ndarray:
+    """The design's segment sums transformed to every drive's noise band bins, stacked real and
+    imaginary parts (2, n_columns, n_band_bins).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
     S, _, _ = _design_segments(design)
-    _, grid = _band_grid(design)
-    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S)))
+    SF = _band_spectra(design, S)
+    parts = np.stack([SF.real, SF.imag])
+    parts.flags.writeable = False
+    return parts
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -467,8 +471,9 @@ def _raise_non_finite(y: np.ndarray, start: int):
 # Solving the normal equations for a clock offset and phases
 
 
-def _drive_transform(design: _Design, offset: float) -> np.ndarray:
-    """(n_columns, n_reduced): the drives' degree-3 blocks to (sin, cos) at ``f (1 + offset)``."""
+def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
+    """(n_drives, 8, 2): each drive's degree-3 family to (sin, cos) at ``f (1 + offset)``, the
+    blocks of the drive transform ``T``, block diagonal with the identity for every other family."""
     half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
     x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
     zero, one = np.zeros_like(x), np.ones_like(x)
@@ -479,20 +484,60 @@ def _drive_transform(design: _Design, offset: float) -> np.ndarray:
     # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
     # at t = 0 is what the session gives
     turn = np.stack([np.stack([np.cos(x), -np.sin(x)], axis=1), np.stack([np.sin(x), np.cos(x)], axis=1)], axis=1)
-    B = B.reshape(x.size, -1, 2) @ turn
-    n_drive = B.shape[1] * x.size
-    T = np.zeros((design.n_columns, 2 * x.size + design.n_columns - n_drive))
-    d = np.arange(x.size)[:, None, None]
-    T[B.shape[1] * d + np.arange(B.shape[1])[:, None], 2 * d + np.arange(2)] = B
-    T[n_drive:, 2 * x.size :] = np.eye(design.n_columns - n_drive)
-    return T
+    return B.reshape(x.size, -1, 2) @ turn
 
 
-def _reduced(stats: _Stats, offset: float):
-    T = _drive_transform(stats.design, offset)
-    A = T.T @ stats.XtX @ T
-    cho = scipy.linalg.cho_factor(A)
-    return T, cho, scipy.linalg.cho_solve(cho, T.T @ stats.XtY)
+def _reduce_rows(A: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """``T' A`` for ``A`` (n_columns, k): each drive's rows through its block, ``T`` never formed
+    (a 31-drive block: 270 rows to 84 at a thirtieth of the dense product's cost)."""
+    n_d, w, _ = blocks.shape
+    head = np.ascontiguousarray(A[: n_d * w]).reshape(n_d, w, -1)
+    return np.concatenate([(blocks.transpose(0, 2, 1) @ head).reshape(2 * n_d, -1), A[n_d * w :]])
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """Coefficients of a recording's regression: ``beta`` (n_coefficients, n_channels) on the
+    columns ``X T`` of the drive transform whose ``blocks`` :func:`_drive_blocks` gives, or on
+    every column of the design when ``blocks`` is None (a free fit).
+
+    Every product of a design sum with the coefficients is taken on the design's side first
+    (:meth:`fitted`): ``T' S`` is cheap, and ``beta`` has 2 rows per drive instead of 8.
+    """
+
+    beta: np.ndarray
+    blocks: np.ndarray | None = None
+    cho: tuple | None = None  # the reduced normal matrix's Cholesky factor
+
+    def fitted(self, sums: np.ndarray) -> np.ndarray:
+        """``coef' sums`` (n_channels, k) for real design sums (n_columns, k)."""
+        return self.beta.T @ (sums if self.blocks is None else _reduce_rows(sums, self.blocks))
+
+    @functools.cached_property
+    def coef(self) -> np.ndarray:
+        """``T beta``: the coefficients of every column (n_columns, n_channels)."""
+        if self.blocks is None:
+            return self.beta
+        n_d, w, _ = self.blocks.shape
+        head = self.blocks @ self.beta[: 2 * n_d].reshape(n_d, 2, -1)
+        return np.concatenate([head.reshape(n_d * w, -1), self.beta[2 * n_d :]])
+
+
+def _reduced_normal(XtX: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """``T' X'X T`` (n_reduced, n_reduced)."""
+    return _reduce_rows(np.ascontiguousarray(_reduce_rows(XtX, blocks).T), blocks)
+
+
+def _reduced(stats: _Stats, offset: float) -> _Fit:
+    """The fit of the design's reduced columns at ``offset``."""
+    blocks = _drive_blocks(stats.design, offset)
+    cho = scipy.linalg.cho_factor(_reduced_normal(stats.XtX, blocks))
+    return _Fit(scipy.linalg.cho_solve(cho, _reduce_rows(stats.XtY, blocks)), blocks, cho)
+
+
+def _free_fit(stats: _Stats) -> _Fit:
+    """The fit of every column: the drives' degree-3 families absorb any clock offset."""
+    return _Fit(scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY))
 
 
 def _explained(stats: _Stats, Q: np.ndarray, offset: float) -> float:
@@ -501,15 +546,15 @@ def _explained(stats: _Stats, Q: np.ndarray, offset: float) -> float:
     With ``Q = XtY W XtY'`` computed once it is ``tr(A^-1 T' Q T)``: a function of
     n_columns-sized matrices only.
     """
-    T = _drive_transform(stats.design, offset)
-    A = T.T @ stats.XtX @ T
-    return float(np.trace(scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), T.T @ Q @ T)))
+    blocks = _drive_blocks(stats.design, offset)
+    cho = scipy.linalg.cho_factor(_reduced_normal(stats.XtX, blocks))
+    return float(np.trace(scipy.linalg.cho_solve(cho, _reduced_normal(Q, blocks))))
 
 
-def _weights(stats: _Stats, coef) -> np.ndarray:
+def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
     """1 / noise^2 at the first drive, the noise floored as reported; zero for a flat channel."""
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
-    return np.where(floor > 0, 1 / np.maximum(_noise_at_drive(stats, coef, 0), np.maximum(floor, 1e-150)) ** 2, 0.0)
+    return np.where(floor > 0, 1 / np.maximum(_band_noise(stats, fit, drives=[0])[0], np.maximum(floor, 1e-150)) ** 2, 0.0)
 
 
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
@@ -531,16 +576,16 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
 
-def _residual_segments(stats: _Stats, coef: np.ndarray) -> np.ndarray:
+def _residual_segments(stats: _Stats, fit: _Fit) -> np.ndarray:
     """(n_channels, n_segments) complex: the residual's segment sums at the centre."""
     _, S_parts, _ = _design_segments(stats.design)
     r = stats.Z.copy()
-    r.real -= coef.T @ S_parts[0]  # real GEMMs: a quarter of a complex one
-    r.imag -= coef.T @ S_parts[1]
+    r.real -= fit.fitted(S_parts[0])  # real GEMMs: a quarter of a complex one
+    r.imag -= fit.fitted(S_parts[1])
     return r
 
 
-def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
+def _residual_spectrum(stats: _Stats, fit: _Fit, d: int, keep: Callable[[np.ndarray], np.ndarray]):
     """The residual's complex spectrum about drive ``d`` at the offsets ``nu`` (Hz) that ``keep`` selects.
 
     The grid is the FFT's of the segment sums, about the drive; only the few
@@ -548,7 +593,7 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     shifts the centre's series to the drive. Returns ``nu`` kept and the
     spectrum there, (n_channels, n_nu).
     """
-    r = _residual_segments(stats, coef)
+    r = _residual_segments(stats, fit)
     design, n_seg = stats.design, r.shape[1]
     n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
     nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
@@ -558,39 +603,53 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     return nu[bins], r @ kernel
 
 
-def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None, drives=()) -> np.ndarray:
-    """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``.
+def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives=None) -> list[np.ndarray]:
+    """Per drive (of ``drives``, every one by default), each channel's noise per sample (T)
+    equivalent to the spectral density in its noise band.
 
-    From the residual spectrum within ``half_width`` (Hz; the noise band by
-    default) of ``centre`` (Hz from the drive), leaving out the drive and
-    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins, and each of ``drives``
-    (Hz: the recording's other drives, whose fitted sine and cosine empty the
-    residual within about a bin of them) by one bin.
+    From the residual spectrum on the band's bins, kept with the statistics,
+    leaving out each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins and, when
+    ``others``, the recording's other drives by one bin: their fitted sine and
+    cosine empty the residual within about a bin of them. One product serves
+    every drive's band.
     """
-    n_used = stats.Z.shape[1] * stats.design.segment
-    gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
-    f0 = stats.design.drives[d].frequency
-
-    def clear(nu):
+    design = stats.design
+    n_used = stats.Z.shape[1] * design.segment
+    gap, one_bin = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.sfreq / n_used
+    _, _, bands = _band_grid(design)
+    which = range(len(bands)) if drives is None else drives
+    cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
+    SF = _noise_bins(design)
+    R_re = stats.ZF.real[:, cols] - fit.fitted(SF[0][:, cols])
+    R_im = stats.ZF.imag[:, cols] - fit.fitted(SF[1][:, cols])
+    power, at, out = R_re**2 + R_im**2, 0, []
+    for d in which:
+        nu, f0 = bands[d][0], design.drives[d].frequency
         ok = np.ones(nu.size, bool)
         for f in lines:
             ok &= np.abs(nu - (f - f0)) >= gap
-        for f in drives:
-            ok &= np.abs(nu - (f - f0)) >= one_bin
-        return ok
+        for e, fam in enumerate(design.drives if others else ()):
+            if e != d:
+                ok &= np.abs(nu - (fam.frequency - f0)) >= one_bin
+        out.append(np.sqrt(np.mean(power[:, at : at + nu.size][:, ok], axis=1) / n_used))
+        at += nu.size
+    return out
 
-    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, SF = _noise_bins(stats.design)[d]
-        ZF = stats.ZF[d]
-        ok = clear(nu)
-        R_re, R_im = ZF.real[:, ok] - coef.T @ SF[0][:, ok], ZF.imag[:, ok] - coef.T @ SF[1][:, ok]
-        return np.sqrt(np.mean(R_re**2 + R_im**2, axis=1) / n_used)
-    half_width = _noise_band(stats.design.duration) if half_width is None else half_width
+
+def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: float) -> np.ndarray:
+    """Per-channel noise per sample (T) equivalent to the spectral density within ``half_width``
+    (Hz) of ``centre`` (Hz from the first drive), leaving out the drive and each of ``lines``
+    (Hz) by ``EXCLUDE_BINS`` bins."""
+    n_used = stats.Z.shape[1] * stats.design.segment
+    gap, f0 = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.drives[0].frequency
 
     def keep(nu):
-        return (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap) & clear(nu)
+        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
+        for f in lines:
+            ok &= np.abs(nu - (f - f0)) >= gap
+        return ok
 
-    _, R = _residual_spectrum(stats, coef, d, keep)
+    _, R = _residual_spectrum(stats, fit, 0, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
     # term of the sum has modulus one
     return np.sqrt(np.mean(R.real**2 + R.imag**2, axis=1) / n_used)
@@ -601,7 +660,7 @@ def _noise_band(duration: float) -> float:
     return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
 
 
-def _narrowband_lines(stats: _Stats, coef) -> list[float]:
+def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
     The strongest peak about any drive is located, its line fitted and
@@ -610,7 +669,7 @@ def _narrowband_lines(stats: _Stats, coef) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
-    r = _residual_segments(stats, coef)
+    r = _residual_segments(stats, fit)
     for _ in range(MAX_LINES):
         peak = _strongest_line(stats, r, found)
         if peak is None:
@@ -726,7 +785,7 @@ def _line_coefficients(stats: _Stats, Ainv, beta) -> dict:
     return out
 
 
-def _steps(stats: _Stats, coef: np.ndarray):
+def _steps(stats: _Stats, fit: _Fit):
     """Largest step in the residual's segment means, and a robust noise, both per sample (T).
 
     Second differences of the means of L-sample segments: they see a flux jump
@@ -742,7 +801,7 @@ def _steps(stats: _Stats, coef: np.ndarray):
     _, _, P = _design_segments(stats.design)
     if P.shape[1] < 4:
         return None, None
-    means = stats.plain - coef.T @ P
+    means = stats.plain - fit.fitted(P)
     means /= L
     d2 = means[:, 2:] - means[:, 1:-1]  # second differences along each channel's row, in place
     d2 -= means[:, 1:-1]
@@ -796,8 +855,7 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     """Narrowband lines near the drives that the design does not hold, from the statistics alone."""
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
-    coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = _narrowband_lines(stats, coef)
+    found = _narrowband_lines(stats, _free_fit(stats))
     return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
 
 
@@ -888,7 +946,7 @@ class RecordingStatistics:
     def nbytes(self) -> int:
         """Bytes of the statistics' arrays, as :meth:`save` writes them."""
         st = self._stats
-        return sum(a.nbytes for a in (st.XtY, st.Z, st.plain, st.lo, st.hi, *st.ZF))
+        return sum(a.nbytes for a in (st.XtY, st.Z, st.plain, st.lo, st.hi, st.ZF))
 
     def matches(self, sfreq, drives, line_frequencies) -> bool:
         """Whether these statistics were computed for this design."""
@@ -914,8 +972,7 @@ class RecordingStatistics:
             "drives": self.drives, "line_frequencies": self.line_frequencies, "design_lines": _design_lines(st.design),
             "dtype": self.dtype, "pending_lines": self.pending_lines, "line_frequency": self.line_frequency,
         }
-        arrays = {f"ZF{d}": zf for d, zf in enumerate(st.ZF)}
-        arrays |= {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "plain": st.plain, "lo": st.lo, "hi": st.hi}
+        arrays = {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "plain": st.plain, "ZF": st.ZF, "lo": st.lo, "hi": st.hi}
         if hasattr(path, "write"):  # an open binary file
             np.savez(path, **arrays)
             return
@@ -932,13 +989,13 @@ class RecordingStatistics:
             drives = _drive_key(meta["drives"])
             design = _make_design(meta["sfreq"], meta["n_times"], drives, meta["design_lines"], meta["chunk"])
             dtype = np.dtype(meta["dtype"])
-            arrays = {k: f[k] for k in ("XtY", "Z", "plain", "lo", "hi")}
-            ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
+            arrays = {k: f[k] for k in ("XtY", "Z", "plain", "ZF", "lo", "hi")}
         n_ch = arrays["XtY"].shape[-1]
-        n_seg = design.n_times // design.segment
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or not arrays["Z"].shape == arrays["plain"].shape == (n_ch, n_seg):
+        n_seg, n_band = design.n_times // design.segment, _band_grid(design)[1].size
+        fits = arrays["Z"].shape == arrays["plain"].shape == (n_ch, n_seg) and arrays["ZF"].shape == (n_ch, n_band)
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or not fits:
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
-        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], arrays["plain"], arrays["lo"], arrays["hi"], ZF)
+        stats = _Stats(design, _design_gram(design, dtype), *(arrays[k] for k in ("XtY", "Z", "plain", "lo", "hi", "ZF")))
         return cls(
             float(meta["sfreq"]), drives, tuple(meta["line_frequencies"]), dtype.name, tuple(meta["pending_lines"]),
             stats, meta["line_frequency"], samples,
@@ -1028,7 +1085,7 @@ class Accumulator:
                 g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g]),
                 plain=np.concatenate([s.plain for s in g]),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
-                ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=0) for d in range(len(g[0].ZF))),
+                ZF=np.concatenate([s.ZF for s in g]),
             )
         else:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")
@@ -1065,18 +1122,16 @@ def recording_statistics(data, sfreq, drives, *, line_frequencies=LINE_FREQUENCI
     return RecordingStatistics(float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)), dtype, (), stats, line_frequency)
 
 
-def _solve_recording(stats: _Stats, reduced, offset: float, phases, noise=None) -> list[LockIn]:
-    """Per drive of one recording, from its statistics and their fit ``reduced`` at ``offset``
+def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise=None) -> list[LockIn]:
+    """Per drive of one recording, from its statistics and their reduced ``fit`` at ``offset``
     alone: amplitudes, noise, steps."""
-    design = stats.design
-    T, cho, beta = reduced
-    Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
-    floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
-    max_step, robust = _steps(stats, coef)
-    extra = _design_lines(design)
-    levels = [np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor) for d in range(len(design.drives))]
+    design, beta = stats.design, fit.beta
+    Ainv = scipy.linalg.cho_solve(fit.cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
+    floor = NOISE_FLOOR * (stats.hi - stats.lo)
+    max_step, robust = _steps(stats, fit)
+    levels = [np.maximum(n, floor) for n in (_band_noise(stats, fit, _design_lines(design)) if noise is None else noise)]
     # the recording's lines, judged against the noise at its first drive: one verdict for every drive
-    lines = tuple(_removed_lines(stats, Ainv, beta, levels[0], coef))
+    lines = tuple(_removed_lines(stats, fit, Ainv, levels[0]))
     out = []
     for d, (fam, level) in enumerate(zip(design.drives, levels)):
         amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
@@ -1104,7 +1159,7 @@ def _design_harmonics(design: _Design) -> frozenset:
     return frozenset(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
 
 
-def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
+def _removed_lines(stats: _Stats, fit: _Fit, Ainv, noise) -> list[RemovedLine]:
     """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
 
     A harmonic is judged against the noise at the drive; a narrowband line,
@@ -1117,9 +1172,9 @@ def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
-    for f, (b, var) in _line_coefficients(stats, Ainv, beta).items():
+    for f, (b, var) in _line_coefficients(stats, Ainv, fit.beta).items():
         narrow = f not in harmonics
-        level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
+        level = np.maximum(_noise_near(stats, fit, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
         ok = level > 0  # a flat channel says nothing about a line
         chi2, n_ch = float(np.sum(b[:, ok] ** 2 / (level[ok] ** 2 * var[:, None]))), max(int(ok.sum()), 1)
         if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
@@ -1170,8 +1225,7 @@ def lock_in(
     drives = [(float(frequency), 0.0 if phase is None else float(phase))]
     stats = _accumulate_recording(data, sfreq, drives, tuple(line_frequencies), chunk_samples)
     if clock_offset is None:
-        T, _, beta = _reduced(stats, 0.0)
-        clock_offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
+        clock_offset, _ = _fit_offset([stats], [_weights(stats, _reduced(stats, 0.0))])
     return _solve_recording(stats, _reduced(stats, clock_offset), clock_offset, [phase])[0]
 
 
@@ -1333,9 +1387,8 @@ def lock_in_session(
     report = progress or (lambda fraction: None)
     for b, (block, data) in enumerate(zip(blocks, recordings)):
         stats = _block_stats(session, b, block, data, channel_names, line_frequencies)
-        T, _, beta = _reduced(stats, 0.0)
         all_stats.append(stats)
-        weights.append(_weights(stats, T @ beta))
+        weights.append(_weights(stats, _reduced(stats, 0.0)))
         report(0.5 * (b + 1) / len(recordings))
     offset, offset_sd = _fit_offset(all_stats, weights)
     fits = [_reduced(stats, offset) for stats in all_stats]
@@ -1364,11 +1417,9 @@ def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.n
     """
     power: dict[float, list[np.ndarray]] = {}
     per: list[list[float]] = []
-    for stats, (T, _, beta) in zip(all_stats, fits):
-        drives, coef = [f.frequency for f in stats.design.drives], T @ beta
-        extra = _design_lines(stats.design)
-        for d, f in enumerate(drives):
-            noise = _noise_at_drive(stats, coef, d, extra, drives=drives[:d] + drives[d + 1 :])
+    for stats, fit in zip(all_stats, fits):
+        drives = [f.frequency for f in stats.design.drives]
+        for f, noise in zip(drives, _band_noise(stats, fit, _design_lines(stats.design), others=True)):
             if not np.all(np.isfinite(noise)):
                 raise SessionError(
                     f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "

@@ -228,10 +228,8 @@ def _assert_same_stats(a, b, rtol):
     # a narrowband line is refined from sums that differ by rounding: its frequency agrees to 1e-6 Hz
     fa, fb = ([(f.frequency, f.degree) for f in s.design.families] for s in (sa, sb))
     assert len(fa) == len(fb) and all(abs(x[0] - y[0]) < 1e-6 and x[1] == y[1] for x, y in zip(fa, fb))
-    for name in ("XtY", "Z", "plain", "lo", "hi"):
+    for name in ("XtY", "Z", "plain", "ZF", "lo", "hi"):
         np.testing.assert_allclose(getattr(sa, name), getattr(sb, name), rtol=rtol, atol=rtol * np.abs(getattr(sb, name)).max())
-    for za, zb in zip(sa.ZF, sb.ZF, strict=True):
-        np.testing.assert_allclose(za, zb, rtol=rtol, atol=rtol * np.abs(zb).max())
 
 
 @pytest.mark.parametrize("how", ["time", "channels"])

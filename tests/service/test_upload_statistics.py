@@ -62,10 +62,9 @@ def _scale_channel_0(path, factor: float) -> None:
     """The statistics of the same recording with channel 0 scaled: they are linear in the samples."""
     stats = RecordingStatistics.load(path)
     st = stats._stats
-    XtY, Z, plain, lo, hi = st.XtY.copy(), st.Z.copy(), st.plain.copy(), st.lo.copy(), st.hi.copy()
-    ZF = tuple(zf.copy() for zf in st.ZF)
+    XtY, Z, plain, ZF, lo, hi = (getattr(st, k).copy() for k in ("XtY", "Z", "plain", "ZF", "lo", "hi"))
     XtY[:, 0] *= factor  # (n_columns, n_channels); the segment sums and spectra are channel-major
-    for a in (Z, plain, lo, hi, *ZF):
+    for a in (Z, plain, ZF, lo, hi):
         a[0] *= factor
     scaled = dataclasses.replace(st, XtY=XtY, Z=Z, plain=plain, lo=lo, hi=hi, ZF=ZF)
     dataclasses.replace(stats, _stats=scaled).save(path)
