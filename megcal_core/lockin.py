@@ -61,7 +61,7 @@ MIN_CYCLES = 2
 # Noise is never reported below this fraction of a channel's range: exact (simulated) data
 # would otherwise get zero noise, infinite weights and jump ratios of pure rounding.
 NOISE_FLOOR = 1e-9
-DRIVE_DEGREE = 3  # (eps w T/2)^4 / 24 < 1e-7 of the amplitude for offsets up to 3e-4
+DRIVE_DEGREE = 3  # the drift's phase turn x to its least-squares cubic: residual ~ 9 j_4(x) ~ x^4 / 105
 MAX_CLOCK_OFFSET = 3e-4  # relative; drivers are specified to 1e-4
 LINE_FREQUENCIES = (50.0, 60.0)
 N_HARMONICS = 5
@@ -70,6 +70,7 @@ NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise 
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
 MAX_LINES = 4  # narrowband lines sought about the drives of one recording
+MIN_LINE_CYCLES = 10  # a line is sought where the record holds at least this many of its cycles
 
 
 def _one_blas_thread(func):
@@ -473,12 +474,21 @@ def _raise_non_finite(y: np.ndarray, start: int):
 
 def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
     """(n_drives, 8, 2): each drive's degree-3 family to (sin, cos) at ``f (1 + offset)``, the
-    blocks of the drive transform ``T``, block diagonal with the identity for every other family."""
+    blocks of the drive transform ``T``, block diagonal with the identity for every other family.
+
+    ``sin(theta + x tau) = sin(theta) cos(x tau) + cos(theta) sin(x tau)``, with ``x`` the phase
+    the offset turns over half the record, and ``cos(x tau)``, ``sin(x tau)`` replaced by their
+    least-squares cubics on ``[-1, 1]``: the Legendre series ``e^{i x tau} = sum_n i^n (2n + 1)
+    j_n(x) P_n(tau)`` cut after ``P_3``. The family's fit of a drive at the true offset is then its
+    projection onto these columns, so the amplitude carries no truncation bias; a Taylor cubic
+    would bias it by ``x^4 / 24``, 3e-3 at 84 Hz and an offset of 2e-4.
+    """
     half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
     x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
-    zero, one = np.zeros_like(x), np.ones_like(x)
-    c = np.stack([one, zero, -(x**2) / 2, zero], axis=1)  # sin(theta + x tau) = s (1 - x^2 tau^2/2) + c (x tau - x^3 tau^3/6)
-    s = np.stack([zero, x, zero, -(x**3) / 6], axis=1)
+    j0, j1, j2, j3 = (scipy.special.spherical_jn(n, x) for n in range(4))
+    zero = np.zeros_like(x)
+    c = np.stack([j0 + 2.5 * j2, zero, -7.5 * j2, zero], axis=1)  # cos(x tau) in powers of tau
+    s = np.stack([zero, 3 * j1 + 10.5 * j3, zero, -17.5 * j3], axis=1)  # sin(x tau)
     B = np.empty((x.size, DRIVE_DEGREE + 1, 2, 2))  # drive, power, (tau^j sin, tau^j cos), (sin, cos) reference
     B[:, :, 0, 0], B[:, :, 1, 0], B[:, :, 0, 1], B[:, :, 1, 1] = c, s, -s, c
     # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
@@ -555,6 +565,20 @@ def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
     """1 / noise^2 at the first drive, the noise floored as reported; zero for a flat channel."""
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
     return np.where(floor > 0, 1 / np.maximum(_band_noise(stats, fit, drives=[0])[0], np.maximum(floor, 1e-150)) ** 2, 0.0)
+
+
+def _clock_offset(all_stats: Sequence[_Stats]) -> tuple[float, float]:
+    """The relative drive clock offset of a session's recordings and its sd.
+
+    Fitted twice: with each channel weighted by its noise at offset 0, then by
+    its noise at that first estimate. At offset 0 the unmodelled drift leaks
+    into the noise band of the strongest channels and mutes them, which leaves
+    the offset's sd about 20 times what the data allow and biased by ~2 sd.
+    """
+    offset = 0.0
+    for _ in range(2):
+        offset, sd = _fit_offset(all_stats, [_weights(stats, _reduced(stats, offset)) for stats in all_stats])
+    return offset, sd
 
 
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
@@ -685,7 +709,7 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
     near, clear = np.zeros(nu.size, bool), np.ones(nu.size, bool)
     for fam in design.drives:
         off = np.abs(nu - (fam.frequency - fc))
-        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - EXCLUDE_BINS / dur)
+        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
         clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
     for f in known:  # a line's own sidelobes are not lines
         clear &= np.abs(nu - (f - fc)) > 2 * EXCLUDE_BINS / dur
@@ -700,40 +724,53 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     tc = (np.arange(r.shape[1]) * L + (L - 1) / 2) / sf
     if known:
         # a real line at f is also at -f, -fc - f from the centre, which the segment sums
-        # alias into the band: subtract both
+        # alias into the band: subtract both, with the design's own segment sums, since the
+        # fit that left it out took up part of it in the drives' columns, whose remainder
+        # would stand beside the drive as lines of their own
         E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-        r = r - np.linalg.lstsq(E, r.T, rcond=None)[0].T @ E.T
+        Q, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
+        r = r - (r @ Q.conj()) @ Q.T
     nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1]), L / sf)  # half-bin grid; refined after
-    keep = _search_bins(stats.design, nu, known)
-    if not np.any(keep):
+    bins = np.flatnonzero(_search_bins(stats.design, nu, known))
+    if not bins.size:
         return None
+    bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
     # along each channel's row, in single precision: the residual is already formed in double,
     # and a peak 12 sd above the noise does not need 16 digits
-    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, keep]
+    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, bins]
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
-    level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
+    level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), fc + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
+    return float(z), fc + _refine_line(r, tc, nu[bins][i], level[:, i], dur)
 
 
-def _local_level(P: np.ndarray, width: int) -> np.ndarray:
-    """Each channel's noise power about each frequency: the median over blocks of ``width`` bins.
+def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
+    """Each channel's noise power at each frequency ``freqs`` (Hz, ascending, positive): the
+    median over blocks of ``width`` bins, interpolated between the blocks' middles in log power
+    against log frequency.
 
     Local, so that 1/f noise rising towards low frequencies is not taken for
-    lines; the median of an exponential is ln 2 times its mean.
+    lines, and interpolated, so that the lowest bins of a block on a 1/f slope
+    are not judged against the block's middle (306 channels summed made them a
+    line 20 sd high); the median of an exponential is ln 2 times its mean.
     """
     n = P.shape[1]
     whole = max(n // width, 1) - 1  # blocks of exactly ``width``; the last takes the remainder
-    level = np.empty_like(P)
+    medians = [_median_last(P[:, whole * width :])[:, None]]
     if whole:
-        blocks = P[:, : whole * width].reshape(P.shape[0], whole, width)
-        level[:, : whole * width] = np.repeat(_median_last(blocks), width, axis=1)
-    level[:, whole * width :] = _median_last(P[:, whole * width :])[:, None]
-    return np.maximum(level / np.log(2), 1e-300)
+        medians.insert(0, _median_last(P[:, : whole * width].reshape(P.shape[0], whole, width)))
+    log_level = np.log(np.maximum(np.concatenate(medians, axis=1) / np.log(2), 1e-300))
+    log_f = np.log(freqs)
+    middles = np.array([log_f[b * width : (b + 1) * width].mean() for b in range(whole)] + [log_f[whole * width :].mean()])
+    if middles.size == 1:
+        return np.repeat(np.exp(log_level), n, axis=1)
+    upper = np.clip(np.searchsorted(middles, log_f), 1, middles.size - 1)
+    w = np.clip((log_f - middles[upper - 1]) / (middles[upper] - middles[upper - 1]), 0.0, 1.0)
+    return np.exp(log_level[:, upper - 1] * (1 - w) + log_level[:, upper] * w)
 
 
 def _median_last(x: np.ndarray) -> np.ndarray:
@@ -1225,7 +1262,7 @@ def lock_in(
     drives = [(float(frequency), 0.0 if phase is None else float(phase))]
     stats = _accumulate_recording(data, sfreq, drives, tuple(line_frequencies), chunk_samples)
     if clock_offset is None:
-        clock_offset, _ = _fit_offset([stats], [_weights(stats, _reduced(stats, 0.0))])
+        clock_offset, _ = _clock_offset([stats])
     return _solve_recording(stats, _reduced(stats, clock_offset), clock_offset, [phase])[0]
 
 
@@ -1383,14 +1420,13 @@ def lock_in_session(
     line_frequencies = session_line_frequencies(session, line)
     for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
         _check_recording(session, b, block, data, n_channels)
-    all_stats, weights = [], []
+    all_stats = []
     report = progress or (lambda fraction: None)
     for b, (block, data) in enumerate(zip(blocks, recordings)):
         stats = _block_stats(session, b, block, data, channel_names, line_frequencies)
         all_stats.append(stats)
-        weights.append(_weights(stats, _reduced(stats, 0.0)))
         report(0.5 * (b + 1) / len(recordings))
-    offset, offset_sd = _fit_offset(all_stats, weights)
+    offset, offset_sd = _clock_offset(all_stats)
     fits = [_reduced(stats, offset) for stats in all_stats]
     noise = _pooled_noise(all_stats, fits)
     by_coil: dict[int, LockIn] = {}

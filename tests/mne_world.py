@@ -16,6 +16,11 @@ Vectorview MNE's default head origin, (0, 0, 40) mm in device coordinates), main
 harmonics, 1/f noise, a drive clock offset and no line frequency given. The
 recordings are synthesised here too, not by ``megcal_core.simulate``.
 
+A session is coil by coil (recording k drives coil k alone at the session's
+drive frequency) or multiplexed (``blocks``: recording b drives every coil of
+block b at once, each at its own frequency and phase, all off by the one drive
+clock's offset), with the same noise, mains and offsets either way.
+
 On request the planar gradiometers are imbalanced in all three terms, as
 MNE's ``maxwell_filter`` models it: three point magnetometers (MNE's coil
 type 2000, integrated by MNE) at the gradiometer's true ``loc[:3]`` along its
@@ -24,14 +29,19 @@ the channel's gain. Only the imbalances' sizes come from megcal_core
 (:func:`megcal_core.simulate.plant_imbalance`).
 
 megcal_core is used only for what a lab hands megcal, the nominal
-:class:`Device` (from MNE's canonical layout) and the :class:`Calibrator`
-definition (the coil layout of ``megcal_core.simulate``), and for the truth
-as a ``Geometry`` that the metrics compare against.
+:class:`Device` (from MNE's canonical layout), the :class:`Calibrator`
+definition (the coil layout of ``megcal_core.simulate``) and the session with
+its :class:`Block` design (which a lab would take from
+:func:`megcal_core.plan.plan_drive`), for the truth as a ``Geometry`` that
+the metrics compare against, and for the amplitude sd a design's regression
+gives (:func:`megcal_core.plan.design_sigma`), from which the tests' bounds
+are computed.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import mne
 import numpy as np
@@ -39,9 +49,10 @@ from mne.forward._compute_forward import _magnetic_dipole_field_vec
 from mne.forward._make_forward import _create_meg_coils
 from scipy.spatial.transform import Rotation
 
-from megcal_core.contract import Calibrator, Coil, Session
+from megcal_core.contract import Block, Calibrator, Coil, Session
 from megcal_core.fif import canonical_device
 from megcal_core.model import Geometry, Pose
+from megcal_core.plan import design_sigma
 from megcal_core.sensors import SensorArray
 from megcal_core.simulate import calibrator_positions, plant_imbalance
 
@@ -69,7 +80,11 @@ class Lab:
 
 @dataclass(frozen=True)
 class World:
-    """A session in the independent world: what megcal is given, and the truth."""
+    """A session in the independent world: what megcal is given, and the truth.
+
+    ``design`` holds one :class:`Block` per recording with its true phases
+    (rad) and duration (s), whether or not the session states them.
+    """
 
     system: str
     info: mne.Info  # nominal geometry, as a lab's files carry it
@@ -83,16 +98,18 @@ class World:
     lab: Lab
     duration: float
     seed: int
-    phase: float = field(default=0.4)
+    design: tuple[Block, ...]
 
     def recording(self, k: int) -> np.ndarray:
-        """Coil ``k``'s recording, float32, shape (n_channels, n_times)."""
-        rng = np.random.default_rng([self.seed, 1000 + k])
-        sfreq, lab = self.session.sfreq, self.lab
-        n_ch, n = self.amplitudes.shape[0], int(round(self.duration * sfreq))
+        """Recording ``k`` (coil ``k``'s, or block ``k``'s), float32, shape (n_channels, n_times)."""
+        # its own noise stream per recording; a block never reuses a coil-by-coil recording's noise,
+        # so that the two sessions of one helmet are independent measurements
+        rng = np.random.default_rng([self.seed, (3000 if self.session.multiplexed else 1000) + k])
+        sfreq, lab, block = self.session.sfreq, self.lab, self.design[k]
+        n_ch, n = self.amplitudes.shape[0], int(round(block.duration * sfreq))
         t = np.arange(n) / sfreq
-        f = self.session.drive_frequency * (1 + lab.clock_offset)
-        data = self.amplitudes[:, k, None] * np.sin(2 * np.pi * f * t + self.phase)
+        f = np.asarray(block.frequencies)[:, None] * (1 + lab.clock_offset)
+        data = self.amplitudes[:, block.coils] @ np.sin(2 * np.pi * f * t + np.asarray(block.phases)[:, None])
         white = rng.standard_normal((n_ch, n))
         freqs = np.fft.rfftfreq(n, 1 / sfreq)
         shaping = np.sqrt(1 + lab.noise_corner / np.maximum(freqs, sfreq / n))
@@ -104,8 +121,20 @@ class World:
         data += 2e-9 * rng.uniform(-1, 1, (n_ch, 1)) * scale  # SQUID offsets
         return data.astype(np.float32)
 
+    def amplitude_sigma(self) -> np.ndarray:
+        """Amplitude sd (n_channels, n_coils) the noise gives under the design, phases known.
+
+        The white noise through the design's regression
+        (:func:`megcal_core.plan.design_sigma`: each block's drives with DC
+        and drift), times the 1/f part at each coil's own frequency.
+        """
+        sigma = design_sigma(self.design, self.session.sfreq, self.noise)
+        for block in self.design:
+            sigma[:, block.coils] *= np.sqrt(1 + self.lab.noise_corner / np.asarray(block.frequencies))
+        return sigma
+
     def recordings(self) -> list[np.ndarray]:
-        return [self.recording(k) for k in range(len(self.calibrator.coils))]
+        return [self.recording(k) for k in range(len(self.design))]
 
     def kinds(self) -> np.ndarray:
         return np.array(self.truth.sensors.kinds)
@@ -143,6 +172,7 @@ def make_world(
     gradiometer_noise: float = 6.6e-12,
     n_coils: int = 31,
     imbalance: tuple[float, float] | None = None,
+    blocks: Sequence[Block] | None = None,
 ) -> World:
     """One session of ``system`` (``neuromag`` or ``ctf275``) in the independent world.
 
@@ -150,6 +180,10 @@ def make_world(
     5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz. ``imbalance``: a range of
     fractions of a pickup loop's response (e.g. ``(1e-3, 1e-2)``), as
     :func:`megcal_core.simulate.plant_imbalance` takes it; None: balanced.
+    ``blocks``: a multiplexed design (``drive_frequency`` then unused); a
+    block's recording lasts its ``duration`` (else ``duration``), and a block
+    without phases is driven at phases drawn uniformly, which the session then
+    leaves to the lock-in. One ``seed`` is one helmet, however it is driven.
     """
     rng = np.random.default_rng(seed)
     lab = lab or Lab()
@@ -171,8 +205,17 @@ def make_world(
         truth = Geometry(truth.sensors.replace(imbalance=b), pose, truth.intensities)
         amplitudes = amplitudes + gains[:, None] * _imbalance_readings([true_info["chs"][i] for i in picks], b, centres, moments)
     noise_level = np.where([c.resolved_kind == "planar_gradiometer" for c in device.channels], gradiometer_noise, noise)
-    session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, drive_frequency=drive_frequency, drive_phase=0.4)
-    return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed)
+    if blocks is None:
+        design = tuple(Block(coils=[k], frequencies=[drive_frequency], phases=[0.4], duration=duration) for k in range(n_coils))
+        session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, drive_frequency=drive_frequency, drive_phase=0.4)
+    else:
+        phase_rng = np.random.default_rng([seed, 21])  # apart from the helmet's stream: the same helmet as coil by coil
+        design = tuple(b.model_copy(update={
+            "phases": b.phases if b.phases is not None else phase_rng.uniform(0, 2 * np.pi, len(b.coils)).tolist(),
+            "duration": b.duration or duration,
+        }) for b in blocks)
+        session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, blocks=list(blocks))
+    return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed, design)
 
 
 def pickup_chs(chs, term: int) -> list[dict]:

@@ -171,6 +171,19 @@ def test_a_narrowband_line_near_the_drive_is_found_and_projected_out():
     _assert_honest(_z(sim, r))
 
 
+def test_a_strong_line_leaves_no_lines_of_its_own_beside_the_drive():
+    from megcal_core.lockin import Accumulator
+
+    # Fitted without the 16.7 Hz line, the drive's columns take up part of it; the remainder, at
+    # 0.4-1.1 Hz from the drive on 306 channels, once stood 12 sd high as three more "lines"
+    sim = simulate_session(306, n_coils=31, seed=0, faults=Faults(lines=((16.7, 1e-11),), mains=1e-11, mains_frequency=50.0, noise_corner=2.0))
+    drives = [(sim.session.drive_frequency, sim.session.drive_phase or 0.0)]
+    acc = Accumulator(sim.session.sfreq, 306, sim.recording(0).shape[1], drives)
+    acc.update(sim.recording(0, np.float32))
+    pending = acc.finish().pending_lines
+    assert len(pending) == 1 and abs(pending[0] - 16.7) < 1e-3, pending
+
+
 def test_sd_comes_from_the_noise_at_the_drive_frequency():
     # a 1/f corner at the drive frequency doubles the noise power there; the broadband
     # residual would not see it (most of the band is white)

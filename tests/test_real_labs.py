@@ -28,13 +28,6 @@ def _calibrated(world):
     return calibrate(world.device, world.calibrator, world.session, world.recordings(), imbalance_terms=0)
 
 
-def _true_sigma(world):
-    """Amplitude sd the noise at the drive frequency gives: white level, its 1/f part, 2 / n."""
-    n = int(round(world.duration * world.session.sfreq))
-    colour = np.sqrt(1 + world.lab.noise_corner / world.session.drive_frequency)
-    return np.broadcast_to((world.noise * colour * np.sqrt(2 / n))[:, None], world.amplitudes.shape)
-
-
 @pytest.fixture(scope="module")
 def vectorview():
     world = make_world("neuromag", seed=1)
@@ -47,7 +40,7 @@ def _problems(world, result) -> list[str]:
     problems += [f"gate {g.name}: {g.message}" for g in doc.gates if not g.passed]
     problems += [f"flagged {c.name}: {c.flags}" for c in doc.channels if c.flags]
     err = sensor_errors(result.fitted, world.truth)
-    crb = cramer_rao(world.truth, CalibratorModel.from_contract(world.calibrator), _true_sigma(world))
+    crb = cramer_rao(world.truth, CalibratorModel.from_contract(world.calibrator), world.amplitude_sigma())
     kinds = world.kinds()
     for kind in sorted(set(kinds)):
         m = kinds == kind

@@ -1,0 +1,158 @@
+"""Test room, acceptance for issue 12 in the world of issue 11: block sessions in a world megcal did not write.
+
+Every session comes from :mod:`mne_world` (MNE's coil definitions and dipole
+field at a perturbed truth, the calibrator at MNE's head origin, 60 Hz mains
+with harmonics, 1/f noise, a drive clock offset of 5e-5 and no line frequency
+given), driven as :func:`megcal_core.plan.plan_drive` proposes: one 10 s block
+of all 31 coils, or four blocks of 7-8 coils, every phase left to the
+lock-in. Each is held to issue 11's acceptance (``test_real_labs._problems``),
+against the Cramer-Rao bound of its own design (:meth:`World.amplitude_sigma`:
+each block's regression, the 1/f noise at each coil's own frequency).
+
+The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
+compare, and the one block is driven off by up to twice the drivers' 1e-4
+clock specification. Module runtime: about 27 s of CPU on one core
+(``taskset -c 0``, one BLAS thread), nearly all of it the five calibrations:
+coil by coil about 12 s, each block session about 4 s.
+"""
+
+import numpy as np
+import pytest
+from mne_world import Lab, make_world, truth_document
+from test_real_labs import _calibrated, _far_field, _problems, _shielding
+
+from megcal_core.fif import write_fine_calibration
+from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.model import CalibratorModel
+from megcal_core.plan import plan_drive
+
+pytestmark = pytest.mark.slow
+
+SEED, N_COILS, SFREQ, DURATION = 1, 31, 1000.0, 10.0
+CLOCK_OFFSET = 5e-5  # within a driver's 1e-4 specification
+LAB = Lab(clock_offset=CLOCK_OFFSET)  # 60 Hz mains with two harmonics, 1/f corner at 2 Hz, no lines
+N_BLOCKS = {"one_block": 1, "four_blocks": 4}
+
+
+def _session(world):
+    result = _calibrated(world)
+    return world, result, _problems(world, result)
+
+
+@pytest.fixture(scope="module", params=sorted(N_BLOCKS))
+def blocks(request):
+    # no line frequency given: plan_drive keeps clear of both the 50 and the 60 Hz families
+    design = plan_drive(N_COILS, SFREQ, DURATION, n_blocks=N_BLOCKS[request.param])
+    assert all(b.phases is None for b in design)  # every phase is the lock-in's to estimate
+    return _session(make_world("neuromag", seed=SEED, lab=LAB, blocks=design, duration=DURATION))
+
+
+@pytest.fixture(scope="module")
+def coil_by_coil():
+    return _session(make_world("neuromag", seed=SEED, lab=LAB, duration=DURATION))
+
+
+def _only(problems, *prefixes):
+    return [p for p in problems if p.startswith(prefixes)]
+
+
+def test_the_version_passes_every_gate(blocks):
+    world, result, problems = blocks
+    assert not _only(problems, "gate"), problems
+    assert result.document.passed and not any(c.flags for c in result.document.coils)
+
+
+def test_no_good_channel_is_flagged(blocks):
+    assert not _only(blocks[2], "flagged"), blocks[2]
+
+
+def test_positions_reach_the_design_bound(blocks):
+    # 1.2x the bound, magnetometers and gradiometers separately. With the calibrator where a head
+    # sits, a few sensors far from it hold most of the bound (some 20-30 sensors' worth), so this
+    # RMS scatters by ~10-15% over noise draws: a weak check; the next two tests have the power
+    assert not _only(blocks[2], "magnetometer", "planar"), blocks[2]
+
+
+def test_the_sd_are_honest(blocks):
+    problems = [p for p in blocks[2] if "error / sd" in p]
+    assert not problems, problems
+
+
+def test_the_lockin_found_the_lab(blocks):
+    world, result, _ = blocks
+    s = result.document.lockin
+    assert (s.line_frequency, s.line_frequency_source) == (60.0, "detected")
+    assert {60.0, 120.0, 180.0} <= {ln.frequency for ln in s.lines_removed}
+    # one generator for every drive of every block: 4 of its own sd, a false alarm once in 16 000
+    # runs if the sd is honest, while a lock-in that ignored the offset would miss it by > 1000 sd
+    assert abs(s.drive_clock_offset - CLOCK_OFFSET) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)
+    # 31 drives x 306 channels pin the offset far below the 1e-4 drivers are specified to
+    assert s.drive_clock_offset_sd < 1e-6
+    assert [b.coils for b in s.blocks] == [b.coils for b in world.design]
+    assert all(b.phases_estimated for b in s.blocks) and all(b.duration == DURATION for b in s.blocks)
+
+
+def test_the_estimated_phases_are_the_true_ones(blocks):
+    world, result, _ = blocks
+    truth = np.array([p for _, p in sorted((c, p) for b in world.design for c, p in zip(b.coils, b.phases))])
+    phases = np.array([li.phase for li in result.lockins])
+    # amplitude SNR ~1e3 on the nearest channels, over 306 channels: a phase to ~1e-5 rad. 1e-3 is
+    # 100x that and well below the phase a wrong model leaves (a clock offset of 5e-5 ignored over
+    # the middle of 10 s at 6-84 Hz: 2 pi f eps T / 2 = 0.01-0.13 rad)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (phases - truth))), 0, atol=1e-3)
+
+
+def test_no_line_is_reported_that_the_lab_does_not_have(blocks):
+    # drives at 6-10.5 Hz (four blocks) take the search to low frequencies, where the 1/f slope
+    # once stood above a block's median level and made a 0.3 pT 'line' near 0.27 Hz
+    world, result, _ = blocks
+    narrow = [(ln.frequency, ln.amplitude) for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
+    assert not narrow, narrow  # the lab has mains and its harmonics only
+
+
+def test_the_fine_calibration_shields_as_well_as_the_truth(blocks, tmp_path):
+    # issue 11's bound: 0.9x the shielding of a file written from the truth, on far-field interference
+    world, result, _ = blocks
+    raw = _far_field(world, world.info)  # the nominal geometry in the file, as a lab's
+    served = _shielding(raw, write_fine_calibration(tmp_path / "served.dat", result.document))
+    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_document(result.document, world.truth.sensors)))
+    for kind in ("mag", "grad"):
+        assert served[kind] >= 0.9 * truth[kind], (kind, served, truth)
+
+
+@pytest.mark.parametrize("offset", [
+    pytest.param(1e-4, id="1e-4"),  # the drivers' specification
+    # beyond the specification, inside the lock-in's search: the drift turns x = eps 2 pi f T / 2 =
+    # 0.53 rad at 84 Hz, where a Taylor cubic of it came out 5.7 sd low with gains' z-RMS 2.3
+    pytest.param(2e-4, id="2e-4"),
+])
+def test_one_block_holds_up_to_the_clock_specification(offset):
+    # the one block's drives are the highest of any design (42-84 Hz): the phase drift is largest there.
+    # 2e-4 is beyond the drivers' specification but inside the lock-in's search (MAX_CLOCK_OFFSET 3e-4),
+    # which then must not serve a biased answer
+    world, result, problems = _session(make_world(
+        "neuromag", seed=SEED, lab=Lab(clock_offset=offset), blocks=plan_drive(N_COILS, SFREQ, DURATION), duration=DURATION))
+    s = result.document.lockin
+    assert abs(s.drive_clock_offset - offset) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)
+    assert not problems, problems
+
+
+def _bound_units_rms(world, result):
+    """RMS over every position component of error / its own sensor's bound (the design's)."""
+    crb = cramer_rao(world.truth, CalibratorModel.from_contract(world.calibrator), world.amplitude_sigma())
+    err = sensor_errors(result.fitted, world.truth).position
+    return float(np.sqrt(np.mean((err / crb.position) ** 2)))
+
+
+def test_blocks_are_as_accurate_as_coil_by_coil(blocks, coil_by_coil):
+    # Each sensor's error in units of its own bound: 918 components a session, so each RMS is known
+    # to ~2.3% and the ratio of two to ~3.3%; 10% is 3 sd (four seeds gave 0.93-1.09).
+    # The raw RMS in metres is not compared: the drives sit at other frequencies, where the 1/f
+    # noise differs (one block at 42-84 Hz has a 5% lower bound than 12.5 Hz, four blocks at
+    # 6-10.5 Hz a 4% higher one), and a few sensors dominate it, so that two noise draws differ
+    # by ~15% (seed 1: 1.16) for an engine that reaches the bound in both.
+    block_rms, by_coil_rms = _bound_units_rms(*blocks[:2]), _bound_units_rms(*coil_by_coil[:2])
+    assert abs(block_rms / by_coil_rms - 1) <= 0.10, (block_rms, by_coil_rms)
+    # and the block reaches its own bound as coil by coil does, to within 20%
+    assert block_rms <= 1.2, block_rms
+    assert not coil_by_coil[2], coil_by_coil[2]  # the comparison's reference itself passes
