@@ -211,8 +211,9 @@ class _Design:
 
 @functools.lru_cache(maxsize=8)
 def _base(design: _Design, dtype) -> np.ndarray:
-    """The base chunk, computed once for every recording of the same design (read-only)."""
-    base = design._base(dtype)
+    """The base chunk, computed once for every recording of the same design (read-only); in
+    float32 the float64 one rounded."""
+    base = design._base(dtype) if dtype == np.float64 else design.base(np.float64).astype(dtype)
     base.flags.writeable = False
     return base
 
@@ -283,8 +284,8 @@ def _segment_kernels(design: _Design):
     n_seg = design.chunk // L
     e = np.exp(-2j * np.pi * design.centre * np.arange(L) / design.sfreq)
     rot = np.exp(-2j * np.pi * design.centre * np.arange(n_seg) * L / design.sfreq)
-    slots = base.reshape(n_seg, L, -1)
-    return e, rot[:, None] * np.einsum("slc,l->sc", slots, e), slots.sum(axis=1)
+    slots = base.reshape(n_seg, L, -1).transpose(0, 2, 1)  # (n_seg, n_columns, L): real products with e's parts
+    return e, rot[:, None] * ((slots @ e.real) + 1j * (slots @ e.imag)), slots.sum(axis=2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -315,7 +316,8 @@ def _design_segments(design: _Design):
     S, P = np.zeros((n // L, design.n_columns), complex), np.zeros((n // L, design.n_columns))
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
-        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * (centre_sums[:k] @ M)
+        mixed = (centre_sums[:k].real @ M) + 1j * (centre_sums[:k].imag @ M)  # real products: M is real
+        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * mixed
         P[s0 : s0 + k] = plain_sums[:k] @ M
     S, P = np.ascontiguousarray(S.T), np.ascontiguousarray(P.T)
     parts = np.stack([S.real, S.imag])
