@@ -552,14 +552,24 @@ def _free_fit(stats: _Stats) -> _Fit:
     return _Fit(scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY))
 
 
-def _explained(stats: _Stats, Q: np.ndarray, offset: float) -> float:
-    """Weighted energy the design at ``offset`` explains, ``sum_c w_c b_c' A^-1 b_c``.
+def _drives_part(XtX: np.ndarray, n_drive: int) -> tuple[np.ndarray, np.ndarray]:
+    """The drives' normal matrix with DC, drift and the lines projected out (its Schur
+    complement), and the map (n_drive, n_columns) of a right-hand side to its drives' part."""
+    A_DN = XtX[:n_drive, n_drive:]
+    H = scipy.linalg.solve(XtX[n_drive:, n_drive:], A_DN.T, assume_a="pos").T
+    return XtX[:n_drive, :n_drive] - H @ A_DN.T, np.concatenate([np.eye(n_drive), -H], axis=1)
 
-    With ``Q = XtY W XtY'`` computed once it is ``tr(A^-1 T' Q T)``: a function of
-    n_columns-sized matrices only.
+
+def _explained(design: _Design, G: np.ndarray, Q: np.ndarray, offset: float) -> float:
+    """Weighted energy the drives at ``offset`` explain beyond DC, drift and the lines.
+
+    ``sum_c w_c b_c' A^-1 b_c`` on the drives' part: with their normal matrix
+    ``G`` and ``Q = K XtY W XtY' K'`` from :func:`_drives_part` it is
+    ``tr(A^-1 T' Q T)``. Without the other columns' energy, a constant that,
+    with offsets 200 times the signal, would drown the drives' in rounding.
     """
-    blocks = _drive_blocks(stats.design, offset)
-    cho = scipy.linalg.cho_factor(_reduced_normal(stats.XtX, blocks))
+    blocks = _drive_blocks(design, offset)
+    cho = scipy.linalg.cho_factor(_reduced_normal(G, blocks))
     return float(np.trace(scipy.linalg.cho_solve(cho, _reduced_normal(Q, blocks))))
 
 
@@ -589,11 +599,14 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     # the explained energy is linear in Q: recordings of one design (one cached X'X) share one term
     groups: dict[int, list] = {}
     for s, w in zip(all_stats, weights):
-        group = groups.setdefault(id(s.XtX), [s, 0.0])
-        group[1] = group[1] + (s.XtY * w) @ s.XtY.T
+        if id(s.XtX) not in groups:
+            groups[id(s.XtX)] = [s.design, *_drives_part(s.XtX, sum(f.n_columns for f in s.design.drives)), 0.0]
+        group = groups[id(s.XtX)]
+        b = group[2] @ s.XtY
+        group[3] = group[3] + (b * w) @ b.T
 
     def loss(e):
-        return -sum(_explained(s, Q, e) for s, Q in groups.values())
+        return -sum(_explained(design, G, Q, e) for design, G, _, Q in groups.values())
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
     h = 1e-6
@@ -742,12 +755,15 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, bins]
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
+    # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
+    floor = r.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
+    level = np.maximum(level, np.maximum(floor, 1e-300)[:, None])
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), fc + _refine_line(r, tc, nu[bins][i], level[:, i], dur)
+    return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i])
 
 
 def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
@@ -784,14 +800,37 @@ def _median_last(x: np.ndarray) -> np.ndarray:
     return upper if n % 2 else 0.5 * (p[..., : n // 2].max(axis=-1) + upper)
 
 
-def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
-    """The offset (Hz) near ``nu0`` where the power of the segment sums ``r`` over channels peaks."""
+def _line_frequency(design: _Design, r, tc, nu0: float, level) -> float:
+    """The frequency (Hz) of the real line whose image stands at ``nu0`` (Hz) from the centre
+    in the segment sums ``r``, refined to where it explains most of them.
 
-    def minus_power(nu):
-        return -float(np.sum(np.abs(r @ np.exp(-2j * np.pi * nu * tc)) ** 2 / level))
+    A line ``a cos(2 pi g t + phi)`` stands at ``g - fc`` and, mirrored, at ``-g - fc``, each
+    through the segment kernel's gain there, and the segment rate ``R`` aliases both: the peak
+    may be the line ``fc + nu0 + m R`` or the mirror of one at ``m R - fc - nu0``. Fitted with
+    one real amplitude and phase per channel, and the two images in their fixed ratio, the line
+    itself explains the sums best (a 25 Hz line beside drives at 6-10.5 Hz once came out as its
+    mirror's image at 16.67 Hz).
+    """
+    fc, sf, L, dur = design.centre, design.sfreq, design.segment, design.duration
+    rate, low = sf / L, MIN_LINE_CYCLES / dur
+    stacked = np.concatenate([r.real, r.imag], axis=1)  # the two coefficients per channel are real
 
-    bounds = (nu0 - 0.5 / dur, nu0 + 0.5 / dur)
-    return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
+    def image(offset):
+        x = np.pi * offset / sf  # the kernel's gain, its phase taken up by the segments' middle times tc
+        gain = L if abs(np.sin(x)) < 1e-12 else np.sin(L * x) / np.sin(x)
+        return gain * np.exp(2j * np.pi * offset * tc)
+
+    def explained(g):
+        direct, mirror = image(g - fc), image(-g - fc)
+        V = np.stack([direct + mirror, 1j * (direct - mirror)], axis=1)
+        Q, _ = np.linalg.qr(np.concatenate([V.real, V.imag]))
+        return float(np.sum((stacked @ Q) ** 2 / level[:, None]))
+
+    folds = range(-int(sf / 2 / rate) - 2, int(sf / 2 / rate) + 3)
+    candidates = [g for m in folds for g in (fc + nu0 + m * rate, m * rate - fc - nu0) if low <= g <= sf / 2 - low]
+    g0 = max(candidates, key=explained)
+    bounds = (g0 - 0.5 / dur, g0 + 0.5 / dur)
+    return float(scipy.optimize.minimize_scalar(lambda g: -explained(g), bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
 
 
 def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):

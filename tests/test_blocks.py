@@ -242,3 +242,19 @@ def test_a_block_keeps_one_segment_series_and_measures_the_noise_at_every_drive(
     np.testing.assert_allclose(noise.mean(axis=1), sigma, rtol=0.08)
     z = (result.amplitudes - amps) / result.sigma
     assert abs(np.std(z) - 1) < 0.15  # 160 amplitudes: the sds are honest to ~6% (1 sd)
+
+
+@pytest.mark.parametrize("frequency", [16.7, 25.0])
+def test_a_line_whose_mirror_aliases_beside_the_drives_is_found_at_its_own_frequency(frequency):
+    # Four blocks drive 6-10.5 Hz, so the segment sums run at ~42 Hz: a 25 Hz line's mirror
+    # image aliases to 16.67 Hz, inside the drives' search band, and was once reported there
+    # (the 25 Hz line left unmodelled, its leakage inflating the sds by 10%). A 16.7 Hz line is
+    # found directly.
+    blocks = plan_drive(31, SFREQ, DURATION, n_blocks=4)
+    sim = simulate_session(N_SENSORS, seed=3, blocks=blocks, faults=Faults(lines=((frequency, 1e-11),), mains=1e-11))
+    result = lock_in_session(sim.session, [sim.recording(b, np.float32) for b in range(len(blocks))], n_channels=N_SENSORS)
+    narrow = [ln.frequency for ln in result.summary.lines_removed if ln.kind == "narrowband"]
+    # a 10 pT line over 10 s on 306 channels is located far better than 1e-3 Hz
+    assert len(narrow) == 1 and abs(narrow[0] - frequency) < 1e-3, narrow
+    z = (result.amplitudes - sim.amplitudes) / result.sigma
+    assert abs(np.sqrt(np.mean(z**2)) - 1) < 0.05  # 9486 amplitudes: honest to ~0.7% (1 sd)
