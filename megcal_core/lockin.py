@@ -61,7 +61,7 @@ MIN_CYCLES = 2
 # Noise is never reported below this fraction of a channel's range: exact (simulated) data
 # would otherwise get zero noise, infinite weights and jump ratios of pure rounding.
 NOISE_FLOOR = 1e-9
-DRIVE_DEGREE = 3  # (eps w T/2)^4 / 24 < 1e-7 of the amplitude for offsets up to 3e-4
+DRIVE_DEGREE = 3  # the drift's phase turn x to its least-squares cubic: residual ~ 9 j_4(x) ~ x^4 / 105
 MAX_CLOCK_OFFSET = 3e-4  # relative; drivers are specified to 1e-4
 LINE_FREQUENCIES = (50.0, 60.0)
 N_HARMONICS = 5
@@ -70,6 +70,7 @@ NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise 
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
 MAX_LINES = 4  # narrowband lines sought about the drives of one recording
+MIN_LINE_CYCLES = 10  # a line is sought where the record holds at least this many of its cycles
 
 
 def _one_blas_thread(func):
@@ -210,8 +211,9 @@ class _Design:
 
 @functools.lru_cache(maxsize=8)
 def _base(design: _Design, dtype) -> np.ndarray:
-    """The base chunk, computed once for every recording of the same design (read-only)."""
-    base = design._base(dtype)
+    """The base chunk, computed once for every recording of the same design (read-only); in
+    float32 the float64 one rounded."""
+    base = design._base(dtype) if dtype == np.float64 else design.base(np.float64).astype(dtype)
     base.flags.writeable = False
     return base
 
@@ -256,32 +258,34 @@ class _Stats:
     design: _Design
     XtX: np.ndarray  # (n_columns, n_columns)
     XtY: np.ndarray  # (n_columns, n_channels)
-    Z: np.ndarray  # (2, n_segments, n_channels) complex: segment sums of the data at the centre, and plain
-    S: np.ndarray  # (2, n_segments, n_columns) complex: the design's columns likewise
+    # segment sums of the data, (n_channels, n_segments), channel-major so that every product and
+    # spectrum runs along contiguous rows: against the centre's exp(-i w t), complex, and plainly
+    Z: np.ndarray
+    plain: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
-    ZF: tuple = ()  # per drive, (n_bins, n_channels) complex: Z's spectrum on the noise band's bins
+    ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
 
 
 @functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
-    """Kernels ``exp(-i w t')`` over one segment at the design's centre, then a plain sum (w = 0).
+    """The kernel ``exp(-i w t')`` over one segment at the design's centre, shape (L,), and the
+    design's columns summed against it and plainly for each segment slot of a chunk, shape
+    (n_segments_per_chunk, n_columns), complex and real; referred to the start of the chunk.
 
-    Returns the kernels, shape (L, 2), and the design's columns summed
-    against them for each segment slot of a chunk, shape
-    (2, n_segments_per_chunk, n_columns); both referred to the start of the
-    chunk.
+    One series serves every drive: drive ``d``'s segment spectrum is the
+    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
+    of DC and of the mirrors clear of the highest drive's band keeps them clear
+    of every drive's band about any centre among the drives (an image lands at
+    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
+    the sums shrink by the number of drives.
     """
     L, base = design.segment, design.base(np.float64)
-    t = np.arange(L) / design.sfreq
     n_seg = design.chunk // L
-    kernels, design_sums = [], []
-    for f in _kernel_frequencies(design):
-        e = np.exp(-2j * np.pi * f * t)
-        kernels.append(e)
-        rot = np.exp(-2j * np.pi * f * np.arange(n_seg) * L / design.sfreq)
-        design_sums.append(rot[:, None] * np.einsum("slc,l->sc", base.reshape(n_seg, L, -1), e))
-    return np.stack(kernels, axis=1), np.stack(design_sums)
+    e = np.exp(-2j * np.pi * design.centre * np.arange(L) / design.sfreq)
+    rot = np.exp(-2j * np.pi * design.centre * np.arange(n_seg) * L / design.sfreq)
+    slots = base.reshape(n_seg, L, -1).transpose(0, 2, 1)  # (n_seg, n_columns, L): real products with e's parts
+    return e, rot[:, None] * ((slots @ e.real) + 1j * (slots @ e.imag)), slots.sum(axis=2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -304,19 +308,22 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums ``S``, (2, n_segments, n_columns) complex, and the same as
-    stacked real and imaginary parts (2, 2, ...), for real products."""
-    _, seg_sums = _segment_kernels(design)
+    """The design's segment sums at the centre ``S``, (n_columns, n_segments) complex, the same as
+    stacked real and imaginary parts (2, n_columns, n_segments) for real products, and its
+    plain segment sums (n_columns, n_segments)."""
+    _, centre_sums, plain_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
-    freqs = np.array(_kernel_frequencies(design))
-    S = np.zeros((len(freqs), n // L, design.n_columns), complex)
+    S, P = np.zeros((n // L, design.n_columns), complex), np.zeros((n // L, design.n_columns))
     for start, M in zip(range(0, n, design.chunk), _mixings(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
-        S[:, s0 : s0 + k] = np.exp(-2j * np.pi * freqs * start / design.sfreq)[:, None, None] * (seg_sums[:, :k] @ M)
+        mixed = (centre_sums[:k].real @ M) + 1j * (centre_sums[:k].imag @ M)  # real products: M is real
+        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * mixed
+        P[s0 : s0 + k] = plain_sums[:k] @ M
+    S, P = np.ascontiguousarray(S.T), np.ascontiguousarray(P.T)
     parts = np.stack([S.real, S.imag])
-    for a in (S, parts):
+    for a in (S, parts, P):
         a.flags.writeable = False
-    return S, parts
+    return S, parts, P
 
 
 class _Pass:
@@ -328,11 +335,11 @@ class _Pass:
 
     def __init__(self, design: _Design, n_channels: int, dtype) -> None:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
-        nk = len(_kernel_frequencies(design))
         self.XtY = np.zeros((design.n_columns, n_channels))
-        # per segment: real and imaginary sums, referred to its own start, in the data's dtype (the
-        # products are); every segment is written, since chunks hold whole segments
-        self.parts = np.empty((n_channels, design.n_times // design.segment, 2, nk), self.dtype)
+        # per segment: the real and imaginary sums at the centre, referred to the segment's start,
+        # and the plain sum, in the data's dtype (the products are), (3, channels, segments);
+        # every segment is written, since chunks hold whole segments
+        self.parts = np.empty((3, n_channels, design.n_times // design.segment), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
 
     def add(self, chunk, start: int) -> None:
@@ -346,23 +353,17 @@ class _Pass:
         self.XtY += M.T @ (y @ design.base(self.dtype)[:m]).astype(np.float64).T
         k, s0 = m // L, start // L
         if k:
-            nk = self.parts.shape[3]
-            self.parts[:, s0 : s0 + k] = (_segments_view(y, k, L) @ _real_kernels(design, self.dtype)).reshape(n_ch, k, 2, nk)
+            sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 3)
+            self.parts[..., s0 : s0 + k] = sums.transpose(2, 0, 1)
 
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
-        nk, n_ch = parts.shape[3], parts.shape[0]
-        freqs = np.array(_kernel_frequencies(design))
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-        rot = np.exp(-2j * np.pi * freqs[:, None] * (np.arange(parts.shape[1]) * L) / design.sfreq)  # (nk, n_segments)
-        Z = np.empty((nk, parts.shape[1], n_ch), complex)  # C order: the residuals read it by drive
-        # segment-major first: a transpose straight to drive-major gathers every element from afar (3x slower)
-        by_segment = np.ascontiguousarray(parts.transpose(1, 2, 3, 0))  # (n_segments, 2, nk, n_channels)
-        Z.real, Z.imag = by_segment[:, 0].transpose(1, 0, 2), by_segment[:, 1].transpose(1, 0, 2)
-        Z *= rot[..., None]
-        ZF = _band_spectra(design, Z[0])
-        XtX, (S, _) = _design_gram(design, self.dtype), _design_segments(design)
-        return _Stats(design, XtX, self.XtY, Z, S, self.lo, self.hi, ZF)
+        Z = np.empty(parts.shape[1:], complex)
+        Z.real, Z.imag = parts[0], parts[1]
+        Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq)
+        plain = parts[2].astype(np.float64)
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -373,23 +374,11 @@ def _accumulate(data, design: _Design) -> _Stats:
     return one.stats()
 
 
-def _kernel_frequencies(design: _Design) -> list[float]:
-    """The segment kernels' frequencies (Hz): the centre, then 0 for the plain sums.
-
-    One series serves every drive: drive ``d``'s segment spectrum is the
-    centre's shifted by ``f_d - centre``. The segment rate that keeps the images
-    of DC and of the mirrors clear of the highest drive's band keeps them clear
-    of every drive's band about any centre among the drives (an image lands at
-    ``sfreq / L - f`` whatever the centre), so one kernel costs no accuracy and
-    the sums shrink by the number of drives.
-    """
-    return [design.centre, 0.0]
-
-
 @functools.lru_cache(maxsize=8)
 def _band_grid(design: _Design):
-    """The FFT length of the centre's segment series, and per drive the indices of its noise
-    band's bins in that FFT and their offsets ``nu`` (Hz) from the drive.
+    """The FFT length of the centre's segment series, the indices in that FFT of every drive's
+    noise band bins, drive after drive, and per drive their offsets ``nu`` (Hz) from the drive
+    and its slice of those indices.
 
     The bins are those of the segment count's FFT about each drive, excluding
     ``EXCLUDE_BINS`` about it; the FFT is padded (by 1, 2 or 4) until every
@@ -409,41 +398,44 @@ def _band_grid(design: _Design):
         if np.all(np.abs(shift - np.round(shift)) < 1e-6):
             break
     n_big, shift = pad * n_fft, np.round(shift).astype(int)
-    grid = tuple(
-        (nu[bins] + (m * sf / (n_big * L) - off), (pad * signed + m) % n_big) for off, m in zip(offsets, shift)
-    )
-    return n_big, grid
+    bands, at = [], 0
+    for off, m in zip(offsets, shift):
+        bands.append((nu[bins] + (m * sf / (n_big * L) - off), slice(at, at + bins.size)))
+        at += bins.size
+    index = np.concatenate([(pad * signed + m) % n_big for m in shift])
+    return n_big, index, tuple(bands)
 
 
-def _band_spectra(design: _Design, series: np.ndarray) -> tuple:
-    """Per drive, the spectrum of a centre's segment series (n_segments, ...) on its noise band's bins."""
-    n_big, grid = _band_grid(design)
-    if len(grid) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
-        return (_band_kernel(design).T @ series,)
-    spectrum = scipy.fft.fft(series, n=n_big, axis=0)
-    return tuple(spectrum[index] for _, index in grid)
+def _band_spectra(design: _Design, series: np.ndarray) -> np.ndarray:
+    """The spectrum of a centre's segment series (..., n_segments) on every drive's noise band bins (..., n_band_bins)."""
+    n_big, index, bands = _band_grid(design)
+    if len(bands) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
+        return series @ _band_kernel(design)
+    return scipy.fft.fft(series, n=n_big, axis=-1)[..., index]
 
 
 @functools.lru_cache(maxsize=8)
 def _band_kernel(design: _Design) -> np.ndarray:
     """The DFT kernel (n_segments, n_bins) of the one drive's noise band bins."""
-    n_big, ((_, index),) = _band_grid(design)
+    n_big, index, _ = _band_grid(design)
     kernel = np.exp(-2j * np.pi * np.outer(np.arange(design.n_times // design.segment), index) / n_big)
     kernel.flags.writeable = False
     return kernel
 
 
 @functools.lru_cache(maxsize=8)
-def _noise_bins(design: _Design) -> tuple:
-    """Per drive, the noise band's offsets ``nu`` (Hz) from the drive and the design's segment
-    sums transformed there, stacked real and imaginary parts (2, n_bins, n_columns).
+def _noise_bins(design: _Design) -> np.ndarray:
+    """The design's segment sums transformed to every drive's noise band bins, stacked real and
+    imaginary parts (2, n_columns, n_band_bins).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
-    S, _ = _design_segments(design)
-    _, grid = _band_grid(design)
-    return tuple((nu, np.stack([SF.real, SF.imag])) for (nu, _), SF in zip(grid, _band_spectra(design, S[0])))
+    S, _, _ = _design_segments(design)
+    SF = _band_spectra(design, S)
+    parts = np.stack([SF.real, SF.imag])
+    parts.flags.writeable = False
+    return parts
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -455,9 +447,9 @@ def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _real_kernels(design: _Design, dtype) -> np.ndarray:
-    """The segment kernels' real parts, then their imaginary parts, in the data's dtype: (L, 2 (n_drives + 1))."""
-    kern, _ = _segment_kernels(design)
-    out = np.ascontiguousarray(np.concatenate([kern.real, kern.imag], axis=1), dtype=dtype)
+    """The centre's kernel, real and imaginary part, and ones (the plain sum), in the data's dtype: (L, 3)."""
+    e, _, _ = _segment_kernels(design)
+    out = np.ascontiguousarray(np.stack([e.real, e.imag, np.ones(e.size)], axis=1), dtype=dtype)
     out.flags.writeable = False
     return out
 
@@ -482,45 +474,123 @@ def _raise_non_finite(y: np.ndarray, start: int):
 # Solving the normal equations for a clock offset and phases
 
 
-def _drive_transform(design: _Design, offset: float) -> np.ndarray:
-    """(n_columns, n_reduced): the drives' degree-3 blocks to (sin, cos) at ``f (1 + offset)``."""
-    blocks, half = [], max((design.n_times - 1) / 2, 1.0) / design.sfreq
-    for fam in design.drives:
-        x = offset * 2 * np.pi * fam.frequency * half  # phase drift over half the record (rad)
-        c = [1.0, 0.0, -(x**2) / 2, 0.0]  # sin(theta + x tau) = s (1 - x^2 tau^2/2) + c (x tau - x^3 tau^3/6)
-        s = [0.0, x, 0.0, -(x**3) / 6]
-        T = np.zeros((2 * (DRIVE_DEGREE + 1), 2))
-        T[0::2, 0], T[1::2, 0] = c, s  # the sin reference in (tau^j sin, tau^j cos)
-        T[0::2, 1], T[1::2, 1] = [-v for v in s], c  # the cos reference
-        # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
-        # at t = 0 is what the session gives
-        blocks.append(T @ np.array([[np.cos(x), -np.sin(x)], [np.sin(x), np.cos(x)]]))
-    rest = design.n_columns - sum(f.n_columns for f in design.drives)
-    return scipy.linalg.block_diag(*blocks, np.eye(rest))
+def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
+    """(n_drives, 8, 2): each drive's degree-3 family to (sin, cos) at ``f (1 + offset)``, the
+    blocks of the drive transform ``T``, block diagonal with the identity for every other family.
 
-
-def _reduced(stats: _Stats, offset: float):
-    T = _drive_transform(stats.design, offset)
-    A = T.T @ stats.XtX @ T
-    cho = scipy.linalg.cho_factor(A)
-    return T, cho, scipy.linalg.cho_solve(cho, T.T @ stats.XtY)
-
-
-def _explained(stats: _Stats, Q: np.ndarray, offset: float) -> float:
-    """Weighted energy the design at ``offset`` explains, ``sum_c w_c b_c' A^-1 b_c``.
-
-    With ``Q = XtY W XtY'`` computed once it is ``tr(A^-1 T' Q T)``: a function of
-    n_columns-sized matrices only.
+    ``sin(theta + x tau) = sin(theta) cos(x tau) + cos(theta) sin(x tau)``, with ``x`` the phase
+    the offset turns over half the record, and ``cos(x tau)``, ``sin(x tau)`` replaced by their
+    least-squares cubics on ``[-1, 1]``: the Legendre series ``e^{i x tau} = sum_n i^n (2n + 1)
+    j_n(x) P_n(tau)`` cut after ``P_3``. The family's fit of a drive at the true offset is then its
+    projection onto these columns, so the amplitude carries no truncation bias; a Taylor cubic
+    would bias it by ``x^4 / 24``, 3e-3 at 84 Hz and an offset of 2e-4.
     """
-    T = _drive_transform(stats.design, offset)
-    A = T.T @ stats.XtX @ T
-    return float(np.trace(scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), T.T @ Q @ T)))
+    half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
+    x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
+    j0, j1, j2, j3 = (scipy.special.spherical_jn(n, x) for n in range(4))
+    zero = np.zeros_like(x)
+    c = np.stack([j0 + 2.5 * j2, zero, -7.5 * j2, zero], axis=1)  # cos(x tau) in powers of tau
+    s = np.stack([zero, 3 * j1 + 10.5 * j3, zero, -17.5 * j3], axis=1)  # sin(x tau)
+    B = np.empty((x.size, DRIVE_DEGREE + 1, 2, 2))  # drive, power, (tau^j sin, tau^j cos), (sin, cos) reference
+    B[:, :, 0, 0], B[:, :, 1, 0], B[:, :, 0, 1], B[:, :, 1, 1] = c, s, -s, c
+    # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
+    # at t = 0 is what the session gives
+    turn = np.stack([np.stack([np.cos(x), -np.sin(x)], axis=1), np.stack([np.sin(x), np.cos(x)], axis=1)], axis=1)
+    return B.reshape(x.size, -1, 2) @ turn
 
 
-def _weights(stats: _Stats, coef) -> np.ndarray:
+def _reduce_rows(A: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """``T' A`` for ``A`` (n_columns, k): each drive's rows through its block, ``T`` never formed
+    (a 31-drive block: 270 rows to 84 at a thirtieth of the dense product's cost)."""
+    n_d, w, _ = blocks.shape
+    head = np.ascontiguousarray(A[: n_d * w]).reshape(n_d, w, -1)
+    return np.concatenate([(blocks.transpose(0, 2, 1) @ head).reshape(2 * n_d, -1), A[n_d * w :]])
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """Coefficients of a recording's regression: ``beta`` (n_coefficients, n_channels) on the
+    columns ``X T`` of the drive transform whose ``blocks`` :func:`_drive_blocks` gives, or on
+    every column of the design when ``blocks`` is None (a free fit).
+
+    Every product of a design sum with the coefficients is taken on the design's side first
+    (:meth:`fitted`): ``T' S`` is cheap, and ``beta`` has 2 rows per drive instead of 8.
+    """
+
+    beta: np.ndarray
+    blocks: np.ndarray | None = None
+    cho: tuple | None = None  # the reduced normal matrix's Cholesky factor
+
+    def fitted(self, sums: np.ndarray) -> np.ndarray:
+        """``coef' sums`` (n_channels, k) for real design sums (n_columns, k)."""
+        return self.beta.T @ (sums if self.blocks is None else _reduce_rows(sums, self.blocks))
+
+    @functools.cached_property
+    def coef(self) -> np.ndarray:
+        """``T beta``: the coefficients of every column (n_columns, n_channels)."""
+        if self.blocks is None:
+            return self.beta
+        n_d, w, _ = self.blocks.shape
+        head = self.blocks @ self.beta[: 2 * n_d].reshape(n_d, 2, -1)
+        return np.concatenate([head.reshape(n_d * w, -1), self.beta[2 * n_d :]])
+
+
+def _reduced_normal(XtX: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """``T' X'X T`` (n_reduced, n_reduced)."""
+    return _reduce_rows(np.ascontiguousarray(_reduce_rows(XtX, blocks).T), blocks)
+
+
+def _reduced(stats: _Stats, offset: float) -> _Fit:
+    """The fit of the design's reduced columns at ``offset``."""
+    blocks = _drive_blocks(stats.design, offset)
+    cho = scipy.linalg.cho_factor(_reduced_normal(stats.XtX, blocks))
+    return _Fit(scipy.linalg.cho_solve(cho, _reduce_rows(stats.XtY, blocks)), blocks, cho)
+
+
+def _free_fit(stats: _Stats) -> _Fit:
+    """The fit of every column: the drives' degree-3 families absorb any clock offset."""
+    return _Fit(scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY))
+
+
+def _drives_part(XtX: np.ndarray, n_drive: int) -> tuple[np.ndarray, np.ndarray]:
+    """The drives' normal matrix with DC, drift and the lines projected out (its Schur
+    complement), and the map (n_drive, n_columns) of a right-hand side to its drives' part."""
+    A_DN = XtX[:n_drive, n_drive:]
+    H = scipy.linalg.solve(XtX[n_drive:, n_drive:], A_DN.T, assume_a="pos").T
+    return XtX[:n_drive, :n_drive] - H @ A_DN.T, np.concatenate([np.eye(n_drive), -H], axis=1)
+
+
+def _explained(design: _Design, G: np.ndarray, Q: np.ndarray, offset: float) -> float:
+    """Weighted energy the drives at ``offset`` explain beyond DC, drift and the lines.
+
+    ``sum_c w_c b_c' A^-1 b_c`` on the drives' part: with their normal matrix
+    ``G`` and ``Q = K XtY W XtY' K'`` from :func:`_drives_part` it is
+    ``tr(A^-1 T' Q T)``. Without the other columns' energy, a constant that,
+    with offsets 200 times the signal, would drown the drives' in rounding.
+    """
+    blocks = _drive_blocks(design, offset)
+    cho = scipy.linalg.cho_factor(_reduced_normal(G, blocks))
+    return float(np.trace(scipy.linalg.cho_solve(cho, _reduced_normal(Q, blocks))))
+
+
+def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
     """1 / noise^2 at the first drive, the noise floored as reported; zero for a flat channel."""
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
-    return np.where(floor > 0, 1 / np.maximum(_noise_at_drive(stats, coef, 0), np.maximum(floor, 1e-150)) ** 2, 0.0)
+    return np.where(floor > 0, 1 / np.maximum(_band_noise(stats, fit, drives=[0])[0], np.maximum(floor, 1e-150)) ** 2, 0.0)
+
+
+def _clock_offset(all_stats: Sequence[_Stats]) -> tuple[float, float]:
+    """The relative drive clock offset of a session's recordings and its sd.
+
+    Fitted twice: with each channel weighted by its noise at offset 0, then by
+    its noise at that first estimate. At offset 0 the unmodelled drift leaks
+    into the noise band of the strongest channels and mutes them, which leaves
+    the offset's sd about 20 times what the data allow and biased by ~2 sd.
+    """
+    offset = 0.0
+    for _ in range(2):
+        offset, sd = _fit_offset(all_stats, [_weights(stats, _reduced(stats, offset)) for stats in all_stats])
+    return offset, sd
 
 
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
@@ -529,11 +599,14 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     # the explained energy is linear in Q: recordings of one design (one cached X'X) share one term
     groups: dict[int, list] = {}
     for s, w in zip(all_stats, weights):
-        group = groups.setdefault(id(s.XtX), [s, 0.0])
-        group[1] = group[1] + (s.XtY * w) @ s.XtY.T
+        if id(s.XtX) not in groups:
+            groups[id(s.XtX)] = [s.design, *_drives_part(s.XtX, sum(f.n_columns for f in s.design.drives)), 0.0]
+        group = groups[id(s.XtX)]
+        b = group[2] @ s.XtY
+        group[3] = group[3] + (b * w) @ b.T
 
     def loss(e):
-        return -sum(_explained(s, Q, e) for s, Q in groups.values())
+        return -sum(_explained(design, G, Q, e) for design, G, _, Q in groups.values())
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
     h = 1e-6
@@ -542,14 +615,16 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
 
-def _residual_segments(stats: _Stats, coef: np.ndarray, k: int) -> np.ndarray:
-    """(n_segments, n_channels): the residual's segment sums against kernel ``k`` (0 the centre's, -1 the plain sum)."""
-    _, S_parts = _design_segments(stats.design)
-    fitted = S_parts[0, k] @ coef + 1j * (S_parts[1, k] @ coef)  # real GEMMs: a quarter of a complex one
-    return stats.Z[k] - fitted
+def _residual_segments(stats: _Stats, fit: _Fit) -> np.ndarray:
+    """(n_channels, n_segments) complex: the residual's segment sums at the centre."""
+    _, S_parts, _ = _design_segments(stats.design)
+    r = stats.Z.copy()
+    r.real -= fit.fitted(S_parts[0])  # real GEMMs: a quarter of a complex one
+    r.imag -= fit.fitted(S_parts[1])
+    return r
 
 
-def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray], np.ndarray]):
+def _residual_spectrum(stats: _Stats, fit: _Fit, d: int, keep: Callable[[np.ndarray], np.ndarray]):
     """The residual's complex spectrum about drive ``d`` at the offsets ``nu`` (Hz) that ``keep`` selects.
 
     The grid is the FFT's of the segment sums, about the drive; only the few
@@ -557,49 +632,63 @@ def _residual_spectrum(stats: _Stats, coef, d: int, keep: Callable[[np.ndarray],
     shifts the centre's series to the drive. Returns ``nu`` kept and the
     spectrum there, (n_channels, n_nu).
     """
-    r = _residual_segments(stats, coef, 0)
-    design = stats.design
-    n_fft = scipy.fft.next_fast_len(r.shape[0])  # a length of small primes: segment counts need not be
+    r = _residual_segments(stats, fit)
+    design, n_seg = stats.design, r.shape[1]
+    n_fft = scipy.fft.next_fast_len(n_seg)  # a length of small primes: segment counts need not be
     nu = np.fft.fftfreq(n_fft, design.segment / design.sfreq)
     bins = np.flatnonzero(keep(nu))
-    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(r.shape[0]) * design.segment / design.sfreq)
-    kernel = np.exp(-2j * np.pi * np.outer(np.arange(r.shape[0]), bins) / n_fft) * shift[:, None]
-    return nu[bins], r.T @ kernel
+    shift = np.exp(-2j * np.pi * (design.drives[d].frequency - design.centre) * np.arange(n_seg) * design.segment / design.sfreq)
+    kernel = np.exp(-2j * np.pi * np.outer(np.arange(n_seg), bins) / n_fft) * shift[:, None]
+    return nu[bins], r @ kernel
 
 
-def _noise_at_drive(stats: _Stats, coef, d: int, lines=(), centre: float = 0.0, half_width: float | None = None, drives=()) -> np.ndarray:
-    """Per-channel noise per sample (T) equivalent to the spectral density about drive ``d``.
+def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives=None) -> list[np.ndarray]:
+    """Per drive (of ``drives``, every one by default), each channel's noise per sample (T)
+    equivalent to the spectral density in its noise band.
 
-    From the residual spectrum within ``half_width`` (Hz; the noise band by
-    default) of ``centre`` (Hz from the drive), leaving out the drive and
-    each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins, and each of ``drives``
-    (Hz: the recording's other drives, whose fitted sine and cosine empty the
-    residual within about a bin of them) by one bin.
+    From the residual spectrum on the band's bins, kept with the statistics,
+    leaving out each of ``lines`` (Hz) by ``EXCLUDE_BINS`` bins and, when
+    ``others``, the recording's other drives by one bin: their fitted sine and
+    cosine empty the residual within about a bin of them. One product serves
+    every drive's band.
     """
-    n_used = stats.Z.shape[1] * stats.design.segment
-    gap, one_bin = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.sfreq / n_used
-    f0 = stats.design.drives[d].frequency
-
-    def clear(nu):
+    design = stats.design
+    n_used = stats.Z.shape[1] * design.segment
+    gap, one_bin = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.sfreq / n_used
+    _, _, bands = _band_grid(design)
+    which = range(len(bands)) if drives is None else drives
+    cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
+    SF = _noise_bins(design)
+    R_re = stats.ZF.real[:, cols] - fit.fitted(SF[0][:, cols])
+    R_im = stats.ZF.imag[:, cols] - fit.fitted(SF[1][:, cols])
+    power, at, out = R_re**2 + R_im**2, 0, []
+    for d in which:
+        nu, f0 = bands[d][0], design.drives[d].frequency
         ok = np.ones(nu.size, bool)
         for f in lines:
             ok &= np.abs(nu - (f - f0)) >= gap
-        for f in drives:
-            ok &= np.abs(nu - (f - f0)) >= one_bin
-        return ok
+        for e, fam in enumerate(design.drives if others else ()):
+            if e != d:
+                ok &= np.abs(nu - (fam.frequency - f0)) >= one_bin
+        out.append(np.sqrt(np.mean(power[:, at : at + nu.size][:, ok], axis=1) / n_used))
+        at += nu.size
+    return out
 
-    if centre == 0 and half_width is None:  # the noise band: its spectrum is kept with the statistics
-        nu, SF = _noise_bins(stats.design)[d]
-        ZF = stats.ZF[d]
-        ok = clear(nu)
-        R_re, R_im = ZF.real[ok] - SF[0, ok] @ coef, ZF.imag[ok] - SF[1, ok] @ coef
-        return np.sqrt(np.mean(R_re**2 + R_im**2, axis=0) / n_used)
-    half_width = _noise_band(stats.design.duration) if half_width is None else half_width
+
+def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: float) -> np.ndarray:
+    """Per-channel noise per sample (T) equivalent to the spectral density within ``half_width``
+    (Hz) of ``centre`` (Hz from the first drive), leaving out the drive and each of ``lines``
+    (Hz) by ``EXCLUDE_BINS`` bins."""
+    n_used = stats.Z.shape[1] * stats.design.segment
+    gap, f0 = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.drives[0].frequency
 
     def keep(nu):
-        return (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap) & clear(nu)
+        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
+        for f in lines:
+            ok &= np.abs(nu - (f - f0)) >= gap
+        return ok
 
-    _, R = _residual_spectrum(stats, coef, d, keep)
+    _, R = _residual_spectrum(stats, fit, 0, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
     # term of the sum has modulus one
     return np.sqrt(np.mean(R.real**2 + R.imag**2, axis=1) / n_used)
@@ -610,7 +699,7 @@ def _noise_band(duration: float) -> float:
     return min(max(NOISE_BAND, (EXCLUDE_BINS + 8) / duration), 0.8 * SEGMENT_BAND)
 
 
-def _narrowband_lines(stats: _Stats, coef) -> list[float]:
+def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     """Frequencies (Hz) of lines near the drives standing ``DETECT_Z`` sd above the noise.
 
     The strongest peak about any drive is located, its line fitted and
@@ -619,7 +708,7 @@ def _narrowband_lines(stats: _Stats, coef) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
-    r = _residual_segments(stats, coef, 0)
+    r = _residual_segments(stats, fit)
     for _ in range(MAX_LINES):
         peak = _strongest_line(stats, r, found)
         if peak is None:
@@ -635,7 +724,7 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
     near, clear = np.zeros(nu.size, bool), np.ones(nu.size, bool)
     for fam in design.drives:
         off = np.abs(nu - (fam.frequency - fc))
-        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - EXCLUDE_BINS / dur)
+        near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
         clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
     for f in known:  # a line's own sidelobes are not lines
         clear &= np.abs(nu - (f - fc)) > 2 * EXCLUDE_BINS / dur
@@ -647,61 +736,101 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
     ``DETECT_Z`` sd above the noise."""
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
-    tc = (np.arange(r.shape[0]) * L + (L - 1) / 2) / sf
+    tc = (np.arange(r.shape[1]) * L + (L - 1) / 2) / sf
     if known:
         # a real line at f is also at -f, -fc - f from the centre, which the segment sums
-        # alias into the band: subtract both
+        # alias into the band: subtract both, with the design's own segment sums, since the
+        # fit that left it out took up part of it in the drives' columns, whose remainder
+        # would stand beside the drive as lines of their own
         E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-        r = r - E @ np.linalg.lstsq(E, r, rcond=None)[0]
-    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[0]), L / sf)  # half-bin grid; refined after
-    keep = _search_bins(stats.design, nu, known)
-    if not np.any(keep):
+        Q, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
+        r = r - (r @ Q.conj()) @ Q.T
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1]), L / sf)  # half-bin grid; refined after
+    bins = np.flatnonzero(_search_bins(stats.design, nu, known))
+    if not bins.size:
         return None
-    # along the segments (no transposed copy), in single precision: the residual is already
-    # formed in double, and a peak 12 sd above the noise does not need 16 digits
-    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=0)[keep]
-    P = np.ascontiguousarray((R.real**2 + R.imag**2).T)  # channel-major, for the block medians
-    level = _local_level(P, 2 * int(np.ceil(dur)))  # blocks of ~1 Hz
+    bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
+    # along each channel's row, in single precision: the residual is already formed in double,
+    # and a peak 12 sd above the noise does not need 16 digits
+    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, bins]
+    P = R.real**2 + R.imag**2  # channel-major, for the block medians
+    level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
+    # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
+    floor = r.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
+    level = np.maximum(level, np.maximum(floor, 1e-300)[:, None])
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), fc + _refine_line(r, tc, nu[keep][i], level[:, i], dur)
+    return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i])
 
 
-def _local_level(P: np.ndarray, width: int) -> np.ndarray:
-    """Each channel's noise power about each frequency: the median over blocks of ``width`` bins.
+def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
+    """Each channel's noise power at each frequency ``freqs`` (Hz, ascending, positive): the
+    median over blocks of ``width`` bins, interpolated between the blocks' middles in log power
+    against log frequency.
 
     Local, so that 1/f noise rising towards low frequencies is not taken for
-    lines; the median of an exponential is ln 2 times its mean.
+    lines, and interpolated, so that the lowest bins of a block on a 1/f slope
+    are not judged against the block's middle (306 channels summed made them a
+    line 20 sd high); the median of an exponential is ln 2 times its mean.
     """
     n = P.shape[1]
     whole = max(n // width, 1) - 1  # blocks of exactly ``width``; the last takes the remainder
-    level = np.empty_like(P)
+    medians = [_median_last(P[:, whole * width :])[:, None]]
     if whole:
-        blocks = P[:, : whole * width].reshape(P.shape[0], whole, width)
-        level[:, : whole * width] = np.repeat(_median_last(blocks), width, axis=1)
-    level[:, whole * width :] = _median_last(P[:, whole * width :])[:, None]
-    return np.maximum(level / np.log(2), 1e-300)
+        medians.insert(0, _median_last(P[:, : whole * width].reshape(P.shape[0], whole, width)))
+    log_level = np.log(np.maximum(np.concatenate(medians, axis=1) / np.log(2), 1e-300))
+    log_f = np.log(freqs)
+    middles = np.array([log_f[b * width : (b + 1) * width].mean() for b in range(whole)] + [log_f[whole * width :].mean()])
+    if middles.size == 1:
+        return np.repeat(np.exp(log_level), n, axis=1)
+    upper = np.clip(np.searchsorted(middles, log_f), 1, middles.size - 1)
+    w = np.clip((log_f - middles[upper - 1]) / (middles[upper] - middles[upper - 1]), 0.0, 1.0)
+    return np.exp(log_level[:, upper - 1] * (1 - w) + log_level[:, upper] * w)
 
 
 def _median_last(x: np.ndarray) -> np.ndarray:
-    """``np.median(x, axis=-1)`` by one partition about the middle: np.median's checks and copies
-    cost as much as the partition itself on the short rows here."""
+    """``np.median(x, axis=-1)`` by one partition about the middle, its lower neighbour the
+    largest below it: a partition about two indices costs 4-5x one (measured on 306 x 452)."""
     n = x.shape[-1]
-    p = np.partition(x, [(n - 1) // 2, n // 2], axis=-1)
-    return 0.5 * (p[..., (n - 1) // 2] + p[..., n // 2])
+    p = np.partition(x, n // 2, axis=-1)
+    upper = p[..., n // 2]
+    return upper if n % 2 else 0.5 * (p[..., : n // 2].max(axis=-1) + upper)
 
 
-def _refine_line(r, tc, nu0: float, level, dur: float) -> float:
-    """The offset (Hz) near ``nu0`` where the power of the segment sums ``r`` over channels peaks."""
+def _line_frequency(design: _Design, r, tc, nu0: float, level) -> float:
+    """The frequency (Hz) of the real line whose image stands at ``nu0`` (Hz) from the centre
+    in the segment sums ``r``, refined to where it explains most of them.
 
-    def minus_power(nu):
-        return -float(np.sum(np.abs(np.exp(-2j * np.pi * nu * tc) @ r) ** 2 / level))
+    A line ``a cos(2 pi g t + phi)`` stands at ``g - fc`` and, mirrored, at ``-g - fc``, each
+    through the segment kernel's gain there, and the segment rate ``R`` aliases both: the peak
+    may be the line ``fc + nu0 + m R`` or the mirror of one at ``m R - fc - nu0``. Fitted with
+    one real amplitude and phase per channel, and the two images in their fixed ratio, the line
+    itself explains the sums best (a 25 Hz line beside drives at 6-10.5 Hz once came out as its
+    mirror's image at 16.67 Hz).
+    """
+    fc, sf, L, dur = design.centre, design.sfreq, design.segment, design.duration
+    rate, low = sf / L, MIN_LINE_CYCLES / dur
+    stacked = np.concatenate([r.real, r.imag], axis=1)  # the two coefficients per channel are real
 
-    bounds = (nu0 - 0.5 / dur, nu0 + 0.5 / dur)
-    return float(scipy.optimize.minimize_scalar(minus_power, bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
+    def image(offset):
+        x = np.pi * offset / sf  # the kernel's gain, its phase taken up by the segments' middle times tc
+        gain = L if abs(np.sin(x)) < 1e-12 else np.sin(L * x) / np.sin(x)
+        return gain * np.exp(2j * np.pi * offset * tc)
+
+    def explained(g):
+        direct, mirror = image(g - fc), image(-g - fc)
+        V = np.stack([direct + mirror, 1j * (direct - mirror)], axis=1)
+        Q, _ = np.linalg.qr(np.concatenate([V.real, V.imag]))
+        return float(np.sum((stacked @ Q) ** 2 / level[:, None]))
+
+    folds = range(-int(sf / 2 / rate) - 2, int(sf / 2 / rate) + 3)
+    candidates = [g for m in folds for g in (fc + nu0 + m * rate, m * rate - fc - nu0) if low <= g <= sf / 2 - low]
+    g0 = max(candidates, key=explained)
+    bounds = (g0 - 0.5 / dur, g0 + 0.5 / dur)
+    return float(scipy.optimize.minimize_scalar(lambda g: -explained(g), bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
 
 
 def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):
@@ -734,7 +863,7 @@ def _line_coefficients(stats: _Stats, Ainv, beta) -> dict:
     return out
 
 
-def _steps(stats: _Stats, coef: np.ndarray):
+def _steps(stats: _Stats, fit: _Fit):
     """Largest step in the residual's segment means, and a robust noise, both per sample (T).
 
     Second differences of the means of L-sample segments: they see a flux jump
@@ -747,13 +876,17 @@ def _steps(stats: _Stats, coef: np.ndarray):
     without a pass over the data.
     """
     L = stats.design.segment
-    _, S_parts = _design_segments(stats.design)
-    means = (stats.Z[-1].real - S_parts[0, -1] @ coef) / L  # the plain sums are real
-    if means.shape[0] < 4:
+    _, _, P = _design_segments(stats.design)
+    if P.shape[1] < 4:
         return None, None
-    d2 = np.ascontiguousarray(np.diff(means, n=2, axis=0).T)  # channel-major: the median partitions rows
-    robust = np.sqrt(_median_last(d2**2) / CHI2_1_MEDIAN * L / 6)
-    return np.abs(d2).max(axis=1) * np.sqrt(L / 3), robust
+    means = stats.plain - fit.fitted(P)
+    means /= L
+    d2 = means[:, 2:] - means[:, 1:-1]  # second differences along each channel's row, in place
+    d2 -= means[:, 1:-1]
+    d2 += means[:, :-2]
+    largest = np.maximum(d2.max(axis=1), -d2.min(axis=1))
+    robust = np.sqrt(_median_last(np.square(d2, out=d2)) / CHI2_1_MEDIAN * L / 6)
+    return largest * np.sqrt(L / 3), robust
 
 
 # --------------------------------------------------------------------------
@@ -800,8 +933,7 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     """Narrowband lines near the drives that the design does not hold, from the statistics alone."""
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
-    coef = scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY)
-    found = _narrowband_lines(stats, coef)
+    found = _narrowband_lines(stats, _free_fit(stats))
     return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
 
 
@@ -831,7 +963,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 3  # of the statistics and their file; a file of another version is not read
+STATISTICS_VERSION = 4  # of the statistics and their file; a file of another version is not read
 
 
 def _drive_key(drives) -> tuple:
@@ -892,7 +1024,7 @@ class RecordingStatistics:
     def nbytes(self) -> int:
         """Bytes of the statistics' arrays, as :meth:`save` writes them."""
         st = self._stats
-        return sum(a.nbytes for a in (st.XtY, st.Z, st.lo, st.hi, *st.ZF))
+        return sum(a.nbytes for a in (st.XtY, st.Z, st.plain, st.lo, st.hi, st.ZF))
 
     def matches(self, sfreq, drives, line_frequencies) -> bool:
         """Whether these statistics were computed for this design."""
@@ -918,8 +1050,7 @@ class RecordingStatistics:
             "drives": self.drives, "line_frequencies": self.line_frequencies, "design_lines": _design_lines(st.design),
             "dtype": self.dtype, "pending_lines": self.pending_lines, "line_frequency": self.line_frequency,
         }
-        arrays = {f"ZF{d}": zf for d, zf in enumerate(st.ZF)}
-        arrays |= {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "lo": st.lo, "hi": st.hi}
+        arrays = {"meta": np.array(json.dumps(meta)), "XtY": st.XtY, "Z": st.Z, "plain": st.plain, "ZF": st.ZF, "lo": st.lo, "hi": st.hi}
         if hasattr(path, "write"):  # an open binary file
             np.savez(path, **arrays)
             return
@@ -936,13 +1067,13 @@ class RecordingStatistics:
             drives = _drive_key(meta["drives"])
             design = _make_design(meta["sfreq"], meta["n_times"], drives, meta["design_lines"], meta["chunk"])
             dtype = np.dtype(meta["dtype"])
-            arrays = {k: f[k] for k in ("XtY", "Z", "lo", "hi")}
-            ZF = tuple(f[f"ZF{d}"] for d in range(len(drives)))
+            arrays = {k: f[k] for k in ("XtY", "Z", "plain", "ZF", "lo", "hi")}
         n_ch = arrays["XtY"].shape[-1]
-        S, _ = _design_segments(design)
-        if arrays["XtY"].shape != (design.n_columns, n_ch) or arrays["Z"].shape != (2, S.shape[1], n_ch):
+        n_seg, n_band = design.n_times // design.segment, _band_grid(design)[1].size
+        fits = arrays["Z"].shape == arrays["plain"].shape == (n_ch, n_seg) and arrays["ZF"].shape == (n_ch, n_band)
+        if arrays["XtY"].shape != (design.n_columns, n_ch) or not fits:
             raise ValueError("the statistics' arrays do not fit their design; the file is damaged")
-        stats = _Stats(design, _design_gram(design, dtype), arrays["XtY"], arrays["Z"], S, arrays["lo"], arrays["hi"], ZF)
+        stats = _Stats(design, _design_gram(design, dtype), *(arrays[k] for k in ("XtY", "Z", "plain", "lo", "hi", "ZF")))
         return cls(
             float(meta["sfreq"]), drives, tuple(meta["line_frequencies"]), dtype.name, tuple(meta["pending_lines"]),
             stats, meta["line_frequency"], samples,
@@ -1029,9 +1160,10 @@ class Accumulator:
         elif self._groups and self._rows == self._n_channels:
             g = self._groups
             stats = replace(
-                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g], axis=2),
+                g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g]),
+                plain=np.concatenate([s.plain for s in g]),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
-                ZF=tuple(np.concatenate([s.ZF[d] for s in g], axis=1) for d in range(len(g[0].ZF))),
+                ZF=np.concatenate([s.ZF for s in g]),
             )
         else:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")
@@ -1068,17 +1200,18 @@ def recording_statistics(data, sfreq, drives, *, line_frequencies=LINE_FREQUENCI
     return RecordingStatistics(float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)), dtype, (), stats, line_frequency)
 
 
-def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[LockIn]:
-    """Per drive of one recording, from its statistics alone: amplitudes at ``offset``, noise, steps."""
-    design = stats.design
-    T, cho, beta = _reduced(stats, offset)
-    Ainv = scipy.linalg.cho_solve(cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
-    floor, coef = NOISE_FLOOR * (stats.hi - stats.lo), T @ beta
-    max_step, robust = _steps(stats, coef)
-    extra = _design_lines(design)
+def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise=None) -> list[LockIn]:
+    """Per drive of one recording, from its statistics and their reduced ``fit`` at ``offset``
+    alone: amplitudes, noise, steps."""
+    design, beta = stats.design, fit.beta
+    Ainv = scipy.linalg.cho_solve(fit.cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
+    floor = NOISE_FLOOR * (stats.hi - stats.lo)
+    max_step, robust = _steps(stats, fit)
+    levels = [np.maximum(n, floor) for n in (_band_noise(stats, fit, _design_lines(design)) if noise is None else noise)]
+    # the recording's lines, judged against the noise at its first drive: one verdict for every drive
+    lines = tuple(_removed_lines(stats, fit, Ainv, levels[0]))
     out = []
-    for d, fam in enumerate(design.drives):
-        level = np.maximum(_noise_at_drive(stats, coef, d, extra) if noise is None else noise[d], floor)
+    for d, (fam, level) in enumerate(zip(design.drives, levels)):
         amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
         out.append(
             LockIn(
@@ -1092,7 +1225,7 @@ def _solve_recording(stats: _Stats, offset: float, phases, noise=None) -> list[L
                 phase_estimated=phases[d] is None,
                 n_times=design.n_times,
                 frequency=fam.frequency * (1 + offset),
-                lines=tuple(_removed_lines(stats, Ainv, beta, level, coef)),
+                lines=lines,
             )
         )
     return out
@@ -1104,7 +1237,7 @@ def _design_harmonics(design: _Design) -> frozenset:
     return frozenset(_line_harmonics(design.sfreq, design.duration, [f.frequency for f in design.drives], LINE_FREQUENCIES))
 
 
-def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
+def _removed_lines(stats: _Stats, fit: _Fit, Ainv, noise) -> list[RemovedLine]:
     """The lines of the design that the exact fit finds ``DETECT_Z`` sd above the noise.
 
     A harmonic is judged against the noise at the drive; a narrowband line,
@@ -1117,9 +1250,9 @@ def _removed_lines(stats: _Stats, Ainv, beta, noise, coef) -> list[RemovedLine]:
     harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
     out = []
-    for f, (b, var) in _line_coefficients(stats, Ainv, beta).items():
+    for f, (b, var) in _line_coefficients(stats, Ainv, fit.beta).items():
         narrow = f not in harmonics
-        level = np.maximum(_noise_at_drive(stats, coef, 0, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
+        level = np.maximum(_noise_near(stats, fit, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
         ok = level > 0  # a flat channel says nothing about a line
         chi2, n_ch = float(np.sum(b[:, ok] ** 2 / (level[ok] ** 2 * var[:, None]))), max(int(ok.sum()), 1)
         if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
@@ -1170,9 +1303,8 @@ def lock_in(
     drives = [(float(frequency), 0.0 if phase is None else float(phase))]
     stats = _accumulate_recording(data, sfreq, drives, tuple(line_frequencies), chunk_samples)
     if clock_offset is None:
-        T, _, beta = _reduced(stats, 0.0)
-        clock_offset, _ = _fit_offset([stats], [_weights(stats, T @ beta)])
-    return _solve_recording(stats, clock_offset, [phase])[0]
+        clock_offset, _ = _clock_offset([stats])
+    return _solve_recording(stats, _reduced(stats, clock_offset), clock_offset, [phase])[0]
 
 
 # --------------------------------------------------------------------------
@@ -1329,20 +1461,19 @@ def lock_in_session(
     line_frequencies = session_line_frequencies(session, line)
     for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
         _check_recording(session, b, block, data, n_channels)
-    all_stats, weights = [], []
+    all_stats = []
     report = progress or (lambda fraction: None)
     for b, (block, data) in enumerate(zip(blocks, recordings)):
         stats = _block_stats(session, b, block, data, channel_names, line_frequencies)
-        T, _, beta = _reduced(stats, 0.0)
         all_stats.append(stats)
-        weights.append(_weights(stats, T @ beta))
         report(0.5 * (b + 1) / len(recordings))
-    offset, offset_sd = _fit_offset(all_stats, weights)
-    noise = _pooled_noise(all_stats, offset)
+    offset, offset_sd = _clock_offset(all_stats)
+    fits = [_reduced(stats, offset) for stats in all_stats]
+    noise = _pooled_noise(all_stats, fits)
     by_coil: dict[int, LockIn] = {}
-    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+    for b, (block, stats, fit) in enumerate(zip(blocks, all_stats, fits)):
         phases = block.phases or [None] * len(block.coils)
-        by_coil.update(zip(block.coils, _solve_recording(stats, offset, phases, noise[b])))
+        by_coil.update(zip(block.coils, _solve_recording(stats, fit, offset, phases, noise[b])))
         report(0.5 + 0.5 * (b + 1) / len(recordings))
     lockins = [by_coil[k] for k in sorted(by_coil)]
     recorded = [(s.design.n_times, by_coil[block.coils[0]].lines) for block, s in zip(blocks, all_stats)]
@@ -1351,9 +1482,9 @@ def lock_in_session(
     return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, blocks, recorded, offset, offset_sd))
 
 
-def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.ndarray]]:
+def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.ndarray]]:
     """Per recording and drive, each channel's noise at the drive frequency, pooled over the
-    recordings that drive the same frequency.
+    recordings that drive the same frequency; ``fits`` are the recordings' :func:`_reduced` fits.
 
     A channel's noise is a property of the channel at that frequency, not of the coil
     driven; pooling gives its sd from every such recording's band instead of one's ~70
@@ -1363,12 +1494,9 @@ def _pooled_noise(all_stats: Sequence[_Stats], offset: float) -> list[list[np.nd
     """
     power: dict[float, list[np.ndarray]] = {}
     per: list[list[float]] = []
-    for stats in all_stats:
-        T, _, beta = _reduced(stats, offset)
+    for stats, fit in zip(all_stats, fits):
         drives = [f.frequency for f in stats.design.drives]
-        extra = _design_lines(stats.design)
-        for d, f in enumerate(drives):
-            noise = _noise_at_drive(stats, T @ beta, d, extra, drives=drives[:d] + drives[d + 1 :])
+        for f, noise in zip(drives, _band_noise(stats, fit, _design_lines(stats.design), others=True)):
             if not np.all(np.isfinite(noise)):
                 raise SessionError(
                     f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "

@@ -102,13 +102,10 @@ def test_the_estimated_phases_are_the_true_ones(blocks):
     np.testing.assert_allclose(np.angle(np.exp(1j * (phases - truth))), 0, atol=1e-3)
 
 
-def test_no_line_is_reported_that_the_lab_does_not_have(blocks, request):
+def test_no_line_is_reported_that_the_lab_does_not_have(blocks):
+    # drives at 6-10.5 Hz (four blocks) take the search to low frequencies, where the 1/f slope
+    # once stood above a block's median level and made a 0.3 pT 'line' near 0.27 Hz
     world, result, _ = blocks
-    if len(world.design) == 4:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=(
-            "lock-in: drives at 6-10.5 Hz take the narrowband search down to 0.3 Hz, where the 1/f slope "
-            "stands above the ~1 Hz block median of _local_level; a 0.3 pT 'line' near 0.27 Hz is reported "
-            "in every block. lockin.py is being rewritten; diagnosis and proposed fix in the mneblocks report")))
     narrow = [(ln.frequency, ln.amplitude) for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
     assert not narrow, narrow  # the lab has mains and its harmonics only
 
@@ -125,10 +122,9 @@ def test_the_fine_calibration_shields_as_well_as_the_truth(blocks, tmp_path):
 
 @pytest.mark.parametrize("offset", [
     pytest.param(1e-4, id="1e-4"),  # the drivers' specification
-    pytest.param(2e-4, id="2e-4", marks=pytest.mark.xfail(strict=True, reason=(
-        "lock-in: _drive_transform's degree-3 expansion of the offset's phase drift, x = eps 2 pi f T / 2, "
-        "is 0.53 rad at 84 Hz over 10 s: the offset comes out 5.7 sd low and the gains' z-RMS is 2.3; "
-        "diagnosis and proposed fix in the mneblocks report"))),
+    # beyond the specification, inside the lock-in's search: the drift turns x = eps 2 pi f T / 2 =
+    # 0.53 rad at 84 Hz, where a Taylor cubic of it came out 5.7 sd low with gains' z-RMS 2.3
+    pytest.param(2e-4, id="2e-4"),
 ])
 def test_one_block_holds_up_to_the_clock_specification(offset):
     # the one block's drives are the highest of any design (42-84 Hz): the phase drift is largest there.
