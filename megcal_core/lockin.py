@@ -481,9 +481,10 @@ def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
     ``sin(theta + x tau) = sin(theta) cos(x tau) + cos(theta) sin(x tau)``, with ``x`` the phase
     the offset turns over half the record, and ``cos(x tau)``, ``sin(x tau)`` replaced by their
     least-squares cubics on ``[-1, 1]``: the Legendre series ``e^{i x tau} = sum_n i^n (2n + 1)
-    j_n(x) P_n(tau)`` cut after ``P_3``. The family's fit of a drive at the true offset is then its
-    projection onto these columns, so the amplitude carries no truncation bias; a Taylor cubic
-    would bias it by ``x^4 / 24``, 3e-3 at 84 Hz and an offset of 2e-4.
+    j_n(x) P_n(tau)`` cut after ``P_3``. The family's fit of a drive at the true offset is then
+    (to the sampling grid's ~1% of the already x^4-small remainder) its projection onto these
+    columns, so the amplitude carries no truncation bias; a Taylor cubic would bias it by
+    ``x^4 / 24``, 3e-3 at 84 Hz over 10 s and an offset of 2e-4.
     """
     half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
     x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
@@ -524,15 +525,6 @@ class _Fit:
     def fitted(self, sums: np.ndarray) -> np.ndarray:
         """``coef' sums`` (n_channels, k) for real design sums (n_columns, k)."""
         return self.beta.T @ (sums if self.blocks is None else _reduce_rows(sums, self.blocks))
-
-    @functools.cached_property
-    def coef(self) -> np.ndarray:
-        """``T beta``: the coefficients of every column (n_columns, n_channels)."""
-        if self.blocks is None:
-            return self.beta
-        n_d, w, _ = self.blocks.shape
-        head = self.blocks @ self.beta[: 2 * n_d].reshape(n_d, 2, -1)
-        return np.concatenate([head.reshape(n_d * w, -1), self.beta[2 * n_d :]])
 
 
 def _reduced_normal(XtX: np.ndarray, blocks: np.ndarray) -> np.ndarray:
@@ -662,11 +654,12 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     R_re = stats.ZF.real[:, cols] - fit.fitted(SF[0][:, cols])
     R_im = stats.ZF.imag[:, cols] - fit.fitted(SF[1][:, cols])
     power, at, out = R_re**2 + R_im**2, 0, []
+    images = [x for f in lines for x in _images(design, f, 0.5)]
     for d in which:
         nu, f0 = bands[d][0], design.drives[d].frequency
         ok = np.ones(nu.size, bool)
-        for f in lines:
-            ok &= np.abs(nu - (f - f0)) >= gap
+        for x in images:  # a fitted line empties the residual about its images that pass the kernel
+            ok &= np.abs(nu - (x - (f0 - design.centre))) >= gap
         for e, fam in enumerate(design.drives if others else ()):
             if e != d:
                 ok &= np.abs(nu - (fam.frequency - f0)) >= one_bin
@@ -679,13 +672,15 @@ def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: floa
     """Per-channel noise per sample (T) equivalent to the spectral density within ``half_width``
     (Hz) of ``centre`` (Hz from the first drive), leaving out the drive and each of ``lines``
     (Hz) by ``EXCLUDE_BINS`` bins."""
-    n_used = stats.Z.shape[1] * stats.design.segment
-    gap, f0 = (EXCLUDE_BINS - 0.5) * stats.design.sfreq / n_used, stats.design.drives[0].frequency
+    design = stats.design
+    n_used = stats.Z.shape[1] * design.segment
+    gap, shift = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.drives[0].frequency - design.centre
+    images = [x - shift for f in lines for x in _images(design, f, 0.5)]
 
     def keep(nu):
         ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
-        for f in lines:
-            ok &= np.abs(nu - (f - f0)) >= gap
+        for x in images:
+            ok &= np.abs(nu - x) >= gap
         return ok
 
     _, R = _residual_spectrum(stats, fit, 0, keep)
@@ -717,6 +712,19 @@ def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     return found
 
 
+def _images(design: _Design, f: float, min_gain: float) -> list[float]:
+    """Where a real line at ``f`` (Hz) stands in the centre's segment series: its offsets (Hz)
+    ``f - fc`` and, mirrored, ``-f - fc``, each folded by the segment rate into its band, those
+    whose segment kernel passes at least ``min_gain`` of a line at the centre."""
+    L, sf = design.segment, design.sfreq
+    out = []
+    for x in (f - design.centre, -f - design.centre):
+        s = np.sin(np.pi * x / sf)
+        if abs(s) < 1e-12 or abs(np.sin(np.pi * x * L / sf) / (L * s)) >= min_gain:
+            out.append(float((x + sf / L / 2) % (sf / L) - sf / L / 2))
+    return out
+
+
 def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
     """Which offsets ``nu`` (Hz) from the centre the line search looks at: within the band of
     some drive, clear of every drive and of the ``known`` lines' sidelobes."""
@@ -726,8 +734,9 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
         off = np.abs(nu - (fam.frequency - fc))
         near |= off <= min(SEGMENT_BAND * 0.8, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
         clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
-    for f in known:  # a line's own sidelobes are not lines
-        clear &= np.abs(nu - (f - fc)) > 2 * EXCLUDE_BINS / dur
+    for f in known:  # a line's own sidelobes are not lines, about either of its images
+        for image in _images(design, f, 0.1):
+            clear &= np.abs(nu - image) > 2 * EXCLUDE_BINS / dur
     return near & clear
 
 
@@ -743,8 +752,10 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
         # fit that left it out took up part of it in the drives' columns, whose remainder
         # would stand beside the drive as lines of their own
         E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-        Q, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
-        r = r - (r @ Q.conj()) @ Q.T
+        basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
+        r = r - (r @ basis.conj()) @ basis.T
+    else:
+        basis = None
     nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1]), L / sf)  # half-bin grid; refined after
     bins = np.flatnonzero(_search_bins(stats.design, nu, known))
     if not bins.size:
@@ -763,7 +774,7 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i])
+    return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i], basis)
 
 
 def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
@@ -800,7 +811,7 @@ def _median_last(x: np.ndarray) -> np.ndarray:
     return upper if n % 2 else 0.5 * (p[..., : n // 2].max(axis=-1) + upper)
 
 
-def _line_frequency(design: _Design, r, tc, nu0: float, level) -> float:
+def _line_frequency(design: _Design, r, tc, nu0: float, level, basis=None) -> float:
     """The frequency (Hz) of the real line whose image stands at ``nu0`` (Hz) from the centre
     in the segment sums ``r``, refined to where it explains most of them.
 
@@ -809,7 +820,8 @@ def _line_frequency(design: _Design, r, tc, nu0: float, level) -> float:
     may be the line ``fc + nu0 + m R`` or the mirror of one at ``m R - fc - nu0``. Fitted with
     one real amplitude and phase per channel, and the two images in their fixed ratio, the line
     itself explains the sums best (a 25 Hz line beside drives at 6-10.5 Hz once came out as its
-    mirror's image at 16.67 Hz).
+    mirror's image at 16.67 Hz). ``basis`` (orthonormal columns) is what was projected out of
+    ``r`` before, and is projected out of each candidate too, so that they compete fairly.
     """
     fc, sf, L, dur = design.centre, design.sfreq, design.segment, design.duration
     rate, low = sf / L, MIN_LINE_CYCLES / dur
@@ -823,6 +835,8 @@ def _line_frequency(design: _Design, r, tc, nu0: float, level) -> float:
     def explained(g):
         direct, mirror = image(g - fc), image(-g - fc)
         V = np.stack([direct + mirror, 1j * (direct - mirror)], axis=1)
+        if basis is not None:
+            V = V - basis @ (basis.conj().T @ V)
         Q, _ = np.linalg.qr(np.concatenate([V.real, V.imag]))
         return float(np.sum((stacked @ Q) ** 2 / level[:, None]))
 
@@ -934,7 +948,13 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
     found = _narrowband_lines(stats, _free_fit(stats))
-    return [g for g in found if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in harmonics)]
+    # a line on a drive or on a family already held would make the design singular
+    held = list(harmonics) + [fam.frequency for fam in stats.design.drives]
+    out: list[float] = []
+    for g in found:
+        if all(abs(g - f) > EXCLUDE_BINS / stats.design.duration for f in held + out):
+            out.append(g)
+    return out
 
 
 def _with_lines(design: _Design, found) -> _Design:
