@@ -84,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ):
         app.include_router(router, dependencies=[Depends(authorize)], responses=PROBLEM_RESPONSES)
     # Tried before every router: the poll without a query, without FastAPI's route handling (active_now.py).
+    # Inserted in place: it is a plain Starlette route, outside the OpenAPI schema and FastAPI's route caches.
     app.router.routes.insert(0, ActiveNowRoute())
     install_error_handlers(app)
     app.add_exception_handler(ClientDisconnect, client_gone)

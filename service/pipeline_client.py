@@ -63,8 +63,9 @@ class Client:
     url : str
         The server, without a trailing slash.
     last_status : int | None
-        The HTTP status of the last geometry request: 200 (fetched) or 304
-        (the cached copy was still current).
+        The HTTP status of the last geometry request (``active_geometry``,
+        ``active_geometry_at`` or ``geometry``): 200 (fetched), 304 (the cached
+        copy was still current) or the error's.
     """
 
     def __init__(self, url: str, token: str, *, cache_dir=None, timeout: float = 30.0) -> None:

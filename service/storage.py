@@ -157,9 +157,11 @@ class BlobStore:
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, self.statistics_path(key))
-        except OSError as exc:
+        except BaseException as exc:  # whatever stops the write, no temporary file stays behind
             tmp.unlink(missing_ok=True)
-            raise _full(exc) if exc.errno in _FULL else exc
+            if isinstance(exc, OSError) and exc.errno in _FULL:
+                raise _full(exc)
+            raise
         _fsync_dir(self.blob_dir)
 
     def delete(self, key: str) -> None:

@@ -89,6 +89,7 @@ poll_router = APIRouter(prefix=f"{V1}/devices/{{device_id}}/calibrations", tags=
 )
 async def get_active_calibration(device_id: str, request: Request) -> Response:
     """Send the ETag back as If-None-Match to get a 304 while it is unchanged."""
+    # without at=, active_now.ActiveNowRoute answers before this route: keep its handle in step
     await authorize(request)
     at = _moment(request)
     if at is None:

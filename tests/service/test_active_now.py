@@ -88,6 +88,24 @@ def test_the_fast_path_answers_as_the_route_does(both, devices, tokens):
         assert _same(both, url, {"Authorization": f"Bearer {tokens[role]}"}).status_code == 200
 
 
+def test_the_fast_path_is_what_answers_the_poll(both, devices, tokens, monkeypatch):
+    # the equivalence above would hold as well if the fast route were never reached
+    on_fast, on_full = both
+    active, _ = devices
+    url = f"/v1/devices/{active}/calibrations/active"
+    reader = {"Authorization": f"Bearer {tokens['pipeline']}"}
+    calls, handle = [], ActiveNowRoute.handle
+
+    async def counted(self, scope, receive, send):
+        calls.append(scope["path"])
+        await handle(self, scope, receive, send)
+
+    monkeypatch.setattr(ActiveNowRoute, "handle", counted)
+    assert on_fast.get(url, headers=reader).status_code == 200 and calls == [url]
+    assert on_full.get(url, headers=reader).status_code == 200 and calls == [url]  # that app has no such route
+    assert on_fast.get(f"{url}?at=2020-01-01T00:00:00Z", headers=reader).status_code == 404 and calls == [url]
+
+
 def test_what_the_fast_path_leaves_to_the_route(server, both, devices, tokens):
     active, _ = devices
     url = f"/v1/devices/{active}/calibrations/active"
