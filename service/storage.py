@@ -16,6 +16,7 @@ when their version and design are the session's (:func:`open_stored_recording`).
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import logging
@@ -45,11 +46,18 @@ PARTIAL_MAX_AGE = 24 * 3600.0
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
-def _full(exc: OSError) -> InsufficientStorage:
-    return InsufficientStorage(
-        "the data directory's file system is full; the upload was not kept. "
-        "Free space (or grow the volume) and upload again"
-    )
+@contextlib.contextmanager
+def full_disk_is_507():
+    """Inside, an OSError of a full file system (no space, or no inode left) is the 507 every upload gives."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in _FULL:
+            raise InsufficientStorage(
+                "the data directory's file system is full; the upload was not kept. "
+                "Free space (or grow the volume) and upload again"
+            ) from exc
+        raise
 
 
 @dataclass(frozen=True)
@@ -71,10 +79,8 @@ class BlobWriter:
 
     def write(self, data: bytes) -> None:
         self._sha256.update(data)
-        try:
+        with full_disk_is_507():
             self._file.write(data)
-        except OSError as exc:
-            raise _full(exc) if exc.errno in _FULL else exc
         self.size += len(data)
 
     def digest(self) -> bytes:
@@ -82,12 +88,10 @@ class BlobWriter:
 
     def commit(self) -> StoredBlob:
         """Make the blob durable and visible under a new key. Blocking: call off the event loop."""
-        try:
+        with full_disk_is_507():
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
-        except OSError as exc:
-            raise _full(exc) if exc.errno in _FULL else exc
         key = new_id("blob")
         os.replace(self._tmp_path, self._store.path(key))
         _fsync_dir(self._store.blob_dir)
@@ -127,10 +131,8 @@ class BlobStore:
         file system (no space, or no inode left) is a 507 here too.
         """
         prefix = f"upload.{socket.gethostname()}.{os.getpid()}."
-        try:
+        with full_disk_is_507():
             fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix=prefix, suffix=PARTIAL_SUFFIX)
-        except OSError as exc:
-            raise _full(exc) if exc.errno in _FULL else exc
         return fd, Path(name)
 
     def path(self, key: str) -> Path:
@@ -152,15 +154,13 @@ class BlobStore:
         """Write a blob's lock-in statistics beside it: written whole, fsynced, then renamed into place."""
         fd, tmp = self.partial_file()
         try:
-            with os.fdopen(fd, "wb") as f:
+            with full_disk_is_507(), os.fdopen(fd, "wb") as f:
                 stats.save(f)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, self.statistics_path(key))
-        except BaseException as exc:  # whatever stops the write, no temporary file stays behind
+        except BaseException:  # whatever stops the write, no temporary file stays behind
             tmp.unlink(missing_ok=True)
-            if isinstance(exc, OSError) and exc.errno in _FULL:
-                raise _full(exc)
             raise
         _fsync_dir(self.blob_dir)
 

@@ -74,7 +74,7 @@ from .jobs import service as jobs
 from .sessions import repository as session_recordings
 from .sessions import service as sessions
 from .sessions.schemas import RecordingReceipt
-from .storage import BlobStore, StoredBlob
+from .storage import BlobStore, StoredBlob, full_disk_is_507
 
 log = logging.getLogger("megcal.uploads")
 
@@ -563,11 +563,12 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
     content_length = body.content_length
     too_large = _size_limit(name, max_bytes, content_length)
     expected = parse_repr_digest(body.repr_digest)
-    directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
+    with full_disk_is_507():
+        directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
     path = directory / "upload_raw.fif"
     sha, size = hashlib.sha256(), 0
     try:
-        with path.open("wb") as f:
+        with full_disk_is_507(), path.open("wb") as f:
             async for chunk in body.chunks:
                 size += len(chunk)
                 if size > max_bytes:

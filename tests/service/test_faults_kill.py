@@ -274,3 +274,28 @@ def test_no_file_left_for_the_statistics_is_a_507_and_leaves_nothing(make_servic
         r = upload(client, session_id, 0, coil_paths(path)[0].read_bytes())
         assert r.status_code == 201, r.text
         assert len(list(blobs.glob("*.stats.npz"))) == 1
+
+
+def test_disk_full_while_a_fif_upload_spools_is_a_507_and_leaves_nothing(make_service, session_dir, small_disk, tmp_path):
+    import mne
+    import numpy as np
+
+    from megcal_core.contract import Device
+    from service.fif_cage import SPOOL_PREFIX
+
+    elsewhere = {} if on_postgres() else {"database_url": sqlite_url(tmp_path)}
+    service = make_service(workers="0", data_dir=str(small_disk / "data"), **elsewhere)
+    path = session_dir()
+    device = Device.model_validate_json((path / "device.json").read_bytes())
+    samples = np.tile(np.load(coil_paths(path)[0]), 3)  # in double precision: a file larger than the disk
+    info = mne.create_info([c.name for c in device.channels], 1000.0, "mag")
+    mne.io.RawArray(samples, info, verbose="error").save(tmp_path / "big_raw.fif", fmt="double", verbose="error")
+    body = (tmp_path / "big_raw.fif").read_bytes()
+    assert len(body) > 800 * 1024
+    with service.client() as client:
+        session_id = register(client, path)
+        r = upload(client, session_id, 0, body)
+        assert_problem(r, 507, "full", "upload again")
+        assert list((service.server.data_dir / "tmp").glob(f"{SPOOL_PREFIX}*")) == []  # the spool went with it
+        assert _partial_files(service.server.data_dir) == []
+        assert client.get(f"/v1/sessions/{session_id}").json()["recordings"] == {}
