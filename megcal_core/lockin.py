@@ -712,17 +712,23 @@ def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     return found
 
 
+def _kernel_gain(design: _Design, offset: float) -> float:
+    """The segment sum's gain for a tone ``offset`` (Hz) from the centre, ``L`` at the centre; its
+    phase is that of the segment's middle time."""
+    x = np.pi * offset / design.sfreq
+    return float(design.segment if abs(np.sin(x)) < 1e-12 else np.sin(design.segment * x) / np.sin(x))
+
+
 def _images(design: _Design, f: float, min_gain: float) -> list[float]:
     """Where a real line at ``f`` (Hz) stands in the centre's segment series: its offsets (Hz)
     ``f - fc`` and, mirrored, ``-f - fc``, each folded by the segment rate into its band, those
     whose segment kernel passes at least ``min_gain`` of a line at the centre."""
-    L, sf = design.segment, design.sfreq
-    out = []
-    for x in (f - design.centre, -f - design.centre):
-        s = np.sin(np.pi * x / sf)
-        if abs(s) < 1e-12 or abs(np.sin(np.pi * x * L / sf) / (L * s)) >= min_gain:
-            out.append(float((x + sf / L / 2) % (sf / L) - sf / L / 2))
-    return out
+    rate = design.sfreq / design.segment
+    return [
+        float((x + rate / 2) % rate - rate / 2)
+        for x in (f - design.centre, -f - design.centre)
+        if abs(_kernel_gain(design, x)) >= min_gain * design.segment
+    ]
 
 
 def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
@@ -823,14 +829,12 @@ def _line_frequency(design: _Design, r, tc, nu0: float, level, basis=None) -> fl
     mirror's image at 16.67 Hz). ``basis`` (orthonormal columns) is what was projected out of
     ``r`` before, and is projected out of each candidate too, so that they compete fairly.
     """
-    fc, sf, L, dur = design.centre, design.sfreq, design.segment, design.duration
-    rate, low = sf / L, MIN_LINE_CYCLES / dur
+    fc, sf, dur = design.centre, design.sfreq, design.duration
+    rate, low = sf / design.segment, MIN_LINE_CYCLES / dur
     stacked = np.concatenate([r.real, r.imag], axis=1)  # the two coefficients per channel are real
 
     def image(offset):
-        x = np.pi * offset / sf  # the kernel's gain, its phase taken up by the segments' middle times tc
-        gain = L if abs(np.sin(x)) < 1e-12 else np.sin(L * x) / np.sin(x)
-        return gain * np.exp(2j * np.pi * offset * tc)
+        return _kernel_gain(design, offset) * np.exp(2j * np.pi * offset * tc)
 
     def explained(g):
         direct, mirror = image(g - fc), image(-g - fc)
