@@ -219,6 +219,17 @@ def _base(design: _Design, dtype) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
+def _padded_base(design: _Design, dtype) -> np.ndarray:
+    """The base chunk with zero columns up to a multiple of 16 (read-only): OpenBLAS's sgemm
+    takes 2.0 ms for 306 x 10,000 samples against 32 columns and 2.6 ms against 30 (measured)."""
+    base = design.base(dtype)
+    padded = np.zeros((base.shape[0], -(-base.shape[1] // 16) * 16), base.dtype)
+    padded[:, : base.shape[1]] = base
+    padded.flags.writeable = False
+    return padded
+
+
+@functools.lru_cache(maxsize=8)
 def _gram(design: _Design, dtype) -> np.ndarray:
     """``base' base`` in float64, of the base chunk as the data's dtype rounds it."""
     base = design.base(dtype).astype(np.float64)
@@ -350,7 +361,8 @@ class _Pass:
         if not (np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
             _raise_non_finite(y, start)
         M = _mixings(design)[start // design.chunk]
-        self.XtY += M.T @ (y @ design.base(self.dtype)[:m]).astype(np.float64).T
+        products = y @ _padded_base(design, self.dtype)[:m]
+        self.XtY += M.T @ products[:, : design.n_columns].T.astype(np.float64)
         k, s0 = m // L, start // L
         if k:
             sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 3)
@@ -474,6 +486,7 @@ def _raise_non_finite(y: np.ndarray, start: int):
 # Solving the normal equations for a clock offset and phases
 
 
+@functools.lru_cache(maxsize=64)
 def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
     """(n_drives, 8, 2): each drive's degree-3 family to (sin, cos) at ``f (1 + offset)``, the
     blocks of the drive transform ``T``, block diagonal with the identity for every other family.
@@ -485,10 +498,12 @@ def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
     (to the sampling grid's ~1% of the already x^4-small remainder) its projection onto these
     columns, so the amplitude carries no truncation bias; a Taylor cubic would bias it by
     ``x^4 / 24``, 3e-3 at 84 Hz over 10 s and an offset of 2e-4.
+
+    Cached (read-only): a session's recordings of one design share every offset tried.
     """
     half = max((design.n_times - 1) / 2, 1.0) / design.sfreq
     x = offset * 2 * np.pi * np.array([fam.frequency for fam in design.drives]) * half  # phase drift over half the record (rad)
-    j0, j1, j2, j3 = (scipy.special.spherical_jn(n, x) for n in range(4))
+    j0, j1, j2, j3 = scipy.special.spherical_jn(np.arange(4)[:, None], x)
     zero = np.zeros_like(x)
     c = np.stack([j0 + 2.5 * j2, zero, -7.5 * j2, zero], axis=1)  # cos(x tau) in powers of tau
     s = np.stack([zero, 3 * j1 + 10.5 * j3, zero, -17.5 * j3], axis=1)  # sin(x tau)
@@ -497,7 +512,9 @@ def _drive_blocks(design: _Design, offset: float) -> np.ndarray:
     # tau = 0 is mid-record, where the offset has already turned the phase by x: the phase
     # at t = 0 is what the session gives
     turn = np.stack([np.stack([np.cos(x), -np.sin(x)], axis=1), np.stack([np.sin(x), np.cos(x)], axis=1)], axis=1)
-    return B.reshape(x.size, -1, 2) @ turn
+    blocks = B.reshape(x.size, -1, 2) @ turn
+    blocks.flags.writeable = False
+    return blocks
 
 
 def _reduce_rows(A: np.ndarray, blocks: np.ndarray) -> np.ndarray:
