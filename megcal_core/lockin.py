@@ -375,7 +375,7 @@ class _Pass:
         Z.real, Z.imag = parts[0], parts[1]
         Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq)
         plain = parts[2].astype(np.float64)
-        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z))
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -418,21 +418,30 @@ def _band_grid(design: _Design):
     return n_big, index, tuple(bands)
 
 
-def _band_spectra(design: _Design, series: np.ndarray) -> np.ndarray:
-    """The spectrum of a centre's segment series (..., n_segments) on every drive's noise band bins (..., n_band_bins)."""
+def _band_spectra(design: _Design, series: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """The spectrum of a centre's segment series (n, n_segments) on every drive's noise band bins
+    (n, n_band_bins), computed in ``dtype``: the data's, whose segment sums hold no more digits."""
     n_big, index, bands = _band_grid(design)
-    if len(bands) == 1:  # one drive's few bins: their DFT kernel costs half the FFT (measured)
-        return series @ _band_kernel(design)
-    return scipy.fft.fft(series, n=n_big, axis=-1)[..., index]
+    if len(bands) == 1:  # one drive's few bins: their DFT kernel, as one real GEMM, costs a quarter of the FFT (measured)
+        n, n_bins = series.shape[0], index.size
+        A = np.concatenate([series.real, series.imag]).astype(dtype, copy=False) @ _band_kernel(design, np.dtype(dtype))
+        out = np.empty((n, n_bins), complex)
+        out.real = A[:n, :n_bins] - A[n:, n_bins:]
+        out.imag = A[:n, n_bins:] + A[n:, :n_bins]
+        return out
+    single = np.dtype(dtype) == np.float32
+    return scipy.fft.fft(series.astype(np.complex64 if single else complex, copy=False), n=n_big, axis=-1)[..., index].astype(complex)
 
 
 @functools.lru_cache(maxsize=8)
-def _band_kernel(design: _Design) -> np.ndarray:
-    """The DFT kernel (n_segments, n_bins) of the one drive's noise band bins."""
+def _band_kernel(design: _Design, dtype) -> np.ndarray:
+    """The DFT kernel of the one drive's noise band bins, its real and its imaginary part side
+    by side: (n_segments, 2 n_bins)."""
     n_big, index, _ = _band_grid(design)
     kernel = np.exp(-2j * np.pi * np.outer(np.arange(design.n_times // design.segment), index) / n_big)
-    kernel.flags.writeable = False
-    return kernel
+    parts = np.ascontiguousarray(np.concatenate([kernel.real, kernel.imag], axis=1), dtype=dtype)
+    parts.flags.writeable = False
+    return parts
 
 
 @functools.lru_cache(maxsize=8)
@@ -817,21 +826,28 @@ def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
         medians.insert(0, _median_last(P[:, : whole * width].reshape(P.shape[0], whole, width)))
     log_level = np.log(np.maximum(np.concatenate(medians, axis=1) / np.log(2), 1e-300))
     log_f = np.log(freqs)
-    middles = np.array([log_f[b * width : (b + 1) * width].mean() for b in range(whole)] + [log_f[whole * width :].mean()])
+    middles = np.append(log_f[: whole * width].reshape(whole, width).mean(axis=1), log_f[whole * width :].mean())
     if middles.size == 1:
         return np.repeat(np.exp(log_level), n, axis=1)
     upper = np.clip(np.searchsorted(middles, log_f), 1, middles.size - 1)
     w = np.clip((log_f - middles[upper - 1]) / (middles[upper] - middles[upper - 1]), 0.0, 1.0)
-    return np.exp(log_level[:, upper - 1] * (1 - w) + log_level[:, upper] * w)
+    weights = np.zeros((middles.size, n))  # the interpolation as one product: a gather of every bin costs 3x
+    weights[upper - 1, np.arange(n)], weights[upper, np.arange(n)] = 1 - w, w
+    return np.exp(log_level @ weights)
 
 
 def _median_last(x: np.ndarray) -> np.ndarray:
-    """``np.median(x, axis=-1)`` by one partition about the middle, its lower neighbour the
-    largest below it: a partition about two indices costs 4-5x one (measured on 306 x 452)."""
+    """``np.median(x, axis=-1)``: rows of up to 64 sorted (a 306 x 15 x 20 sort costs 0.6x a
+    partition and the max below it), longer ones by one partition about the middle, its lower
+    neighbour the largest below it (a partition about two indices costs 4-5x one; measured)."""
     n = x.shape[-1]
-    p = np.partition(x, n // 2, axis=-1)
-    upper = p[..., n // 2]
-    return upper if n % 2 else 0.5 * (p[..., : n // 2].max(axis=-1) + upper)
+    if n <= 64:
+        p = np.sort(x, axis=-1)
+        lower = p[..., (n - 1) // 2]
+    else:
+        p = np.partition(x, n // 2, axis=-1)
+        lower = p[..., n // 2] if n % 2 else p[..., : n // 2].max(axis=-1)
+    return 0.5 * (lower + p[..., n // 2])
 
 
 def _line_frequency(design: _Design, r, tc, nu0: float, level, basis=None) -> float:
