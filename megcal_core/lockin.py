@@ -277,6 +277,12 @@ class _Stats:
     hi: np.ndarray
     ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
 
+    @functools.cached_property
+    def free_fit(self) -> _Fit:
+        """The fit of every column, the drives' degree-3 families absorbing any clock offset;
+        once per recording: the line search and the clock offset's weights both read it."""
+        return _Fit(scipy.linalg.cho_solve(scipy.linalg.cho_factor(self.XtX), self.XtY))
+
 
 @functools.lru_cache(maxsize=8)
 def _segment_kernels(design: _Design):
@@ -319,8 +325,7 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _design_segments(design: _Design):
-    """The design's segment sums at the centre ``S``, (n_columns, n_segments) complex, the same as
-    stacked real and imaginary parts (2, n_columns, n_segments) for real products, and its
+    """The design's segment sums at the centre ``S``, (n_columns, n_segments) complex, and its
     plain segment sums (n_columns, n_segments)."""
     _, centre_sums, plain_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
@@ -331,10 +336,9 @@ def _design_segments(design: _Design):
         S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * mixed
         P[s0 : s0 + k] = plain_sums[:k] @ M
     S, P = np.ascontiguousarray(S.T), np.ascontiguousarray(P.T)
-    parts = np.stack([S.real, S.imag])
-    for a in (S, parts, P):
+    for a in (S, P):
         a.flags.writeable = False
-    return S, parts, P
+    return S, P
 
 
 class _Pass:
@@ -371,9 +375,9 @@ class _Pass:
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-        Z = np.empty(parts.shape[1:], complex)
+        Z = np.empty(parts.shape[1:], np.result_type(self.dtype, np.complex64))  # complex64 for float32 samples
         Z.real, Z.imag = parts[0], parts[1]
-        Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq)
+        Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq).astype(Z.dtype)
         plain = parts[2].astype(np.float64)
         return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
 
@@ -452,7 +456,7 @@ def _noise_bins(design: _Design) -> np.ndarray:
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
     noise for any coefficients costs no pass over the segment sums.
     """
-    S, _, _ = _design_segments(design)
+    S, _ = _design_segments(design)
     SF = _band_spectra(design, S)
     parts = np.stack([SF.real, SF.imag])
     parts.flags.writeable = False
@@ -549,8 +553,9 @@ class _Fit:
     cho: tuple | None = None  # the reduced normal matrix's Cholesky factor
 
     def fitted(self, sums: np.ndarray) -> np.ndarray:
-        """``coef' sums`` (n_channels, k) for real design sums (n_columns, k)."""
-        return self.beta.T @ (sums if self.blocks is None else _reduce_rows(sums, self.blocks))
+        """``coef' sums`` (n_channels, k) for real design sums (n_columns, k), in their dtype."""
+        rows = sums if self.blocks is None else _reduce_rows(sums, self.blocks.astype(sums.dtype, copy=False))
+        return self.beta.T.astype(sums.dtype, copy=False) @ rows
 
 
 def _reduced_normal(XtX: np.ndarray, blocks: np.ndarray) -> np.ndarray:
@@ -563,11 +568,6 @@ def _reduced(stats: _Stats, offset: float) -> _Fit:
     blocks = _drive_blocks(stats.design, offset)
     cho = scipy.linalg.cho_factor(_reduced_normal(stats.XtX, blocks))
     return _Fit(scipy.linalg.cho_solve(cho, _reduce_rows(stats.XtY, blocks)), blocks, cho)
-
-
-def _free_fit(stats: _Stats) -> _Fit:
-    """The fit of every column: the drives' degree-3 families absorb any clock offset."""
-    return _Fit(scipy.linalg.cho_solve(scipy.linalg.cho_factor(stats.XtX), stats.XtY))
 
 
 def _drives_part(XtX: np.ndarray, n_drive: int) -> tuple[np.ndarray, np.ndarray]:
@@ -600,15 +600,13 @@ def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
 def _clock_offset(all_stats: Sequence[_Stats]) -> tuple[float, float]:
     """The relative drive clock offset of a session's recordings and its sd.
 
-    Fitted twice: with each channel weighted by its noise at offset 0, then by
-    its noise at that first estimate. At offset 0 the unmodelled drift leaks
-    into the noise band of the strongest channels and mutes them, which leaves
-    the offset's sd about 20 times what the data allow and biased by ~2 sd.
+    Each channel is weighted by its noise in the free fit, whose degree-3 drive
+    families absorb any offset. Weighted by the noise at offset 0 instead, the
+    unmodelled drift leaks into the noise band of the strongest channels and
+    mutes them, which leaves the offset's sd about 20 times what the data allow
+    and biased by ~2 sd.
     """
-    offset = 0.0
-    for _ in range(2):
-        offset, sd = _fit_offset(all_stats, [_weights(stats, _reduced(stats, offset)) for stats in all_stats])
-    return offset, sd
+    return _fit_offset(all_stats, [_weights(stats, stats.free_fit) for stats in all_stats])
 
 
 def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> tuple[float, float]:
@@ -634,12 +632,24 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
 
 
 def _residual_segments(stats: _Stats, fit: _Fit) -> np.ndarray:
-    """(n_channels, n_segments) complex: the residual's segment sums at the centre."""
-    _, S_parts, _ = _design_segments(stats.design)
-    r = stats.Z.copy()
-    r.real -= fit.fitted(S_parts[0])  # real GEMMs: a quarter of a complex one
-    r.imag -= fit.fitted(S_parts[1])
+    """(n_channels, n_segments) complex: the residual's segment sums at the centre, in the
+    precision of the segment sums (complex64 from float32 samples, whose sums hold no more)."""
+    n_seg, real = stats.Z.shape[1], stats.Z.real.dtype
+    fitted = fit.fitted(_segment_parts(stats.design, real))  # one real GEMM: a quarter of a complex one
+    r = np.empty_like(stats.Z)
+    np.subtract(stats.Z.real, fitted[:, :n_seg], out=r.real)
+    np.subtract(stats.Z.imag, fitted[:, n_seg:], out=r.imag)
     return r
+
+
+@functools.lru_cache(maxsize=8)
+def _segment_parts(design: _Design, dtype) -> np.ndarray:
+    """The design's segment sums at the centre, real and imaginary parts side by side, in
+    ``dtype`` (read-only): (n_columns, 2 n_segments)."""
+    S, _ = _design_segments(design)
+    parts = np.ascontiguousarray(np.concatenate([S.real, S.imag], axis=1), dtype=dtype)
+    parts.flags.writeable = False
+    return parts
 
 
 def _residual_spectrum(stats: _Stats, fit: _Fit, d: int, keep: Callable[[np.ndarray], np.ndarray]):
@@ -674,24 +684,27 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     n_used = stats.Z.shape[1] * design.segment
     gap, one_bin = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.sfreq / n_used
     _, _, bands = _band_grid(design)
-    which = range(len(bands)) if drives is None else drives
-    cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
-    SF = _noise_bins(design)
-    R_re = stats.ZF.real[:, cols] - fit.fitted(SF[0][:, cols])
-    R_im = stats.ZF.imag[:, cols] - fit.fitted(SF[1][:, cols])
-    power, at, out = R_re**2 + R_im**2, 0, []
-    images = [x for f in lines for x in _images(design, f, 0.5)]
-    for d in which:
-        nu, f0 = bands[d][0], design.drives[d].frequency
-        ok = np.ones(nu.size, bool)
-        for x in images:  # a fitted line empties the residual about its images that pass the kernel
-            ok &= np.abs(nu - (x - (f0 - design.centre))) >= gap
-        for e, fam in enumerate(design.drives if others else ()):
-            if e != d:
-                ok &= np.abs(nu - (fam.frequency - f0)) >= one_bin
-        out.append(np.sqrt(np.mean(power[:, at : at + nu.size][:, ok], axis=1) / n_used))
-        at += nu.size
-    return out
+    which = np.arange(len(bands)) if drives is None else np.asarray(drives)
+    SF, ZF = _noise_bins(design), stats.ZF
+    if drives is not None:  # the bins of the drives asked for; every drive has as many
+        cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
+        SF, ZF = SF[:, :, cols], ZF[:, cols]
+    R_re, R_im = ZF.real - fit.fitted(SF[0]), ZF.imag - fit.fitted(SF[1])
+    power = (R_re**2 + R_im**2).reshape(R_re.shape[0], which.size, -1)
+    nu = np.stack([bands[d][0] for d in which])  # (drives, bins): offsets from each drive (Hz)
+    f0 = np.array([design.drives[d].frequency for d in which])
+    ok = np.ones(nu.shape, bool)
+    for x in (x for f in lines for x in _images(design, f, 0.5)):  # a fitted line empties the residual about its images that pass the kernel
+        ok &= np.abs(nu - (x - (f0 - design.centre))[:, None]) >= gap
+    if others:
+        f_all = np.array([fam.frequency for fam in design.drives])
+        near = np.abs(nu[:, :, None] - (f_all - f0[:, None])[:, None, :]) < one_bin  # (drives, bins, every drive)
+        near &= (np.arange(f_all.size) != which[:, None])[:, None, :]  # not the drive's own
+        ok &= ~near.any(axis=2)
+    count = ok.sum(axis=1)
+    # no bin left: NaN, which the caller names
+    mean = np.divide(np.sum(power * ok, axis=2), count, out=np.full(power.shape[:2], np.nan), where=count > 0)
+    return list(np.sqrt(mean / n_used).T)
 
 
 def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: float) -> np.ndarray:
@@ -795,7 +808,7 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
     # along each channel's row, in single precision: the residual is already formed in double,
     # and a peak 12 sd above the noise does not need 16 digits
-    R = scipy.fft.fft(r.astype(np.complex64), n=nu.size, axis=-1)[:, bins]
+    R = scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1)[:, bins]
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
     # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
@@ -902,18 +915,6 @@ def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):
     return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
 
 
-def _line_coefficients(stats: _Stats, Ainv, beta) -> dict:
-    """Per line of the design: its (sin, cos) coefficients (2, n_channels) and their variance per unit noise^2."""
-    design = stats.design
-    Ainv = np.diag(Ainv)
-    col = 2 * len(design.drives) + 2  # reduced drives, then DC and drift
-    out = {}
-    for fam in design.families[len(design.drives) + 1 :]:
-        out[fam.frequency] = (beta[col : col + 2], Ainv[col : col + 2])
-        col += 2
-    return out
-
-
 def _steps(stats: _Stats, fit: _Fit):
     """Largest step in the residual's segment means, and a robust noise, both per sample (T).
 
@@ -927,7 +928,7 @@ def _steps(stats: _Stats, fit: _Fit):
     without a pass over the data.
     """
     L = stats.design.segment
-    _, _, P = _design_segments(stats.design)
+    _, P = _design_segments(stats.design)
     if P.shape[1] < 4:
         return None, None
     means = stats.plain - fit.fitted(P)
@@ -984,7 +985,7 @@ def _lines_found(stats: _Stats, harmonics) -> list[float]:
     """Narrowband lines near the drives that the design does not hold, from the statistics alone."""
     # every column free: the drive's degree-3 family absorbs any clock offset, so that what it
     # leaves near the drive is not taken for a line
-    found = _narrowband_lines(stats, _free_fit(stats))
+    found = _narrowband_lines(stats, stats.free_fit)
     # a line on a drive or on a family already held would make the design singular
     held = list(harmonics) + [fam.frequency for fam in stats.design.drives]
     out: list[float] = []
@@ -1303,17 +1304,27 @@ def _removed_lines(stats: _Stats, fit: _Fit, Ainv, noise) -> list[RemovedLine]:
     """
     design = stats.design
     f0 = design.drives[0].frequency
-    extra = _design_lines(design)
+    lines = _design_lines(design)
     harmonics = _design_harmonics(design)
     floor = np.maximum(NOISE_FLOOR * (stats.hi - stats.lo), 1e-150)
-    out = []
-    for f, (b, var) in _line_coefficients(stats, Ainv, fit.beta).items():
-        narrow = f not in harmonics
-        level = np.maximum(_noise_near(stats, fit, extra, f - f0, 1.0), floor) if narrow and abs(f - f0) < SEGMENT_BAND else noise
+    col = 2 * len(design.drives) + 2  # the reduced drives' columns, then DC and drift, then the lines'
+    b = fit.beta[col:].reshape(len(lines), 2, fit.beta.shape[1])  # per line, its (sin, cos) coefficients
+    var = np.diag(Ainv)[col:].reshape(len(lines), 2)  # and their variance per unit noise^2
+
+    def chi2(level, which):
         ok = level > 0  # a flat channel says nothing about a line
-        chi2, n_ch = float(np.sum(b[:, ok] ** 2 / (level[ok] ** 2 * var[:, None]))), max(int(ok.sum()), 1)
-        if (chi2 - 2 * n_ch) / np.sqrt(4 * n_ch) > DETECT_Z:
-            amplitude = float(np.sqrt(np.mean(np.sum(b**2, axis=0))))
+        w = np.where(ok, 1 / np.where(ok, level, 1.0) ** 2, 0.0)
+        return np.sum(np.square(b[which]) @ w / var[which], axis=-1), max(int(ok.sum()), 1)
+
+    at_drive, n_ch = chi2(noise, slice(None))  # every line against the noise at the drive: one product
+    out = []
+    for i, f in enumerate(lines):
+        narrow = f not in harmonics
+        x, n = (at_drive[i], n_ch)
+        if narrow and abs(f - f0) < SEGMENT_BAND:
+            x, n = chi2(np.maximum(_noise_near(stats, fit, lines, f - f0, 1.0), floor), i)
+        if (x - 2 * n) / np.sqrt(4 * n) > DETECT_Z:
+            amplitude = float(np.sqrt(np.mean(np.sum(b[i] ** 2, axis=0))))
             out.append(RemovedLine(frequency=f, amplitude=amplitude, kind="narrowband" if narrow else "line_harmonic"))
     return out
 
