@@ -14,7 +14,8 @@ PORT ?= 8000
 # A fresh clone's `make run` (the README's walk-through) installs no pytest, Playwright or schemathesis.
 RUN_STAMP := $(VENV)/.installed-run
 
-$(RUN_STAMP): pyproject.toml
+# The lock-in's C pass is built by the editable install: an edit to it installs again.
+$(RUN_STAMP): pyproject.toml megcal_core/_lockin_pass.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e .

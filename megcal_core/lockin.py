@@ -40,11 +40,14 @@ other, needs no setting; those that stand out are reported.
 
 from __future__ import annotations
 
+import ctypes
 import functools
+import importlib.machinery
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from math import comb
+from pathlib import Path
 
 import numpy as np
 import scipy  # its fft, linalg and optimize load on first use: at the top they cost 0.4 s of every start-up
@@ -352,33 +355,40 @@ class _Pass:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: the real and imaginary sums at the centre, referred to the segment's start,
-        # and the plain sum, in the data's dtype (the products are), (3, channels, segments);
-        # every segment is written, since chunks hold whole segments
-        self.parts = np.empty((3, n_channels, design.n_times // design.segment), self.dtype)
+        # and the plain sum, in the data's dtype (the products are), (channels, segments, 3), as
+        # the GEMM writes them; every segment is written, since chunks hold whole segments
+        self.parts = np.empty((n_channels, design.n_times // design.segment, 3), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
 
     def add(self, chunk, start: int) -> None:
         design, L = self.design, self.design.segment
         y = np.asarray(chunk, dtype=self.dtype)
-        n_ch, m = y.shape
-        self.lo, self.hi = np.minimum(self.lo, y.min(axis=1)), np.maximum(self.hi, y.max(axis=1))
+        m, k, s0 = y.shape[1], y.shape[1] // L, start // L
+        base = _padded_base(design, self.dtype)[:m]
+        compiled = _compiled_pass() if _fits_compiled(y) else None
+        if compiled is not None:  # one read of every row: its range, its products, its segment sums
+            products, lo, hi = _compiled_sums(compiled, y, base, design, self.parts[:, s0:])
+            self._extend_range(lo, hi, y, start)
+        else:  # three reads; the range first, so that a NaN is named before it meets a product
+            self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
+            products = y @ base
+            if k:
+                np.matmul(_segments_view(y, k, L), _real_kernels(design, self.dtype), out=self.parts[:, s0 : s0 + k])
+        M = _mixings(design)[start // design.chunk]
+        self.XtY += M.T @ products[:, : design.n_columns].T.astype(np.float64)
+
+    def _extend_range(self, lo, hi, y, start: int) -> None:
+        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
         if not (np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
             _raise_non_finite(y, start)
-        M = _mixings(design)[start // design.chunk]
-        products = y @ _padded_base(design, self.dtype)[:m]
-        self.XtY += M.T @ products[:, : design.n_columns].T.astype(np.float64)
-        k, s0 = m // L, start // L
-        if k:
-            sums = _segments_view(y, k, L) @ _real_kernels(design, self.dtype)  # (n_ch, k, 3)
-            self.parts[..., s0 : s0 + k] = sums.transpose(2, 0, 1)
 
     def stats(self) -> _Stats:
         design, parts, L = self.design, self.parts, self.design.segment
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
-        Z = np.empty(parts.shape[1:], np.result_type(self.dtype, np.complex64))  # complex64 for float32 samples
-        Z.real, Z.imag = parts[0], parts[1]
-        Z *= np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[2]) * L / design.sfreq).astype(Z.dtype)
-        plain = parts[2].astype(np.float64)
+        complex_ = np.result_type(self.dtype, np.complex64)  # complex64 for float32 samples
+        rotation = np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[1]) * L / design.sfreq).astype(complex_)
+        Z = parts[..., :2].view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
+        plain = parts[..., 2].astype(np.float64)
         return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
 
 
@@ -477,6 +487,65 @@ def _real_kernels(design: _Design, dtype) -> np.ndarray:
     out = np.ascontiguousarray(np.stack([e.real, e.imag, np.ones(e.size)], axis=1), dtype=dtype)
     out.flags.writeable = False
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_pass():
+    """``megcal_pass_f32`` of ``_lockin_pass.c`` (one read of each row for its range, its
+    products with the base and its segment sums), or None where it was not built or the CPU
+    lacks AVX-512: then numpy makes the same sums in four reads."""
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = Path(__file__).with_name("_lockin_pass" + suffix)
+        if path.exists():
+            library = ctypes.CDLL(str(path))
+            if not library.megcal_pass_supported():
+                return None
+            compiled = library.megcal_pass_f32
+            compiled.argtypes = [
+                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_ssize_t,
+                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p,
+                ctypes.c_void_p,
+            ]
+            compiled.restype = ctypes.c_int
+            return compiled
+    return None
+
+
+def _fits_compiled(y: np.ndarray) -> bool:
+    """Whether the compiled pass can read ``y`` (n_channels, n) in place: float32 rows of
+    contiguous, aligned samples (a memory map's chunk is)."""
+    return y.dtype == np.float32 and y.strides[1] == 4 and y.strides[0] % 4 == 0 and y.strides[0] > 0 and y.ctypes.data % 4 == 0
+
+
+@functools.lru_cache(maxsize=8)
+def _kernel_lanes(design: _Design) -> np.ndarray:
+    """The segment kernel as the compiled pass reads it: (L, 16) float32, lanes 0-2 those of
+    :func:`_real_kernels`, the rest zero."""
+    lanes = np.zeros((design.segment, 16), np.float32)
+    lanes[:, :3] = _real_kernels(design, np.dtype(np.float32))
+    lanes.flags.writeable = False
+    return lanes
+
+
+def _compiled_sums(compiled, y: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray):
+    """The products ``y @ base`` (n_channels, n_padded), each row's range (float32) and the
+    segment sums written into ``parts`` (n_channels, >= n // L, 3), by the compiled pass.
+
+    Up to 64 base columns (coil by coil) the pass makes the products too; a block's
+    hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest.
+    """
+    n_ch, m = y.shape
+    wide = base.shape[1] > 64
+    products = y @ base if wide else np.empty((n_ch, base.shape[1]))  # the pass sums each segment's in double
+    lo, hi = np.full(n_ch, np.inf, np.float32), np.full(n_ch, -np.inf, np.float32)
+    status = compiled(
+        y.ctypes.data, y.strides[0] // 4, n_ch, m, base.ctypes.data, 0 if wide else base.shape[1],
+        _kernel_lanes(design).ctypes.data, design.segment, products.ctypes.data, parts.ctypes.data,
+        parts.strides[0] // 4, lo.ctypes.data, hi.ctypes.data,
+    )
+    if status:
+        raise RuntimeError(f"the compiled lock-in pass refused {base.shape[1]} base columns")
+    return products, lo, hi
 
 
 class NonFiniteSample(ValueError):
@@ -801,7 +870,8 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
         r = r - (r @ basis.conj()) @ basis.T
     else:
         basis = None
-    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1]), L / sf)  # half-bin grid; refined after
+    # half-bin grid or finer, refined after; of primes 2, 3 and 5 (924 = 4 x 3 x 7 x 11 costs 1.25x 960)
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1], real=True), L / sf)
     bins = np.flatnonzero(_search_bins(stats.design, nu, known))
     if not bins.size:
         return None
