@@ -518,13 +518,24 @@ def _fits_compiled(y: np.ndarray) -> bool:
 
 
 @functools.lru_cache(maxsize=8)
-def _kernel_lanes(design: _Design) -> np.ndarray:
-    """The segment kernel as the compiled pass reads it: (L, 16) float32, lanes 0-2 those of
-    :func:`_real_kernels`, the rest zero."""
-    lanes = np.zeros((design.segment, 16), np.float32)
-    lanes[:, :3] = _real_kernels(design, np.dtype(np.float32))
-    lanes.flags.writeable = False
-    return lanes
+def _segment_columns(design: _Design) -> np.ndarray:
+    """The base's columns of ``sin`` and ``cos`` at the centre and of ones, whose products over a
+    segment the compiled pass turns into the segment's sums: (3,) intp."""
+    starts = np.cumsum([0] + [fam.n_columns for fam in design.families])
+    centre = [fam.frequency for fam in design.drives].index(design.centre)
+    columns = np.array([starts[centre], starts[centre] + 1, starts[len(design.drives)]], np.intp)
+    columns.flags.writeable = False
+    return columns
+
+
+@functools.lru_cache(maxsize=8)
+def _segment_base(design: _Design) -> np.ndarray:
+    """Those three columns alone, padded to 16 (read-only): the compiled pass's base for a
+    design whose own products BLAS makes."""
+    narrow = np.zeros((design.chunk, 16), np.float32)
+    narrow[:, :3] = design.base(np.float32)[:, _segment_columns(design)]
+    narrow.flags.writeable = False
+    return narrow
 
 
 def _compiled_sums(compiled, y: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray):
@@ -532,20 +543,22 @@ def _compiled_sums(compiled, y: np.ndarray, base: np.ndarray, design: _Design, p
     segment sums written into ``parts`` (n_channels, >= n // L, 3), by the compiled pass.
 
     Up to 64 base columns (coil by coil) the pass makes the products too; a block's
-    hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest.
+    hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest
+    from the three columns the segment sums need.
     """
     n_ch, m = y.shape
     wide = base.shape[1] > 64
-    products = y @ base if wide else np.empty((n_ch, base.shape[1]))  # the pass sums each segment's in double
+    read = _segment_base(design)[:m] if wide else base
+    columns = np.arange(3, dtype=np.intp) if wide else _segment_columns(design)
+    sums = np.empty((n_ch, read.shape[1]))  # the pass sums each segment's products in double
     lo, hi = np.full(n_ch, np.inf, np.float32), np.full(n_ch, -np.inf, np.float32)
     status = compiled(
-        y.ctypes.data, y.strides[0] // 4, n_ch, m, base.ctypes.data, 0 if wide else base.shape[1],
-        _kernel_lanes(design).ctypes.data, design.segment, products.ctypes.data, parts.ctypes.data,
-        parts.strides[0] // 4, lo.ctypes.data, hi.ctypes.data,
+        y.ctypes.data, y.strides[0] // 4, n_ch, m, read.ctypes.data, read.shape[1], columns.ctypes.data,
+        design.segment, sums.ctypes.data, parts.ctypes.data, parts.strides[0] // 4, lo.ctypes.data, hi.ctypes.data,
     )
     if status:
-        raise RuntimeError(f"the compiled lock-in pass refused {base.shape[1]} base columns")
-    return products, lo, hi
+        raise RuntimeError(f"the compiled lock-in pass refused {read.shape[1]} base columns")
+    return (y @ base if wide else sums), lo, hi
 
 
 class NonFiniteSample(ValueError):
@@ -995,20 +1008,28 @@ def _steps(stats: _Stats, fit: _Fit):
     compare with the robust noise as a sample step once did (a ratio of about
     5 for noise alone). The robust noise is the median of their squares, blind
     to the few a jump or a spike falls in. Computed from the segment sums,
-    without a pass over the data.
+    without a pass over the data: the sums' second differences less the fit's,
+    which are linear in the design's (:func:`_design_steps`).
     """
-    L = stats.design.segment
-    _, P = _design_segments(stats.design)
-    if P.shape[1] < 4:
+    L, plain = stats.design.segment, stats.plain
+    if plain.shape[1] < 4:
         return None, None
-    means = stats.plain - fit.fitted(P)
-    means /= L
-    d2 = means[:, 2:] - means[:, 1:-1]  # second differences along each channel's row, in place
-    d2 -= means[:, 1:-1]
-    d2 += means[:, :-2]
-    largest = np.maximum(d2.max(axis=1), -d2.min(axis=1))
-    robust = np.sqrt(_median_last(np.square(d2, out=d2)) / CHI2_1_MEDIAN * L / 6)
+    d2 = plain[:, 2:] - plain[:, 1:-1]  # L times the means' second differences, in place
+    d2 -= plain[:, 1:-1]
+    d2 += plain[:, :-2]
+    d2 -= fit.fitted(_design_steps(stats.design))
+    largest = np.maximum(d2.max(axis=1), -d2.min(axis=1)) / L
+    robust = np.sqrt(_median_last(np.square(d2, out=d2)) / (CHI2_1_MEDIAN * 6 * L))
     return largest * np.sqrt(L / 3), robust
+
+
+@functools.lru_cache(maxsize=8)
+def _design_steps(design: _Design) -> np.ndarray:
+    """The second differences of the design's plain segment sums, (n_columns, n_segments - 2) (read-only)."""
+    _, P = _design_segments(design)
+    D2 = P[:, 2:] - 2 * P[:, 1:-1] + P[:, :-2]
+    D2.flags.writeable = False
+    return D2
 
 
 # --------------------------------------------------------------------------
