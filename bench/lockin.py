@@ -23,6 +23,8 @@ The goal there is 100 M samples/s. The figures say which
 memory read is numpy's own loop, not BLAS).
 
     .venv/bin/python bench/lockin.py [--repeat 3]
+
+``bench/solve.py`` prints the same sections, after its solver sections.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 from megcal_core.fif import canonical_device
 from megcal_core.io import open_recording
 from megcal_core.contract import Block
-from megcal_core.lockin import lock_in_session
+from megcal_core.lockin import _compiled_pass, lock_in_session
 from megcal_core.simulate import Faults, simulate_session
 
 
@@ -70,33 +72,32 @@ def _block_recording(n_channels: int, sfreq: float, duration: float = 10.0) -> n
     return (x + 1e-13 * rng.standard_normal(x.shape)).astype(np.float32)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--coils", type=int, default=31)
-    args = parser.parse_args()
+def run(repeat: int = 3, coils: int = 31) -> None:
+    """Print both sections; ``bench/solve.py`` runs this too."""
     faults = Faults(mains=1e-11, mains_frequency=60.0, mains_harmonics=(1.0, 0.3, 0.1), noise_corner=3.0, clock_offset=5e-5)
-    sim = simulate_session(device=canonical_device("neuromag", "vectorview"), n_coils=args.coils, seed=0, faults=faults)
+    sim = simulate_session(device=canonical_device("neuromag", "vectorview"), n_coils=coils, seed=0, faults=faults)
     with tempfile.TemporaryDirectory() as tmp:
         paths = []
-        for k in range(args.coils):
+        for k in range(coils):
             paths.append(Path(tmp) / f"coil_{k}.npy")
             np.save(paths[-1], sim.recording(k, np.float32), allow_pickle=False)
         maps = [open_recording(p) for p in paths]
         n_samples = sum(m.size for m in maps)
-        read = _best(lambda: [float(np.sum(m)) for m in maps], args.repeat)
+        read = _best(lambda: [float(np.sum(m)) for m in maps], repeat)
         n_ch = maps[0].shape[0]
-        lock = _best(lambda: lock_in_session(sim.session, maps, n_channels=n_ch), args.repeat)
+        lock = _best(lambda: lock_in_session(sim.session, maps, n_channels=n_ch), repeat)
         summary = lock_in_session(sim.session, maps, n_channels=n_ch).summary
-    print(f"{args.coils} recordings, {n_samples / 1e6:.1f} M float32 samples ({n_samples * 4 / 1e6:.0f} MB), best of {args.repeat}, CPU time")
+    print(f"{coils} recordings, {n_samples / 1e6:.1f} M float32 samples ({n_samples * 4 / 1e6:.0f} MB), best of {repeat}, CPU time")
     print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}, "
           f"OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', 'unset')}")
+    print("pass: " + ("compiled (megcal_core/_lockin_pass.c, AVX-512)" if _compiled_pass() else
+                      "numpy (the compiled pass is not built, or this CPU lacks AVX-512)"))
     print(f"{'memory read (np.sum over the maps)':<40} {read:7.3f} s  {n_samples / read / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (lock_in_session)':<40} {lock:7.3f} s  {n_samples / lock / 1e6:8.0f} M samples/s")
     print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
     print(f"line frequency {summary.line_frequency} Hz ({summary.line_frequency_source}); "
           f"clock offset {summary.drive_clock_offset:.3e} +- {summary.drive_clock_offset_sd:.1e} (true 5e-5)")
-    block(sim.session, n_ch, args.repeat)
+    block(sim.session, n_ch, repeat)
 
 
 def block(session, n_channels: int, repeat: int) -> None:
@@ -115,6 +116,14 @@ def block(session, n_channels: int, repeat: int) -> None:
     print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
     print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--coils", type=int, default=31)
+    args = parser.parse_args()
+    run(args.repeat, args.coils)
 
 
 if __name__ == "__main__":

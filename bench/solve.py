@@ -14,7 +14,8 @@ disorder), the scenario of ``tests/test_head_position_vectorview.py``. The
 ``blocks`` section (issue 12) records one helmet coil by coil (31 x 10 s), in
 four blocks and in one block of 10 s (``megcal plan-drive``'s designs) and
 prints session time and accuracy side by side, each against the Cramer-Rao
-bound of its own design.
+bound of its own design. The last, ``bench/lockin.py``'s, times the lock-in
+stage beside the memory-read rate of the same data (issues 11 and 12).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lockin import run as bench_lockin  # bench/lockin.py: the lock-in beside the memory read of its data
 from megcal_core.calibrate import calibrate, calibrate_amplitudes
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
@@ -149,6 +151,7 @@ def main(argv=None):
         bench_hostile()
     bench_head_position(args.repeat)
     bench_blocks()
+    bench_lockin(args.repeat)
 
 
 if __name__ == "__main__":
