@@ -388,7 +388,7 @@ class _Pass:
         complex_ = np.result_type(self.dtype, np.complex64)  # complex64 for float32 samples
         rotation = np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[1]) * L / design.sfreq).astype(complex_)
         Z = parts[..., :2].view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
-        plain = parts[..., 2].astype(np.float64)
+        plain = np.ascontiguousarray(parts[..., 2])  # in the data's dtype, as Z
         return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
 
 
@@ -933,11 +933,12 @@ def _local_level(P: np.ndarray, width: int, freqs: np.ndarray) -> np.ndarray:
 
 
 def _median_last(x: np.ndarray) -> np.ndarray:
-    """``np.median(x, axis=-1)``: rows of up to 64 sorted (a 306 x 15 x 20 sort costs 0.6x a
-    partition and the max below it), longer ones by one partition about the middle, its lower
-    neighbour the largest below it (a partition about two indices costs 4-5x one; measured)."""
+    """``np.median(x, axis=-1)``: rows of up to 64, and float32 rows, sorted (a 306 x 15 x 20 sort
+    costs 0.6x a partition and the max below it, numpy's vectorised float32 sort of 306 x 452
+    0.6x), longer float64 ones by one partition about the middle, its lower neighbour the
+    largest below it (a partition about two indices costs 4-5x one; measured)."""
     n = x.shape[-1]
-    if n <= 64:
+    if n <= 64 or x.dtype == np.float32:
         p = np.sort(x, axis=-1)
         lower = p[..., (n - 1) // 2]
     else:
@@ -1017,17 +1018,18 @@ def _steps(stats: _Stats, fit: _Fit):
     d2 = plain[:, 2:] - plain[:, 1:-1]  # L times the means' second differences, in place
     d2 -= plain[:, 1:-1]
     d2 += plain[:, :-2]
-    d2 -= fit.fitted(_design_steps(stats.design))
+    d2 -= fit.fitted(_design_steps(stats.design, plain.dtype))  # in the sums' precision: DC and drift have none
     largest = np.maximum(d2.max(axis=1), -d2.min(axis=1)) / L
     robust = np.sqrt(_median_last(np.square(d2, out=d2)) / (CHI2_1_MEDIAN * 6 * L))
     return largest * np.sqrt(L / 3), robust
 
 
 @functools.lru_cache(maxsize=8)
-def _design_steps(design: _Design) -> np.ndarray:
-    """The second differences of the design's plain segment sums, (n_columns, n_segments - 2) (read-only)."""
+def _design_steps(design: _Design, dtype) -> np.ndarray:
+    """The second differences of the design's plain segment sums, (n_columns, n_segments - 2), in
+    ``dtype`` (read-only). DC's and drift's are zero: every segment holds L samples."""
     _, P = _design_segments(design)
-    D2 = P[:, 2:] - 2 * P[:, 1:-1] + P[:, :-2]
+    D2 = np.ascontiguousarray(P[:, 2:] - 2 * P[:, 1:-1] + P[:, :-2], dtype=dtype)
     D2.flags.writeable = False
     return D2
 
