@@ -356,7 +356,8 @@ class _Pass:
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: the real and imaginary sums at the centre, referred to the segment's start,
         # and the plain sum, in the data's dtype (the products are), (channels, segments, 3), as
-        # the GEMM writes them; every segment is written, since chunks hold whole segments
+        # the segment GEMM or the compiled pass writes them; every segment is written, since
+        # chunks hold whole segments
         self.parts = np.empty((n_channels, design.n_times // design.segment, 3), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
 
@@ -369,7 +370,7 @@ class _Pass:
         if compiled is not None:  # one read of every row: its range, its products, its segment sums
             products, lo, hi = _compiled_sums(compiled, y, base, design, self.parts[:, s0:])
             self._extend_range(lo, hi, y, start)
-        else:  # three reads; the range first, so that a NaN is named before it meets a product
+        else:  # four reads; the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
             products = y @ base
             if k:

@@ -51,11 +51,11 @@ def _lines(n):
 @pytest.mark.parametrize(
     ("n_channels", "drives", "n_lines", "n_times", "chunk"),
     [
-        (306, [(12.5, 0.3)], 10, 10_000, lockin.CHUNK_SAMPLES),  # 30 columns, padded to 32: two vectors of 16
+        (306, [(12.5, 0.3)], 10, 10_000, lockin.CHUNK_SAMPLES),  # 30 columns, padded to 32: two vectors, 25 blocks of 12 rows, 6 single
         (5, [(12.5, 0.0)], 3, 3_001, 1_000),  # 16: one vector, single rows only
-        (13, [(12.5, 0.0)], 19, 7_777, 3_000),  # 48: three vectors, blocks of 6 rows and a single one
-        (7, [(12.5, 0.0)], 27, 5_000, lockin.CHUNK_SAMPLES),  # 64: four vectors, a block of 4 rows and 3 single
-        (11, [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)], 2, 4_000, 1_999),  # 70: BLAS's products
+        (13, [(12.5, 0.0)], 19, 7_777, 3_000),  # 48: three vectors, a block of 8 rows and 5 single
+        (7, [(12.5, 0.0)], 27, 5_000, lockin.CHUNK_SAMPLES),  # 64: four vectors, a block of 6 rows and 1 single
+        (11, [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)], 2, 4_000, 1_999),  # 70: BLAS's products, the pass's 3 columns
     ],
 )
 def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch, n_channels, drives, n_lines, n_times, chunk):
