@@ -2,10 +2,11 @@
  *
  * For each channel row y[c, 0:m] of a chunk this computes, while the row is in cache:
  *   - its range: lo[c] = min(lo[c], row), hi[c] = max(hi[c], row), a NaN sticking;
- *   - its products with the design's base chunk: prod[c, j] = sum_i y[c, i] base[i, j] (double),
+ *   - its products with the design's base chunk, less the channel's reference ref[c]:
+ *     prod[c, j] = sum_i (y[c, i] - ref[c]) base[i, j] (double),
  *     for nc = 16, 32, 48 or 64 columns;
  *   - its segment sums: parts[c, s, 0:3] = the sums over the L samples of segment s of
- *     y cos(w l), -y sin(w l) and y, l from the segment's start and w the centre's, for the
+ *     x cos(w l), -x sin(w l) and x, x = y - ref[c], l from the segment's start and w the centre's, for the
  *     m / L whole segments; from the products with the base columns cols[0] = sin(w t),
  *     cols[1] = cos(w t) and cols[2] = 1 (t from the chunk's start) over each segment.
  *
@@ -20,6 +21,10 @@
 #include <stddef.h>
 #include <string.h>
 
+#if defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__
+#error "the range's NaN test (v != v) needs IEEE comparisons: build without -ffast-math or -ffinite-math-only"
+#endif
+
 typedef float v16 __attribute__((vector_size(64)));
 typedef float v8 __attribute__((vector_size(32)));
 typedef double d8 __attribute__((vector_size(64)));
@@ -28,6 +33,7 @@ typedef int i16 __attribute__((vector_size(64)));
 #define INLINE static inline __attribute__((always_inline)) AVX512
 
 INLINE v16 load16(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
+INLINE void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 INLINE d8 load8d(const double *p) { d8 v; memcpy(&v, p, sizeof v); return v; }
 INLINE void store8d(double *p, d8 v) { memcpy(p, &v, sizeof v); }
 
@@ -43,16 +49,18 @@ INLINE void add_double(double *p, v16 a)
 INLINE v16 vmin(v16 a, v16 b) { i16 t = (b < a) | (b != b); return (v16)(((i16)b & t) | ((i16)a & ~t)); }
 INLINE v16 vmax(v16 a, v16 b) { i16 t = (b > a) | (b != b); return (v16)(((i16)b & t) | ((i16)a & ~t)); }
 
-INLINE void row_range(const float *row, ptrdiff_t m, float *lo, float *hi)
+/* the range of row[0:m] into lo, hi, and when out is not NULL the row less r into out[0:m] */
+INLINE void shift_range(const float *row, ptrdiff_t m, float r, float *out, float *lo, float *hi)
 {
     float mn = *lo, mx = *hi;
     ptrdiff_t i = 0;
     if (m >= 16) {
         v16 a = load16(row), b = a;
-        for (i = 16; i + 16 <= m; i += 16) {
+        for (i = 0; i + 16 <= m; i += 16) {
             v16 v = load16(row + i);
             a = vmin(a, v);
             b = vmax(b, v);
+            if (out) store16(out + i, v - r);
         }
         for (int j = 0; j < 16; j++) {
             if (a[j] < mn || a[j] != a[j]) mn = a[j];
@@ -63,6 +71,7 @@ INLINE void row_range(const float *row, ptrdiff_t m, float *lo, float *hi)
         float v = row[i];
         if (v < mn || v != v) mn = v;
         if (v > mx || v != v) mx = v;
+        if (out) out[i] = v - r;
     }
     *lo = mn;
     *hi = mx;
@@ -73,15 +82,19 @@ INLINE void row_range(const float *row, ptrdiff_t m, float *lo, float *hi)
    a time moved amplitudes by half their sd under 2 nT offsets; so summed, 10x closer than sgemm's),
    and three of them are the segment's sums. */
 #define DEFINE_BLOCK(CB, NV)                                                                                     \
-    INLINE void block_##CB##_##NV(const float *y, ptrdiff_t ys, ptrdiff_t m, const float *base, ptrdiff_t nc,    \
-                                  const ptrdiff_t *cols, ptrdiff_t L, double *prod, float *parts, ptrdiff_t pr,  \
-                                  float *lo, float *hi)                                                          \
+    INLINE void block_##CB##_##NV(const float *y, ptrdiff_t ys, ptrdiff_t m, const float *ref, const float *base, \
+                                  ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod, float *parts,  \
+                                  ptrdiff_t pr, float *lo, float *hi, float *scratch)                            \
     {                                                                                                            \
         const float *row[CB];                                                                                    \
         v16 acc[CB][NV];                                                                                         \
         float last[16 * NV]; /* one row's products over the segment just summed */                              \
         for (int c = 0; c < CB; c++) {                                                                           \
             row[c] = y + c * ys;                                                                                 \
+            if (ref[c] != 0) { /* its range, and the row less its reference into the scratch rows */           \
+                shift_range(row[c], m, ref[c], scratch + c * m, lo + c, hi + c);                                 \
+                row[c] = scratch + c * m;                                                                        \
+            }                                                                                                    \
             for (int v = 0; v < NV; v++) acc[c][v] = (v16){};                                                    \
             memset(prod + c * nc, 0, sizeof(double) * 16 * NV);                                                  \
         }                                                                                                        \
@@ -110,8 +123,8 @@ INLINE void row_range(const float *row, ptrdiff_t m, float *lo, float *hi)
                 }                                                                                                \
             }                                                                                                    \
         }                                                                                                        \
-        for (int c = 0; c < CB; c++)                                                                             \
-            row_range(row[c], m, lo + c, hi + c); /* from cache: the products read the rows from memory */      \
+        for (int c = 0; c < CB; c++) /* from cache: the products read the rows from memory */                  \
+            if (ref[c] == 0) shift_range(row[c], m, 0, NULL, lo + c, hi + c);                                    \
     }
 
 /* rows per block, by base vectors: what fits the 32 vector registers of AVX-512 */
@@ -126,7 +139,8 @@ DEFINE_BLOCK(1, 4)
 
 #define RUN(CB, NV)                                                                                              \
     for (; c + CB <= n_ch; c += CB)                                                                              \
-        block_##CB##_##NV(y + c * ys, ys, m, base, nc, cols, L, prod + c * nc, parts + c * pr, pr, lo + c, hi + c)
+        block_##CB##_##NV(y + c * ys, ys, m, ref + c, base, nc, cols, L, prod + c * nc, parts + c * pr, pr, lo + c,   \
+                          hi + c, scratch)
 
 int megcal_pass_supported(void)
 {
@@ -134,10 +148,11 @@ int megcal_pass_supported(void)
     return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma");
 }
 
-/* Returns 0, or -1 when nc is not 16, 32, 48 or 64. */
-AVX512 int megcal_pass_f32(const float *y, ptrdiff_t ys, ptrdiff_t n_ch, ptrdiff_t m, const float *base, ptrdiff_t nc,
-                           const ptrdiff_t *cols, ptrdiff_t L, double *prod, float *parts, ptrdiff_t pr, float *lo,
-                           float *hi)
+/* scratch: 12 m floats, the rows of one block less their references. Returns 0, or -1 when nc is not
+   16, 32, 48 or 64. */
+AVX512 int megcal_pass_f32(const float *y, ptrdiff_t ys, ptrdiff_t n_ch, ptrdiff_t m, const float *ref,
+                           const float *base, ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod,
+                           float *parts, ptrdiff_t pr, float *lo, float *hi, float *scratch)
 {
     ptrdiff_t c = 0;
     switch (nc) {

@@ -360,18 +360,31 @@ class _Pass:
         # chunks hold whole segments
         self.parts = np.empty((n_channels, design.n_times // design.segment, 3), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
+        self.reference = None  # per channel: taken out of every sample before its products (add)
+        self._scratch = None  # the compiled pass's rows less their references
 
     def add(self, chunk, start: int) -> None:
         design, L = self.design, self.design.segment
         y = np.asarray(chunk, dtype=self.dtype)
         m, k, s0 = y.shape[1], y.shape[1] // L, start // L
+        if self.reference is None:
+            # a constant per channel, which the fit's DC column absorbs exactly, where an offset
+            # dwarfs the first samples' spread: float32 sums of a 100 nT offset round at the noise's
+            # level (amplitudes 1.9 sd off, measured); elsewhere 0, which costs the pass nothing
+            head = y[:, : min(m, 16)]
+            middle, spread = np.median(head, axis=1), np.ptp(head, axis=1)
+            self.reference = np.where(np.abs(middle) > 64 * spread, middle, 0).astype(self.dtype)
         base = _padded_base(design, self.dtype)[:m]
         compiled = _compiled_pass() if _fits_compiled(y) else None
         if compiled is not None:  # one read of every row: its range, its products, its segment sums
-            products, lo, hi = _compiled_sums(compiled, y, base, design, self.parts[:, s0:])
+            if self._scratch is None:
+                self._scratch = np.empty(12 * design.chunk, np.float32)
+            products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.parts[:, s0:], self._scratch)
             self._extend_range(lo, hi, y, start)
-        else:  # four reads; the range first, so that a NaN is named before it meets a product
+        else:  # five reads; the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
+            if np.any(self.reference):
+                y = y - self.reference[:, None]
             products = y @ base
             if k:
                 np.matmul(_segments_view(y, k, L), _real_kernels(design, self.dtype), out=self.parts[:, s0 : s0 + k])
@@ -503,9 +516,9 @@ def _compiled_pass():
                 return None
             compiled = library.megcal_pass_f32
             compiled.argtypes = [
-                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_ssize_t,
-                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p,
-                ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t,
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
             ]
             compiled.restype = ctypes.c_int
             return compiled
@@ -539,9 +552,13 @@ def _segment_base(design: _Design) -> np.ndarray:
     return narrow
 
 
-def _compiled_sums(compiled, y: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray):
-    """The products ``y @ base`` (n_channels, n_padded), each row's range (float32) and the
-    segment sums written into ``parts`` (n_channels, >= n // L, 3), by the compiled pass.
+def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray,
+                   scratch: np.ndarray):
+    """The products ``(y - reference) @ base`` (n_channels, n_padded), each row's range (of ``y``,
+    float32) and the segment sums of ``y - reference`` written into ``parts`` (n_channels,
+    >= n // L, 3), by the compiled pass; ``reference`` (n_channels,) float32, ``scratch`` at least
+    12 n float32 (a block of rows less their references, kept by the caller: a fresh one per chunk
+    costs its page faults).
 
     Up to 64 base columns (coil by coil) the pass makes the products too; a block's
     hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest
@@ -554,12 +571,15 @@ def _compiled_sums(compiled, y: np.ndarray, base: np.ndarray, design: _Design, p
     sums = np.empty((n_ch, read.shape[1]))  # the pass sums each segment's products in double
     lo, hi = np.full(n_ch, np.inf, np.float32), np.full(n_ch, -np.inf, np.float32)
     status = compiled(
-        y.ctypes.data, y.strides[0] // 4, n_ch, m, read.ctypes.data, read.shape[1], columns.ctypes.data,
-        design.segment, sums.ctypes.data, parts.ctypes.data, parts.strides[0] // 4, lo.ctypes.data, hi.ctypes.data,
+        y.ctypes.data, y.strides[0] // 4, n_ch, m, reference.ctypes.data, read.ctypes.data, read.shape[1],
+        columns.ctypes.data, design.segment, sums.ctypes.data, parts.ctypes.data, parts.strides[0] // 4,
+        lo.ctypes.data, hi.ctypes.data, scratch.ctypes.data,
     )
     if status:
         raise RuntimeError(f"the compiled lock-in pass refused {read.shape[1]} base columns")
-    return (y @ base if wide else sums), lo, hi
+    if wide:
+        return (y - reference[:, None] if np.any(reference) else y) @ base, lo, hi
+    return sums, lo, hi
 
 
 class NonFiniteSample(ValueError):
@@ -890,8 +910,8 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
     if not bins.size:
         return None
     bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
-    # along each channel's row, in single precision: the residual is already formed in double,
-    # and a peak 12 sd above the noise does not need 16 digits
+    # along each channel's row, in single precision: a peak 12 sd above the noise does not need
+    # 16 digits (float32 samples' residual is complex64 already)
     R = scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1)[:, bins]
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz

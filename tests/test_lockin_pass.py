@@ -104,3 +104,23 @@ def test_lock_in_by_either_pass_is_as_close_to_float64(compiled_pass, monkeypatc
         assert np.max(np.abs(result.amplitude - exact.amplitude) / exact.sigma) < 0.05
         np.testing.assert_allclose(result.sigma, exact.sigma, rtol=1e-2)
     np.testing.assert_array_equal(fast.peak_to_peak, slow.peak_to_peak)
+
+
+@pytest.mark.parametrize("offset", [1e-7, 1e-6, 1e-5])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_large_offset_costs_float32_samples_nothing_beyond_their_own_rounding(compiled_pass, monkeypatch, offset, compiled):
+    rng = np.random.default_rng(5)
+    t = np.arange(10_000) / SFREQ
+    amplitudes = 1e-11 * rng.normal(size=40)
+    data = amplitudes[:, None] * np.sin(2 * np.pi * 12.5 * t + 0.4) + offset * rng.uniform(-1, 1, (40, 1))
+    data = (data + 1e-13 * rng.standard_normal(data.shape)).astype(np.float32)
+    exact = lock_in(data.astype(np.float64), SFREQ, 12.5, 0.4, clock_offset=0.0)  # the same samples, in double
+    with monkeypatch.context() as m:
+        if not compiled:
+            m.setattr(lockin, "_compiled_pass", lambda: None)
+        single = lock_in(data, SFREQ, 12.5, 0.4, clock_offset=0.0)
+    # each channel's first samples are its reference, taken out before any float32 sum: measured
+    # <= 0.003 sd and sigma exact; summed with the offset, the previous release was 1.5, 33 and
+    # 211 sd off at 0.1, 1 and 10 uT, its sigma 1.02, 1.9 and 29 times too large
+    assert np.max(np.abs(single.amplitude - exact.amplitude) / exact.sigma) < 0.05
+    np.testing.assert_allclose(single.sigma, exact.sigma, rtol=1e-2)
