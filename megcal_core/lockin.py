@@ -796,9 +796,7 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     power = (R_re**2 + R_im**2).reshape(R_re.shape[0], which.size, -1)
     nu = np.stack([bands[d][0] for d in which])  # (drives, bins): offsets from each drive (Hz)
     f0 = np.array([design.drives[d].frequency for d in which])
-    ok = np.ones(nu.shape, bool)
-    for x in (x for f in lines for x in _images(design, f, 0.5)):  # a fitted line empties the residual about its images that pass the kernel
-        ok &= np.abs(nu - (x - (f0 - design.centre))[:, None]) >= gap
+    ok = _clear_of_lines(design, nu, lines, (f0 - design.centre)[:, None], gap)
     if others:
         f_all = np.array([fam.frequency for fam in design.drives])
         near = np.abs(nu[:, :, None] - (f_all - f0[:, None])[:, None, :]) < one_bin  # (drives, bins, every drive)
@@ -817,18 +815,24 @@ def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: floa
     design = stats.design
     n_used = stats.Z.shape[1] * design.segment
     gap, shift = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.drives[0].frequency - design.centre
-    images = [x - shift for f in lines for x in _images(design, f, 0.5)]
 
     def keep(nu):
-        ok = (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap)
-        for x in images:
-            ok &= np.abs(nu - x) >= gap
-        return ok
+        return (np.abs(nu - centre) <= half_width) & (np.abs(nu) >= gap) & _clear_of_lines(design, nu, lines, shift, gap)
 
     _, R = _residual_spectrum(stats, fit, 0, keep)
     # white noise of sd sigma over n samples gives E|R|^2 = n sigma^2 at every nu: each
     # term of the sum has modulus one
     return np.sqrt(np.mean(R.real**2 + R.imag**2, axis=1) / n_used)
+
+
+def _clear_of_lines(design: _Design, nu: np.ndarray, lines, offset, gap: float) -> np.ndarray:
+    """Which offsets ``nu`` (Hz from a drive ``offset`` Hz from the centre, broadcast against
+    ``nu``) lie ``gap`` (Hz) clear of every image of ``lines`` (Hz) that passes the segment
+    kernel: a fitted line empties the residual about its images."""
+    ok = np.ones(np.broadcast(nu, offset).shape, bool)
+    for x in (x for f in lines for x in _images(design, f, 0.5)):
+        ok &= np.abs(nu - (x - offset)) >= gap
+    return ok
 
 
 def _noise_band(duration: float) -> float:
