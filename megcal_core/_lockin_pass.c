@@ -148,7 +148,7 @@ int megcal_pass_supported(void)
     return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma");
 }
 
-/* scratch: 12 m floats, the rows of one block less their references. Returns 0, or -1 when nc is not
+/* scratch: 12 m floats (lockin.COMPILED_BLOCK_ROWS), the rows of one block less their references. Returns 0, or -1 when nc is not
    16, 32, 48 or 64. */
 AVX512 int megcal_pass_f32(const float *y, ptrdiff_t ys, ptrdiff_t n_ch, ptrdiff_t m, const float *ref,
                            const float *base, ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod,

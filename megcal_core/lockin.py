@@ -74,6 +74,7 @@ EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the no
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
 MAX_LINES = 4  # narrowband lines sought about the drives of one recording
 MIN_LINE_CYCLES = 10  # a line is sought where the record holds at least this many of its cycles
+COMPILED_BLOCK_ROWS = 12  # the most rows _lockin_pass.c sums at once (its DEFINE_BLOCK(12, ...)): its scratch
 
 
 def _one_blas_thread(func):
@@ -378,13 +379,12 @@ class _Pass:
         compiled = _compiled_pass() if _fits_compiled(y) else None
         if compiled is not None:  # one read of every row: its range, its products, its segment sums
             if self._scratch is None:
-                self._scratch = np.empty(12 * design.chunk, np.float32)
+                self._scratch = np.empty(COMPILED_BLOCK_ROWS * design.chunk, np.float32)
             products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.parts[:, s0:], self._scratch)
             self._extend_range(lo, hi, y, start)
         else:  # five reads; the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
-            if np.any(self.reference):
-                y = y - self.reference[:, None]
+            y = _less_reference(y, self.reference)
             products = y @ base
             if k:
                 np.matmul(_segments_view(y, k, L), _real_kernels(design, self.dtype), out=self.parts[:, s0 : s0 + k])
@@ -557,8 +557,8 @@ def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndar
     """The products ``(y - reference) @ base`` (n_channels, n_padded), each row's range (of ``y``,
     float32) and the segment sums of ``y - reference`` written into ``parts`` (n_channels,
     >= n // L, 3), by the compiled pass; ``reference`` (n_channels,) float32, ``scratch`` at least
-    12 n float32 (a block of rows less their references, kept by the caller: a fresh one per chunk
-    costs its page faults).
+    ``COMPILED_BLOCK_ROWS`` n float32 (a block of rows less their references, kept by the caller: a
+    fresh one per chunk costs its page faults).
 
     Up to 64 base columns (coil by coil) the pass makes the products too; a block's
     hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest
@@ -577,9 +577,12 @@ def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndar
     )
     if status:
         raise RuntimeError(f"the compiled lock-in pass refused {read.shape[1]} base columns")
-    if wide:
-        return (y - reference[:, None] if np.any(reference) else y) @ base, lo, hi
-    return sums, lo, hi
+    return (_less_reference(y, reference) @ base if wide else sums), lo, hi
+
+
+def _less_reference(y: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``y`` (n_channels, n) less each channel's ``reference``; ``y`` itself where every one is 0."""
+    return y - reference[:, None] if np.any(reference) else y
 
 
 class NonFiniteSample(ValueError):
@@ -1040,9 +1043,7 @@ def _steps(stats: _Stats, fit: _Fit):
     L, plain = stats.design.segment, stats.plain
     if plain.shape[1] < 4:
         return None, None
-    d2 = plain[:, 2:] - plain[:, 1:-1]  # L times the means' second differences, in place
-    d2 -= plain[:, 1:-1]
-    d2 += plain[:, :-2]
+    d2 = _second_differences(plain)  # L times the means'
     d2 -= fit.fitted(_design_steps(stats.design, plain.dtype))  # in the sums' precision: DC and drift have none
     largest = np.maximum(d2.max(axis=1), -d2.min(axis=1)) / L
     robust = np.sqrt(_median_last(np.square(d2, out=d2)) / (CHI2_1_MEDIAN * 6 * L))
@@ -1054,9 +1055,17 @@ def _design_steps(design: _Design, dtype) -> np.ndarray:
     """The second differences of the design's plain segment sums, (n_columns, n_segments - 2), in
     ``dtype`` (read-only). DC's and drift's are zero: every segment holds L samples."""
     _, P = _design_segments(design)
-    D2 = np.ascontiguousarray(P[:, 2:] - 2 * P[:, 1:-1] + P[:, :-2], dtype=dtype)
+    D2 = np.ascontiguousarray(_second_differences(P), dtype=dtype)
     D2.flags.writeable = False
     return D2
+
+
+def _second_differences(a: np.ndarray) -> np.ndarray:
+    """``a[:, 2:] - 2 a[:, 1:-1] + a[:, :-2]``, along each row, with one temporary."""
+    d2 = a[:, 2:] - a[:, 1:-1]
+    d2 -= a[:, 1:-1]
+    d2 += a[:, :-2]
+    return d2
 
 
 # --------------------------------------------------------------------------
