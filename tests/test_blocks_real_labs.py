@@ -19,7 +19,7 @@ coil by coil about 12 s, each block session about 4 s.
 import numpy as np
 import pytest
 from mne_world import Lab, make_world, truth_document
-from test_real_labs import _calibrated, _far_field, _problems, _shielding
+from test_real_labs import _calibrated, _far_field, _only, _problems, _shielding
 
 from megcal_core.fif import write_fine_calibration
 from megcal_core.metrics import cramer_rao, sensor_errors
@@ -50,10 +50,6 @@ def blocks(request):
 @pytest.fixture(scope="module")
 def coil_by_coil():
     return _session(make_world("neuromag", seed=SEED, lab=LAB, duration=DURATION))
-
-
-def _only(problems, *prefixes):
-    return [p for p in problems if p.startswith(prefixes)]
 
 
 def test_the_version_passes_every_gate(blocks):

@@ -178,7 +178,7 @@ def test_a_strong_line_leaves_no_lines_of_its_own_beside_the_drive():
     # 0.4-1.1 Hz from the drive on 306 channels, once stood 12 sd high as three more "lines"
     sim = simulate_session(306, n_coils=31, seed=0, faults=Faults(lines=((16.7, 1e-11),), mains=1e-11, mains_frequency=50.0, noise_corner=2.0))
     drives = [(sim.session.drive_frequency, sim.session.drive_phase or 0.0)]
-    acc = Accumulator(sim.session.sfreq, 306, sim.recording(0).shape[1], drives)
+    acc = Accumulator(sim.session.sfreq, 306, sim.n_times, drives)
     acc.update(sim.recording(0, np.float32))
     pending = acc.finish().pending_lines
     assert len(pending) == 1 and abs(pending[0] - 16.7) < 1e-3, pending

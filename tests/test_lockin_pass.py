@@ -2,6 +2,7 @@
 same sums as the numpy pass it replaces, for every design width, channel count and chunk, and be
 the pass in use where the CPU can run it."""
 
+import contextlib
 import re
 from pathlib import Path
 
@@ -14,21 +15,41 @@ from megcal_core.lockin import NonFiniteSample, lock_in
 SFREQ = 1000.0
 
 
-def _sums(data, design, compiled: bool, monkeypatch):
-    """The pass's range, normal equations' right-hand side and segment sums, by one of the two paths."""
+@contextlib.contextmanager
+def _pass(monkeypatch, compiled: bool):
+    """The compiled pass, or (``compiled`` False) numpy's in its place, for the block's duration."""
     with monkeypatch.context() as m:
         if not compiled:
             m.setattr(lockin, "_compiled_pass", lambda: None)
+        yield
+
+
+def _sums(data, design, compiled: bool, monkeypatch):
+    """The pass's range, normal equations' right-hand side and segment sums, by one of the two paths."""
+    with _pass(monkeypatch, compiled):
         one = lockin._Pass(design, data.shape[0], data.dtype)
         for start in range(0, design.n_times, design.chunk):
             one.add(data[:, start : start + design.chunk], start)
     return one
 
 
-@pytest.fixture
-def compiled_pass():
+def _needs_compiled():
     if lockin._compiled_pass() is None:
         pytest.skip("the compiled pass was not built or this CPU lacks AVX-512 (the next test says which)")
+
+
+@pytest.fixture
+def compiled_pass():
+    _needs_compiled()
+
+
+def _driven(seed: int, offset: float) -> np.ndarray:
+    """40 channels x 10 s: a 10 pT drive at 12.5 Hz, offsets up to ``offset`` (T), 0.1 pT of noise (float64)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(10_000) / SFREQ
+    amplitudes = 1e-11 * rng.normal(size=40)
+    data = amplitudes[:, None] * np.sin(2 * np.pi * 12.5 * t + 0.4) + offset * rng.uniform(-1, 1, (40, 1))
+    return data + 1e-13 * rng.standard_normal(data.shape)
 
 
 def test_the_compiled_pass_is_in_use_where_the_cpu_has_avx512():
@@ -88,15 +109,10 @@ def test_a_non_finite_sample_is_named_alike_by_both_passes(compiled_pass, monkey
 
 
 def test_lock_in_by_either_pass_is_as_close_to_float64(compiled_pass, monkeypatch):
-    rng = np.random.default_rng(4)
-    t = np.arange(10_000) / SFREQ
-    amplitudes = 1e-11 * rng.normal(size=40)
-    data = amplitudes[:, None] * np.sin(2 * np.pi * 12.5 * t + 0.4) + 2e-9 * rng.uniform(-1, 1, (40, 1))
-    data += 1e-13 * rng.standard_normal(data.shape)
+    data = _driven(4, 2e-9)
     exact = lock_in(data, SFREQ, 12.5, 0.4, clock_offset=0.0)  # float64 samples: the numpy pass
     fast = lock_in(data.astype(np.float32), SFREQ, 12.5, 0.4, clock_offset=0.0)
-    with monkeypatch.context() as m:
-        m.setattr(lockin, "_compiled_pass", lambda: None)
+    with _pass(monkeypatch, False):
         slow = lock_in(data.astype(np.float32), SFREQ, 12.5, 0.4, clock_offset=0.0)
     # float32 rounds the 2 nT offsets to ~1e-16 T a sample: 0.01 sd of the amplitudes, by either
     # pass (measured 0.012 and 0.011); the compiled pass summing 16 segments in float32 made it 0.57
@@ -108,16 +124,12 @@ def test_lock_in_by_either_pass_is_as_close_to_float64(compiled_pass, monkeypatc
 
 @pytest.mark.parametrize("offset", [1e-7, 1e-6, 1e-5])
 @pytest.mark.parametrize("compiled", [True, False])
-def test_a_large_offset_costs_float32_samples_nothing_beyond_their_own_rounding(compiled_pass, monkeypatch, offset, compiled):
-    rng = np.random.default_rng(5)
-    t = np.arange(10_000) / SFREQ
-    amplitudes = 1e-11 * rng.normal(size=40)
-    data = amplitudes[:, None] * np.sin(2 * np.pi * 12.5 * t + 0.4) + offset * rng.uniform(-1, 1, (40, 1))
-    data = (data + 1e-13 * rng.standard_normal(data.shape)).astype(np.float32)
+def test_a_large_offset_costs_float32_samples_nothing_beyond_their_own_rounding(monkeypatch, offset, compiled):
+    if compiled:  # numpy's pass is tested wherever the compiled one cannot run
+        _needs_compiled()
+    data = _driven(5, offset).astype(np.float32)
     exact = lock_in(data.astype(np.float64), SFREQ, 12.5, 0.4, clock_offset=0.0)  # the same samples, in double
-    with monkeypatch.context() as m:
-        if not compiled:
-            m.setattr(lockin, "_compiled_pass", lambda: None)
+    with _pass(monkeypatch, compiled):
         single = lock_in(data, SFREQ, 12.5, 0.4, clock_offset=0.0)
     # each channel's first samples are its reference, taken out before any float32 sum: measured
     # <= 0.003 sd and sigma exact; summed with the offset, the previous release was 1.5, 33 and

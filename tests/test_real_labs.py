@@ -57,8 +57,8 @@ def _problems(world, result) -> list[str]:
     return problems
 
 
-def _only(problems, prefix):
-    return [p for p in problems if p.startswith(prefix)]
+def _only(problems, *prefixes):
+    return [p for p in problems if p.startswith(prefixes)]
 
 
 def test_vectorview_version_passes_every_gate(vectorview):
@@ -70,7 +70,7 @@ def test_vectorview_no_good_channel_is_flagged(vectorview):
 
 
 def test_vectorview_positions_reach_the_cramer_rao_bound(vectorview):
-    problems = _only(_problems(*vectorview), "magnetometer") + _only(_problems(*vectorview), "planar")
+    problems = _only(_problems(*vectorview), "magnetometer", "planar")
     assert not problems, problems
 
 
