@@ -37,7 +37,7 @@ from megcal_core.fif_check import check_tag_chain
 
 from .exceptions import ContentTooLarge, Problem, Unprocessable
 from .settings import Settings
-from .storage import BlobStore, left_by_dead_writer
+from .storage import BlobStore, full_disk_is_507, left_by_dead_writer
 
 log = logging.getLogger("megcal.fif_cage")
 
@@ -75,9 +75,11 @@ class CageLimits:
 
 
 def spool_directory(store: BlobStore) -> Path:
-    """A fresh private directory for one FIF upload, named after this host and process."""
+    """A fresh private directory for one FIF upload, named after this host and process; a full
+    disk is a 507, as for the store's own partial files."""
     prefix = f"{SPOOL_PREFIX}{socket.gethostname()}.{os.getpid()}."
-    return Path(tempfile.mkdtemp(dir=store.tmp_dir, prefix=prefix))
+    with full_disk_is_507():
+        return Path(tempfile.mkdtemp(dir=store.tmp_dir, prefix=prefix))
 
 
 def sweep_spools(store: BlobStore) -> int:

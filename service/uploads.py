@@ -563,8 +563,7 @@ async def spool(body: Body, store: BlobStore, *, max_bytes: int, name: str) -> t
     content_length = body.content_length
     too_large = _size_limit(name, max_bytes, content_length)
     expected = parse_repr_digest(body.repr_digest)
-    with full_disk_is_507():
-        directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
+    directory = fif_cage.spool_directory(store)  # named after this process, for the sweep at startup
     path = directory / "upload_raw.fif"
     sha, size = hashlib.sha256(), 0
     try:
