@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mne.forward._compute_forward import _magnetic_dipole_field_vec
 from mne.forward._make_forward import _create_meg_coils
-from mne_world import Lab, make_world
+from mne_world import Lab, make_world, truth_document
 
 from megcal_core.calibrate import calibrate
 from megcal_core.fif import write_fine_calibration
@@ -110,19 +110,19 @@ def _shielding(raw, calibration):
     return {k: np.linalg.norm(y[p]) / np.linalg.norm(out[p]) for k in ("mag", "grad") for p in [mne.pick_types(raw.info, meg=k)]}
 
 
-def test_vectorview_fine_calibration_shields_as_well_as_the_truth(vectorview, tmp_path):
-    world, result = vectorview
-    doc = result.document
-    s = world.truth.sensors
-    truth_doc = doc.model_copy(update={"channels": [
-        c.model_copy(update={"position": tuple(p), "ex": tuple(R[:, 0]), "ey": tuple(R[:, 1]), "normal": tuple(R[:, 2]), "gain": float(g)})
-        for c, p, R, g in zip(doc.channels, s.positions, s.rotations, s.gains)
-    ]})
+def _assert_shields_as_well_as_the_truth(world, doc, tmp_path):
+    """``maxwell_filter`` with the served ``.dat`` shields at least 0.9x as well as with one
+    written from the truth, for magnetometers and for gradiometers (the issue's bound)."""
     raw = _far_field(world, world.info)  # the nominal geometry in the file, as a lab's
     megcal = _shielding(raw, write_fine_calibration(tmp_path / "megcal.dat", doc))
-    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_doc))
+    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_document(doc, world.truth.sensors)))
     for kind in ("mag", "grad"):
         assert megcal[kind] >= 0.9 * truth[kind], (kind, megcal, truth)
+
+
+def test_vectorview_fine_calibration_shields_as_well_as_the_truth(vectorview, tmp_path):
+    world, result = vectorview
+    _assert_shields_as_well_as_the_truth(world, result.document, tmp_path)
 
 
 def test_ctf275_version_passes_and_reaches_the_bound():
@@ -131,7 +131,7 @@ def test_ctf275_version_passes_and_reaches_the_bound():
     assert not problems, problems
 
 
-def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive():
+def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
     world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)
     s = result.document.lockin
@@ -140,14 +140,16 @@ def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive():
     assert len(narrow) == 1 and abs(narrow[0].frequency - 16.7) < 1e-3, narrow
     problems = _problems(world, result)
     assert not problems, problems
+    _assert_shields_as_well_as_the_truth(world, result.document, tmp_path)  # measured 0.989x, mag and grad
 
 
-def test_noise_corner_at_the_drive_frequency():
+def test_noise_corner_at_the_drive_frequency(tmp_path):
     world = make_world("neuromag", seed=4, lab=Lab(noise_corner=12.5))
     result = _calibrated(world)
     assert not [ln for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
     problems = _problems(world, result)
     assert not problems, problems
+    _assert_shields_as_well_as_the_truth(world, result.document, tmp_path)  # measured 0.989x mag, 0.994x grad
 
 
 def test_50_and_60_hz_both_present_are_both_detected_and_removed():
