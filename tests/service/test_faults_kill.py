@@ -101,10 +101,12 @@ def test_server_killed_mid_upload_keeps_what_came_before(make_service, session_d
 
 def test_whole_service_killed_after_calibrate_and_while_a_job_runs(make_service, session_dir):
     service = make_service(workers="1", **FAST_LEASE)
-    right_after, mid_job = session_dir(), session_dir()
+    # the job of a session lasts under a second, so the kill meant to land mid-job may come after
+    # it ended (seen once in four CI runs); each of up to three sessions gets its chance
+    right_after, *mid_jobs = (session_dir() for _ in range(4))
     with service.client() as client:
         ids = {}
-        for path in (right_after, mid_job):
+        for path in (right_after, *mid_jobs):
             ids[path] = register(client, path)
             upload_all(client, ids[path], path)
 
@@ -119,15 +121,21 @@ def test_whole_service_killed_after_calibrate_and_while_a_job_runs(make_service,
         assert done["status"] == "succeeded", done
         assert versions_of_session(client, device_of(right_after), ids[right_after]) == [done["calibration"]["version"]]
 
-        # Killed while the job's solver runs: its lease must run out before it is run again.
-        r = client.post(f"/v1/sessions/{ids[mid_job]}/calibrate")
-        assert r.status_code == 202, r.text
-        second_job = r.json()["job"]
-        wait_until(lambda: job(client, second_job)["stage"] is not None, "the job to be running", timeout=120)
-    service.kill()
-    service.start()
+    # Killed while the job's solver runs: its lease must run out before it is run again.
+    for mid_job in mid_jobs:
+        with service.client() as client:
+            r = client.post(f"/v1/sessions/{ids[mid_job]}/calibrate")
+            assert r.status_code == 202, r.text
+            second_job = r.json()["job"]
+            wait_until(lambda: job(client, second_job)["stage"] is not None, "the job to be running", timeout=120)
+        service.kill()
+        service.start()
+        with service.client() as client:
+            done = wait_for_job(client, second_job, timeout=180)
+        assert done["status"] == "succeeded", done
+        if done["attempts"] == 2:  # the kill landed mid-job
+            break
     with service.client() as client:
-        done = wait_for_job(client, second_job, timeout=180)
         assert done["status"] == "succeeded" and done["attempts"] == 2, done
         device = device_of(mid_job)
         [version] = versions_of_session(client, device, ids[mid_job])
