@@ -43,6 +43,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import importlib.machinery
+import itertools
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -198,6 +199,10 @@ class _Design:
 
     def mixing(self, start: int) -> np.ndarray:
         """``M`` with global columns = ``base @ M`` for the chunk starting at sample ``start``."""
+        return scipy.linalg.block_diag(*self.mixing_blocks(start))
+
+    def mixing_blocks(self, start: int) -> list[np.ndarray]:
+        """The diagonal blocks of :meth:`mixing`, one per family, in order."""
         half = max((self.n_times - 1) / 2, 1.0)
         a, b = (start - (self.n_times - 1) / 2) / half, self.chunk / half  # tau = a + b u
         blocks = []
@@ -210,7 +215,7 @@ class _Design:
             psi = 2 * np.pi * fam.frequency * start / self.sfreq + fam.phase
             R = np.array([[np.cos(psi), -np.sin(psi)], [np.sin(psi), np.cos(psi)]])  # rows: base sin, cos
             blocks.append(np.kron(P, R))
-        return scipy.linalg.block_diag(*blocks)
+        return blocks
 
 
 @functools.lru_cache(maxsize=8)
@@ -280,6 +285,9 @@ class _Stats:
     lo: np.ndarray
     hi: np.ndarray
     ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
+    # (n_channels, n_search_bins) complex64: Z's spectrum on the first line search's bins, where one
+    # FFT gave both (_stats_spectra); not saved, the search makes it where it is None
+    ZS: np.ndarray | None = None
 
     @functools.cached_property
     def free_fit(self) -> _Fit:
@@ -313,6 +321,31 @@ def _segment_kernels(design: _Design):
 def _mixings(design: _Design) -> tuple:
     """The mixing matrix of every chunk, computed once per design (the data never enter)."""
     return tuple(design.mixing(start) for start in range(0, design.n_times, design.chunk))
+
+
+@functools.lru_cache(maxsize=8)
+def _mixing_runs(design: _Design) -> tuple:
+    """Per chunk, its mixing's diagonal blocks stacked by runs of families of one size: ``(first
+    row, blocks (n_families, w, w))`` pairs, for :func:`_mixed` (computed once per design)."""
+    out = []
+    for start in range(0, design.n_times, design.chunk):
+        runs, row = [], 0
+        for _, group in itertools.groupby(design.mixing_blocks(start), key=len):
+            stacked = np.stack(list(group))
+            runs.append((row, stacked))
+            row += stacked.shape[0] * stacked.shape[1]
+        out.append(tuple(runs))
+    return tuple(out)
+
+
+def _mixed(runs: tuple, A: np.ndarray) -> np.ndarray:
+    """``M' A`` for ``A`` (n_columns, k), from ``M``'s diagonal blocks (:func:`_mixing_runs`): a
+    31-drive block's dense 270 x 270 product costs 1.5 ms a chunk, its 8 x 8 blocks a tenth of that."""
+    k = A.shape[1]
+    return np.concatenate([
+        (B.transpose(0, 2, 1) @ A[row : row + B.shape[0] * B.shape[1]].reshape(B.shape[0], B.shape[1], k)).reshape(-1, k)
+        for row, B in runs
+    ])
 
 
 @functools.lru_cache(maxsize=8)
@@ -388,8 +421,8 @@ class _Pass:
             products = y @ base
             if k:
                 np.matmul(_segments_view(y, k, L), _real_kernels(design, self.dtype), out=self.parts[:, s0 : s0 + k])
-        M = _mixings(design)[start // design.chunk]
-        self.XtY += M.T @ products[:, : design.n_columns].T.astype(np.float64)
+        runs = _mixing_runs(design)[start // design.chunk]
+        self.XtY += _mixed(runs, np.ascontiguousarray(products[:, : design.n_columns].T, dtype=np.float64))
 
     def _extend_range(self, lo, hi, y, start: int) -> None:
         self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
@@ -403,7 +436,7 @@ class _Pass:
         rotation = np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[1]) * L / design.sfreq).astype(complex_)
         Z = parts[..., :2].view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
         plain = np.ascontiguousarray(parts[..., 2])  # in the data's dtype, as Z
-        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, *_stats_spectra(design, Z, self.dtype))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -457,8 +490,26 @@ def _band_spectra(design: _Design, series: np.ndarray, dtype=np.float64) -> np.n
         out.real = A[:n, :n_bins] - A[n:, n_bins:]
         out.imag = A[:n, n_bins:] + A[n:, :n_bins]
         return out
+    return _segment_spectrum(series, n_big, dtype)[..., index].astype(complex, order="C")
+
+
+def _segment_spectrum(series: np.ndarray, n: int, dtype) -> np.ndarray:
+    """The ``n``-point FFT of segment series along their rows, in ``dtype``'s complex type."""
     single = np.dtype(dtype) == np.float32
-    return scipy.fft.fft(series.astype(np.complex64 if single else complex, copy=False), n=n_big, axis=-1)[..., index].astype(complex)
+    return scipy.fft.fft(series.astype(np.complex64 if single else complex, copy=False), n=n, axis=-1)
+
+
+def _stats_spectra(design: _Design, Z: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray | None]:
+    """``Z``'s spectrum on the noise band bins (:func:`_band_spectra`) and, where the band's FFT
+    has the line search's grid (a block's drives on a grid of half its bins), on the first
+    search's bins, complex64, from that one FFT (else None: the search makes its own)."""
+    n_big, index, bands = _band_grid(design)
+    nu = _search_grid(design)
+    if len(bands) == 1 or n_big != nu.size:
+        return _band_spectra(design, Z, dtype), None
+    spectrum = _segment_spectrum(Z, n_big, dtype)
+    search = spectrum[:, _sorted_search_bins(design, nu, [])].astype(np.complex64, order="C")
+    return spectrum[:, index].astype(complex, order="C"), search
 
 
 @functools.lru_cache(maxsize=8)
@@ -474,17 +525,19 @@ def _band_kernel(design: _Design, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _noise_bins(design: _Design) -> np.ndarray:
-    """The design's segment sums transformed to every drive's noise band bins, stacked real and
-    imaginary parts (2, n_columns, n_band_bins).
+    """The design's segment sums transformed to every drive's noise band bins (n_columns,
+    n_band_bins), complex (read-only).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
-    noise for any coefficients costs no pass over the segment sums.
+    noise for any coefficients costs no pass over the segment sums. Its
+    ``view(float)`` is the real and imaginary parts interleaved, real design sums
+    whose one product with the coefficients is the fitted spectrum viewed back
+    as complex.
     """
     S, _ = _design_segments(design)
     SF = _band_spectra(design, S)
-    parts = np.stack([SF.real, SF.imag])
-    parts.flags.writeable = False
-    return parts
+    SF.flags.writeable = False
+    return SF
 
 
 def _segments_view(y: np.ndarray, k: int, L: int) -> np.ndarray:
@@ -794,9 +847,9 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     SF, ZF = _noise_bins(design), stats.ZF
     if drives is not None:  # the bins of the drives asked for; every drive has as many
         cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
-        SF, ZF = SF[:, :, cols], ZF[:, cols]
-    R_re, R_im = ZF.real - fit.fitted(SF[0]), ZF.imag - fit.fitted(SF[1])
-    power = (R_re**2 + R_im**2).reshape(R_re.shape[0], which.size, -1)
+        SF, ZF = np.ascontiguousarray(SF[:, cols]), ZF[:, cols]
+    R = ZF - fit.fitted(SF.view(np.float64)).view(complex)  # real and imaginary parts in one product
+    power = (R.real**2 + R.imag**2).reshape(R.shape[0], which.size, -1)
     nu = np.stack([bands[d][0] for d in which])  # (drives, bins): offsets from each drive (Hz)
     f0 = np.array([design.drives[d].frequency for d in which])
     ok = _clear_of_lines(design, nu, lines, (f0 - design.centre)[:, None], gap)
@@ -852,9 +905,8 @@ def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
-    r = _residual_segments(stats, fit)
     for _ in range(MAX_LINES):
-        peak = _strongest_line(stats, r, found)
+        peak = _strongest_line(stats, fit, found)
         if peak is None:
             break
         found.append(peak[1])
@@ -895,13 +947,51 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
     return near & clear
 
 
-def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[float, float] | None:
-    """The strongest line (its z score and frequency, Hz) about the drives in the residual's
-    segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
-    ``DETECT_Z`` sd above the noise."""
+def _search_grid(design: _Design) -> np.ndarray:
+    """The line search's offsets (Hz) from the centre: the FFT grid of the segment sums padded to a
+    half bin or finer, of primes 2, 3 and 5 (924 = 4 x 3 x 7 x 11 costs 1.25x 960)."""
+    n_seg = design.n_times // design.segment
+    return np.fft.fftfreq(scipy.fft.next_fast_len(2 * n_seg, real=True), design.segment / design.sfreq)
+
+
+def _sorted_search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
+    """:func:`_search_bins`' indices in frequency order, for the local levels."""
+    bins = np.flatnonzero(_search_bins(design, nu, known))
+    return bins[np.argsort(nu[bins])]
+
+
+@functools.lru_cache(maxsize=8)
+def _design_search_spectra(design: _Design) -> np.ndarray:
+    """The design's segment sums at the centre transformed to the first search's bins (no line
+    known), complex64, its ``view(np.float32)`` real design sums (read-only): (n_columns, n_bins)."""
+    nu = _search_grid(design)
+    S, _ = _design_segments(design)
+    spectra = np.ascontiguousarray(scipy.fft.fft(S, n=nu.size, axis=-1)[:, _sorted_search_bins(design, nu, [])], np.complex64)
+    spectra.flags.writeable = False
+    return spectra
+
+
+def _strongest_line(stats: _Stats, fit: _Fit, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about the drives in the residual of
+    ``fit`` once the ``known`` lines are subtracted, or None when none stands ``DETECT_Z`` sd
+    above the noise.
+
+    With no line known the residual's spectrum is the segment sums' less the
+    design's times the fit, linear as the noise bands' (a 31-drive block: one
+    FFT of the sums and one product of 84 rows, against a product of 270 rows
+    over every segment and the FFT of their residual); the residual's segment
+    sums are made only where a line is known or found.
+    """
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
-    tc = (np.arange(r.shape[1]) * L + (L - 1) / 2) / sf
+    tc = (np.arange(stats.Z.shape[1]) * L + (L - 1) / 2) / sf
+    nu = _search_grid(stats.design)
+    bins = _sorted_search_bins(stats.design, nu, known)
+    if not bins.size:
+        return None
+    # along each channel's row, in single precision: a peak 12 sd above the noise does not need
+    # 16 digits (float32 samples' segment sums are complex64 already)
     if known:
+        r = _residual_segments(stats, fit)
         # a real line at f is also at -f, -fc - f from the centre, which the segment sums
         # alias into the band: subtract both, with the design's own segment sums, since the
         # fit that left it out took up part of it in the drives' columns, whose remainder
@@ -909,27 +999,22 @@ def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[f
         E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
         basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
         r = r - (r @ basis.conj()) @ basis.T
+        R = scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1)[:, bins]
     else:
-        basis = None
-    # half-bin grid or finer, refined after; of primes 2, 3 and 5 (924 = 4 x 3 x 7 x 11 costs 1.25x 960)
-    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1], real=True), L / sf)
-    bins = np.flatnonzero(_search_bins(stats.design, nu, known))
-    if not bins.size:
-        return None
-    bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
-    # along each channel's row, in single precision: a peak 12 sd above the noise does not need
-    # 16 digits (float32 samples' residual is complex64 already)
-    R = scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1)[:, bins]
+        r, basis = None, None
+        R = stats.ZS.copy() if stats.ZS is not None else _segment_spectrum(stats.Z, nu.size, np.float32)[:, bins]
+        R -= fit.fitted(_design_search_spectra(stats.design).view(np.float32)).view(np.complex64)
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
     # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
-    floor = r.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
+    floor = stats.Z.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
     level = np.maximum(level, np.maximum(floor, 1e-300)[:, None])
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
+    r = _residual_segments(stats, fit) if r is None else r
     return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i], basis)
 
 
@@ -1009,22 +1094,31 @@ def _line_frequency(design: _Design, r, tc, nu0: float, level, basis=None) -> fl
     return float(scipy.optimize.minimize_scalar(lambda g: -explained(g), bounds=bounds, method="bounded", options={"xatol": 1e-7}).x)
 
 
-def _drive_amplitude(Ainv, beta, noise, d: int, phase_given: bool):
-    """Amplitude along the drive's phase, its sd per unit noise, and the phase correction (rad);
-    ``Ainv`` is the inverse of the reduced normal matrix."""
-    C = Ainv[2 * d : 2 * d + 2, 2 * d : 2 * d + 2]
-    ab = beta[2 * d : 2 * d + 2].T  # (n_ch, 2): sin and cos components
-    Cinv = np.linalg.inv(C)
-    delta = 0.0
-    if not phase_given:
-        # one common phase: the generalised eigenvector of the weighted scatter of (sin, cos)
-        w = 1.0 / np.maximum(noise, max(noise.max() * 1e-6, 1e-300)) ** 2
-        Zw = ab @ Cinv
-        _, vecs = scipy.linalg.eigh((Zw * w[:, None]).T @ Zw, Cinv)
-        delta = float(np.arctan2(vecs[1, -1], vecs[0, -1]))
-    u = np.array([np.cos(delta), np.sin(delta)])
-    info = u @ Cinv @ u
-    return (ab @ Cinv @ u) / info, 1.0 / np.sqrt(info), delta
+def _drive_amplitudes(Ainv, beta, noise, phase_given):
+    """Per drive, its amplitude along its phase (n_drives, n_channels), its sd per unit noise
+    (n_drives,) and the phase correction (rad, n_drives,); ``Ainv`` is the inverse of the reduced
+    normal matrix, ``noise`` (n_drives, n_channels), ``phase_given`` (n_drives,) bool. Every
+    drive's 2 x 2 problems at once: one drive at a time, LAPACK's call costs 30x the arithmetic."""
+    n_d = noise.shape[0]
+    pairs = 2 * np.arange(n_d)[:, None] + np.arange(2)
+    Cinv = np.linalg.inv(Ainv[pairs[:, :, None], pairs[:, None, :]])  # (n_drives, 2, 2)
+    ab = beta[: 2 * n_d].reshape(n_d, 2, -1).transpose(0, 2, 1)  # (n_drives, n_ch, 2): sin and cos components
+    delta = np.zeros(n_d)
+    estimated = ~np.asarray(phase_given, bool)
+    if estimated.any():
+        # one common phase: the generalised eigenvector of the weighted scatter of (sin, cos),
+        # through the Cholesky factor of Cinv as LAPACK's sygvd takes it
+        n = noise[estimated]
+        w = 1.0 / np.maximum(n, np.maximum(n.max(axis=1, keepdims=True) * 1e-6, 1e-300)) ** 2
+        Zw = ab[estimated] @ Cinv[estimated]
+        scatter = (Zw * w[:, :, None]).transpose(0, 2, 1) @ Zw
+        inv_factor = np.linalg.inv(np.linalg.cholesky(Cinv[estimated]))
+        _, vecs = np.linalg.eigh(inv_factor @ scatter @ inv_factor.transpose(0, 2, 1))
+        top = (inv_factor.transpose(0, 2, 1) @ vecs[:, :, -1:])[:, :, 0]
+        delta[estimated] = np.arctan2(top[:, 1], top[:, 0])
+    u = np.stack([np.cos(delta), np.sin(delta)], axis=1)[:, :, None]  # (n_drives, 2, 1)
+    info = (u.transpose(0, 2, 1) @ Cinv @ u)[:, 0, 0]
+    return (ab @ Cinv @ u)[:, :, 0] / info[:, None], 1.0 / np.sqrt(info), delta
 
 
 def _steps(stats: _Stats, fit: _Fit):
@@ -1395,25 +1489,23 @@ def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise=None
     levels = [np.maximum(n, floor) for n in (_band_noise(stats, fit, _design_lines(design)) if noise is None else noise)]
     # the recording's lines, judged against the noise at its first drive: one verdict for every drive
     lines = tuple(_removed_lines(stats, fit, Ainv, levels[0]))
-    out = []
-    for d, (fam, level) in enumerate(zip(design.drives, levels)):
-        amplitude, unit_sd, delta = _drive_amplitude(Ainv, beta, level, d, phases[d] is not None)
-        out.append(
-            LockIn(
-                amplitude=amplitude,
-                sigma=level * unit_sd,
-                noise=level,
-                robust_noise=np.maximum(robust if robust is not None else level, floor),
-                max_step=max_step if max_step is not None else np.zeros_like(level),
-                peak_to_peak=stats.hi - stats.lo,
-                phase=float(np.mod(fam.phase + delta, 2 * np.pi)),
-                phase_estimated=phases[d] is None,
-                n_times=design.n_times,
-                frequency=fam.frequency * (1 + offset),
-                lines=lines,
-            )
+    amplitudes, unit_sds, deltas = _drive_amplitudes(Ainv, beta, np.stack(levels), [p is not None for p in phases])
+    return [
+        LockIn(
+            amplitude=amplitude,
+            sigma=level * unit_sd,
+            noise=level,
+            robust_noise=np.maximum(robust if robust is not None else level, floor),
+            max_step=max_step if max_step is not None else np.zeros_like(level),
+            peak_to_peak=stats.hi - stats.lo,
+            phase=float(np.mod(fam.phase + delta, 2 * np.pi)),
+            phase_estimated=phase is None,
+            n_times=design.n_times,
+            frequency=fam.frequency * (1 + offset),
+            lines=lines,
         )
-    return out
+        for fam, phase, level, amplitude, unit_sd, delta in zip(design.drives, phases, levels, amplitudes, unit_sds, deltas)
+    ]
 
 
 @functools.lru_cache(maxsize=8)
