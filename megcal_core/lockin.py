@@ -524,18 +524,17 @@ def _band_kernel(design: _Design, dtype) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _noise_bins(design: _Design) -> np.ndarray:
-    """The design's segment sums transformed to every drive's noise band bins (n_columns,
-    n_band_bins), complex (read-only).
+def _noise_bins(design: _Design, dtype) -> np.ndarray:
+    """The design's segment sums transformed to every drive's noise band bins, their real and
+    imaginary parts interleaved, in ``dtype`` (read-only): (n_columns, 2 n_band_bins).
 
     The residual's spectrum there is linear in the fit, ``ZF - SF coef``, so the
-    noise for any coefficients costs no pass over the segment sums. Its
-    ``view(float)`` is the real and imaginary parts interleaved, real design sums
-    whose one product with the coefficients is the fitted spectrum viewed back
-    as complex.
+    noise for any coefficients costs no pass over the segment sums, and one
+    product makes both parts. In the data's dtype: float32 samples' ``ZF``
+    holds no more digits (its FFT is complex64).
     """
     S, _ = _design_segments(design)
-    SF = _band_spectra(design, S)
+    SF = np.ascontiguousarray(_band_spectra(design, S).view(np.float64), dtype=dtype)
     SF.flags.writeable = False
     return SF
 
@@ -844,12 +843,13 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     gap, one_bin = (EXCLUDE_BINS - 0.5) * design.sfreq / n_used, design.sfreq / n_used
     _, _, bands = _band_grid(design)
     which = np.arange(len(bands)) if drives is None else np.asarray(drives)
-    SF, ZF = _noise_bins(design), stats.ZF
+    SF, ZF = _noise_bins(design, stats.Z.real.dtype), stats.ZF.view(np.float64)  # parts interleaved
     if drives is not None:  # the bins of the drives asked for; every drive has as many
         cols = np.concatenate([np.arange(bands[d][1].start, bands[d][1].stop) for d in which])
-        SF, ZF = np.ascontiguousarray(SF[:, cols]), ZF[:, cols]
-    R = ZF - fit.fitted(SF.view(np.float64)).view(complex)  # real and imaginary parts in one product
-    power = (R.real**2 + R.imag**2).reshape(R.shape[0], which.size, -1)
+        parts = (2 * cols[:, None] + np.arange(2)).ravel()
+        SF, ZF = SF[:, parts], ZF[:, parts]
+    R = np.subtract(ZF, fit.fitted(SF), dtype=ZF.dtype).reshape(ZF.shape[0], which.size, -1, 2)  # (channels, drives, bins, parts)
+    power = R[..., 0] ** 2 + R[..., 1] ** 2  # a sum over the last axis of 2 costs 6x (measured)
     nu = np.stack([bands[d][0] for d in which])  # (drives, bins): offsets from each drive (Hz)
     f0 = np.array([design.drives[d].frequency for d in which])
     ok = _clear_of_lines(design, nu, lines, (f0 - design.centre)[:, None], gap)
@@ -860,7 +860,7 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
         ok &= ~near.any(axis=2)
     count = ok.sum(axis=1)
     # no bin left: NaN, which the caller names
-    mean = np.divide(np.sum(power * ok, axis=2), count, out=np.full(power.shape[:2], np.nan), where=count > 0)
+    mean = np.divide(np.einsum("cdb,db->cd", power, ok.astype(power.dtype)), count, out=np.full(power.shape[:2], np.nan), where=count > 0)
     return list(np.sqrt(mean / n_used).T)
 
 
