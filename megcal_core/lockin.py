@@ -165,7 +165,15 @@ class _Design:
     drives: tuple  # of _Family, degree DRIVE_DEGREE
     families: tuple  # drives first, then DC/drift, then lines
 
-    @property
+    def __hash__(self) -> int:
+        return self._hash
+
+    @functools.cached_property
+    def _hash(self) -> int:
+        # once: every cached helper hashes its design, a block's 36 families each time (1.4 ms a block)
+        return hash((self.sfreq, self.n_times, self.chunk, self.segment, self.families))
+
+    @functools.cached_property
     def n_columns(self) -> int:
         return sum(f.n_columns for f in self.families)
 
@@ -173,7 +181,7 @@ class _Design:
     def duration(self) -> float:
         return self.n_times / self.sfreq
 
-    @property
+    @functools.cached_property
     def centre(self) -> float:
         """The frequency (Hz) the one segment series is demodulated at: the middle drive's, so
         that every drive's offset from it is a difference of drive frequencies (a grid's)."""
