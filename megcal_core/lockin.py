@@ -76,6 +76,9 @@ DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above 
 MAX_LINES = 4  # narrowband lines sought about the drives of one recording
 MIN_LINE_CYCLES = 10  # a line is sought where the record holds at least this many of its cycles
 COMPILED_BLOCK_ROWS = 12  # the most rows _lockin_pass.c sums at once (its DEFINE_BLOCK(12, ...)): its scratch
+# the most base columns _lockin_pass.c takes (4 vectors); a block's hundreds are BLAS's GEMM, and
+# beside it numpy's range and segment sums take 1.9 ms a 306 x 8190 chunk, the compiled pass 3.1 (measured)
+COMPILED_MAX_COLUMNS = 64
 
 
 def _one_blas_thread(func):
@@ -417,7 +420,7 @@ class _Pass:
             middle, spread = np.median(head, axis=1), np.ptp(head, axis=1)
             self.reference = np.where(np.abs(middle) > 64 * spread, middle, 0).astype(self.dtype)
         base = _padded_base(design, self.dtype)[:m]
-        compiled = _compiled_pass() if _fits_compiled(y) else None
+        compiled = _compiled_pass() if _fits_compiled(y) and base.shape[1] <= COMPILED_MAX_COLUMNS else None
         if compiled is not None:  # one read of every row: its range, its products, its segment sums
             if self._scratch is None:
                 self._scratch = np.empty(COMPILED_BLOCK_ROWS * design.chunk, np.float32)
@@ -602,42 +605,26 @@ def _segment_columns(design: _Design) -> np.ndarray:
     return columns
 
 
-@functools.lru_cache(maxsize=8)
-def _segment_base(design: _Design) -> np.ndarray:
-    """Those three columns alone, padded to 16 (read-only): the compiled pass's base for a
-    design whose own products BLAS makes."""
-    narrow = np.zeros((design.chunk, 16), np.float32)
-    narrow[:, :3] = design.base(np.float32)[:, _segment_columns(design)]
-    narrow.flags.writeable = False
-    return narrow
-
-
 def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray,
                    scratch: np.ndarray):
     """The products ``(y - reference) @ base`` (n_channels, n_padded), each row's range (of ``y``,
     float32) and the segment sums of ``y - reference`` written into ``parts`` (n_channels,
-    >= n // L, 3), by the compiled pass; ``reference`` (n_channels,) float32, ``scratch`` at least
-    ``COMPILED_BLOCK_ROWS`` n float32 (a block of rows less their references, kept by the caller: a
-    fresh one per chunk costs its page faults).
-
-    Up to 64 base columns (coil by coil) the pass makes the products too; a block's
-    hundreds are BLAS's, whose GEMM is faster there, and the pass makes the rest
-    from the three columns the segment sums need.
+    >= n // L, 3), by the compiled pass; ``reference`` (n_channels,) float32, ``base`` at most
+    ``COMPILED_MAX_COLUMNS`` wide, ``scratch`` at least ``COMPILED_BLOCK_ROWS`` n float32 (a block
+    of rows less their references, kept by the caller: a fresh one per chunk costs its page faults).
     """
     n_ch, m = y.shape
-    wide = base.shape[1] > 64
-    read = _segment_base(design)[:m] if wide else base
-    columns = np.arange(3, dtype=np.intp) if wide else _segment_columns(design)
-    sums = np.empty((n_ch, read.shape[1]))  # the pass sums each segment's products in double
+    columns = _segment_columns(design)
+    sums = np.empty((n_ch, base.shape[1]))  # the pass sums each segment's products in double
     lo, hi = np.full(n_ch, np.inf, np.float32), np.full(n_ch, -np.inf, np.float32)
     status = compiled(
-        y.ctypes.data, y.strides[0] // 4, n_ch, m, reference.ctypes.data, read.ctypes.data, read.shape[1],
+        y.ctypes.data, y.strides[0] // 4, n_ch, m, reference.ctypes.data, base.ctypes.data, base.shape[1],
         columns.ctypes.data, design.segment, sums.ctypes.data, parts.ctypes.data, parts.strides[0] // 4,
         lo.ctypes.data, hi.ctypes.data, scratch.ctypes.data,
     )
     if status:
-        raise RuntimeError(f"the compiled lock-in pass refused {read.shape[1]} base columns")
-    return (_less_reference(y, reference) @ base if wide else sums), lo, hi
+        raise RuntimeError(f"the compiled lock-in pass refused {base.shape[1]} base columns")
+    return sums, lo, hi
 
 
 def _less_reference(y: np.ndarray, reference: np.ndarray) -> np.ndarray:
