@@ -257,6 +257,15 @@ def _gram(design: _Design, dtype) -> np.ndarray:
 
 
 def _make_design(sfreq, n_times, drives, lines, chunk_samples) -> _Design:
+    """The design of these drives ``(frequency, phase)`` and lines (Hz); the one instance of it, so
+    that the cached helpers find it by identity (comparing a block's 36 families, 28 times a
+    block, cost 1.6 ms)."""
+    return _interned_design(float(sfreq), int(n_times), tuple((float(f), float(p)) for f, p in drives),
+                            tuple(map(float, lines)), int(chunk_samples))
+
+
+@functools.lru_cache(maxsize=64)
+def _interned_design(sfreq: float, n_times: int, drives: tuple, lines: tuple, chunk_samples: int) -> _Design:
     # segment sums sample the spectrum about each drive at sfreq / segment: fast enough that
     # the images of DC (at -f) and of the drive's own mirror (at -2 f) alias outside the band
     segment = max(int(sfreq / (2 * max(f for f, _ in drives) + 2 * SEGMENT_BAND)), 1)
@@ -740,8 +749,9 @@ def _explained(design: _Design, G: np.ndarray, Q: np.ndarray, offset: float) -> 
     with offsets 200 times the signal, would drown the drives' in rounding.
     """
     blocks = _drive_blocks(design, offset)
-    cho = scipy.linalg.cho_factor(_reduced_normal(G, blocks))
-    return float(np.trace(scipy.linalg.cho_solve(cho, _reduced_normal(Q, blocks))))
+    # finite (the pass refuses a non-finite sample): scipy's checks would cost a fifth of each of ~15 calls
+    cho = scipy.linalg.cho_factor(_reduced_normal(G, blocks), check_finite=False)
+    return float(np.trace(scipy.linalg.cho_solve(cho, _reduced_normal(Q, blocks), check_finite=False)))
 
 
 def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
