@@ -5,8 +5,9 @@
  *   - its products with the design's base chunk, less the channel's reference ref[c]:
  *     prod[c, j] = sum_i (y[c, i] - ref[c]) base[i, j] (double),
  *     for nc = 16, 32, 48 or 64 columns;
- *   - its segment sums: parts[c, s, 0:3] = the sums over the L samples of segment s of
- *     x cos(w l), -x sin(w l) and x, x = y - ref[c], l from the segment's start and w the centre's, for the
+ *   - its segment sums: pairs[c, s, 0:2] = the sums over the L samples of segment s of
+ *     x cos(w l) and -x sin(w l), and plain[c, s] that of x, x = y - ref[c], l from the segment's
+ *     start and w the centre's, for the
  *     m / L whole segments; from the products with the base columns cols[0] = sin(w t),
  *     cols[1] = cos(w t) and cols[2] = 1 (t from the chunk's start) over each segment.
  *
@@ -83,8 +84,8 @@ INLINE void shift_range(const float *row, ptrdiff_t m, float r, float *out, floa
    and three of them are the segment's sums. */
 #define DEFINE_BLOCK(CB, NV)                                                                                     \
     INLINE void block_##CB##_##NV(const float *y, ptrdiff_t ys, ptrdiff_t m, const float *ref, const float *base, \
-                                  ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod, float *parts,  \
-                                  ptrdiff_t pr, float *lo, float *hi, float *scratch)                            \
+                                  ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod, float *pairs,  \
+                                  ptrdiff_t pp, float *plain, ptrdiff_t pq, float *lo, float *hi, float *scratch) \
     {                                                                                                            \
         const float *row[CB];                                                                                    \
         v16 acc[CB][NV];                                                                                         \
@@ -118,8 +119,8 @@ INLINE void shift_range(const float *row, ptrdiff_t m, float r, float *out, floa
                     acc[c][v] = (v16){};                                                                         \
                 }                                                                                                \
                 if (s < k) { /* sin and cos in chunk time turned to the segment's start, and the plain sum */   \
-                    float S = last[cols[0]], C = last[cols[1]], *p = parts + c * pr + 3 * s;                     \
-                    p[0] = C * cs + S * sn, p[1] = C * sn - S * cs, p[2] = last[cols[2]];                        \
+                    float S = last[cols[0]], C = last[cols[1]], *p = pairs + c * pp + 2 * s;                     \
+                    p[0] = C * cs + S * sn, p[1] = C * sn - S * cs, plain[c * pq + s] = last[cols[2]];           \
                 }                                                                                                \
             }                                                                                                    \
         }                                                                                                        \
@@ -139,8 +140,8 @@ DEFINE_BLOCK(1, 4)
 
 #define RUN(CB, NV)                                                                                              \
     for (; c + CB <= n_ch; c += CB)                                                                              \
-        block_##CB##_##NV(y + c * ys, ys, m, ref + c, base, nc, cols, L, prod + c * nc, parts + c * pr, pr, lo + c,   \
-                          hi + c, scratch)
+        block_##CB##_##NV(y + c * ys, ys, m, ref + c, base, nc, cols, L, prod + c * nc, pairs + c * pp, pp,         \
+                          plain + c * pq, pq, lo + c, hi + c, scratch)
 
 int megcal_pass_supported(void)
 {
@@ -152,7 +153,7 @@ int megcal_pass_supported(void)
    16, 32, 48 or 64. */
 AVX512 int megcal_pass_f32(const float *y, ptrdiff_t ys, ptrdiff_t n_ch, ptrdiff_t m, const float *ref,
                            const float *base, ptrdiff_t nc, const ptrdiff_t *cols, ptrdiff_t L, double *prod,
-                           float *parts, ptrdiff_t pr, float *lo, float *hi, float *scratch)
+                           float *pairs, ptrdiff_t pp, float *plain, ptrdiff_t pq, float *lo, float *hi, float *scratch)
 {
     ptrdiff_t c = 0;
     switch (nc) {

@@ -409,10 +409,12 @@ class _Pass:
         self.design, self.dtype = design, np.dtype(np.float32 if np.dtype(dtype) == np.float32 else np.float64)
         self.XtY = np.zeros((design.n_columns, n_channels))
         # per segment: the real and imaginary sums at the centre, referred to the segment's start,
-        # and the plain sum, in the data's dtype (the products are), (channels, segments, 3), as
-        # the segment GEMM or the compiled pass writes them; every segment is written, since
-        # chunks hold whole segments
-        self.parts = np.empty((n_channels, design.n_times // design.segment, 3), self.dtype)
+        # (channels, segments, 2), whose pairs read as complex numbers make Z without a copy, and
+        # the plain sum (channels, segments), in the data's dtype (the products are), as the segment
+        # products or the compiled pass write them; every segment is written, since chunks hold
+        # whole segments
+        n_seg = design.n_times // design.segment
+        self.pairs, self.plain = np.empty((n_channels, n_seg, 2), self.dtype), np.empty((n_channels, n_seg), self.dtype)
         self.lo, self.hi = np.full(n_channels, np.inf), np.full(n_channels, -np.inf)
         self.reference = None  # per channel: taken out of every sample before its products (add)
         self._scratch = None  # the compiled pass's rows less their references
@@ -433,14 +435,17 @@ class _Pass:
         if compiled is not None:  # one read of every row: its range, its products, its segment sums
             if self._scratch is None:
                 self._scratch = np.empty(COMPILED_BLOCK_ROWS * design.chunk, np.float32)
-            products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.parts[:, s0:], self._scratch)
+            products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.pairs[:, s0:], self.plain[:, s0:],
+                                              self._scratch)
             self._extend_range(lo, hi, y, start)
         else:  # five reads; the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
             y = _less_reference(y, self.reference)
             products = y @ base
             if k:
-                np.matmul(_segments_view(y, k, L), _real_kernels(design, self.dtype), out=self.parts[:, s0 : s0 + k])
+                segments, kernels = _segments_view(y, k, L), _real_kernels(design, self.dtype)
+                np.matmul(segments, kernels[:, :2], out=self.pairs[:, s0 : s0 + k])
+                np.matmul(segments, kernels[:, 2:], out=self.plain[:, s0 : s0 + k, None])
         runs = _mixing_runs(design)[start // design.chunk]
         self.XtY += _mixed(runs, np.ascontiguousarray(products[:, : design.n_columns].T, dtype=np.float64))
 
@@ -450,13 +455,13 @@ class _Pass:
             _raise_non_finite(y, start)
 
     def stats(self) -> _Stats:
-        design, parts, L = self.design, self.parts, self.design.segment
+        design, L = self.design, self.design.segment
         # chunks hold whole segments, so one rotation for the recording refers every segment to t = 0
         complex_ = np.result_type(self.dtype, np.complex64)  # complex64 for float32 samples
-        rotation = np.exp(-2j * np.pi * design.centre * np.arange(parts.shape[1]) * L / design.sfreq).astype(complex_)
-        Z = parts[..., :2].view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
-        plain = np.ascontiguousarray(parts[..., 2])  # in the data's dtype, as Z
-        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, plain, self.lo, self.hi, *_stats_spectra(design, Z, self.dtype))
+        rotation = np.exp(-2j * np.pi * design.centre * np.arange(self.plain.shape[1]) * L / design.sfreq).astype(complex_)
+        Z = self.pairs.view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
+        spectra = _stats_spectra(design, Z, self.dtype)
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, self.plain, self.lo, self.hi, *spectra)
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -590,7 +595,7 @@ def _compiled_pass():
             compiled.argtypes = [
                 ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p,
                 ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t,
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
             ]
             compiled.restype = ctypes.c_int
             return compiled
@@ -614,11 +619,11 @@ def _segment_columns(design: _Design) -> np.ndarray:
     return columns
 
 
-def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndarray, design: _Design, parts: np.ndarray,
-                   scratch: np.ndarray):
+def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndarray, design: _Design, pairs: np.ndarray,
+                   plain: np.ndarray, scratch: np.ndarray):
     """The products ``(y - reference) @ base`` (n_channels, n_padded), each row's range (of ``y``,
-    float32) and the segment sums of ``y - reference`` written into ``parts`` (n_channels,
-    >= n // L, 3), by the compiled pass; ``reference`` (n_channels,) float32, ``base`` at most
+    float32) and the segment sums of ``y - reference`` written into ``pairs`` (n_channels,
+    >= n // L, 2) and ``plain`` (n_channels, >= n // L), by the compiled pass; ``reference`` (n_channels,) float32, ``base`` at most
     ``COMPILED_MAX_COLUMNS`` wide, ``scratch`` at least ``COMPILED_BLOCK_ROWS`` n float32 (a block
     of rows less their references, kept by the caller: a fresh one per chunk costs its page faults).
     """
@@ -628,8 +633,8 @@ def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndar
     lo, hi = np.full(n_ch, np.inf, np.float32), np.full(n_ch, -np.inf, np.float32)
     status = compiled(
         y.ctypes.data, y.strides[0] // 4, n_ch, m, reference.ctypes.data, base.ctypes.data, base.shape[1],
-        columns.ctypes.data, design.segment, sums.ctypes.data, parts.ctypes.data, parts.strides[0] // 4,
-        lo.ctypes.data, hi.ctypes.data, scratch.ctypes.data,
+        columns.ctypes.data, design.segment, sums.ctypes.data, pairs.ctypes.data, pairs.strides[0] // 4, plain.ctypes.data,
+        plain.strides[0] // 4, lo.ctypes.data, hi.ctypes.data, scratch.ctypes.data,
     )
     if status:
         raise RuntimeError(f"the compiled lock-in pass refused {base.shape[1]} base columns")

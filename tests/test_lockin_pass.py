@@ -91,8 +91,9 @@ def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch
     # order: each is within ~1e-7 of the sums' scale, times a few for the number of blocks
     scale = np.abs(slow.XtY).max(axis=0)
     assert np.max(np.abs(fast.XtY - slow.XtY) / scale) < 2e-6
-    parts_scale = np.abs(slow.parts).max(axis=(1, 2), keepdims=True)
-    assert np.max(np.abs(fast.parts - slow.parts) / parts_scale) < 1e-6
+    scale = np.maximum(np.abs(slow.pairs).max(axis=(1, 2)), np.abs(slow.plain).max(axis=1))  # per channel
+    assert np.max(np.abs(fast.pairs - slow.pairs) / scale[:, None, None]) < 1e-6
+    assert np.max(np.abs(fast.plain - slow.plain) / scale[:, None]) < 1e-6
 
 
 def test_a_block_wider_than_the_compiled_pass_is_numpys(compiled_pass, monkeypatch):
