@@ -17,8 +17,10 @@ Then one block (issue 12): the same 306 channels, 10 s, every one of the 31
 coils driven at once at its own frequency (42-84 Hz, clear of 50 and 60 Hz
 and of each other by at least 0.35 Hz, as ``megcal plan-drive`` proposes),
 with 60 Hz mains; ``lock_in_session`` of that one recording (its pass, the
-clock offset, 31 phases estimated) beside the memory read of the same bytes.
-The goal there is 100 M samples/s. The figures say which
+clock offset, 31 phases estimated) beside the memory read of the same bytes
+and beside its floor: the one GEMM of every sample with the design's 270 base
+columns (31 drives x 8, DC and drift, 10 mains harmonics), which no exact
+regression on these columns avoids. The goal there is 100 M samples/s. The figures say which
 ``OPENBLAS_NUM_THREADS`` and ``OPENBLAS_CORETYPE`` were in force (the
 memory read is numpy's own loop, not BLAS).
 
@@ -36,11 +38,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from megcal_core.fif import canonical_device
 from megcal_core.io import open_recording
 from megcal_core.contract import Block
-from megcal_core.lockin import _compiled_pass, lock_in_session
+from megcal_core.lockin import (
+    CHUNK_SAMPLES, LINE_FREQUENCIES, _block_drives, _compiled_pass, _first_design, _padded_base, lock_in_session,
+)
 from megcal_core.simulate import Faults, simulate_session
 
 
@@ -111,11 +116,18 @@ def block(session, n_channels: int, repeat: int) -> None:
         data = open_recording(path)
         lock_in_session(session, [data], n_channels=n_channels)  # the design's own sums are computed once per design: not timed
         read = _best(lambda: float(np.sum(data)), repeat)
+        # the floor of this regression: the one GEMM of every sample with the design's base columns
+        design = _first_design(data.shape, session.sfreq, _block_drives(blocks[0]), LINE_FREQUENCIES, CHUNK_SAMPLES)
+        base, n = _padded_base(design, np.float32), data.shape[1]
+        with threadpool_limits(1):
+            gemm = _best(lambda: [data[:, s : s + design.chunk] @ base[: min(design.chunk, n - s)] for s in range(0, n, design.chunk)], repeat)
         lock = _best(lambda: lock_in_session(session, [data], n_channels=n_channels), repeat)
     print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}, CPU time")
+    print(f"pass: BLAS's GEMM against {design.n_columns} columns (padded to {base.shape[1]}), numpy's range and segment sums")
     print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
+    print(f"{'its GEMM alone (sgemm, one thread)':<40} {gemm:7.3f} s  {data.size / gemm / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
-    print(f"lock-in / memory read: {read / lock:.2f} of the read rate")
+    print(f"lock-in / memory read: {read / lock:.2f} of the read rate; the GEMM is {gemm / lock:.2f} of the lock-in")
 
 
 def main() -> None:
