@@ -11,12 +11,13 @@
  *     m / L whole segments; from the products with the base columns cols[0] = sin(w t),
  *     cols[1] = cos(w t) and cols[2] = 1 (t from the chunk's start) over each segment.
  *
- * numpy makes four reads of every sample (two reductions, a GEMM, a batched matmul
- * of 3 columns); this makes one, and the segment sums are products it makes anyway,
+ * numpy makes five reads of every sample (two reductions, a GEMM, two batched matmuls
+ * with the segment kernels); this makes one, and the segment sums are products it makes anyway,
  * summed a segment at a time. Written with GCC's vector
  * extensions for AVX-512 alone: with 256-bit registers the blocks below spill.
  * megcal_pass_supported() says whether this CPU has it; the lock-in uses numpy
- * where it does not, or where this file was not built. No Python API: loaded
+ * where it does not, where this file was not built, and for designs wider than
+ * 64 columns (a block's, whose products BLAS's GEMM makes faster). No Python API: loaded
  * with ctypes.
  */
 #include <stddef.h>

@@ -448,7 +448,7 @@ class _Pass:
             products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.pairs[:, s0:], self.plain[:, s0:],
                                               self._scratch)
             self._extend_range(lo, hi, y, start)
-        else:  # five reads; the range first, so that a NaN is named before it meets a product
+        else:  # five reads (six with a reference); the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
             y = _less_reference(y, self.reference)
             products = y @ base
@@ -594,7 +594,8 @@ def _real_kernels(design: _Design, dtype) -> np.ndarray:
 def _compiled_pass():
     """``megcal_pass_f32`` of ``_lockin_pass.c`` (one read of each row for its range, its
     products with the base and its segment sums), or None where it was not built or the CPU
-    lacks AVX-512: then numpy makes the same sums in four reads."""
+    lacks AVX-512 (and for designs wider than it takes): then numpy makes the same sums in
+    five reads."""
     for suffix in importlib.machinery.EXTENSION_SUFFIXES:
         path = Path(__file__).with_name("_lockin_pass" + suffix)
         if path.exists():
@@ -633,9 +634,10 @@ def _compiled_sums(compiled, y: np.ndarray, reference: np.ndarray, base: np.ndar
                    plain: np.ndarray, scratch: np.ndarray):
     """The products ``(y - reference) @ base`` (n_channels, n_padded), each row's range (of ``y``,
     float32) and the segment sums of ``y - reference`` written into ``pairs`` (n_channels,
-    >= n // L, 2) and ``plain`` (n_channels, >= n // L), by the compiled pass; ``reference`` (n_channels,) float32, ``base`` at most
-    ``COMPILED_MAX_COLUMNS`` wide, ``scratch`` at least ``COMPILED_BLOCK_ROWS`` n float32 (a block
-    of rows less their references, kept by the caller: a fresh one per chunk costs its page faults).
+    >= n // L, 2) and ``plain`` (n_channels, >= n // L), by the compiled pass; ``reference``
+    (n_channels,) float32, ``base`` at most ``COMPILED_MAX_COLUMNS`` wide, ``scratch`` at least
+    ``COMPILED_BLOCK_ROWS`` n float32 (a block of rows less their references, kept by the caller:
+    a fresh one per chunk costs its page faults).
     """
     n_ch, m = y.shape
     columns = _segment_columns(design)
@@ -925,8 +927,9 @@ def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
+    residual = functools.cache(lambda: _residual_segments(stats, fit))  # made once, where a line is found
     for _ in range(MAX_LINES):
-        peak = _strongest_line(stats, fit, found)
+        peak = _strongest_line(stats, fit, found, residual)
         if peak is None:
             break
         found.append(peak[1])
@@ -991,16 +994,16 @@ def _design_search_spectra(design: _Design) -> np.ndarray:
     return spectra
 
 
-def _strongest_line(stats: _Stats, fit: _Fit, known: list[float]) -> tuple[float, float] | None:
+def _strongest_line(stats: _Stats, fit: _Fit, known: list[float], residual: Callable[[], np.ndarray]) -> tuple[float, float] | None:
     """The strongest line (its z score and frequency, Hz) about the drives in the residual of
     ``fit`` once the ``known`` lines are subtracted, or None when none stands ``DETECT_Z`` sd
-    above the noise.
+    above the noise; ``residual()`` gives the residual's segment sums.
 
     With no line known the residual's spectrum is the segment sums' less the
-    design's times the fit, linear as the noise bands' (a 31-drive block: one
-    FFT of the sums and one product of 84 rows, against a product of 270 rows
-    over every segment and the FFT of their residual); the residual's segment
-    sums are made only where a line is known or found.
+    design's times the fit, linear as the noise bands' (a 31-drive block: the
+    fit's 270 rows times the design's spectra on 865 search bins, against times
+    its segment sums on 2 x 2000 and the FFT of that residual); the residual's
+    segment sums are asked for only where a line is known or found.
     """
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
     tc = (np.arange(stats.Z.shape[1]) * L + (L - 1) / 2) / sf
@@ -1011,7 +1014,7 @@ def _strongest_line(stats: _Stats, fit: _Fit, known: list[float]) -> tuple[float
     # along each channel's row, in single precision: a peak 12 sd above the noise does not need
     # 16 digits (float32 samples' segment sums are complex64 already)
     if known:
-        r = _residual_segments(stats, fit)
+        r = residual()
         # a real line at f is also at -f, -fc - f from the centre, which the segment sums
         # alias into the band: subtract both, with the design's own segment sums, since the
         # fit that left it out took up part of it in the drives' columns, whose remainder
@@ -1034,7 +1037,7 @@ def _strongest_line(stats: _Stats, fit: _Fit, known: list[float]) -> tuple[float
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    r = _residual_segments(stats, fit) if r is None else r
+    r = residual() if r is None else r
     return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i], basis)
 
 
@@ -1116,9 +1119,10 @@ def _line_frequency(design: _Design, r, tc, nu0: float, level, basis=None) -> fl
 
 def _drive_amplitudes(Ainv, beta, noise, phase_given):
     """Per drive, its amplitude along its phase (n_drives, n_channels), its sd per unit noise
-    (n_drives,) and the phase correction (rad, n_drives,); ``Ainv`` is the inverse of the reduced
+    (n_drives,) and its phase correction (rad, n_drives); ``Ainv`` is the inverse of the reduced
     normal matrix, ``noise`` (n_drives, n_channels), ``phase_given`` (n_drives,) bool. Every
-    drive's 2 x 2 problems at once: one drive at a time, LAPACK's call costs 30x the arithmetic."""
+    drive's 2 x 2 problems in one batched call: one drive at a time, a 31-drive block's took
+    4.1 ms, at once 0.9 (cProfile)."""
     n_d = noise.shape[0]
     pairs = 2 * np.arange(n_d)[:, None] + np.arange(2)
     Cinv = np.linalg.inv(Ainv[pairs[:, :, None], pairs[:, None, :]])  # (n_drives, 2, 2)
