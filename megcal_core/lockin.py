@@ -751,17 +751,19 @@ def _reduced(stats: _Stats, offset: float) -> _Fit:
 
 def _drives_part(XtX: np.ndarray, n_drive: int) -> tuple[np.ndarray, np.ndarray]:
     """The drives' normal matrix with DC, drift and the lines projected out (its Schur
-    complement), and the map (n_drive, n_columns) of a right-hand side to its drives' part."""
+    complement), and ``H`` (n_drive, n_other): a right-hand side's drives' part is
+    ``rhs[:n_drive] - H @ rhs[n_drive:]`` (a 31-drive block's H is 248 x 22, a twelfth of
+    the product with ``[I, -H]``)."""
     A_DN = XtX[:n_drive, n_drive:]
     H = scipy.linalg.solve(XtX[n_drive:, n_drive:], A_DN.T, assume_a="pos").T
-    return XtX[:n_drive, :n_drive] - H @ A_DN.T, np.concatenate([np.eye(n_drive), -H], axis=1)
+    return XtX[:n_drive, :n_drive] - H @ A_DN.T, H
 
 
 def _explained(design: _Design, G: np.ndarray, Q: np.ndarray, offset: float) -> float:
     """Weighted energy the drives at ``offset`` explain beyond DC, drift and the lines.
 
-    ``sum_c w_c b_c' A^-1 b_c`` on the drives' part: with their normal matrix
-    ``G`` and ``Q = K XtY W XtY' K'`` from :func:`_drives_part` it is
+    ``sum_c w_c b_c' A^-1 b_c`` on the drives' part ``b = XtY_D - H XtY_N``: with their
+    normal matrix ``G`` and ``H`` from :func:`_drives_part`, and ``Q = b W b'``, it is
     ``tr(A^-1 T' Q T)``. Without the other columns' energy, a constant that,
     with offsets 200 times the signal, would drown the drives' in rounding.
     """
@@ -798,7 +800,8 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
         if id(s.XtX) not in groups:
             groups[id(s.XtX)] = [s.design, *_drives_part(s.XtX, sum(f.n_columns for f in s.design.drives)), 0.0]
         group = groups[id(s.XtX)]
-        b = group[2] @ s.XtY
+        n_drive = group[2].shape[0]
+        b = s.XtY[:n_drive] - group[2] @ s.XtY[n_drive:]
         group[3] = group[3] + (b * w) @ b.T
 
     def loss(e):
