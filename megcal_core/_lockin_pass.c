@@ -15,11 +15,13 @@
  * with the segment kernels); this makes one, and the segment sums are products it makes anyway,
  * summed a segment at a time. Written with GCC's vector
  * extensions for AVX-512 alone: with 256-bit registers the blocks below spill.
- * megcal_pass_supported() says whether this CPU has it; the lock-in uses numpy
- * where it does not, where this file was not built, and for designs wider than
- * 64 columns (a block's, whose products BLAS's GEMM makes faster). No Python API: loaded
+ * A design wider than 64 columns (a block's) has its products made by BLAS's GEMM,
+ * faster there, and megcal_segments_f32 makes the rest in one read.
+ * megcal_pass_supported() says whether this CPU has AVX-512; the lock-in uses numpy
+ * where it does not, or where this file was not built. No Python API: loaded
  * with ctypes.
  */
+#include <immintrin.h>
 #include <stddef.h>
 #include <string.h>
 
@@ -148,6 +150,47 @@ int megcal_pass_supported(void)
 {
     __builtin_cpu_init();
     return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma");
+}
+
+/* For a design wider than 64 columns (a block's, whose products BLAS's GEMM makes): each row's range
+   and its segment sums alone, in one read: 16 segments at a time, their l-th samples gathered
+   (stride L), against kernel[2 l] = cos(w l), kernel[2 l + 1] = -sin(w l); pairs and plain as
+   megcal_pass_f32 writes them. numpy's two reductions and two segment matmuls read each row four times. */
+AVX512 void megcal_segments_f32(const float *y, ptrdiff_t ys, ptrdiff_t n_ch, ptrdiff_t m, const float *ref,
+                                const float *kernel, ptrdiff_t L, float *pairs, ptrdiff_t pp, float *plain, ptrdiff_t pq,
+                                float *lo, float *hi)
+{
+    ptrdiff_t k = m / L;
+    __m512i index = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0), _mm512_set1_epi32((int)L));
+    /* re and im interleaved: the first 8 of each, then the last 8 */
+    __m512i first = _mm512_set_epi32(23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
+    __m512i last = _mm512_set_epi32(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8);
+    for (ptrdiff_t c = 0; c < n_ch; c++) {
+        const float *row = y + c * ys;
+        float r = ref[c], *pair = pairs + c * pp, *sum = plain + c * pq;
+        shift_range(row, m, 0, NULL, lo + c, hi + c);
+        ptrdiff_t s = 0;
+        for (; s + 16 <= k; s += 16) {
+            __m512 re = _mm512_setzero_ps(), im = re, total = re;
+            for (ptrdiff_t l = 0; l < L; l++) {
+                __m512 x = _mm512_sub_ps(_mm512_i32gather_ps(index, row + s * L + l, 4), _mm512_set1_ps(r));
+                re = _mm512_fmadd_ps(x, _mm512_set1_ps(kernel[2 * l]), re);
+                im = _mm512_fmadd_ps(x, _mm512_set1_ps(kernel[2 * l + 1]), im);
+                total = _mm512_add_ps(total, x);
+            }
+            _mm512_storeu_ps(pair + 2 * s, _mm512_permutex2var_ps(re, first, im));
+            _mm512_storeu_ps(pair + 2 * s + 16, _mm512_permutex2var_ps(re, last, im));
+            _mm512_storeu_ps(sum + s, total);
+        }
+        for (; s < k; s++) {
+            float re = 0, im = 0, total = 0;
+            for (ptrdiff_t l = 0; l < L; l++) {
+                float x = row[s * L + l] - r;
+                re += x * kernel[2 * l], im += x * kernel[2 * l + 1], total += x;
+            }
+            pair[2 * s] = re, pair[2 * s + 1] = im, sum[s] = total;
+        }
+    }
 }
 
 /* scratch: 12 m floats (lockin.COMPILED_BLOCK_ROWS), the rows of one block less their references. Returns 0, or -1 when nc is not

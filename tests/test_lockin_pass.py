@@ -76,6 +76,8 @@ def _lines(n):
         (5, [(12.5, 0.0)], 3, 3_001, 1_000),  # 16: one vector, single rows only
         (13, [(12.5, 0.0)], 19, 7_777, 3_000),  # 48: three vectors, a block of 8 rows and 5 single
         (7, [(12.5, 0.0)], 27, 5_000, lockin.CHUNK_SAMPLES),  # 64: four vectors, a block of 6 rows and 1 single
+        # 70 columns (8 drives): BLAS's products beside megcal_segments_f32, 24 gathers of 16 segments and a tail of 15 a chunk
+        (11, [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)], 2, 4_000, 1_999),
     ],
 )
 def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch, n_channels, drives, n_lines, n_times, chunk):
@@ -96,30 +98,13 @@ def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch
     assert np.max(np.abs(fast.plain - slow.plain) / scale[:, None]) < 1e-6
 
 
-def test_a_block_wider_than_the_compiled_pass_is_numpys(compiled_pass, monkeypatch):
-    # 8 drives: 70 columns, past the compiled pass's 64; there BLAS's GEMM makes the products and
-    # numpy's range and segment sums beside it beat the compiled pass's
-    drives = [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)]
-    design = lockin._make_design(SFREQ, 4_000, drives, _lines(2), 1_999)
-    assert design.n_columns == 70 > lockin.COMPILED_MAX_COLUMNS
-    data = (1e-12 * np.random.default_rng(0).standard_normal((11, 4_000))).astype(np.float32)
-
-    def refuse():
-        raise AssertionError("the compiled pass was asked for a design wider than it takes")
-
-    monkeypatch.setattr(lockin, "_compiled_pass", refuse)
-    one = lockin._Pass(design, data.shape[0], data.dtype)
-    for start in range(0, design.n_times, design.chunk):
-        one.add(data[:, start : start + design.chunk], start)
-    np.testing.assert_array_equal(one.hi, data.max(axis=1))
-
-
-def test_a_non_finite_sample_is_named_alike_by_both_passes(compiled_pass, monkeypatch):
+@pytest.mark.parametrize("drives", [[(12.5, 0.0)], [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)]])
+def test_a_non_finite_sample_is_named_alike_by_both_passes(compiled_pass, monkeypatch, drives):
     rng = np.random.default_rng(3)
     data = (1e-12 * rng.standard_normal((21, 9_000))).astype(np.float32)
     data[17, 8_500] = np.inf
     data[19, 8_400] = np.nan  # earlier in time: the one named
-    design = lockin._make_design(SFREQ, 9_000, [(12.5, 0.0)], [50.0, 60.0], 4_000)
+    design = lockin._make_design(SFREQ, 9_000, drives, [50.0, 60.0], 4_000)  # 14 and 70 columns
     for compiled in (True, False):
         with pytest.raises(NonFiniteSample) as info:
             _sums(data, design, compiled, monkeypatch)
