@@ -123,7 +123,8 @@ def block(session, n_channels: int, repeat: int) -> None:
             gemm = _best(lambda: [data[:, s : s + design.chunk] @ base[: min(design.chunk, n - s)] for s in range(0, n, design.chunk)], repeat)
         lock = _best(lambda: lock_in_session(session, [data], n_channels=n_channels), repeat)
     print(f"one block of {len(BLOCK_FREQUENCIES)} drive frequencies, {data.size / 1e6:.1f} M float32 samples, best of {repeat}, CPU time")
-    print(f"pass: BLAS's GEMM against {design.n_columns} columns (padded to {base.shape[1]}), numpy's range and segment sums")
+    sums = "megcal_segments_f32's" if _compiled_pass() else "numpy's"
+    print(f"pass: BLAS's GEMM against {design.n_columns} columns (padded to {base.shape[1]}), {sums} range and segment sums")
     print(f"{'memory read (np.sum over the map)':<40} {read:7.3f} s  {data.size / read / 1e6:8.0f} M samples/s")
     print(f"{'its GEMM alone (sgemm, one thread)':<40} {gemm:7.3f} s  {data.size / gemm / 1e6:8.0f} M samples/s")
     print(f"{'lock-in (one block)':<40} {lock:7.3f} s  {data.size / lock / 1e6:8.0f} M samples/s")
