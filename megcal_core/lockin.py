@@ -442,14 +442,15 @@ class _Pass:
             self.reference = np.where(np.abs(middle) > 64 * spread, middle, 0).astype(self.dtype)
         base = _padded_base(design, self.dtype)[:m]
         compiled = _compiled_pass() if _fits_compiled(y) else None
-        if compiled is not None and base.shape[1] <= COMPILED_MAX_COLUMNS:  # one read of every row: its range, products, segment sums
+        if compiled is not None and base.shape[1] <= COMPILED_MAX_COLUMNS:  # one read of every row: range, products, segments
             if self._scratch is None:
                 self._scratch = np.empty(COMPILED_BLOCK_ROWS * design.chunk, np.float32)
             products, lo, hi = _compiled_sums(compiled, y, self.reference, base, design, self.pairs[:, s0:], self.plain[:, s0:],
                                               self._scratch)
             self._extend_range(lo, hi, y, start)
         elif compiled is not None:  # a block's: its range and segment sums in one read, then BLAS's products
-            self._extend_range(*_compiled_segments(compiled, y, self.reference, design, self.pairs[:, s0:], self.plain[:, s0:]), y, start)
+            lo, hi = _compiled_segments(compiled, y, self.reference, design, self.pairs[:, s0:], self.plain[:, s0:])
+            self._extend_range(lo, hi, y, start)
             products = _less_reference(y, self.reference) @ base
         else:  # five reads (six with a reference); the range first, so that a NaN is named before it meets a product
             self._extend_range(y.min(axis=1), y.max(axis=1), y, start)
@@ -613,8 +614,9 @@ def _compiled_pass():
                 pointer, pointer, pointer,
             ]
             library.megcal_pass_f32.restype = ctypes.c_int
-            library.megcal_segments_f32.argtypes = [pointer, size, size, size, pointer, pointer, size, pointer, size, pointer, size,
-                                                    pointer, pointer]
+            library.megcal_segments_f32.argtypes = [
+                pointer, size, size, size, pointer, pointer, size, pointer, size, pointer, size, pointer, pointer,
+            ]
             library.megcal_segments_f32.restype = None
             return library
     return None
@@ -906,7 +908,8 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
         ok &= ~near.any(axis=2)
     count = ok.sum(axis=1)
     # no bin left: NaN, which the caller names
-    mean = np.divide(np.einsum("cdb,db->cd", power, ok.astype(power.dtype)), count, out=np.full(power.shape[:2], np.nan), where=count > 0)
+    total = np.einsum("cdb,db->cd", power, ok.astype(power.dtype))
+    mean = np.divide(total, count, out=np.full(power.shape[:2], np.nan), where=count > 0)
     return list(np.sqrt(mean / n_used).T)
 
 
@@ -1018,7 +1021,8 @@ def _design_search_spectra(design: _Design) -> np.ndarray:
     return spectra
 
 
-def _strongest_line(stats: _Stats, fit: _Fit, known: list[float], residual: Callable[[], np.ndarray]) -> tuple[float, float] | None:
+def _strongest_line(stats: _Stats, fit: _Fit, known: list[float],
+                    residual: Callable[[], np.ndarray]) -> tuple[float, float] | None:
     """The strongest line (its z score and frequency, Hz) about the drives in the residual of
     ``fit`` once the ``known`` lines are subtracted, or None when none stands ``DETECT_Z`` sd
     above the noise; ``residual()`` gives the residual's segment sums.
