@@ -305,8 +305,8 @@ class _Stats:
     lo: np.ndarray
     hi: np.ndarray
     ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
-    # (n_channels, n_search_bins) complex64: Z's spectrum on the first line search's bins, where one
-    # FFT gave both (_stats_spectra); not saved, the search makes it where it is None
+    # (n_channels, n_search_bins) complex: Z's spectrum on the first line search's bins, where one
+    # FFT gave both (_stats_spectra); not saved, and where it is None the search FFTs the residual
     ZS: np.ndarray | None = None
 
     @functools.cached_property
@@ -541,15 +541,16 @@ def _segment_spectrum(series: np.ndarray, n: int, dtype) -> np.ndarray:
 def _stats_spectra(design: _Design, Z: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray | None]:
     """``Z``'s spectrum on the noise band bins (:func:`_band_spectra`) and, where the band's FFT
     has the line search's grid (a block's drives on a grid of half its bins), on the first
-    search's bins, complex64, from that one FFT (else None: the search makes its own)."""
+    search's bins, from that one FFT (else None: the search FFTs the residual)."""
     n_big, index, bands = _band_grid(design)
     nu = _search_grid(design)
     if len(bands) == 1 or n_big != nu.size:
         return _band_spectra(design, Z, dtype), None
-    spectrum = _segment_spectrum(Z, n_big, dtype)
+    # in double whatever the samples' dtype: the search subtracts the design's spectra from these
+    # bins, and a complex64 FFT's rounding of the drives stood as lines there (4 ms more a block)
+    spectrum = _segment_spectrum(Z, n_big, np.float64)
     # np.take, not fancy indexing: its gather along rows is 2.5x faster and C-ordered (measured)
-    search = np.take(spectrum, _sorted_search_bins(design, nu, []), axis=1).astype(np.complex64, copy=False)
-    return np.take(spectrum, index, axis=1).astype(complex), search
+    return np.take(spectrum, index, axis=1), np.take(spectrum, _sorted_search_bins(design, nu, []), axis=1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -1013,10 +1014,10 @@ def _sorted_search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> 
 @functools.lru_cache(maxsize=8)
 def _design_search_spectra(design: _Design) -> np.ndarray:
     """The design's segment sums at the centre transformed to the first search's bins (no line
-    known), complex64, its ``view(np.float32)`` real design sums (read-only): (n_columns, n_bins)."""
+    known), complex, its ``view(np.float64)`` real design sums (read-only): (n_columns, n_bins)."""
     nu = _search_grid(design)
     S, _ = _design_segments(design)
-    spectra = np.ascontiguousarray(scipy.fft.fft(S, n=nu.size, axis=-1)[:, _sorted_search_bins(design, nu, [])], np.complex64)
+    spectra = np.take(scipy.fft.fft(S, n=nu.size, axis=-1), _sorted_search_bins(design, nu, []), axis=1)
     spectra.flags.writeable = False
     return spectra
 
@@ -1027,11 +1028,13 @@ def _strongest_line(stats: _Stats, fit: _Fit, known: list[float],
     ``fit`` once the ``known`` lines are subtracted, or None when none stands ``DETECT_Z`` sd
     above the noise; ``residual()`` gives the residual's segment sums.
 
-    With no line known the residual's spectrum is the segment sums' less the
-    design's times the fit, linear as the noise bands' (a 31-drive block: the
-    fit's 270 rows times the design's spectra on 865 search bins, against times
-    its segment sums on 2 x 2000 and the FFT of that residual); the residual's
-    segment sums are asked for only where a line is known or found.
+    Where the statistics hold the segment sums' spectrum on the first search's bins
+    (``ZS``: a block's, from the noise bands' FFT) and no line is known, the
+    residual's spectrum is that less the design's times the fit, in double (a
+    31-drive block: the fit's 270 rows times the design's spectra on 865 bins,
+    against times its segment sums on 2 x 2000 and an FFT of that residual);
+    elsewhere it is the FFT of the residual's segment sums, which ``residual()``
+    makes once.
     """
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
     tc = (np.arange(stats.Z.shape[1]) * L + (L - 1) / 2) / sf
@@ -1039,22 +1042,25 @@ def _strongest_line(stats: _Stats, fit: _Fit, known: list[float],
     bins = _sorted_search_bins(stats.design, nu, known)
     if not bins.size:
         return None
-    # along each channel's row, in single precision: a peak 12 sd above the noise does not need
-    # 16 digits (float32 samples' segment sums are complex64 already)
-    if known:
-        r = residual()
-        # a real line at f is also at -f, -fc - f from the centre, which the segment sums
-        # alias into the band: subtract both, with the design's own segment sums, since the
-        # fit that left it out took up part of it in the drives' columns, whose remainder
-        # would stand beside the drive as lines of their own
-        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-        basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
-        r = r - (r @ basis.conj()) @ basis.T
-        R = scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1)[:, bins]
+    r, basis = None, None
+    if stats.ZS is not None and not known:
+        # the drives' and offsets' large terms cancel here, so in double whatever the samples' dtype:
+        # a float32 product's rounding, or a complex64 FFT's, lies beside the drives, where it stood
+        # as lines (noiseless float64 data; float32 with noise 2e-7 of its 5 nT offsets)
+        R = (stats.ZS - fit.fitted(_design_search_spectra(stats.design).view(np.float64)).view(complex)).astype(np.complex64)
     else:
-        r, basis = None, None
-        R = stats.ZS.copy() if stats.ZS is not None else np.take(_segment_spectrum(stats.Z, nu.size, np.float32), bins, axis=1)
-        R -= fit.fitted(_design_search_spectra(stats.design).view(np.float32)).view(np.complex64)
+        r = residual()
+        if known:
+            # a real line at f is also at -f, -fc - f from the centre, which the segment sums
+            # alias into the band: subtract both, with the design's own segment sums, since the
+            # fit that left it out took up part of it in the drives' columns, whose remainder
+            # would stand beside the drive as lines of their own
+            E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
+            basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
+            r = r - (r @ basis.conj()) @ basis.T
+        # along each channel's row, in single precision: the residual is small, and a peak 12 sd
+        # above the noise does not need 16 digits (float32 samples' segment sums are complex64 already)
+        R = np.take(scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1), bins, axis=1)
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
     # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
@@ -1494,7 +1500,7 @@ class Accumulator:
                 g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g]),
                 plain=np.concatenate([s.plain for s in g]),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
-                ZF=np.concatenate([s.ZF for s in g]),
+                ZF=np.concatenate([s.ZF for s in g]), ZS=None if g[0].ZS is None else np.concatenate([s.ZS for s in g]),
             )
         else:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")

@@ -8,6 +8,8 @@ import pytest
 
 from megcal_core.errors import SessionError
 from megcal_core.lockin import CHUNK_SAMPLES, lock_in, lock_in_session
+from megcal_core.contract import Block
+from megcal_core.plan import plan_drive
 from megcal_core.simulate import Faults, simulate_session
 
 SFREQ, DRIVE = 1000.0, 12.5
@@ -241,17 +243,24 @@ def _assert_same_stats(a, b, rtol):
     # a narrowband line is refined from sums that differ by rounding: its frequency agrees to 1e-6 Hz
     fa, fb = ([(f.frequency, f.degree) for f in s.design.families] for s in (sa, sb))
     assert len(fa) == len(fb) and all(abs(x[0] - y[0]) < 1e-6 and x[1] == y[1] for x, y in zip(fa, fb))
-    for name in ("XtY", "Z", "plain", "ZF", "lo", "hi"):
+    assert (sa.ZS is None) == (sb.ZS is None)
+    for name in ("XtY", "Z", "plain", "ZF", "lo", "hi") + (() if sb.ZS is None else ("ZS",)):
         np.testing.assert_allclose(getattr(sa, name), getattr(sb, name), rtol=rtol, atol=rtol * np.abs(getattr(sb, name)).max())
 
 
 @pytest.mark.parametrize("how", ["time", "channels"])
-def test_statistics_streamed_equal_statistics_of_the_array(how):
-    from megcal_core.lockin import LINE_FREQUENCIES, Accumulator
+@pytest.mark.parametrize("block", [False, True], ids=["one_drive", "block"])
+def test_statistics_streamed_equal_statistics_of_the_array(how, block):
+    from megcal_core.lockin import LINE_FREQUENCIES, Accumulator, _block_drives
 
-    # a 16.7 Hz line: the stream's search finds it as the array's does, and leaves it pending
-    sim = simulate_session(60, n_coils=3, seed=5, faults=Faults(lines=((16.7, 1e-11),), mains=1e-11))
-    drives, (x, *_), _ = _recordings_and_stats(sim, 1)
+    # a line beside the drives: the stream's search finds it as the array's does, and leaves it
+    # pending. A block of 8 drives at 42-47 Hz (86 columns) takes the compiled segment sums and
+    # the first search's spectrum from the noise bands' FFT, which channel groups must join too
+    first = plan_drive(31, 1000.0, 10.0)[0].frequencies[:8]
+    line, design = (48.5, [Block(coils=list(range(8)), frequencies=first)]) if block else (16.7, None)
+    sim = simulate_session(60, n_coils=8 if block else 3, seed=5, blocks=design, faults=Faults(lines=((line, 1e-11),), mains=1e-11))
+    drives = _block_drives(sim.session.blocks[0]) if block else _recordings_and_stats(sim, 1)[0]
+    x = sim.recording(0, np.float32)
     acc = Accumulator(sim.session.sfreq, *x.shape, drives, line_frequencies=LINE_FREQUENCIES, dtype="float32")
     if how == "time":  # odd pieces, not aligned with the chunks
         for start in range(0, x.shape[1], 3001):
@@ -260,7 +269,7 @@ def test_statistics_streamed_equal_statistics_of_the_array(how):
         for start in range(0, x.shape[0], 7):
             acc.update_channels(x[start : start + 7])
     streamed = acc.finish()
-    assert abs(streamed.pending_lines[0] - 16.7) < 1e-3  # the strongest first
+    assert abs(streamed.pending_lines[0] - line) < 1e-3  # the strongest first
     from megcal_core.lockin import recording_statistics
 
     whole = recording_statistics(x, sim.session.sfreq, drives, line_frequencies=LINE_FREQUENCIES)
