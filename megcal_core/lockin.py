@@ -305,9 +305,6 @@ class _Stats:
     lo: np.ndarray
     hi: np.ndarray
     ZF: np.ndarray | None = None  # (n_channels, n_band_bins) complex: Z's spectrum on every drive's noise band bins
-    # (n_channels, n_search_bins) complex: Z's spectrum on the first line search's bins, where one
-    # FFT gave both (_stats_spectra); not saved, and where it is None the search FFTs the residual
-    ZS: np.ndarray | None = None
 
     @functools.cached_property
     def free_fit(self) -> _Fit:
@@ -474,8 +471,7 @@ class _Pass:
         complex_ = np.result_type(self.dtype, np.complex64)  # complex64 for float32 samples
         rotation = np.exp(-2j * np.pi * design.centre * np.arange(self.plain.shape[1]) * L / design.sfreq).astype(complex_)
         Z = self.pairs.view(complex_)[..., 0] * rotation  # each segment's (real, imaginary) pair read as one number
-        spectra = _stats_spectra(design, Z, self.dtype)
-        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, self.plain, self.lo, self.hi, *spectra)
+        return _Stats(design, _design_gram(design, self.dtype), self.XtY, Z, self.plain, self.lo, self.hi, _band_spectra(design, Z, self.dtype))
 
 
 def _accumulate(data, design: _Design) -> _Stats:
@@ -529,28 +525,10 @@ def _band_spectra(design: _Design, series: np.ndarray, dtype=np.float64) -> np.n
         out.real = A[:n, :n_bins] - A[n:, n_bins:]
         out.imag = A[:n, n_bins:] + A[n:, :n_bins]
         return out
-    return np.take(_segment_spectrum(series, n_big, dtype), index, axis=-1).astype(complex)
-
-
-def _segment_spectrum(series: np.ndarray, n: int, dtype) -> np.ndarray:
-    """The ``n``-point FFT of segment series along their rows, in ``dtype``'s complex type."""
     single = np.dtype(dtype) == np.float32
-    return scipy.fft.fft(series.astype(np.complex64 if single else complex, copy=False), n=n, axis=-1)
-
-
-def _stats_spectra(design: _Design, Z: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray | None]:
-    """``Z``'s spectrum on the noise band bins (:func:`_band_spectra`) and, where the band's FFT
-    has the line search's grid (a block's drives on a grid of half its bins), on the first
-    search's bins, from that one FFT (else None: the search FFTs the residual)."""
-    n_big, index, bands = _band_grid(design)
-    nu = _search_grid(design)
-    if len(bands) == 1 or n_big != nu.size:
-        return _band_spectra(design, Z, dtype), None
-    # in double whatever the samples' dtype: the search subtracts the design's spectra from these
-    # bins, and a complex64 FFT's rounding of the drives stood as lines there (4 ms more a block)
-    spectrum = _segment_spectrum(Z, n_big, np.float64)
     # np.take, not fancy indexing: its gather along rows is 2.5x faster and C-ordered (measured)
-    return np.take(spectrum, index, axis=1), np.take(spectrum, _sorted_search_bins(design, nu, []), axis=1)
+    spectrum = scipy.fft.fft(series.astype(np.complex64 if single else complex, copy=False), n=n_big, axis=-1)
+    return np.take(spectrum, index, axis=-1).astype(complex)
 
 
 @functools.lru_cache(maxsize=8)
@@ -841,20 +819,17 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
 def _residual_segments(stats: _Stats, fit: _Fit) -> np.ndarray:
     """(n_channels, n_segments) complex: the residual's segment sums at the centre, in the
     precision of the segment sums (complex64 from float32 samples, whose sums hold no more)."""
-    n_seg, real = stats.Z.shape[1], stats.Z.real.dtype
-    fitted = fit.fitted(_segment_parts(stats.design, real))  # one real GEMM: a quarter of a complex one
-    r = np.empty_like(stats.Z)
-    np.subtract(stats.Z.real, fitted[:, :n_seg], out=r.real)
-    np.subtract(stats.Z.imag, fitted[:, n_seg:], out=r.imag)
-    return r
+    complex_ = stats.Z.dtype
+    # one real GEMM (a quarter of a complex one) whose rows read as complex: one contiguous subtraction
+    return stats.Z - fit.fitted(_segment_parts(stats.design, stats.Z.real.dtype)).view(complex_)
 
 
 @functools.lru_cache(maxsize=8)
 def _segment_parts(design: _Design, dtype) -> np.ndarray:
-    """The design's segment sums at the centre, real and imaginary parts side by side, in
+    """The design's segment sums at the centre, real and imaginary parts interleaved, in
     ``dtype`` (read-only): (n_columns, 2 n_segments)."""
     S, _ = _design_segments(design)
-    parts = np.ascontiguousarray(np.concatenate([S.real, S.imag], axis=1), dtype=dtype)
+    parts = np.ascontiguousarray(S.view(np.float64), dtype=dtype)
     parts.flags.writeable = False
     return parts
 
@@ -955,9 +930,9 @@ def _narrowband_lines(stats: _Stats, fit: _Fit) -> list[float]:
     of a block, and must not count as lines of their own.
     """
     found: list[float] = []
-    residual = functools.cache(lambda: _residual_segments(stats, fit))  # made once, where a line is found
+    r = _residual_segments(stats, fit)
     for _ in range(MAX_LINES):
-        peak = _strongest_line(stats, fit, found, residual)
+        peak = _strongest_line(stats, r, found)
         if peak is None:
             break
         found.append(peak[1])
@@ -998,80 +973,41 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
     return near & clear
 
 
-def _search_grid(design: _Design) -> np.ndarray:
-    """The line search's offsets (Hz) from the centre: the FFT grid of the segment sums padded to a
-    half bin or finer, of primes 2, 3 and 5 (924 = 4 x 3 x 7 x 11 costs 1.25x 960)."""
-    n_seg = design.n_times // design.segment
-    return np.fft.fftfreq(scipy.fft.next_fast_len(2 * n_seg, real=True), design.segment / design.sfreq)
-
-
-def _sorted_search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
-    """:func:`_search_bins`' indices in frequency order, for the local levels."""
-    bins = np.flatnonzero(_search_bins(design, nu, known))
-    return bins[np.argsort(nu[bins])]
-
-
-@functools.lru_cache(maxsize=8)
-def _design_search_spectra(design: _Design) -> np.ndarray:
-    """The design's segment sums at the centre transformed to the first search's bins (no line
-    known), complex, its ``view(np.float64)`` real design sums (read-only): (n_columns, n_bins)."""
-    nu = _search_grid(design)
-    S, _ = _design_segments(design)
-    spectra = np.take(scipy.fft.fft(S, n=nu.size, axis=-1), _sorted_search_bins(design, nu, []), axis=1)
-    spectra.flags.writeable = False
-    return spectra
-
-
-def _strongest_line(stats: _Stats, fit: _Fit, known: list[float],
-                    residual: Callable[[], np.ndarray]) -> tuple[float, float] | None:
-    """The strongest line (its z score and frequency, Hz) about the drives in the residual of
-    ``fit`` once the ``known`` lines are subtracted, or None when none stands ``DETECT_Z`` sd
-    above the noise; ``residual()`` gives the residual's segment sums.
-
-    Where the statistics hold the segment sums' spectrum on the first search's bins
-    (``ZS``: a block's, from the noise bands' FFT) and no line is known, the
-    residual's spectrum is that less the design's times the fit, in double (a
-    31-drive block: the fit's 270 rows times the design's spectra on 865 bins,
-    against times its segment sums on 2 x 2000 and an FFT of that residual);
-    elsewhere it is the FFT of the residual's segment sums, which ``residual()``
-    makes once.
-    """
+def _strongest_line(stats: _Stats, r: np.ndarray, known: list[float]) -> tuple[float, float] | None:
+    """The strongest line (its z score and frequency, Hz) about the drives in the residual's
+    segment sums ``r`` once the ``known`` lines are subtracted, or None when none stands
+    ``DETECT_Z`` sd above the noise."""
     dur, fc, L, sf = stats.design.duration, stats.design.centre, stats.design.segment, stats.design.sfreq
-    tc = (np.arange(stats.Z.shape[1]) * L + (L - 1) / 2) / sf
-    nu = _search_grid(stats.design)
-    bins = _sorted_search_bins(stats.design, nu, known)
+    tc = (np.arange(r.shape[1]) * L + (L - 1) / 2) / sf
+    if known:
+        # a real line at f is also at -f, -fc - f from the centre, which the segment sums
+        # alias into the band: subtract both, with the design's own segment sums, since the
+        # fit that left it out took up part of it in the drives' columns, whose remainder
+        # would stand beside the drive as lines of their own
+        E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
+        basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
+        r = r - (r @ basis.conj()) @ basis.T
+    else:
+        basis = None
+    # half-bin grid or finer, refined after; of primes 2, 3 and 5 (924 = 4 x 3 x 7 x 11 costs 1.25x 960)
+    nu = np.fft.fftfreq(scipy.fft.next_fast_len(2 * r.shape[1], real=True), L / sf)
+    bins = np.flatnonzero(_search_bins(stats.design, nu, known))
     if not bins.size:
         return None
-    r, basis = None, None
-    if stats.ZS is not None and not known:
-        # the drives' and offsets' large terms cancel here, so in double whatever the samples' dtype:
-        # a float32 product's rounding, or a complex64 FFT's, lies beside the drives, where it stood
-        # as lines (noiseless float64 data; float32 with noise 2e-7 of its 5 nT offsets)
-        R = (stats.ZS - fit.fitted(_design_search_spectra(stats.design).view(np.float64)).view(complex)).astype(np.complex64)
-    else:
-        r = residual()
-        if known:
-            # a real line at f is also at -f, -fc - f from the centre, which the segment sums
-            # alias into the band: subtract both, with the design's own segment sums, since the
-            # fit that left it out took up part of it in the drives' columns, whose remainder
-            # would stand beside the drive as lines of their own
-            E = np.exp(2j * np.pi * np.outer(tc, [x for f in known for x in (f - fc, -fc - f)]))
-            basis, _ = np.linalg.qr(np.concatenate([E, _design_segments(stats.design)[0].T], axis=1))
-            r = r - (r @ basis.conj()) @ basis.T
-        # along each channel's row, in single precision: the residual is small, and a peak 12 sd
-        # above the noise does not need 16 digits (float32 samples' segment sums are complex64 already)
-        R = np.take(scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1), bins, axis=1)
+    bins = bins[np.argsort(nu[bins])]  # in frequency, for the local levels
+    # along each channel's row, in single precision: a peak 12 sd above the noise does not need
+    # 16 digits (float32 samples' residual is complex64 already)
+    R = np.take(scipy.fft.fft(r.astype(np.complex64, copy=False), n=nu.size, axis=-1), bins, axis=1)
     P = R.real**2 + R.imag**2  # channel-major, for the block medians
     level = _local_level(P, 2 * int(np.ceil(dur)), fc + nu[bins])  # blocks of ~1 Hz
     # never below the noise floor: the residual of exact data is rounding, whose peaks are not lines
-    floor = stats.Z.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
+    floor = r.shape[1] * L * (NOISE_FLOOR * (stats.hi - stats.lo)) ** 2
     level = np.maximum(level, np.maximum(floor, 1e-300)[:, None])
     power = np.sum(P / level, axis=0)
     i = int(np.argmax(power))
     z = (power[i] - P.shape[0]) / np.sqrt(P.shape[0])
     if z < DETECT_Z:
         return None
-    r = residual() if r is None else r
     return float(z), _line_frequency(stats.design, r, tc, nu[bins][i], level[:, i], basis)
 
 
@@ -1500,7 +1436,7 @@ class Accumulator:
                 g[0], XtY=np.concatenate([s.XtY for s in g], axis=1), Z=np.concatenate([s.Z for s in g]),
                 plain=np.concatenate([s.plain for s in g]),
                 lo=np.concatenate([s.lo for s in g]), hi=np.concatenate([s.hi for s in g]),
-                ZF=np.concatenate([s.ZF for s in g]), ZS=None if g[0].ZS is None else np.concatenate([s.ZS for s in g]),
+                ZF=np.concatenate([s.ZF for s in g]),
             )
         else:
             raise ValueError("the recording is incomplete: not every sample of every channel arrived")

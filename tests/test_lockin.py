@@ -243,8 +243,7 @@ def _assert_same_stats(a, b, rtol):
     # a narrowband line is refined from sums that differ by rounding: its frequency agrees to 1e-6 Hz
     fa, fb = ([(f.frequency, f.degree) for f in s.design.families] for s in (sa, sb))
     assert len(fa) == len(fb) and all(abs(x[0] - y[0]) < 1e-6 and x[1] == y[1] for x, y in zip(fa, fb))
-    assert (sa.ZS is None) == (sb.ZS is None)
-    for name in ("XtY", "Z", "plain", "ZF", "lo", "hi") + (() if sb.ZS is None else ("ZS",)):
+    for name in ("XtY", "Z", "plain", "ZF", "lo", "hi"):
         np.testing.assert_allclose(getattr(sa, name), getattr(sb, name), rtol=rtol, atol=rtol * np.abs(getattr(sb, name)).max())
 
 
@@ -254,8 +253,7 @@ def test_statistics_streamed_equal_statistics_of_the_array(how, block):
     from megcal_core.lockin import LINE_FREQUENCIES, Accumulator, _block_drives
 
     # a line beside the drives: the stream's search finds it as the array's does, and leaves it
-    # pending. A block of 8 drives at 42-47 Hz (86 columns) takes the compiled segment sums and
-    # the first search's spectrum from the noise bands' FFT, which channel groups must join too
+    # pending; a block of 8 drives at 42-47 Hz (86 columns) takes the compiled segment sums
     first = plan_drive(31, 1000.0, 10.0)[0].frequencies[:8]
     line, design = (48.5, [Block(coils=list(range(8)), frequencies=first)]) if block else (16.7, None)
     sim = simulate_session(60, n_coils=8 if block else 3, seed=5, blocks=design, faults=Faults(lines=((line, 1e-11),), mains=1e-11))
