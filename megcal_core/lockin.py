@@ -208,12 +208,9 @@ class _Design:
                     r += 1
         return np.ascontiguousarray(rows.T, dtype=dtype)
 
-    def mixing(self, start: int) -> np.ndarray:
-        """``M`` with global columns = ``base @ M`` for the chunk starting at sample ``start``."""
-        return scipy.linalg.block_diag(*self.mixing_blocks(start))
-
     def mixing_blocks(self, start: int) -> list[np.ndarray]:
-        """The diagonal blocks of :meth:`mixing`, one per family, in order."""
+        """The diagonal blocks, one per family in order, of the block-diagonal ``M`` with global
+        columns = ``base @ M`` for the chunk starting at sample ``start``."""
         half = max((self.n_times - 1) / 2, 1.0)
         a, b = (start - (self.n_times - 1) / 2) / half, self.chunk / half  # tau = a + b u
         blocks = []
@@ -335,15 +332,10 @@ def _segment_kernels(design: _Design):
 
 
 @functools.lru_cache(maxsize=8)
-def _mixings(design: _Design) -> tuple:
-    """The mixing matrix of every chunk, computed once per design (the data never enter)."""
-    return tuple(design.mixing(start) for start in range(0, design.n_times, design.chunk))
-
-
-@functools.lru_cache(maxsize=8)
 def _mixing_runs(design: _Design) -> tuple:
     """Per chunk, its mixing's diagonal blocks stacked by runs of families of one size: ``(first
-    row, blocks (n_families, w, w))`` pairs, for :func:`_mixed` (computed once per design)."""
+    row, blocks (n_families, w, w))`` pairs, for :func:`_mixed` (computed once per design: the
+    data never enter)."""
     out = []
     for start in range(0, design.n_times, design.chunk):
         runs, row = [], 0
@@ -358,11 +350,11 @@ def _mixing_runs(design: _Design) -> tuple:
 def _mixed(runs: tuple, A: np.ndarray) -> np.ndarray:
     """``M' A`` for ``A`` (n_columns, k), from ``M``'s diagonal blocks (:func:`_mixing_runs`): a
     31-drive block's dense 270 x 270 product costs 1.5 ms a chunk, its 8 x 8 blocks a tenth of that."""
-    k = A.shape[1]
-    return np.concatenate([
-        (B.transpose(0, 2, 1) @ A[row : row + B.shape[0] * B.shape[1]].reshape(B.shape[0], B.shape[1], k)).reshape(-1, k)
-        for row, B in runs
-    ])
+    k, out = A.shape[1], []
+    for row, B in runs:
+        n, w = B.shape[:2]  # the shapes spelled out: k may be 0 (a chunk shorter than a segment)
+        out.append((B.transpose(0, 2, 1) @ A[row : row + n * w].reshape(n, w, k)).reshape(n * w, k))
+    return np.concatenate(out)
 
 
 @functools.lru_cache(maxsize=8)
@@ -370,9 +362,10 @@ def _design_gram(design: _Design, dtype) -> np.ndarray:
     """``X'X`` of the whole recording (float64) as the data's dtype rounds the base chunk."""
     base, G = design.base(dtype), _gram(design, dtype)
     XtX = np.zeros((design.n_columns, design.n_columns))
-    for start, M in zip(range(0, design.n_times, design.chunk), _mixings(design)):
+    for start, runs in zip(range(0, design.n_times, design.chunk), _mixing_runs(design)):
         b = base[: design.n_times - start].astype(np.float64)  # the last chunk may be short
-        XtX += M.T @ (G if b.shape[0] == design.chunk else b.T @ b) @ M
+        C = G if b.shape[0] == design.chunk else b.T @ b
+        XtX += _mixed(runs, _mixed(runs, C).T)  # M' C M, C symmetric
     XtX.flags.writeable = False
     return XtX
 
@@ -394,11 +387,10 @@ def _design_segments(design: _Design):
     _, centre_sums, plain_sums = _segment_kernels(design)
     L, n = design.segment, design.n_times
     S, P = np.zeros((n // L, design.n_columns), complex), np.zeros((n // L, design.n_columns))
-    for start, M in zip(range(0, n, design.chunk), _mixings(design)):
+    for start, runs in zip(range(0, n, design.chunk), _mixing_runs(design)):
         k, s0 = min(design.chunk, n - start) // L, start // L
-        mixed = (centre_sums[:k].real @ M) + 1j * (centre_sums[:k].imag @ M)  # real products: M is real
-        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * mixed
-        P[s0 : s0 + k] = plain_sums[:k] @ M
+        S[s0 : s0 + k] = np.exp(-2j * np.pi * design.centre * start / design.sfreq) * _mixed(runs, centre_sums[:k].T).T
+        P[s0 : s0 + k] = _mixed(runs, plain_sums[:k].T).T
     S, P = np.ascontiguousarray(S.T), np.ascontiguousarray(P.T)
     for a in (S, P):
         a.flags.writeable = False
