@@ -18,10 +18,9 @@ coil by coil about 12 s, each block session about 4 s.
 
 import numpy as np
 import pytest
-from mne_world import Lab, make_world, truth_document
-from test_real_labs import _calibrated, _far_field, _only, _problems, _shielding
+from mne_world import Lab, make_world
+from test_real_labs import _assert_shields_as_well_as_the_truth, _calibrated, _only, _problems
 
-from megcal_core.fif import write_fine_calibration
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.plan import plan_drive
@@ -109,11 +108,7 @@ def test_no_line_is_reported_that_the_lab_does_not_have(blocks):
 def test_the_fine_calibration_shields_as_well_as_the_truth(blocks, tmp_path):
     # issue 11's bound: 0.9x the shielding of a file written from the truth, on far-field interference
     world, result, _ = blocks
-    raw = _far_field(world, world.info)  # the nominal geometry in the file, as a lab's
-    served = _shielding(raw, write_fine_calibration(tmp_path / "served.dat", result.document))
-    truth = _shielding(raw, write_fine_calibration(tmp_path / "truth.dat", truth_document(result.document, world.truth.sensors)))
-    for kind in ("mag", "grad"):
-        assert served[kind] >= 0.9 * truth[kind], (kind, served, truth)
+    _assert_shields_as_well_as_the_truth(world, result.document, tmp_path)
 
 
 @pytest.mark.parametrize("offset", [
