@@ -5,16 +5,16 @@
  *   - its products with the design's base chunk, less the channel's reference ref[c]:
  *     prod[c, j] = sum_i (y[c, i] - ref[c]) base[i, j] (double),
  *     for nc = 16, 32, 48 or 64 columns;
- *   - its segment sums: pairs[c, s, 0:2] = the sums over the L samples of segment s of
- *     x cos(w l) and -x sin(w l), and plain[c, s] that of x, x = y - ref[c], l from the segment's
- *     start and w the centre's, for the
- *     m / L whole segments; from the products with the base columns cols[0] = sin(w t),
- *     cols[1] = cos(w t) and cols[2] = 1 (t from the chunk's start) over each segment.
+ *   - its segment sums, for the m / L whole segments: pairs[c, s, 0:2] = the sums over the L
+ *     samples of segment s of x cos(w l) and -x sin(w l), and plain[c, s] that of x, with
+ *     x = y - ref[c], l from the segment's start and w the centre's; from the products with
+ *     the base columns cols[0] = sin(w t), cols[1] = cos(w t) and cols[2] = 1 (t from the
+ *     chunk's start) over each segment.
  *
- * numpy makes five reads of every sample (two reductions, a GEMM, two batched matmuls
- * with the segment kernels); this makes one, and the segment sums are products it makes anyway,
- * summed a segment at a time. Written with GCC's vector
- * extensions for AVX-512 alone: with 256-bit registers the blocks below spill.
+ * numpy makes five reads of every sample (two reductions, a GEMM, two batched matmuls with
+ * the segment kernels); this makes one, and the segment sums are products it makes anyway,
+ * summed a segment at a time. Written with GCC's vector extensions for AVX-512 alone: with
+ * 256-bit registers the blocks below spill.
  * A design wider than 64 columns (a block's) has its products made by BLAS's GEMM,
  * faster there, and megcal_segments_f32 makes the rest in one read.
  * megcal_pass_supported() says whether this CPU has AVX-512; the lock-in uses numpy
