@@ -17,7 +17,9 @@ Room of the house: the sensors' shapes. Which of a sensor's angles a session
 determines is not decided here but from the data
 (:func:`megcal_core.solvers.lm.observable_twist`). Typically:
 
-- a point magnetometer does not see its twist about the normal at all;
+- a point magnetometer does not see its twist about the normal at all, nor,
+  by its shape, a circular coil (CTF, KIT, Magnes: ``SensorArray.axisymmetric``),
+  whatever MNE's six-point rule for it sees near a coil;
 - an extended magnetometer (MNE's accurate square of Vectorview coil 3024)
   sees it when the calibrator's coils come within a few centimetres;
 - a planar gradiometer sees it to first order, like its position and normal.
@@ -109,6 +111,21 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     )
 
 
+def _axisymmetric(points: np.ndarray, directions: np.ndarray) -> bool:
+    """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps the points
+    and their directions onto themselves (to the 4 digits of MNE's coil_def.dat); a square's
+    rule (m = 4) is not, nor a planar gradiometer's."""
+    tolerance = 1e-3 * max(float(np.max(np.linalg.norm(points[:, :2], axis=1), initial=0.0)), 1e-6)
+    for m in range(5, 13):
+        c, s = np.cos(2 * np.pi / m), np.sin(2 * np.pi / m)
+        turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        apart = np.linalg.norm((points @ turn.T)[:, None] - points[None], axis=2)
+        apart += tolerance * np.linalg.norm((directions @ turn.T)[:, None] - directions[None], axis=2)
+        if np.all(apart.min(axis=1) < tolerance):
+            return True
+    return False
+
+
 def _shapes(coil_types, accuracy):
     return [POINT_MAGNETOMETER if t is None else mne_shape(t, accuracy) for t in coil_types]
 
@@ -164,6 +181,14 @@ class SensorArray:
     @property
     def normals(self) -> np.ndarray:
         return self.rotations[..., 2]
+
+    @functools.cached_property
+    def axisymmetric(self) -> np.ndarray:
+        """Whether each sensor's integration points are unchanged by a turn about its normal of
+        less than a right angle, (n_sensors,) bool: a point magnetometer, and MNE's rule for a
+        circular coil (its centre and six points 60 degrees apart: CTF, KIT, Magnes, BabyMEG).
+        Such a sensor has no twist: what its rule sees of one is the rule's, not the coil's."""
+        return np.array([_axisymmetric(p[w != 0], d[w != 0]) for p, d, w in zip(self.points, self.directions, self.weights)])
 
     def __len__(self) -> int:
         return len(self.names)

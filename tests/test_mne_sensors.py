@@ -94,3 +94,23 @@ def test_axial_gradiometers_and_opms_reach_the_cramer_rao_bound(make_device):
     assert np.sqrt(np.mean(err.position**2)) / crb.rms_position() < 1.5
     assert not SensorArray.from_device(device).twist.any()  # symmetric about their normal
     assert result.document.passed
+
+
+@pytest.mark.parametrize("coil_type, axisymmetric", [
+    (5001, True),  # CTF axial gradiometer: a circle, MNE's centre and six points 60 degrees apart per coil
+    (6001, True),  # KIT axial gradiometer, the same rule
+    (4001, True),  # Magnes magnetometer
+    (3024, False),  # Vectorview magnetometer: a square (4 x 4 points), whose twist is real
+    (3012, False),  # Vectorview planar gradiometer
+    (5002, False),  # CTF reference magnetometer: a square of 4 points
+    (8101, False),  # FieldLine OPM: a cube's 24 points
+])
+def test_circular_coils_are_axisymmetric_and_squares_are_not(coil_type, axisymmetric):
+    shape = mne_shape(coil_type)
+    sensors = SensorArray.from_shapes(["a"], [[0.0, 0.0, 0.1]], [np.eye(3)], [1.0], [shape], [coil_type])
+    assert sensors.axisymmetric.tolist() == [axisymmetric]
+
+
+def test_a_point_magnetometer_is_axisymmetric():
+    device = simulate_session(4, seed=0).device  # no coil_type: point magnetometers
+    assert SensorArray.from_device(device).axisymmetric.all()

@@ -131,6 +131,17 @@ def test_ctf275_version_passes_and_reaches_the_bound():
     assert not problems, problems
 
 
+def test_ctf275_circular_coils_are_not_given_a_twist_near_a_coil():
+    # seed 1 brings a calibrator coil within 18 mm of MZC02-2908, where MNE's six-point rule of its
+    # circle sees a twist to under a degree: a circle has none, and fitting the rule's crawled to
+    # the 100-iteration limit, which failed the version (2026-12-15)
+    world = make_world("ctf275", seed=1, duration=5.0)
+    result = _calibrated(world)
+    problems = _problems(world, result)
+    assert not problems, problems
+    assert not any("twist" in c.fitted for c in result.document.channels)
+
+
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
     world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)

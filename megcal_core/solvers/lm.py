@@ -584,11 +584,12 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
     Every sensor's twist is made a parameter, and its standard deviation is
     read from the inverse of the Fisher information at ``geometry`` (with
     every other parameter of the sensor and the intensities free). A twist
-    is fitted where that sd is at most ``max_sd``. A point magnetometer's
-    reading does not change with its twist at all (infinite sd); a planar
-    gradiometer's changes to first order; an extended magnetometer (MNE's
-    accurate square of coil 3024) in between, depending on how close the
-    coils come.
+    is fitted where that sd is at most ``max_sd``, and never on an
+    axisymmetric sensor (:attr:`~megcal_core.sensors.SensorArray.axisymmetric`).
+    A point magnetometer's reading does not change with its twist at all
+    (infinite sd); a planar gradiometer's changes to first order; an extended
+    magnetometer (MNE's accurate square of coil 3024) in between, depending on
+    how close the coils come.
 
     Returns
     -------
@@ -610,6 +611,9 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
     with np.errstate(invalid="ignore", divide="ignore"):
         sd = np.where(variance > 0, np.sqrt(np.abs(variance)), np.inf)
         seen = (sd <= max_sd) & (1.0 / np.sqrt(own) <= max_sd) & (sd * np.sqrt(own) >= 1 - 1e-9)
+    # a circular coil's hexagonal rule sees a twist within ~2 cm of a coil: the rule's, which a
+    # real coil does not have, and along which the fit crawled for 100 iterations (CTF275)
+    seen &= ~geometry.sensors.axisymmetric
     return np.asarray(sensor_mask, bool) & seen, np.where(sensor_mask, sd, np.nan)
 
 
