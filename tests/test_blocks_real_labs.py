@@ -11,9 +11,10 @@ each block's regression, the 1/f noise at each coil's own frequency).
 
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
-clock specification. Module runtime: about 27 s of CPU on one core
-(``taskset -c 0``, one BLAS thread), nearly all of it the five calibrations:
-coil by coil about 12 s, each block session about 4 s.
+clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
+clock 1.2x the specification off. Module runtime: about 31 s of CPU on one
+core (``taskset -c 0``, one BLAS thread), nearly all of it the six
+calibrations: coil by coil about 12 s, each block session about 4 s.
 """
 
 import numpy as np
@@ -147,3 +148,17 @@ def test_blocks_are_as_accurate_as_coil_by_coil(blocks, coil_by_coil):
     # and the block reaches its own bound as coil by coil does, to within 20%
     assert block_rms <= 1.2, block_rms
     assert not coil_by_coil[2], coil_by_coil[2]  # the comparison's reference itself passes
+
+
+def test_a_50_hz_lab_whose_clock_is_beyond_specification():
+    # one block planned for 50 Hz mains, the clock 1.2x the drivers' specification off. Seed 14
+    # brings a coil within 19 mm of the gradiometer MEG 0742, where the starting scan's point
+    # sensors mislead: its start, and its rescan's, lay in another basin (13.7 mm off, chi2 8.4e6
+    # over 24 degrees of freedom) until its nominal geometry became a second start too
+    design = plan_drive(N_COILS, SFREQ, DURATION, line_frequency=50.0)
+    lab = Lab(line_frequency=50.0, clock_offset=-1.2e-4)
+    world, result, problems = _session(make_world("neuromag", seed=14, lab=lab, blocks=design, duration=DURATION))
+    assert not problems, problems
+    s = result.document.lockin
+    assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
+    assert abs(s.drive_clock_offset + 1.2e-4) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)

@@ -802,11 +802,12 @@ def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, b
 
 
 def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LMResult:
-    """Give the channels the joint fit cannot explain a second start, and keep it if it fits better.
+    """Give the channels the joint fit cannot explain second starts, and keep one if it fits better.
 
     A channel whose first start fell in another basin ends with a chi2 far
-    above the noise. It is scanned again, finer and against every coil,
-    refitted alone, and the joint fit is redone if any channel improved.
+    above the noise. It is scanned again, finer and against every coil, and
+    started again from its nominal geometry; each start is refitted alone,
+    and the joint fit is redone if any channel improved.
     """
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g = result.geometry
@@ -823,10 +824,16 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     )
     positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
     positions[suspects], rotations[suspects], gains[suspects] = rescan.positions, rescan.rotations, rescan.gains
-    restarted = replace(g, sensors=sensors.replace(positions=positions, rotations=rotations, gains=gains))
-    alone = solve(restarted, sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False)
-    better = suspects & (np.sum(alone.residual**2, axis=1) < np.sum(result.residual**2, axis=1))
-    if not better.any():
+    # and from the nominal geometry: the scan judges sensors as points, which a planar gradiometer
+    # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
+    nominal = problem.start.sensors.replace(imbalance=sensors.imbalance).where(suspects, sensors)
+    starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal)
+    merged, cost, improved = sensors, np.sum(result.residual**2, axis=1), False
+    for start in starts:
+        alone = solve(replace(g, sensors=start), sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False)
+        trial = np.sum(alone.residual**2, axis=1)
+        better = suspects & (trial < cost)
+        merged, cost, improved = alone.geometry.sensors.where(better, merged), np.where(better, trial, cost), improved or better.any()
+    if not improved:
         return result
-    merged = replace(g, sensors=alone.geometry.sensors.where(better, sensors))
-    return solve(merged, sensor_mask=channel_mask, coil_mask=coil_mask)
+    return solve(replace(g, sensors=merged), sensor_mask=channel_mask, coil_mask=coil_mask)
