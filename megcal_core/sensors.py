@@ -17,9 +17,9 @@ Room of the house: the sensors' shapes. Which of a sensor's angles a session
 determines is not decided here but from the data
 (:func:`megcal_core.solvers.lm.observable_twist`). Typically:
 
-- a point magnetometer does not see its twist about the normal at all, nor,
-  by its shape, a circular coil (CTF, KIT, Magnes: ``SensorArray.axisymmetric``),
-  whatever MNE's six-point rule for it sees near a coil;
+- a point magnetometer does not see its twist about the normal at all; a
+  circular coil (CTF, KIT, Magnes: ``SensorArray.axisymmetric``) has none
+  either, but MNE's six-point rule for it sees one near a coil;
 - an extended magnetometer (MNE's accurate square of Vectorview coil 3024)
   sees it when the calibrator's coils come within a few centimetres;
 - a planar gradiometer sees it to first order, like its position and normal.
@@ -187,7 +187,8 @@ class SensorArray:
         """Whether each sensor's integration points are unchanged by a turn about its normal of
         less than a right angle, (n_sensors,) bool: a point magnetometer, and MNE's rule for a
         circular coil (its centre and six points 60 degrees apart: CTF, KIT, Magnes, BabyMEG).
-        Such a sensor has no twist: what its rule sees of one is the rule's, not the coil's."""
+        What such a rule sees of a twist is the rule's, not the coil's, and repeats every 60
+        degrees: the fit frees it only at its joint solution (:func:`~.solvers.lm.fit_lm`)."""
         return np.array([_axisymmetric(p[w != 0], d[w != 0]) for p, d, w in zip(self.points, self.directions, self.weights)])
 
     def __len__(self) -> int:

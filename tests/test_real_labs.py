@@ -13,12 +13,14 @@ import pytest
 from mne.forward._compute_forward import _magnetic_dipole_field_vec
 from mne.forward._make_forward import _create_meg_coils
 from mne_world import Lab, make_world, truth_document
+from scipy.spatial.transform import Rotation
 
 from megcal_core.calibrate import calibrate
 from megcal_core.fif import write_fine_calibration
 from megcal_core.lockin import lock_in_session
-from megcal_core.metrics import cramer_rao, sensor_errors
+from megcal_core.metrics import calibrator_alignment, cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
+from megcal_core.plan import plan_drive
 
 pytestmark = pytest.mark.slow
 
@@ -131,15 +133,28 @@ def test_ctf275_version_passes_and_reaches_the_bound():
     assert not problems, problems
 
 
-def test_ctf275_circular_coils_are_not_given_a_twist_near_a_coil():
-    # seed 1 brings a calibrator coil within 18 mm of MZC02-2908, where MNE's six-point rule of its
-    # circle sees a twist to under a degree: a circle has none, and fitting the rule's crawled to
-    # the 100-iteration limit, which failed the version (2026-12-15)
-    world = make_world("ctf275", seed=1, duration=5.0)
+@pytest.mark.parametrize("seed, lab, drive", [
+    # seed 1 brings a calibrator coil within 18 mm of MZC02-2908: freed in the sensors-alone fits,
+    # its twist wandered 10 degrees and crawled back at the iteration limit; freed at the joint
+    # solution, robust reweighting moved it by 0.05 sd a step for 100 steps (one block)
+    pytest.param(1, Lab(), None, id="seed1-one-block"),
+    # seed 45: held nominal, that twist left MZC02-2908 a misfit of chi2 98 over 25
+    pytest.param(45, Lab(line_frequency=50.0), 47.0, id="seed45-47Hz-coil-by-coil"),
+])
+def test_ctf275_the_twist_that_mnes_rule_of_a_circle_sees_converges(seed, lab, drive):
+    # MNE describes a CTF coil's circle by its centre and six points 60 degrees apart; near a coil
+    # that rule sees a twist, which this world, made with it, has
+    extra = {"blocks": plan_drive(31, 1000.0, 10.0)} if drive is None else {"drive_frequency": drive}
+    world = make_world("ctf275", seed=seed, lab=lab, duration=10.0 if drive is None else 5.0, **extra)
     result = _calibrated(world)
     problems = _problems(world, result)
-    assert not problems, problems
-    assert not any("twist" in c.fitted for c in result.document.channels)
+    assert not problems, problems  # the converged gate among them
+    aligned = result.fitted.transformed(calibrator_alignment(result.fitted.pose, world.truth.pose))
+    relative = np.swapaxes(world.truth.sensors.rotations, 1, 2) @ aligned.sensors.rotations
+    error = Rotation.from_matrix(relative).as_rotvec()[:, 2]
+    fitted = [(error[i], c.twist_sd) for i, c in enumerate(result.document.channels) if "twist" in c.fitted]
+    # a few twists a session, each within 4 of its own sd (a false alarm once in 16 000 if the sd is honest)
+    assert all(abs(e) < 4 * sd for e, sd in fitted), fitted
 
 
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):

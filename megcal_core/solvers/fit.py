@@ -27,7 +27,7 @@ class FitStatus(str, enum.Enum):
     """Why a solver stopped."""
 
     STEP = "step_below_tolerance"  # lm: no sensor moved more than xtol in a step
-    COST = "cost_decrease_below_tolerance"  # lm: the relative cost decrease fell below ftol
+    COST = "cost_decrease_below_tolerance"  # lm: the cost decrease fell below ftol (relative) or ctol (chi2)
     STALLED = "no_step_decreases_cost"  # lm: a minimum to rounding; even tiny steps do not help
     SETTLED = "sensors_settled"  # simplex: no sensor moved more than tol_displacement in a sweep
     ITERATION_LIMIT = "iteration_limit"  # either: stopped by its iteration budget, not converged

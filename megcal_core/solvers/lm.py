@@ -262,6 +262,7 @@ def solve_lm(
     xtol: float = 1e-10,
     ftol: float = 1e-12,
     stol: float = 1e-3,
+    ctol: float = 1e-2,
     max_translation: float = 5e-3,
     max_rotation: float = 0.1,
 ) -> LMResult:
@@ -299,6 +300,11 @@ def solve_lm(
         Fisher information). Robust reweighting of channels the model cannot
         explain converges only linearly, by ever smaller steps that change
         nothing the data can tell; this ends that crawl.
+    ctol : float
+        Stop when a step lowers the cost (chi2) by less than this, what a
+        tenth of an sd along one parameter changes it by. Under robust
+        reweighting a weak parameter can crawl by 0.05 sd a step, each worth
+        0.005 (a circular coil's twist in MNE's six-point rule, 100 steps).
     max_translation, max_rotation : float
         Largest position (m) and rotation (rad) change of one sensor in one
         step; bounds the step where the model is far from linear.
@@ -321,7 +327,7 @@ def solve_lm(
     if basis.shape[1] == 0:  # nothing shared: every sensor is its own problem
         geometry, fields, e, stop = _solve_separately(
             M, inv_sigma, calibrator, init, sensor_mask, (twist, imbalance), (loss, f_scale), limits,
-            (xtol, ftol, stol), max_iterations,
+            (xtol, ftol, stol, ctol), max_iterations,
         )
         return _lm_result(
             geometry, calibrator, sigma, fields, e, data_mask, (twist, imbalance), basis, loss, f_scale,
@@ -329,9 +335,7 @@ def solve_lm(
         )
     geometry = init
     fields, e = _evaluate_rows(geometry, calibrator, M, inv_sigma)
-    nfev = 1
-    lam = 1e-3
-    nit = 0
+    nfev, nit, lam = 1, 0, 1e-3
     status, message = FitStatus.ITERATION_LIMIT, f"iteration limit ({max_iterations}) reached"
     for _ in range(max_iterations):
         rw = _robust_weights(e, loss, f_scale)
@@ -359,8 +363,8 @@ def solve_lm(
         if step < xtol or np.max(_step_in_sd(ds, U), initial=0.0) < stol:
             status, message = FitStatus.STEP, "converged: sensor steps below xtol, or below stol standard deviations"
             break
-        if cost - trial_cost <= ftol * cost:
-            status, message = FitStatus.COST, "converged: relative cost decrease below ftol"
+        if cost - trial_cost <= max(ftol * cost, ctol):
+            status, message = FitStatus.COST, "converged: cost decrease below ftol (relative) or ctol (chi2)"
             break
 
     return _lm_result(
@@ -382,7 +386,7 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, free, robust,
     residuals there (every sensor), and ``(nit, nfev, status, message)``.
     """
     loss, f_scale = robust
-    (twist, imbalance), (xtol, ftol, stol) = free, tolerances
+    (twist, imbalance), (xtol, ftol, stol, ctol) = free, tolerances
     geometry, N = init, len(init.sensors)
     fields, e = _evaluate_rows(geometry, calibrator, M, inv_sigma)
     lam, active, stalled = np.full(N, 1e-3), sensor_mask.copy(), np.zeros(N, bool)
@@ -407,7 +411,7 @@ def _solve_separately(M, inv_sigma, calibrator, init, sensor_mask, free, robust,
         geometry, fields, e = _accept_rows(geometry, fields, e, idx[better], trial, trial_fields, trial_e, better)
         nit += int(better.any())
         lam[idx] = np.where(better, np.maximum(lam[idx] / 3.0, 1e-12), lam[idx] * 4.0)
-        small = (np.linalg.norm(ds[:, :3], axis=1) < xtol) | (cost - trial_cost <= ftol * cost) | (_step_in_sd(ds, U) < stol)
+        small = (np.linalg.norm(ds[:, :3], axis=1) < xtol) | (cost - trial_cost <= np.maximum(ftol * cost, ctol)) | (_step_in_sd(ds, U) < stol)
         stalled[idx] = ~better & (lam[idx] > 1e12)
         active[idx] = ~((better & small) | stalled[idx])
     if active.any():
@@ -578,18 +582,28 @@ def _root(variance):
     return np.sqrt(np.where(v > 0, v, np.nan))
 
 
-def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float):
+def observable_twist(
+    geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float, axisymmetric: bool = True
+):
     """Which sensors' twist about the normal the data determine, from the Fisher information.
 
     Every sensor's twist is made a parameter, and its standard deviation is
     read from the inverse of the Fisher information at ``geometry`` (with
     every other parameter of the sensor and the intensities free). A twist
-    is fitted where that sd is at most ``max_sd``, and never on an
-    axisymmetric sensor (:attr:`~megcal_core.sensors.SensorArray.axisymmetric`).
-    A point magnetometer's reading does not change with its twist at all
+    is fitted where that sd is at most ``max_sd``; on an axisymmetric sensor
+    (:attr:`~megcal_core.sensors.SensorArray.axisymmetric`) only when
+    ``axisymmetric``. A point magnetometer's reading does not change with its twist at all
     (infinite sd); a planar gradiometer's changes to first order; an extended
     magnetometer (MNE's accurate square of coil 3024) in between, depending on
     how close the coils come.
+
+    MNE describes a circular coil (CTF, KIT, Magnes) by its centre and six
+    points 60 degrees apart, a rule that sees a twist within ~2 cm of a coil.
+    A simulation with that rule has one; a real circle has none. Freed far
+    from the solution, such a twist wandered 10 degrees while the sensor came
+    home, and crawled back at 0.2 degrees a step to the iteration limit
+    (CTF275, a coil 18 mm away), so :func:`fit_lm` frees it only at the joint
+    solution, from its nominal twist.
 
     Returns
     -------
@@ -611,9 +625,8 @@ def observable_twist(geometry: Geometry, calibrator: CalibratorModel, sigma, *, 
     with np.errstate(invalid="ignore", divide="ignore"):
         sd = np.where(variance > 0, np.sqrt(np.abs(variance)), np.inf)
         seen = (sd <= max_sd) & (1.0 / np.sqrt(own) <= max_sd) & (sd * np.sqrt(own) >= 1 - 1e-9)
-    # a circular coil's hexagonal rule sees a twist within ~2 cm of a coil: the rule's, which a
-    # real coil does not have, and along which the fit crawled for 100 iterations (CTF275)
-    seen &= ~geometry.sensors.axisymmetric
+    if not axisymmetric:
+        seen &= ~geometry.sensors.axisymmetric
     return np.asarray(sensor_mask, bool) & seen, np.where(sensor_mask, sd, np.nan)
 
 
@@ -675,7 +688,8 @@ def fit_lm(problem: Problem) -> Fit:
        there with those twists free and the others nominal. Freeing a twist
        only near the solution keeps a weakly coupled angle from absorbing the
        start's tilt errors and wandering into another basin (a square
-       magnetometer repeats every 90 degrees);
+       magnetometer repeats every 90 degrees, MNE's rule of a circle every
+       60: those twists are freed here and not in step 1);
     4. channels still unexplained are left out of a last fit, unless they are
        so many that they accuse the model (then the chi2 gate says so).
     """
@@ -740,7 +754,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     # near home is enough here: a channel held at a twist its data see only crawls on
     alone = solve(start, twist=nominal.twist, imbalance=candidate, fit_intensities=False, max_iterations=10)
     seen = dict(sensor_mask=mask, coil_mask=coil_mask)
-    twist, _ = observable_twist(alone.geometry, p.calibrator, p.sigma, max_sd=p.limits.max_twist_sd, **seen)
+    twist, _ = observable_twist(alone.geometry, p.calibrator, p.sigma, max_sd=p.limits.max_twist_sd, axisymmetric=False, **seen)
     imbalance, _ = observable_imbalance(alone.geometry, p.calibrator, p.sigma, candidate, twist=twist, **seen)
     solve = partial(solve, twist=twist, imbalance=imbalance, fit_intensities=False)
     if np.any(twist != alone.twist) or np.any(imbalance != alone.imbalance):
