@@ -111,19 +111,30 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     )
 
 
-def _axisymmetric(points: np.ndarray, directions: np.ndarray) -> bool:
-    """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps the points
-    and their directions onto themselves (to the 4 digits of MNE's coil_def.dat); a square's
-    rule (m = 4) is not, nor a planar gradiometer's."""
+def _axisymmetric(points: np.ndarray, directions: np.ndarray, weights: np.ndarray) -> bool:
+    """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps every
+    point onto one of the same weight and direction (positions to a thousandth of the rule's
+    radius); a square's rule (m = 4) is not, nor a planar gradiometer's. No point: True."""
+    used = weights != 0
+    points, directions, weights = points[used], directions[used], weights[used]
     tolerance = 1e-3 * max(float(np.max(np.linalg.norm(points[:, :2], axis=1), initial=0.0)), 1e-6)
+    same_weight = np.abs(weights[:, None] - weights[None]) <= 1e-3 * np.max(np.abs(weights), initial=1.0)
     for m in range(5, 13):
         c, s = np.cos(2 * np.pi / m), np.sin(2 * np.pi / m)
         turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        apart = np.linalg.norm((points @ turn.T)[:, None] - points[None], axis=2)
-        apart += tolerance * np.linalg.norm((directions @ turn.T)[:, None] - directions[None], axis=2)
-        if np.all(apart.min(axis=1) < tolerance):
+        near = np.linalg.norm((points @ turn.T)[:, None] - points[None], axis=2) < tolerance
+        aligned = np.linalg.norm((directions @ turn.T)[:, None] - directions[None], axis=2) < 1e-3
+        if np.all(np.any(near & aligned & same_weight, axis=1)):
             return True
     return False
+
+
+@functools.lru_cache(maxsize=None)
+def _coil_axisymmetric(coil_type: int) -> bool:
+    """Whether MNE's accurate rule of a coil type is axisymmetric: a property of the coil, the
+    same at every accuracy (the "normal" rule of a circle is a square of 4 points)."""
+    shape = mne_shape(coil_type, "accurate")
+    return _axisymmetric(shape.points, shape.directions, shape.weights)
 
 
 def _shapes(coil_types, accuracy):
@@ -184,12 +195,16 @@ class SensorArray:
 
     @functools.cached_property
     def axisymmetric(self) -> np.ndarray:
-        """Whether each sensor's integration points are unchanged by a turn about its normal of
-        less than a right angle, (n_sensors,) bool: a point magnetometer, and MNE's rule for a
-        circular coil (its centre and six points 60 degrees apart: CTF, KIT, Magnes, BabyMEG).
+        """Whether each sensor's integration rule is unchanged by a turn about its normal of 2 pi / m,
+        m = 5..12, (n_sensors,) bool: a point magnetometer, and MNE's accurate rule of a circular
+        coil (its centre and six points 60 degrees apart: CTF, KIT, Magnes, BabyMEG, Artemis),
+        judged by the coil type's accurate rule at any accuracy, by its own points without a type.
         What such a rule sees of a twist is the rule's, not the coil's, and repeats every 60
         degrees: the fit frees it only at its joint solution (:func:`~.solvers.lm.fit_lm`)."""
-        return np.array([_axisymmetric(p[w != 0], d[w != 0]) for p, d, w in zip(self.points, self.directions, self.weights)])
+        return np.array([
+            _coil_axisymmetric(t) if t is not None else _axisymmetric(p, d, w)
+            for t, p, d, w in zip(self.coil_types, self.points, self.directions, self.weights)
+        ], dtype=bool)
 
     def __len__(self) -> int:
         return len(self.names)

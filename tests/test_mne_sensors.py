@@ -1,5 +1,7 @@
 """Real sensor types: a Vectorview helmet simulated and fitted with MNE's accurate coil definitions."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.fif import canonical_device
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
-from megcal_core.sensors import SensorArray, mne_shape
+from megcal_core.sensors import POINT_MAGNETOMETER, SensorArray, mne_shape
 from megcal_core.simulate import simulate_session
 
 
@@ -111,6 +113,16 @@ def test_circular_coils_are_axisymmetric_and_squares_are_not(coil_type, axisymme
     assert sensors.axisymmetric.tolist() == [axisymmetric]
 
 
-def test_a_point_magnetometer_is_axisymmetric():
+def test_a_circle_is_axisymmetric_at_every_accuracy():
+    # MNE's "normal" rule of a CTF coil is a square of 4 points; the coil is still a circle
+    sensors = SensorArray.from_device(canonical_device("ctf275", "ctf275"), accuracy="normal")
+    assert sensors.axisymmetric.all()
+
+
+def test_a_point_magnetometer_is_axisymmetric_and_a_tangential_one_is_not():
     device = simulate_session(4, seed=0).device  # no coil_type: point magnetometers
     assert SensorArray.from_device(device).axisymmetric.all()
+    # no coil_type: judged by its own point, which reads the field along its local x
+    tangential = replace(POINT_MAGNETOMETER, directions=np.array([[1.0, 0.0, 0.0]]))
+    sensors = SensorArray.from_shapes(["a"], [[0.0, 0.0, 0.1]], [np.eye(3)], [1.0], [tangential])
+    assert sensors.axisymmetric.tolist() == [False]

@@ -153,8 +153,9 @@ def test_ctf275_the_twist_that_mnes_rule_of_a_circle_sees_converges(seed, lab, d
     relative = np.swapaxes(world.truth.sensors.rotations, 1, 2) @ aligned.sensors.rotations
     error = Rotation.from_matrix(relative).as_rotvec()[:, 2]
     fitted = [(error[i], c.twist_sd) for i, c in enumerate(result.document.channels) if "twist" in c.fitted]
-    # a few twists a session, each within 4 of its own sd (a false alarm once in 16 000 if the sd is honest)
-    assert all(abs(e) < 4 * sd for e, sd in fitted), fitted
+    # the rule's twist is seen near a coil, and fitted: 1 in seed 1, 3 in seed 45 (2026-12-15),
+    # each within 4 of its own sd (a false alarm once in 16 000 if the sd is honest)
+    assert fitted and all(abs(e) < 4 * sd for e, sd in fitted), fitted
 
 
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):

@@ -301,10 +301,12 @@ def solve_lm(
         explain converges only linearly, by ever smaller steps that change
         nothing the data can tell; this ends that crawl.
     ctol : float
-        Stop when a step lowers the cost (chi2) by less than this, what a
-        tenth of an sd along one parameter changes it by. Under robust
-        reweighting a weak parameter can crawl by 0.05 sd a step, each worth
-        0.005 (a circular coil's twist in MNE's six-point rule, 100 steps).
+        Stop when a step lowers the cost (chi2 for the linear loss, the robust
+        cost otherwise; each sensor's own when the intensities are held) by
+        less than this, what a tenth of an sd along one parameter changes a
+        chi2 by. Under robust reweighting a weak parameter can crawl by 0.05 sd
+        a step, each worth 0.005 (a circular coil's twist in MNE's six-point
+        rule, 100 steps).
     max_translation, max_rotation : float
         Largest position (m) and rotation (rad) change of one sensor in one
         step; bounds the step where the model is far from linear.
@@ -583,7 +585,7 @@ def _root(variance):
 
 
 def observable_twist(
-    geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float, axisymmetric: bool = True
+    geometry: Geometry, calibrator: CalibratorModel, sigma, *, sensor_mask, coil_mask, max_sd: float, free_axisymmetric: bool = True
 ):
     """Which sensors' twist about the normal the data determine, from the Fisher information.
 
@@ -592,7 +594,7 @@ def observable_twist(
     every other parameter of the sensor and the intensities free). A twist
     is fitted where that sd is at most ``max_sd``; on an axisymmetric sensor
     (:attr:`~megcal_core.sensors.SensorArray.axisymmetric`) only when
-    ``axisymmetric``. A point magnetometer's reading does not change with its twist at all
+    ``free_axisymmetric``. A point magnetometer's reading does not change with its twist at all
     (infinite sd); a planar gradiometer's changes to first order; an extended
     magnetometer (MNE's accurate square of coil 3024) in between, depending on
     how close the coils come.
@@ -625,7 +627,7 @@ def observable_twist(
     with np.errstate(invalid="ignore", divide="ignore"):
         sd = np.where(variance > 0, np.sqrt(np.abs(variance)), np.inf)
         seen = (sd <= max_sd) & (1.0 / np.sqrt(own) <= max_sd) & (sd * np.sqrt(own) >= 1 - 1e-9)
-    if not axisymmetric:
+    if not free_axisymmetric:
         seen &= ~geometry.sensors.axisymmetric
     return np.asarray(sensor_mask, bool) & seen, np.where(sensor_mask, sd, np.nan)
 
@@ -676,8 +678,9 @@ def fit_lm(problem: Problem) -> Fit:
     1. each sensor starts at the best candidate of a scan around its nominal
        geometry (:func:`megcal_core.initial.sensor_starts`), and is fitted
        alone at the start's intensities, with its own damping; there the
-       Fisher information frees the twists the data see, and channels still
-       unexplained get a second start (:func:`_refine_alone`);
+       Fisher information frees the twists the data see (an axisymmetric
+       sensor's only in step 3), and channels still unexplained get second
+       starts, their nominal geometry among them (:func:`_refine_alone`);
     2. a first joint fit with those twists free; coils whose outliers
        spread over many channels are left out and the fit is done again,
        once; channels the fit cannot explain get a second start
@@ -754,7 +757,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     # near home is enough here: a channel held at a twist its data see only crawls on
     alone = solve(start, twist=nominal.twist, imbalance=candidate, fit_intensities=False, max_iterations=10)
     seen = dict(sensor_mask=mask, coil_mask=coil_mask)
-    twist, _ = observable_twist(alone.geometry, p.calibrator, p.sigma, max_sd=p.limits.max_twist_sd, axisymmetric=False, **seen)
+    twist, _ = observable_twist(alone.geometry, p.calibrator, p.sigma, max_sd=p.limits.max_twist_sd, free_axisymmetric=False, **seen)
     imbalance, _ = observable_imbalance(alone.geometry, p.calibrator, p.sigma, candidate, twist=twist, **seen)
     solve = partial(solve, twist=twist, imbalance=imbalance, fit_intensities=False)
     if np.any(twist != alone.twist) or np.any(imbalance != alone.imbalance):
@@ -840,7 +843,7 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     positions[suspects], rotations[suspects], gains[suspects] = rescan.positions, rescan.rotations, rescan.gains
     # and from the nominal geometry: the scan judges sensors as points, which a planar gradiometer
     # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
-    nominal = problem.start.sensors.replace(imbalance=sensors.imbalance).where(suspects, sensors)
+    nominal = problem.start.sensors.where(suspects, sensors)
     starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal)
     merged, cost, improved = sensors, np.sum(result.residual**2, axis=1), False
     for start in starts:
