@@ -29,7 +29,8 @@ the channel's gain. Only the imbalances' sizes come from megcal_core
 (:func:`megcal_core.simulate.plant_imbalance`).
 
 megcal_core is used only for what a lab hands megcal, the nominal
-:class:`Device` (from MNE's canonical layout), the :class:`Calibrator`
+:class:`Device` (from MNE's canonical layout, or from the ``mne.Info`` of an
+on-scalp OPM array that :func:`opm_info` lays out), the :class:`Calibrator`
 definition (the coil layout of ``megcal_core.simulate``) and the session with
 its :class:`Block` design (which a lab would take from
 :func:`megcal_core.plan.plan_drive`), for the truth as a ``Geometry`` that
@@ -50,7 +51,7 @@ from mne.forward._make_forward import _create_meg_coils
 from scipy.spatial.transform import Rotation
 
 from megcal_core.contract import Block, Calibrator, Coil, Session
-from megcal_core.fif import canonical_device
+from megcal_core.fif import canonical_device, device_from_info
 from megcal_core.model import Geometry, Pose
 from megcal_core.plan import design_sigma
 from megcal_core.sensors import SensorArray
@@ -58,7 +59,8 @@ from megcal_core.simulate import calibrator_positions, plant_imbalance
 
 # m, device frame: where a head sits. For a Vectorview MNE's default head origin; a CTF helmet
 # sits lower on the head in its device frame, and at (0, 0, 40) mm the calibrator would touch it
-HEAD_ORIGIN = {"neuromag": np.array([0.0, 0.0, 0.04]), "ctf275": np.array([0.0, 0.0, 0.02])}
+HEAD_ORIGIN = {"neuromag": np.array([0.0, 0.0, 0.04]), "ctf275": np.array([0.0, 0.0, 0.02]), "opm": np.array([0.0, 0.0, 0.04])}
+OPM_NOISE = 3.4e-13  # T per sample at 1 kHz: 15 fT/sqrt(Hz), an on-scalp OPM's white noise
 
 
 @dataclass(frozen=True)
@@ -174,7 +176,7 @@ def make_world(
     imbalance: tuple[float, float] | None = None,
     blocks: Sequence[Block] | None = None,
 ) -> World:
-    """One session of ``system`` (``neuromag`` or ``ctf275``) in the independent world.
+    """One session of ``system`` (``neuromag``, ``ctf275`` or ``opm``: :func:`opm_info`) in the independent world.
 
     ``noise`` (T) and ``gradiometer_noise`` (T/m) are white noise per sample:
     5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz. ``imbalance``: a range of
@@ -187,8 +189,12 @@ def make_world(
     """
     rng = np.random.default_rng(seed)
     lab = lab or Lab()
-    device = canonical_device(system, f"world-{system}")
-    info = mne.channels.read_meg_canonical_info(system, verbose="error")
+    if system == "opm":
+        info = opm_info()
+        device = device_from_info(info, "world-opm", name="on-scalp OPM array")
+    else:
+        device = canonical_device(system, f"world-{system}")
+        info = mne.channels.read_meg_canonical_info(system, verbose="error")
     picks = [info.ch_names.index(c.name) for c in device.channels]
     true_info = _perturb(info, picks, rng, 0.005, np.deg2rad(4.0))
     gains = 1 + rng.uniform(-0.03, 0.03, len(picks))
@@ -216,6 +222,29 @@ def make_world(
         }) for b in blocks)
         session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, blocks=list(blocks))
     return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed, design)
+
+
+def opm_info(n_sites: int = 80, coil_type: int = 8002, radius: float = 0.095) -> mne.Info:
+    """An on-scalp OPM array as a lab's file would carry it: ``n_sites`` cells on a golden spiral over
+    the upper hemisphere of ``radius`` (m) about the head origin, each with two channels of MNE's
+    ``coil_type`` (8002: QuSpin Gen2), one reading radially and one tangentially (its ``ez`` the
+    cell's ``ey``), as a dual-axis sensor reports them."""
+    origin, k = HEAD_ORIGIN["opm"], np.arange(n_sites) + 0.5
+    z = k / n_sites  # heights of equal areas over the upper hemisphere
+    azimuth = np.pi * (3 - np.sqrt(5)) * k
+    radial = np.column_stack([np.sqrt(1 - z**2) * np.cos(azimuth), np.sqrt(1 - z**2) * np.sin(azimuth), z])
+    names, locs = [], []
+    for i, ez in enumerate(radial):
+        ex = np.cross([0.0, 0.0, 1.0], ez)
+        ex = ex / np.linalg.norm(ex) if np.linalg.norm(ex) > 1e-9 else np.array([1.0, 0.0, 0.0])
+        ey = np.cross(ez, ex)
+        for axis, (a, b, c) in (("Z", (ex, ey, ez)), ("Y", (ez, ex, ey))):
+            names.append(f"OPM{i:03d}{axis}")
+            locs.append(np.concatenate([origin + radius * ez, a, b, c]))
+    info = mne.create_info(names, 1000.0, "mag")
+    for ch, loc in zip(info["chs"], locs):
+        ch["loc"], ch["coil_type"] = loc, coil_type
+    return info
 
 
 def pickup_chs(chs, term: int) -> list[dict]:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mne.forward._compute_forward import _magnetic_dipole_field_vec
 from mne.forward._make_forward import _create_meg_coils
-from mne_world import Lab, make_world, truth_document
+from mne_world import OPM_NOISE, Lab, make_world, truth_document
 from scipy.spatial.transform import Rotation
 
 from megcal_core.calibrate import calibrate
@@ -156,6 +156,14 @@ def test_ctf275_the_twist_that_mnes_rule_of_a_circle_sees_converges(seed, lab, d
     # the rule's twist is seen near a coil, and fitted: 1 in seed 1, 3 in seed 45 (2026-12-15),
     # each within 4 of its own sd (a false alarm once in 16 000 if the sd is honest)
     assert fitted and all(abs(e) < 4 * sd for e, sd in fitted), fitted
+
+
+def test_an_on_scalp_opm_array_reaches_the_bound():
+    # 80 dual-axis QuSpin Gen2 cells (160 channels, MNE's 24-point cube of coil 8002) 9.5 cm about
+    # the head origin, 34-56 mm from the nearest calibrator coil; 15 fT/sqrt(Hz)
+    world = make_world("opm", seed=5, duration=5.0, noise=OPM_NOISE)
+    problems = _problems(world, _calibrated(world))
+    assert not problems, problems
 
 
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
