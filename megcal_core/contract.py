@@ -246,6 +246,26 @@ def unresolved_pair(frequencies, duration: float) -> tuple[float, float] | None:
     return None
 
 
+def check_clear_of_mains(frequencies, line_frequency: float, duration: float | None, *, what: str) -> None:
+    """Raise ValueError naming the drive of ``frequencies`` (Hz) that a ``duration`` (s) recording
+    cannot tell from a harmonic of the mains at ``line_frequency`` (Hz): the mains, far stronger
+    than a far sensor's share of a coil, would be read as that coil's field. Without a duration,
+    only a drive on a harmonic itself, which no recording resolves."""
+    for f in map(float, frequencies):
+        h = max(round(f / line_frequency), 1)
+        harmonic = h * line_frequency
+        needed = resolving_duration(f, harmonic)
+        if needed > (duration if duration is not None else math.inf) or needed == math.inf:
+            gap = f"{abs(f - harmonic):.3g} Hz from" if f != harmonic else "on"
+            length = f"a {duration:g} s recording cannot" if duration is not None else "no recording can"
+            raise ValueError(
+                f"drive frequency {f:g} Hz of {what} lies {gap} the {line_frequency:g} Hz mains' harmonic {h} "
+                f"({harmonic:g} Hz), which {length} tell apart from the drive"
+                + (f" (they need {needed:.3g} s, {RESOLVE_CYCLES:g} cycles of their difference)" if needed < math.inf else "")
+                + f"; drive the coils clear of the mains (megcal plan-drive --line-frequency {line_frequency:g})"
+            )
+
+
 class Block(_Model):
     """One recording that drives a group of coils at once, each at its own frequency.
 
@@ -330,6 +350,11 @@ class Session(_Model):
         if too_high:
             name, f = too_high[0]
             raise ValueError(f"{name} {f} Hz must be below the Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)")
+        if self.line_frequency is not None:
+            for b, block in enumerate(self.blocks or []):
+                check_clear_of_mains(block.frequencies, self.line_frequency, block.duration, what=f"blocks[{b}]")
+            if self.blocks is None:
+                check_clear_of_mains([self.drive_frequency], self.line_frequency, None, what="the session")
         return self
 
     def design(self, n_coils: int) -> list[Block]:

@@ -54,7 +54,7 @@ import numpy as np
 import scipy  # its fft, linalg and optimize load on first use: at the top they cost 0.4 s of every start-up
 from threadpoolctl import threadpool_limits
 
-from .contract import Block, DrivenBlock, LockInSummary, RemovedLine, Session, check_resolved
+from .contract import Block, DrivenBlock, LockInSummary, RemovedLine, Session, check_clear_of_mains, check_resolved
 from .errors import SessionError
 from .io import recording_label
 
@@ -1752,7 +1752,23 @@ def lock_in_session(
     recorded = [(s.design.n_times, by_coil[block.coils[0]].lines) for block, s in zip(blocks, all_stats)]
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
-    return SessionLockIn(lockins, amplitudes, sigma, _summarise(session, line, source, blocks, recorded, offset, offset_sd))
+    summary = _summarise(session, line, source, blocks, recorded, offset, offset_sd)
+    _check_clear_of_mains(session, blocks, all_stats, summary)
+    return SessionLockIn(lockins, amplitudes, sigma, summary)
+
+
+def _check_clear_of_mains(session: Session, blocks, all_stats, summary: LockInSummary) -> None:
+    """Refuse a drive the mains hides, the line frequency given, from the files or detected: on a
+    harmonic the lock-in would read the mains as the coil's field (a 60 Hz drive in a 60 Hz lab came
+    out 1,600 bounds off, every channel flagged, after 90 s of a fit that could not converge)."""
+    if summary.line_frequency is None:
+        return
+    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+        try:
+            check_clear_of_mains(block.frequencies, summary.line_frequency, stats.design.duration, what=recording_label(session, b))
+        except ValueError as exc:
+            found = {"given": "given by the session", "fif": "read from its files", "detected": "detected in its recordings"}
+            raise SessionError(f"{exc}; the mains frequency was {found[summary.line_frequency_source]}") from None
 
 
 def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.ndarray]]:

@@ -10,6 +10,7 @@ acquisition systems write them.
 """
 
 import json
+import re
 import subprocess
 import sys
 
@@ -137,6 +138,23 @@ def test_a_design_a_block_cannot_resolve_is_refused_with_the_pair_and_the_durati
     data = np.random.default_rng(0).standard_normal((4, 10000))
     with pytest.raises(SessionError, match="block 0: " + message.replace("the block", "block 0")):
         lock_in_session(session, [data], n_channels=4)
+
+
+def test_a_drive_on_a_mains_harmonic_is_refused_with_the_mains_the_lockin_detected():
+    # coil by coil at 60 Hz in a 60 Hz lab, no line frequency given: the 120 and 180 Hz harmonics
+    # name the mains, and the drive on its fundamental would read the mains as the coils' field (run
+    # through the fit, that came out 1,600 bounds off with every channel flagged)
+    faults = Faults(mains=1e-11, mains_frequency=60.0, mains_harmonics=(1.0, 0.3, 0.1))
+    sim = simulate_session(12, seed=0, n_coils=6, duration=2.0, drive_frequency=60.0, faults=faults)
+    recordings = [sim.recording(k, np.float32) for k in range(6)]
+    message = ("drive frequency 60 Hz of coil 0 lies on the 60 Hz mains' harmonic 1 (60 Hz), which a 2 s "
+               "recording cannot tell apart from the drive; drive the coils clear of the mains (megcal plan-drive "
+               "--line-frequency 60); the mains frequency was detected in its recordings")
+    with pytest.raises(SessionError, match=re.escape(message)):
+        lock_in_session(sim.session, recordings, n_channels=12)
+    # and a session that gives its mains is refused before any recording
+    with pytest.raises(pydantic.ValidationError, match="lies on the 60 Hz mains' harmonic 1"):
+        Session.model_validate(sim.session.model_dump() | {"line_frequency": 60.0})
 
 
 @pytest.fixture(scope="module")

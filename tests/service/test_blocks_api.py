@@ -89,10 +89,17 @@ def _with(b: int, **changes) -> list[dict]:
         ({"drive_phase": 0.2}, ["no drive_frequency or drive_phase"]),
         ({"blocks": _with(1, frequencies=[13.0, 13.4, 500.0])}, ["blocks[1].frequencies[2] 500.0 hz", "nyquist"]),
         ({"blocks": _with(0, frequencies=[11.0, 17.0])}, ["a block of 3 coils needs one frequency", "got 2 frequencies"]),
+        # 0.1 Hz from the lab's 50 Hz needs 30 s; the plan says 10 s
+        ({"blocks": _with(0, frequencies=[11.0, 49.9, 23.0], duration=10.0), "line_frequency": 50.0},
+         ["drive frequency 49.9 hz of blocks[0]", "0.1 hz from the 50 hz mains' harmonic 1", "10 s recording cannot",
+          "30 s", "plan-drive --line-frequency 50"]),
+        # coil by coil on a harmonic of the lab's 60 Hz: no recording tells them apart
+        ({"blocks": None, "drive_frequency": 120.0, "line_frequency": 60.0},
+         ["drive frequency 120 hz of the session lies on the 60 hz mains' harmonic 2", "no recording can"]),
         ({"blocks": _with(0, frequencies=[11.0, 11.0, 23.0])}, ["distinct"]),
     ],
     ids=["unresolved-pair", "coil-missing", "coil-twice", "coil-beyond", "drive-frequency", "drive-phase",
-         "nyquist", "frequency-count", "same-frequency"],
+         "nyquist", "frequency-count", "near-the-mains", "on-a-mains-harmonic", "same-frequency"],
 )
 def test_a_bad_design_is_refused_at_registration_and_stores_nothing(api, api_tech, world, fields, words):
     before = _sessions_of(api, world[0].id)
