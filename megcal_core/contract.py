@@ -254,15 +254,18 @@ def check_clear_of_mains(frequencies, line_frequency: float, duration: float | N
     for f in map(float, frequencies):
         h = max(round(f / line_frequency), 1)
         harmonic = h * line_frequency
-        needed = resolving_duration(f, harmonic)
+        needed = resolving_duration(f, harmonic) if abs(f - harmonic) > 1e-9 * harmonic else math.inf
         if needed > (duration if duration is not None else math.inf) or needed == math.inf:
-            gap = f"{abs(f - harmonic):.3g} Hz from" if f != harmonic else "on"
-            length = f"a {duration:g} s recording cannot" if duration is not None else "no recording can"
+            if needed == math.inf:
+                where, why = "on", "which no recording can tell apart from the drive"
+            else:
+                where = f"{abs(f - harmonic):.3g} Hz from"
+                why = (f"which a {duration:g} s recording cannot tell apart from the drive (they need {needed:.4g} s, "
+                       f"{RESOLVE_CYCLES:g} cycles of their difference)")
             raise ValueError(
-                f"drive frequency {f:g} Hz of {what} lies {gap} the {line_frequency:g} Hz mains' harmonic {h} "
-                f"({harmonic:g} Hz), which {length} tell apart from the drive"
-                + (f" (they need {needed:.3g} s, {RESOLVE_CYCLES:g} cycles of their difference)" if needed < math.inf else "")
-                + f"; drive the coils clear of the mains (megcal plan-drive --line-frequency {line_frequency:g})"
+                f"drive frequency {f:g} Hz of {what} lies {where} the {line_frequency:g} Hz mains' harmonic {h} "
+                f"({harmonic:g} Hz), {why}; drive the coils clear of the mains' harmonics "
+                f"(megcal plan-drive --line-frequency {line_frequency:g} plans such drives)"
             )
 
 
@@ -350,12 +353,18 @@ class Session(_Model):
         if too_high:
             name, f = too_high[0]
             raise ValueError(f"{name} {f} Hz must be below the Nyquist frequency sfreq/2 ({self.sfreq / 2} Hz)")
-        if self.line_frequency is not None:
-            for b, block in enumerate(self.blocks or []):
-                check_clear_of_mains(block.frequencies, self.line_frequency, block.duration, what=f"blocks[{b}]")
-            if self.blocks is None:
-                check_clear_of_mains([self.drive_frequency], self.line_frequency, None, what="the session")
         return self
+
+    def check_mains(self) -> None:
+        """Raise ValueError for a drive that a harmonic of the given ``line_frequency`` hides
+        (:func:`check_clear_of_mains`), judged by each block's planned duration, or coil by coil
+        only on a harmonic itself. Not a validator: a session stored before this check still loads."""
+        if self.line_frequency is None:
+            return
+        for b, block in enumerate(self.blocks or []):
+            check_clear_of_mains(block.frequencies, self.line_frequency, block.duration, what=f"blocks[{b}]")
+        if self.blocks is None:
+            check_clear_of_mains([self.drive_frequency], self.line_frequency, None, what="the session")
 
     def design(self, n_coils: int) -> list[Block]:
         """The session's blocks for a calibrator of ``n_coils`` coils.

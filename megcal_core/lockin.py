@@ -1734,6 +1734,8 @@ def lock_in_session(
     line_frequencies = session_line_frequencies(session, line)
     for b, (block, data) in enumerate(zip(blocks, recordings)):  # every recording's shape before any pass
         _check_recording(session, b, block, data, n_channels)
+        if line is not None:  # given or from the files: before any pass; a detected one after them
+            _check_clear_of_mains(session, b, block, data.shape[1] / session.sfreq, line, source)
     all_stats = []
     report = progress or (lambda fraction: None)
     for b, (block, data) in enumerate(zip(blocks, recordings)):
@@ -1753,22 +1755,35 @@ def lock_in_session(
     amplitudes = np.stack([li.amplitude for li in lockins], axis=1)
     sigma = np.stack([li.sigma for li in lockins], axis=1)
     summary = _summarise(session, line, source, blocks, recorded, offset, offset_sd)
-    _check_clear_of_mains(session, blocks, all_stats, summary)
+    if summary.line_frequency_source == "detected" and _mains_evident(summary):
+        for b, (block, stats) in enumerate(zip(blocks, all_stats)):
+            _check_clear_of_mains(session, b, block, stats.design.duration, summary.line_frequency, "detected")
     return SessionLockIn(lockins, amplitudes, sigma, summary)
 
 
-def _check_clear_of_mains(session: Session, blocks, all_stats, summary: LockInSummary) -> None:
-    """Refuse a drive the mains hides, the line frequency given, from the files or detected: on a
-    harmonic the lock-in would read the mains as the coil's field (a 60 Hz drive in a 60 Hz lab came
-    out 1,600 bounds off, every channel flagged, after 90 s of a fit that could not converge)."""
-    if summary.line_frequency is None:
-        return
-    for b, (block, stats) in enumerate(zip(blocks, all_stats)):
-        try:
-            check_clear_of_mains(block.frequencies, summary.line_frequency, stats.design.duration, what=recording_label(session, b))
-        except ValueError as exc:
-            found = {"given": "given by the session", "fif": "read from its files", "detected": "detected in its recordings"}
-            raise SessionError(f"{exc}; the mains frequency was {found[summary.line_frequency_source]}") from None
+_MAINS_SOURCES = {"given": "given by the session", "fif": "read from its files",
+                  "detected": "detected in its recordings (give the session's line_frequency if the lab's is another)"}
+
+
+def _check_clear_of_mains(session: Session, b: int, block: Block, duration: float, line: float, source: str) -> None:
+    """Refuse a drive that a harmonic of the mains hides: the lock-in would read the mains as the
+    coil's field (a 60 Hz drive in a 60 Hz lab came out 1,600 bounds off, every channel flagged,
+    after 90 s of a fit that could not converge)."""
+    try:
+        check_clear_of_mains(block.frequencies, line, duration, what=recording_label(session, b))
+    except ValueError as exc:
+        raise SessionError(f"{exc}; the mains frequency was {_MAINS_SOURCES[source]}") from None
+
+
+def _mains_evident(summary: LockInSummary) -> bool:
+    """Whether the detected mains stands on two harmonics of its own, not shared with the other
+    family (300 Hz is both's): one line at 100 Hz, a pump's, would otherwise name a 50 Hz mains
+    in a 60 Hz lab and refuse a drive planned beside 150 Hz."""
+    line = summary.line_frequency
+    others = [f for f in LINE_FREQUENCIES if f != line]
+    own = [ln for ln in summary.lines_removed if ln.kind == "line_harmonic" and _is_harmonic(ln.frequency, line)
+           and not any(_is_harmonic(ln.frequency, f) for f in others)]
+    return len(own) >= 2
 
 
 def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.ndarray]]:

@@ -147,14 +147,23 @@ def test_a_drive_on_a_mains_harmonic_is_refused_with_the_mains_the_lockin_detect
     faults = Faults(mains=1e-11, mains_frequency=60.0, mains_harmonics=(1.0, 0.3, 0.1))
     sim = simulate_session(12, seed=0, n_coils=6, duration=2.0, drive_frequency=60.0, faults=faults)
     recordings = [sim.recording(k, np.float32) for k in range(6)]
-    message = ("drive frequency 60 Hz of coil 0 lies on the 60 Hz mains' harmonic 1 (60 Hz), which a 2 s "
-               "recording cannot tell apart from the drive; drive the coils clear of the mains (megcal plan-drive "
-               "--line-frequency 60); the mains frequency was detected in its recordings")
+    message = ("drive frequency 60 Hz of coil 0 lies on the 60 Hz mains' harmonic 1 (60 Hz), which no recording can "
+               "tell apart from the drive; drive the coils clear of the mains' harmonics (megcal plan-drive "
+               "--line-frequency 60 plans such drives); the mains frequency was detected in its recordings")
     with pytest.raises(SessionError, match=re.escape(message)):
         lock_in_session(sim.session, recordings, n_channels=12)
-    # and a session that gives its mains is refused before any recording
-    with pytest.raises(pydantic.ValidationError, match="lies on the 60 Hz mains' harmonic 1"):
-        Session.model_validate(sim.session.model_dump() | {"line_frequency": 60.0})
+    # a session that gives its mains is refused at registration (service.sessions), before any recording
+    with pytest.raises(ValueError, match="lies on the 60 Hz mains' harmonic 1"):
+        sim.session.model_copy(update={"line_frequency": 60.0}).check_mains()
+
+
+def test_one_line_on_a_harmonic_is_not_taken_for_the_mains_to_refuse_a_drive():
+    # a 60 Hz lab's faint mains beside a pump's strong 100 Hz line: the summary names 50 Hz (the
+    # larger family), but on one harmonic of its own, which does not refuse a drive 0.2 Hz from 150 Hz
+    faults = Faults(mains=1e-13, mains_frequency=60.0, mains_harmonics=(1.0,), lines=((100.0, 1e-12),))
+    sim = simulate_session(12, seed=1, n_coils=4, duration=5.0, drive_frequency=150.2, faults=faults)
+    result = lock_in_session(sim.session, [sim.recording(k, np.float32) for k in range(4)], n_channels=12)
+    assert result.summary.drive_frequency == pytest.approx(150.2, rel=1e-6)
 
 
 @pytest.fixture(scope="module")

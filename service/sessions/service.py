@@ -60,11 +60,14 @@ def register(db: Session, device_id: str, body: SessionCreate, *, actor: str) ->
 
 
 def _check_design(session: ContractSession, n_coils: int) -> None:
-    """Refuse blocks that do not drive each of the calibrator's coils exactly once."""
-    try:
-        session.design(n_coils)
-    except ValueError as exc:
-        raise Unprocessable(f"blocks: {exc}", errors=[{"field": "blocks", "message": str(exc)}]) from None
+    """Refuse blocks that do not drive each of the calibrator's coils exactly once, and drives that
+    a harmonic of the given mains hides (checked here, not in the contract's validator, so that a
+    session stored before that check still reads)."""
+    for field, check in (("blocks", lambda: session.design(n_coils)), ("line_frequency", session.check_mains)):
+        try:
+            check()
+        except ValueError as exc:
+            raise Unprocessable(f"{field}: {exc}", errors=[{"field": field, "message": str(exc)}]) from None
 
 
 def get_row(db: Session, session_id: str) -> SessionRow:

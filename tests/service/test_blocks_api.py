@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 
 import numpy as np
 import pytest
@@ -107,6 +108,19 @@ def test_a_bad_design_is_refused_at_registration_and_stores_nothing(api, api_tec
     body = assert_problem(r, 422, *words)
     assert "Traceback" not in body["detail"]
     assert _sessions_of(api, world[0].id) == before
+
+
+def test_a_session_stored_before_the_mains_check_still_reads(api, api_tech, world):
+    # the check is registration's, not the contract's: a stored document that it would refuse
+    # (the session's drive on a harmonic of its mains) reads as it did, and the lock-in refuses it later
+    session_id = _register(api_tech, world, blocks=None, drive_frequency=20.0)
+    with api.app.state.db.write() as db:
+        row = db.get(SessionRow, session_id)
+        row.document = json.dumps(json.loads(row.document) | {"line_frequency": 20.0})
+        db.commit()
+    r = api_tech.get(f"/v1/sessions/{session_id}")
+    assert r.status_code == 200, r.text
+    assert r.json()["line_frequency"] == 20.0
 
 
 def test_a_design_within_its_planned_durations_is_registered(api_tech, world):
