@@ -255,18 +255,19 @@ def check_clear_of_mains(frequencies, line_frequency: float, duration: float | N
         h = max(round(f / line_frequency), 1)
         harmonic = h * line_frequency
         needed = resolving_duration(f, harmonic) if abs(f - harmonic) > 1e-9 * harmonic else math.inf
-        if needed > (duration if duration is not None else math.inf) or needed == math.inf:
-            if needed == math.inf:
-                where, why = "on", "which no recording can tell apart from the drive"
-            else:
-                where = f"{abs(f - harmonic):.3g} Hz from"
-                why = (f"which a {duration:g} s recording cannot tell apart from the drive (they need {needed:.4g} s, "
-                       f"{RESOLVE_CYCLES:g} cycles of their difference)")
-            raise ValueError(
-                f"drive frequency {f:g} Hz of {what} lies {where} the {line_frequency:g} Hz mains' harmonic {h} "
-                f"({harmonic:g} Hz), {why}; drive the coils clear of the mains' harmonics "
-                f"(megcal plan-drive --line-frequency {line_frequency:g} plans such drives)"
-            )
+        if needed == math.inf:
+            where, why = "on", "which no recording can tell apart from the drive"
+        elif duration is not None and needed > duration:
+            where = f"{abs(f - harmonic):.3g} Hz from"
+            why = (f"which a {duration:g} s recording cannot tell apart from the drive (they need {needed:.4g} s, "
+                   f"{RESOLVE_CYCLES:g} cycles of their difference)")
+        else:
+            continue
+        raise ValueError(
+            f"drive frequency {f:g} Hz of {what} lies {where} the {line_frequency:g} Hz mains' harmonic {h} "
+            f"({harmonic:g} Hz), {why}; drive the coils clear of the mains' harmonics "
+            f"(megcal plan-drive --line-frequency {line_frequency:g} plans such drives)"
+        )
 
 
 class Block(_Model):
