@@ -105,7 +105,7 @@ def test_axial_gradiometers_and_opms_reach_the_cramer_rao_bound(make_device):
     (3024, False),  # Vectorview magnetometer: a square (4 x 4 points), whose twist is real
     (3012, False),  # Vectorview planar gradiometer
     (5002, False),  # CTF reference magnetometer: a square of 4 points
-    (8101, False),  # FieldLine OPM: a cube's 24 points
+    (8101, False),  # FieldLine OPM: 24 points in a 2.5 x 1 x 1 mm box
 ])
 def test_circular_coils_are_axisymmetric_and_squares_are_not(coil_type, axisymmetric):
     shape = mne_shape(coil_type)

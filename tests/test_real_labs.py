@@ -159,7 +159,7 @@ def test_ctf275_the_twist_that_mnes_rule_of_a_circle_sees_converges(seed, lab, d
 
 
 def test_an_on_scalp_opm_array_reaches_the_bound():
-    # 80 dual-axis QuSpin Gen2 cells (160 channels, MNE's 24-point cube of coil 8002) 9.5 cm about
+    # 80 dual-axis QuSpin Gen2 cells (160 channels, MNE's 24 points of coil 8002 in a 2.5 mm rod) 9.5 cm about
     # the head origin, 34-56 mm from the nearest calibrator coil; 15 fT/sqrt(Hz)
     world = make_world("opm", seed=5, duration=5.0, noise=OPM_NOISE)
     problems = _problems(world, _calibrated(world))
