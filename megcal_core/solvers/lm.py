@@ -845,12 +845,13 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
     nominal = problem.start.sensors.where(suspects, sensors)
     starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal)
-    merged, cost, improved = sensors, np.sum(result.residual**2, axis=1), False
+    before = np.sum(result.residual**2, axis=1)
+    merged, cost = sensors, before
     for start in starts:
         alone = solve(replace(g, sensors=start), sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False)
         trial = np.sum(alone.residual**2, axis=1)
         better = suspects & (trial < cost)
-        merged, cost, improved = alone.geometry.sensors.where(better, merged), np.where(better, trial, cost), improved or better.any()
-    if not improved:
+        merged, cost = alone.geometry.sensors.where(better, merged), np.where(better, trial, cost)
+    if not np.any(cost < before):
         return result
     return solve(replace(g, sensors=merged), sensor_mask=channel_mask, coil_mask=coil_mask)
