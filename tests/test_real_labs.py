@@ -13,12 +13,12 @@ import pytest
 from mne.forward._compute_forward import _magnetic_dipole_field_vec
 from mne.forward._make_forward import _create_meg_coils
 from mne_world import OPM_NOISE, Lab, make_world, truth_document
-from scipy.spatial.transform import Rotation
+from test_observability_and_pose import _twist_errors
 
 from megcal_core.calibrate import calibrate
 from megcal_core.fif import write_fine_calibration
 from megcal_core.lockin import lock_in_session
-from megcal_core.metrics import calibrator_alignment, cramer_rao, sensor_errors
+from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.plan import plan_drive
 
@@ -149,9 +149,7 @@ def test_ctf275_the_twist_that_mnes_rule_of_a_circle_sees_converges(seed, lab, d
     result = _calibrated(world)
     problems = _problems(world, result)
     assert not problems, problems  # the converged gate among them
-    aligned = result.fitted.transformed(calibrator_alignment(result.fitted.pose, world.truth.pose))
-    relative = np.swapaxes(world.truth.sensors.rotations, 1, 2) @ aligned.sensors.rotations
-    error = Rotation.from_matrix(relative).as_rotvec()[:, 2]
+    error = _twist_errors(result, world.truth)
     fitted = [(error[i], c.twist_sd) for i, c in enumerate(result.document.channels) if "twist" in c.fitted]
     # the rule's twist is seen near a coil, and fitted: 1 in seed 1, 3 in seed 45 (2026-12-15),
     # each within 4 of its own sd (a false alarm once in 16 000 if the sd is honest)
