@@ -13,6 +13,8 @@ from megcal_core import lockin
 from megcal_core.lockin import NonFiniteSample, lock_in
 
 SFREQ = 1000.0
+# 8 drives of a planned block: 70 columns with DC, drift and two lines, wider than the compiled pass takes
+WIDE = [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)]
 
 
 @contextlib.contextmanager
@@ -77,7 +79,7 @@ def _lines(n):
         (13, [(12.5, 0.0)], 19, 7_777, 3_000),  # 48: three vectors, a block of 8 rows and 5 single
         (7, [(12.5, 0.0)], 27, 5_000, lockin.CHUNK_SAMPLES),  # 64: four vectors, a block of 6 rows and 1 single
         # 70 columns (8 drives): BLAS's products beside megcal_segments_f32, 24 gathers of 16 segments and a tail of 15 a chunk
-        (11, [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)], 2, 4_000, 1_999),
+        (11, WIDE, 2, 4_000, 1_999),
     ],
 )
 def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch, n_channels, drives, n_lines, n_times, chunk):
@@ -98,7 +100,7 @@ def test_the_compiled_pass_makes_the_numpy_passs_sums(compiled_pass, monkeypatch
     assert np.max(np.abs(fast.plain - slow.plain) / scale[:, None]) < 1e-6
 
 
-@pytest.mark.parametrize("drives", [[(12.5, 0.0)], [(f, 0.0) for f in (42.05, 43.1, 45.2, 51.5, 55.7, 70.4, 74.6, 80.9)]])
+@pytest.mark.parametrize("drives", [[(12.5, 0.0)], WIDE])
 def test_a_non_finite_sample_is_named_alike_by_both_passes(compiled_pass, monkeypatch, drives):
     rng = np.random.default_rng(3)
     data = (1e-12 * rng.standard_normal((21, 9_000))).astype(np.float32)
