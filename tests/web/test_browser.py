@@ -170,7 +170,11 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     assert page.locator("button[data-activate]").count() == 0
     sign_out(page)
 
-    # An admin rolls back to version 1, with a reason, using the keyboard.
+    # An admin rolls back to version 1, with a reason, using the keyboard, while the trend is still
+    # loading: held here, the page once attached the button's handler only after it (and under load,
+    # an Enter on the button did nothing)
+    held = []
+    page.route("**/trend", held.append)
     sign_in(page, server, tokens["admin"], f"/devices/{device_id}")
     page.wait_for_selector("#audit tbody tr")
     rollback = page.get_by_role("button", name="Roll back to version 1")
@@ -178,6 +182,10 @@ def test_upload_report_and_roll_back_in_a_browser(page, server, tokens, tmp_path
     page.keyboard.press("Enter")
     dialog = page.locator("#activate-dialog")
     dialog.wait_for(state="visible")
+    assert held, "the trend request was not held"
+    for route in held:
+        route.continue_()
+    page.unroute("**/trend")
     assert _focused(page) == "activate-reason"
     page.keyboard.press("Tab")
     assert _focused(page) == "activate-submit"

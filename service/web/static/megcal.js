@@ -200,9 +200,7 @@
     const timeline = $("#timeline");
     for (const item of history.items) timeline.append(timelineItem(device, history, item));
     if (!history.items.length) timeline.append(el("li", { text: "No calibration version yet." }));
-    await Promise.all([auditTable(base), trendView(device, base, history)]);
-    say(`${history.items.length} version(s).`);
-
+    // The buttons are on the page from here: they answer before the audit and the trend below have loaded.
     const dialog = $("#activate-dialog");
     const form = $("#activate-form");
     let target = null;
@@ -247,6 +245,9 @@
         $("#activate-submit").disabled = false;
       }
     });
+
+    await Promise.all([auditTable(base), trendView(device, base, history)]);
+    say(`${history.items.length} version(s).`);
   }
 
   function timelineItem(device, history, item) {
