@@ -32,12 +32,15 @@ import time
 import weakref
 from dataclasses import dataclass
 
+from pydantic import ValidationError
+
 from megcal_core.contract import GeometryDocument
 from megcal_core.errors import SessionError
 
 from .calibrators import service as calibrators
 from .db import DATABASE_UNAVAILABLE, Database
 from .devices import service as devices
+from .exceptions import unprocessable
 from .jobs import queue
 from .jobs.queue import Claim
 from .notifications.service import Notifier
@@ -169,7 +172,10 @@ class Worker:
             device = devices.get_row(db, session.device_id)
             calibrator = calibrators.get_row(db, session.calibrator_id)
             received = sessions.recordings(db, claim.session_id)
-            missing, n_blocks = sessions.missing(db, session)  # one recording per block (coil by coil: per coil)
+            try:
+                missing, n_blocks = sessions.missing(db, session)  # one recording per block (coil by coil: per coil)
+            except ValidationError as exc:  # stored by a release whose contract this one no longer reads
+                raise SessionError(f"the stored session does not read as this release's session contract: {unprocessable(exc.errors()).detail}") from None
         if missing:
             raise SessionError(f"the recordings of {sessions.recording_word(session)}(s) {missing} are missing")
         return json.dumps(

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from megcal_core.contract import Device
 from megcal_core.fif import device_from_info
 
-from ..exceptions import Unprocessable
+from ..exceptions import Unprocessable, unprocessable
 
 
 def device_from_file(path: Path, device_id: str, name: str) -> Device:
@@ -29,7 +29,6 @@ def device_from_file(path: Path, device_id: str, name: str) -> Device:
     try:
         return device_from_info(info, device_id, name=name)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'device'}: {e['msg']}" for e in exc.errors())
-        raise Unprocessable(f"the device built from the file is not valid: {problems}") from None
+        raise Unprocessable(f"the device built from the file is not valid: {unprocessable(exc.errors()).detail}") from None
     except ValueError as exc:
         raise Unprocessable(str(exc)) from None

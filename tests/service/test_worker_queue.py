@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -23,7 +24,7 @@ from service.jobs.models import JobRow
 from service.models import metadata
 from service.notifications.service import Notifier
 from service.sessions import service as sessions
-from service.sessions.models import RecordingRow
+from service.sessions.models import RecordingRow, SessionRow
 from service.sessions.schemas import SessionCreate
 from service.settings import Settings
 from service.worker import Outcome, Worker
@@ -113,6 +114,24 @@ def test_unusable_recordings_fail_the_job_with_a_plain_message(settings, job_id)
     job = _job(settings, job_id)
     assert job.status == "failed" and job.attempts == 1
     assert "is not a valid .npy file" in job.error and "Traceback" not in job.error
+
+
+def test_a_stored_session_this_release_cannot_read_fails_its_job_and_not_the_worker(settings, job_id):
+    """A document stored under another contract (here: a sampling rate no release accepts) is the
+    job's failure, named, not an exception that ends the worker's loop and, on every reclaim, the next."""
+    db = Database(settings.sqlalchemy_url)
+    with db.write() as s:
+        row = s.get(SessionRow, s.get(JobRow, job_id).session_id)
+        row.document = json.dumps({**json.loads(row.document), "sfreq": -1.0})
+        s.commit()
+    db.dispose()
+    worker = Worker(settings, name="w")
+    worker.run(worker.claim())  # returns: the worker stands
+    worker.close()
+    job = _job(settings, job_id)
+    assert job.status == "failed" and job.attempts == 1
+    assert "does not read as this release's session contract" in job.error and "sfreq" in job.error
+    assert "Traceback" not in job.error
 
 
 def test_a_crashed_solver_leaves_the_worker_standing_and_the_job_queued(settings, job_id):
