@@ -130,6 +130,10 @@ class LockIn:
         The drive phase used (rad), given or estimated.
     phase_estimated : bool
     n_times : int
+    noise_dof : int
+        Degrees of freedom of ``noise``: two per spectral bin it was measured
+        on, summed over the recordings it pools. ``sigma`` is estimated, not
+        known; a chi2 whitened by it is judged against an F distribution.
     frequency : float
         The drive frequency fitted (Hz).
     lines : list of RemovedLine
@@ -145,6 +149,7 @@ class LockIn:
     phase: float
     phase_estimated: bool
     n_times: int
+    noise_dof: int
     frequency: float = 0.0
     lines: tuple = ()
 
@@ -770,7 +775,7 @@ def _explained(design: _Design, G: np.ndarray, Q: np.ndarray, offset: float) -> 
 def _weights(stats: _Stats, fit: _Fit) -> np.ndarray:
     """1 / noise^2 at the first drive, the noise floored as reported; zero for a flat channel."""
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
-    return np.where(floor > 0, 1 / np.maximum(_band_noise(stats, fit, drives=[0])[0], np.maximum(floor, 1e-150)) ** 2, 0.0)
+    return np.where(floor > 0, 1 / np.maximum(_band_noise(stats, fit, drives=[0]).levels[0], np.maximum(floor, 1e-150)) ** 2, 0.0)
 
 
 def _clock_offset(all_stats: Sequence[_Stats]) -> tuple[float, float]:
@@ -844,7 +849,16 @@ def _residual_spectrum(stats: _Stats, fit: _Fit, d: int, keep: Callable[[np.ndar
     return nu[bins], r @ kernel
 
 
-def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives=None) -> list[np.ndarray]:
+@dataclass(frozen=True)
+class _Noise:
+    """Per drive, each channel's noise per sample (T), and its degrees of freedom (n_drives,):
+    two per bin of the band it was measured on."""
+
+    levels: list[np.ndarray]
+    dof: np.ndarray
+
+
+def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives=None) -> _Noise:
     """Per drive (of ``drives``, every one by default), each channel's noise per sample (T)
     equivalent to the spectral density in its noise band.
 
@@ -878,7 +892,7 @@ def _band_noise(stats: _Stats, fit: _Fit, lines=(), others: bool = False, drives
     # no bin left: NaN, which the caller names
     total = np.einsum("cdb,db->cd", power, ok.astype(power.dtype))
     mean = np.divide(total, count, out=np.full(power.shape[:2], np.nan), where=count > 0)
-    return list(np.sqrt(mean / n_used).T)
+    return _Noise(list(np.sqrt(mean / n_used).T), 2 * count)
 
 
 def _noise_near(stats: _Stats, fit: _Fit, lines, centre: float, half_width: float) -> np.ndarray:
@@ -1465,14 +1479,15 @@ def recording_statistics(data, sfreq, drives, *, line_frequencies=LINE_FREQUENCI
     return RecordingStatistics(float(sfreq), _drive_key(drives), tuple(map(float, line_frequencies)), dtype, (), stats, line_frequency)
 
 
-def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise=None) -> list[LockIn]:
+def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise: _Noise | None = None) -> list[LockIn]:
     """Per drive of one recording, from its statistics and their reduced ``fit`` at ``offset``
-    alone: amplitudes, noise, steps."""
+    alone: amplitudes, noise (its own band's unless ``noise`` is given), steps."""
     design, beta = stats.design, fit.beta
     Ainv = scipy.linalg.cho_solve(fit.cho, np.eye(beta.shape[0]))  # once: every drive and line reads it
     floor = NOISE_FLOOR * (stats.hi - stats.lo)
     max_step, robust = _steps(stats, fit)
-    levels = [np.maximum(n, floor) for n in (_band_noise(stats, fit, _design_lines(design)) if noise is None else noise)]
+    noise = _band_noise(stats, fit, _design_lines(design)) if noise is None else noise
+    levels = [np.maximum(n, floor) for n in noise.levels]
     # the recording's lines, judged against the noise at its first drive: one verdict for every drive
     lines = tuple(_removed_lines(stats, fit, Ainv, levels[0]))
     amplitudes, unit_sds, deltas = _drive_amplitudes(Ainv, beta, np.stack(levels), [p is not None for p in phases])
@@ -1487,10 +1502,11 @@ def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise=None
             phase=float(np.mod(fam.phase + delta, 2 * np.pi)),
             phase_estimated=phase is None,
             n_times=design.n_times,
+            noise_dof=int(dof),
             frequency=fam.frequency * (1 + offset),
             lines=lines,
         )
-        for fam, phase, level, amplitude, unit_sd, delta in zip(design.drives, phases, levels, amplitudes, unit_sds, deltas)
+        for fam, phase, level, dof, amplitude, unit_sd, delta in zip(design.drives, phases, levels, noise.dof, amplitudes, unit_sds, deltas)
     ]
 
 
@@ -1786,9 +1802,10 @@ def _mains_evident(summary: LockInSummary) -> bool:
     return len(own) >= 2
 
 
-def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.ndarray]]:
-    """Per recording and drive, each channel's noise at the drive frequency, pooled over the
-    recordings that drive the same frequency; ``fits`` are the recordings' :func:`_reduced` fits.
+def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[_Noise]:
+    """Per recording, each drive's noise at its frequency, pooled over the recordings that
+    drive the same frequency, with the pooled degrees of freedom; ``fits`` are the
+    recordings' :func:`_reduced` fits.
 
     A channel's noise is a property of the channel at that frequency, not of the coil
     driven; pooling gives its sd from every such recording's band instead of one's ~70
@@ -1797,10 +1814,12 @@ def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.n
     residual about them: the noise there would read low.
     """
     power: dict[float, list[np.ndarray]] = {}
+    dof: dict[float, int] = {}
     per: list[list[float]] = []
     for stats, fit in zip(all_stats, fits):
         drives = [f.frequency for f in stats.design.drives]
-        for f, noise in zip(drives, _band_noise(stats, fit, _design_lines(stats.design), others=True)):
+        band = _band_noise(stats, fit, _design_lines(stats.design), others=True)
+        for f, noise, n in zip(drives, band.levels, band.dof):
             if not np.all(np.isfinite(noise)):
                 raise SessionError(
                     f"the noise at {f:g} Hz cannot be measured: the lines and the other drives of its recording "
@@ -1808,5 +1827,6 @@ def _pooled_noise(all_stats: Sequence[_Stats], fits: Sequence) -> list[list[np.n
                     "frequencies further apart (megcal plan-drive) or record longer"
                 )
             power.setdefault(f, []).append(noise**2)
+            dof[f] = dof.get(f, 0) + int(n)
         per.append(drives)
-    return [[np.sqrt(np.mean(power[f], axis=0)) for f in drives] for drives in per]
+    return [_Noise([np.sqrt(np.mean(power[f], axis=0)) for f in drives], np.array([dof[f] for f in drives])) for drives in per]

@@ -177,15 +177,32 @@ def misfit_coils(residual, channel_mask, coil_mask, limits: QualityLimits) -> di
     }
 
 
-def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: QualityLimits) -> dict[int, str]:
-    """Channels the fitted model does not explain, by their chi2 over the coils."""
+def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: QualityLimits, noise_dof=None) -> dict[int, str]:
+    """Channels the fitted model does not explain, by their chi2 over the coils.
+
+    ``noise_dof`` (n_coils,): the degrees of freedom of the noise that whitened
+    each coil's residuals (:attr:`LockIn.noise_dof`), or None when the sigma are
+    known. An estimated sigma makes the chi2 a ratio of chi2s: with the coils'
+    noise measured on one common band it is ``dof`` times an F(dof, nu)
+    variable, which the limit takes, ``nu`` the fewest of the coils'. A block's
+    drives share most of their bands, so this is their case, and it is cautious
+    for coils measured on separate bands (where the chi2 limit would flag 5x
+    too often at nu = 70, and F's 30% higher limit loses little: a real misfit
+    stands in the hundreds). Coil by coil the pooled nu is ~2000, where F and
+    chi2 agree to 1%.
+    """
     dof = np.maximum(int(coil_mask.sum()) - np.asarray(n_params), 1)
     chi2 = np.sum(np.asarray(residual)[:, coil_mask] ** 2, axis=1)
     from scipy import stats  # here, not at the top: scipy.stats alone costs ~0.4 s of every start-up
 
-    limit = stats.chi2.isf(limits.misfit_probability, dof)
+    nu = np.inf if noise_dof is None else float(np.min(np.asarray(noise_dof, float)[coil_mask], initial=np.inf))
+    if np.isfinite(nu):
+        limit = dof * stats.f.isf(limits.misfit_probability, dof, nu)
+        how = f", its noise measured on {nu:.0f}"
+    else:
+        limit, how = stats.chi2.isf(limits.misfit_probability, dof), ""
     return {
-        int(i): f"poor_fit: chi2 {chi2[i]:.0f} over {dof[i]} degrees of freedom, above {limit[i]:.0f}"
+        int(i): f"poor_fit: chi2 {chi2[i]:.0f} over {dof[i]} degrees of freedom{how}, above {limit[i]:.0f}"
         for i in np.flatnonzero(channel_mask & (chi2 > limit))
     }
 

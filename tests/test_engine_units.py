@@ -172,6 +172,26 @@ def test_misfit_channels_by_chi2_and_coils_by_spread_outliers():
     assert misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits) == {}
 
 
+def test_a_channel_whitened_by_an_estimated_noise_is_flagged_as_often_as_the_limit_says():
+    """A block's coils share one noise band: each channel's 31 residuals are whitened by one
+    noise measured on nu = 70 (35 bins), so their chi2 is 24 F(24, 70), whose tail the chi2
+    limit underrates (at 1e-6 it flags 180x too often). At misfit_probability 1e-3 over
+    200,000 channels, 200 flags are expected: a binomial's 3 sd is 42."""
+    rng = np.random.default_rng(3)
+    n, nu, limits = 200_000, 70, QualityLimits(misfit_probability=1e-3)
+    # a fit of 7 parameters leaves 24 independent residuals of the 31 (the rest zero here)
+    r = np.zeros((n, 31))
+    r[:, :24] = rng.standard_normal((n, 24)) / np.sqrt(rng.chisquare(nu, (n, 1)) / nu)
+    mask, coils, params = np.ones(n, bool), np.ones(31, bool), np.full(n, 7)
+    flagged = misfit_channels(r, mask, coils, params, limits, noise_dof=np.full(31, nu))
+    assert abs(len(flagged) - 200) < 42, len(flagged)
+    assert "its noise measured on 70" in next(iter(flagged.values()))
+    assert len(misfit_channels(r, mask, coils, params, limits)) > 3 * 200  # as if the noise were known
+    # pooled over 31 coil-by-coil recordings (nu ~ 2000) the two limits agree to 1%
+    r[:, :24] = rng.standard_normal((n, 24)) / np.sqrt(rng.chisquare(2170, (n, 1)) / 2170)
+    assert abs(len(misfit_channels(r, mask, coils, params, limits, noise_dof=np.full(31, 2170))) - 200) < 42
+
+
 def test_gates_pass_and_fail_at_their_limits():
     limits = QualityLimits()
     good = dict(flagged_fraction=0.0, chi2_per_dof=1.0, max_displacement=0.01, coils_outside=0,

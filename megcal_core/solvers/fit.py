@@ -64,6 +64,9 @@ class Problem:
     imbalance_terms : {0, 1, 3}
         Imbalance terms to fit for each planar gradiometer where the data
         determine them: none, MaxFilter's 1-term (``ex``) or 3-term model.
+    noise_dof : ndarray, shape (n_coils,) | None
+        Degrees of freedom of the noise behind each coil's ``sigma``
+        (:attr:`~megcal_core.lockin.LockIn.noise_dof`); None when ``sigma`` is known.
     """
 
     amplitudes: np.ndarray
@@ -76,6 +79,7 @@ class Problem:
     loss: str
     limits: QualityLimits
     imbalance_terms: int = 3
+    noise_dof: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -720,7 +720,7 @@ def fit_lm(problem: Problem) -> Fit:
         solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
         held = replace(result.geometry, sensors=_nominal_twist(result.geometry.sensors, nominal, ~twist))
         result = solve(held, sensor_mask=channel_mask, coil_mask=coil_mask)
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist, imbalance), limits)
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist, imbalance), limits, p.noise_dof)
     # what the model cannot explain must not weigh on the rest: leave it out and fit again;
     # misfits at most channels accuse the model instead, and the chi2 gate says so
     in_fit = channel_mask.copy()
@@ -763,7 +763,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     if np.any(twist != alone.twist) or np.any(imbalance != alone.imbalance):
         sensors = alone.geometry.sensors
         alone = solve(replace(alone.geometry, sensors=sensors.replace(imbalance=np.where(imbalance, sensors.imbalance, 0.0))))
-    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist, imbalance), p.limits)
+    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist, imbalance), p.limits, p.noise_dof)
     if len(misfit) > mask.sum() / 3:  # misfits at most channels accuse the start's pose and intensities
         return alone.geometry, twist, imbalance
     # a start in another basin (the scan judges extended coils as points) gets its second start here,
@@ -830,7 +830,7 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     g = result.geometry
     sensors = g.sensors
     free = sensor_parameters(result.twist, result.imbalance)
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, free, problem.limits)
+    misfit = misfit_channels(result.residual, channel_mask, coil_mask, free, problem.limits, problem.noise_dof)
     if not misfit:
         return result
     suspects = np.zeros(len(sensors), bool)

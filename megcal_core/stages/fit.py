@@ -5,6 +5,8 @@ Room of the house: the engine's switch between solvers; the solvers live in :mod
 
 from __future__ import annotations
 
+import numpy as np
+
 from ..solvers.fit import Fit, Problem, Solver
 from ..solvers.lm import fit_lm
 from ..solvers.simplex import fit_simplex
@@ -27,5 +29,6 @@ def fit(prepared: Prepared, initialised: Initialised) -> Fit:
         loss=prepared.options.loss,
         limits=prepared.options.limits,
         imbalance_terms=prepared.options.imbalance_terms,
+        noise_dof=np.array([li.noise_dof for li in initialised.lockins]) if initialised.lockins else None,
     )
     return SOLVERS[prepared.options.method](problem)
