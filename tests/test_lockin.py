@@ -51,6 +51,7 @@ def test_noise_and_amplitude_sigma_are_honest(amplitudes):
         r = lock_in(x, SFREQ, DRIVE, 0.9)
         errs.append((r.amplitude - amplitudes) / r.sigma)
         variances.append(r.noise**2)
+        assert r.noise_dof == 72  # what the sd's honesty rests on, and what poor_fit's F limit reads
         # the residual steps of 40 channels x 10^4 samples give the per-sample noise to ~0.5%
         np.testing.assert_allclose(np.median(r.robust_noise), noise, rtol=0.05)
     # the noise at the drive comes from 36 bins of the +-2 Hz band, 72 degrees of freedom per
@@ -194,6 +195,7 @@ def test_sd_comes_from_the_noise_at_the_drive_frequency():
     ratio = r.sigma / sim.amplitude_sigma()
     # the noise is pooled over 8 recordings of 72 degrees of freedom each: 3% per channel
     assert abs(np.median(ratio) - 1) < 0.03
+    assert {li.noise_dof for li in r.lockins} == {8 * 72}
     _assert_honest(_z(sim, r))
 
 
