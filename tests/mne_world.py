@@ -59,7 +59,8 @@ from megcal_core.simulate import calibrator_positions, plant_imbalance
 
 # m, device frame: where a head sits. For a Vectorview MNE's default head origin; a CTF helmet
 # sits lower on the head in its device frame, and at (0, 0, 40) mm the calibrator would touch it
-HEAD_ORIGIN = {"neuromag": np.array([0.0, 0.0, 0.04]), "ctf275": np.array([0.0, 0.0, 0.02]), "opm": np.array([0.0, 0.0, 0.04])}
+HEAD_ORIGIN = {"neuromag": np.array([0.0, 0.0, 0.04]), "ctf151": np.array([0.0, 0.0, 0.02]), "ctf275": np.array([0.0, 0.0, 0.02]),
+               "opm": np.array([0.0, 0.0, 0.04])}
 OPM_NOISE = 3.4e-13  # T per sample at 1 kHz: 15 fT/sqrt(Hz), an on-scalp OPM's white noise
 
 
@@ -176,7 +177,7 @@ def make_world(
     imbalance: tuple[float, float] | None = None,
     blocks: Sequence[Block] | None = None,
 ) -> World:
-    """One session of ``system`` (``neuromag``, ``ctf275`` or ``opm``: :func:`opm_info`) in the independent world.
+    """One session of ``system`` (``neuromag``, ``ctf151``, ``ctf275`` or ``opm``: :func:`opm_info`) in the independent world.
 
     ``noise`` (T) and ``gradiometer_noise`` (T/m) are white noise per sample:
     5 fT/sqrt(Hz) and 3 fT/cm/sqrt(Hz) at 1 kHz. ``imbalance``: a range of

@@ -12,7 +12,7 @@ each block's regression, the 1/f noise at each coil's own frequency).
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
-clock 1.2x the specification off. Module runtime: about 31 s of CPU on one
+clock 1.2x the specification off; a CTF151 block. Module runtime: about 33 s of CPU on one
 core (``taskset -c 0``, one BLAS thread), nearly all of it the six
 calibrations: coil by coil about 12 s, each block session about 4 s.
 """
@@ -162,3 +162,13 @@ def test_a_50_hz_lab_whose_clock_is_beyond_specification():
     s = result.document.lockin
     assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
     assert abs(s.drive_clock_offset + 1.2e-4) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)
+
+
+def test_a_ctf151_block_flags_no_sound_channel_for_its_estimated_noise():
+    # one block: each drive's noise is measured on ~70 degrees of freedom, so a channel's chi2 over
+    # the coils is 25 F(25, 70), not chi2(25). Judged as chi2, seed 16 flagged a sound MLC41-606
+    # (chi2 78 over 25 against a limit of 74; its amplitudes 1.46 sd RMS off, its noise read 5% low)
+    world, result, problems = _session(make_world("ctf151", seed=16, lab=Lab(clock_offset=-1.2e-4), blocks=plan_drive(N_COILS, SFREQ, DURATION)))
+    assert not problems, problems
+    channel = next(c for c in result.document.channels if c.name == "MLC41-606")
+    assert channel.flags == [] and channel.position_sd is not None
