@@ -154,10 +154,13 @@ def _perturb(info: mne.Info, picks, rng, displacement: float, angle: float):
     true_info = info.copy()
     for i in picks:
         loc = true_info["chs"][i]["loc"]
-        frame = np.stack([loc[3:6], loc[6:9], loc[9:12]], axis=1)
+        # MNE's canonical frames are unit and orthogonal to 1e-4 only (a Vectorview magnetometer's ez
+        # reads 0.99991): MNE's field scales with them, so the truth is their nearest rotation, or
+        # the world's gains and normals would be labelled 1e-4 off (7 sd of a gain at 5 kHz)
+        u, _, vt = np.linalg.svd(np.stack([loc[3:6], loc[6:9], loc[9:12]], axis=1))
         axis = rng.standard_normal(3)
         rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * rng.uniform(0, angle)).as_matrix()
-        frame = rot @ frame
+        frame = rot @ (u @ vt)
         loc[:3] = loc[:3] + rng.uniform(-displacement, displacement, 3)
         loc[3:6], loc[6:9], loc[9:12] = frame[:, 0], frame[:, 1], frame[:, 2]
     return true_info

@@ -15,7 +15,7 @@ from mne.forward._make_forward import _create_meg_coils
 from mne_world import OPM_NOISE, Lab, make_world, truth_document
 from test_observability_and_pose import _twist_errors
 
-from megcal_core.calibrate import calibrate
+from megcal_core.calibrate import calibrate, calibrate_amplitudes
 from megcal_core.fif import write_fine_calibration
 from megcal_core.lockin import lock_in_session
 from megcal_core.metrics import cramer_rao, sensor_errors
@@ -191,3 +191,18 @@ def test_50_and_60_hz_both_present_are_both_detected_and_removed():
     s = lock_in_session(world.session, world.recordings(), n_channels=len(world.device.channels)).summary
     assert {50.0, 100.0, 60.0, 120.0} <= {ln.frequency for ln in s.lines_removed}
     assert (s.line_frequency, s.line_frequency_source) == (50.0, "detected")
+
+
+def test_the_worlds_truth_is_what_its_recordings_carry():
+    """The world labels its truth as MNE's field sees it. MNE's canonical Vectorview frames are
+    unit and orthogonal to 1e-4 only, and its field scales with them; taken as the truth, they
+    labelled gains 1e-4 off (a noiseless fit's gains 0.51 sd RMS from the truth; 1.2 in a 5 kHz block).
+    Noiseless, the fit now reaches the truth's gains to a tenth of their sd; the rest is the
+    magnetometers' twists held nominal where their sd exceeds a degree."""
+    world = make_world("neuromag", seed=41)
+    R = world.truth.sensors.rotations
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    result = calibrate_amplitudes(world.device, world.calibrator, world.amplitudes, world.amplitude_sigma(), imbalance_terms=0)
+    err = sensor_errors(result.fitted, world.truth)
+    z = err.gain / np.array([c.gain_sd for c in result.document.channels])
+    assert np.sqrt(np.mean(z**2)) < 0.2, np.sqrt(np.mean(z**2))
