@@ -151,7 +151,7 @@ def calibrate(
         session, recordings, n_channels=len(device.channels), channel_names=[c.name for c in device.channels],
         progress=lambda f: report("lock-in", f),
     )
-    flags = channel_flags(measured.lockins, [c.position for c in device.channels], options.limits)
+    flags = channel_flags(measured.lockins, [c.position for c in device.channels], [c.resolved_kind for c in device.channels], options.limits)
     prepared = prepare(
         device, calibrator, measured.amplitudes, measured.sigma, channel_flags=flags,
         phase_known=_phase_known(design, n_coils), lockins=measured.lockins, options=options,

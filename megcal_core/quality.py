@@ -28,12 +28,12 @@ class QualityLimits(BaseModel):
     ----------
     noisy_factor : float
         A channel is noisy when its noise exceeds this multiple of the median
-        noise of its ``neighbours`` nearest channels.
+        noise of its ``neighbours`` nearest channels of its own kind.
     jump_factor : float
         A residual step larger than this multiple of the robust noise is a
         flux jump; white noise stays below about 7x over 10^6 samples.
     flat_factor : float
-        A channel is flat when its noise is below this fraction of the median.
+        A channel is flat when its noise is below this fraction of its kind's median.
     dead_coil_snr : float
         A coil is dead when the RMS over channels of amplitude / sigma is below this.
     dipole_residual : float
@@ -104,7 +104,7 @@ class QualityLimits(BaseModel):
     max_pose_residual: float = Field(0.003, gt=0)
 
 
-def channel_flags(lockins: list[LockIn], nominal_positions, limits: QualityLimits) -> list[list[str]]:
+def channel_flags(lockins: list[LockIn], nominal_positions, kinds, limits: QualityLimits) -> list[list[str]]:
     """Flags from the recordings alone, one list per channel.
 
     Parameters
@@ -113,6 +113,10 @@ def channel_flags(lockins: list[LockIn], nominal_positions, limits: QualityLimit
         One per coil.
     nominal_positions : ndarray, shape (n_channels, 3)
         Used to find each channel's neighbours.
+    kinds : sequence of str, shape (n_channels,)
+        Each channel's sensor kind: a channel's noise is judged against its
+        own kind's only, since a magnetometer's (T) and a planar
+        gradiometer's (T/m) are not comparable numbers.
     limits : QualityLimits
 
     Returns
@@ -122,16 +126,23 @@ def channel_flags(lockins: list[LockIn], nominal_positions, limits: QualityLimit
     noise = np.median([li.robust_noise for li in lockins], axis=0)
     ptp = np.min([li.peak_to_peak for li in lockins], axis=0)
     jump_ratio = np.max([li.max_step / np.maximum(li.robust_noise, 1e-300) for li in lockins], axis=0)
-    reference = np.median(noise[noise > 0]) if np.any(noise > 0) else 0.0
+    kinds = np.asarray(kinds)
+    if kinds.shape != noise.shape:
+        raise ValueError(f"kinds must name one sensor kind per channel ({noise.size}); got {kinds.size}")
+    reference = np.zeros_like(noise)
+    for kind in np.unique(kinds):
+        live = (kinds == kind) & (noise > 0)
+        reference[kinds == kind] = np.median(noise[live]) if live.any() else 0.0
     flat = (ptp == 0) | (noise <= limits.flat_factor * reference)
 
     P = np.asarray(nominal_positions, float)
     dist = np.linalg.norm(P[:, None] - P[None], axis=-1)
     np.fill_diagonal(dist, np.inf)
     dist[:, flat] = np.inf  # a flat neighbour says nothing about the noise floor
-    k = min(limits.neighbours, max(int((~flat).sum()) - 1, 1))
-    near = np.argsort(dist, axis=1)[:, :k]
-    neighbour_noise = np.median(noise[near], axis=1)
+    dist[kinds[:, None] != kinds[None, :]] = np.inf
+    order = np.argsort(dist, axis=1)[:, : limits.neighbours]
+    found = np.take_along_axis(np.isfinite(dist), order, axis=1)  # fewer where a kind has fewer channels
+    neighbour_noise = np.array([np.median(noise[o[f]]) if f.any() else np.inf for o, f in zip(order, found)])
 
     flags: list[list[str]] = [[] for _ in range(len(noise))]
     for i in range(len(noise)):

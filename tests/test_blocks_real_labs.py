@@ -12,7 +12,7 @@ each block's regression, the 1/f noise at each coil's own frequency).
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
-clock 1.2x the specification off; a CTF151 block. Module runtime: about 33 s of CPU on one
+clock 1.2x the specification off; a CTF151 block; a block's hostile faults. Module runtime: about 36 s of CPU on one
 core (``taskset -c 0``, one BLAS thread), nearly all of it the six
 calibrations: coil by coil about 12 s, each block session about 4 s.
 """
@@ -22,6 +22,7 @@ import pytest
 from mne_world import Lab, make_world
 from test_real_labs import _assert_shields_as_well_as_the_truth, _calibrated, _only, _problems
 
+from megcal_core.calibrate import calibrate
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.plan import plan_drive
@@ -172,3 +173,23 @@ def test_a_ctf151_block_flags_no_sound_channel_for_its_estimated_noise():
     assert not problems, problems
     channel = next(c for c in result.document.channels if c.name == "MLC41-606")
     assert channel.flags == [] and channel.position_sd is not None
+
+
+def test_a_vectorview_blocks_hostile_faults_are_flagged_alone():
+    # issue 12's hostile faults in one block of the MNE world: a flat channel, a magnetometer at 100x
+    # its noise, a flux jump of 200 sd, and an offset of 50 nT drifting by 1 nT. Judged against its 8
+    # nearest channels of any kind (mostly gradiometers, whose noise in T/m reads 60x a
+    # magnetometer's in T), the noisy magnetometer read 1.7x its neighbours and was not flagged
+    world = make_world("neuromag", seed=7, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    names = [c.name for c in world.device.channels]
+    flat, noisy, jump, drift = (names.index(n) for n in ("MEG 0142", "MEG 0511", "MEG 0943", "MEG 1412"))
+    assert world.device.channels[noisy].resolved_kind == "magnetometer"
+    (data,) = world.recordings()
+    data[flat] = data[flat, 0]
+    data[noisy] += (100 * world.noise[noisy] * np.random.default_rng(0).standard_normal(data.shape[1])).astype(np.float32)
+    data[jump, data.shape[1] // 2 :] += 200 * world.noise[jump]
+    data[drift] += np.linspace(5e-8, 5.1e-8, data.shape[1], dtype=np.float32)
+    doc = calibrate(world.device, world.calibrator, world.session, [data], imbalance_terms=0).document
+    flags = {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
+    assert flags == {"MEG 0142": "flat", "MEG 0511": "noisy", "MEG 0943": "flux_jump"}, flags
+    assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]

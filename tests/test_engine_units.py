@@ -1,5 +1,7 @@
 """Unit tests of the engine's small parts: frames, quality flags and gates, the initialisation, argument checks."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -20,7 +22,7 @@ from megcal_core.frames import (
 )
 from megcal_core.initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
 from megcal_core.model import CalibratorModel
-from megcal_core.quality import QualityLimits, coil_flags, gates, misfit_channels, misfit_coils
+from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils
 from megcal_core.sensors import SensorArray
 from megcal_core.simulate import simulate_session
 from megcal_core.solvers.fit import FitStatus
@@ -155,6 +157,22 @@ def test_coil_flags_name_dead_and_non_dipolar_coils():
     S[:, 1] = 10.0  # snr 0.1
     flags = coil_flags(M, S, np.array([0.1, 0.1, 0.95]), np.ones(20, bool), QualityLimits())
     assert flags[0] == [] and flags[1][0].startswith("dead") and flags[2][0].startswith("poor_dipole_fit")
+
+
+def test_a_channels_noise_is_judged_against_its_own_kind():
+    # a Vectorview site: two planar gradiometers (T/m, noise 6.6e-12) and a magnetometer (T, 1.1e-13),
+    # 20 sites on a line 3 cm apart; channel 2 is a magnetometer at 50x its noise, channel 3 a
+    # gradiometer at its own
+    kinds = np.array(["planar_gradiometer", "planar_gradiometer", "magnetometer"] * 20)
+    positions = np.repeat(np.arange(20) * 0.03, 3)[:, None] * np.array([1.0, 0.0, 0.0])
+    noise = np.where(kinds == "magnetometer", 1.1e-13, 6.6e-12)
+    noise[2] *= 50
+    lockin = SimpleNamespace(robust_noise=noise, peak_to_peak=np.full(60, 1e-9), max_step=5 * noise)
+    flags = channel_flags([lockin], positions, kinds, QualityLimits())
+    assert flags[2] == ["noisy: 50x the noise of its neighbours"]
+    assert all(f == [] for i, f in enumerate(flags) if i != 2)
+    # judged blind to kinds, the 50x magnetometer's 5.5e-12 T passes beside the gradiometers' 6.6e-12 T/m
+    assert not any(channel_flags([lockin], positions, ["magnetometer"] * 60, QualityLimits()))
 
 
 def test_misfit_channels_by_chi2_and_coils_by_spread_outliers():
