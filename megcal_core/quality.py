@@ -59,7 +59,15 @@ class QualityLimits(BaseModel):
         probability under the noise model is flagged ``poor_fit``.
     max_flagged_fraction, max_chi2_per_dof, max_displacement : float
         Gates: fraction of channels flagged, goodness of fit, largest
-        distance (m) of a calibrated sensor from its nominal position.
+        distance (m) of a calibrated sensor from its nominal position. A
+        helmet channel fitted farther than ``max_displacement`` is flagged
+        ``displaced`` (its data are not that sensor's: a swapped cable, a
+        wrong device file), so the gate holds for the rest.
+    max_turn : float
+        A helmet channel whose fitted frame is turned from its nominal one by
+        more than this (rad; its normal alone for an axisymmetric rule) is
+        flagged ``turned``: cooldown turns a sensor by degrees, and the
+        gradiometers of one Vectorview site swapped fit 90 degrees turned.
     max_twist_sd : float
         A sensor's twist about its normal is fitted when the data determine it
         with an sd (rad) at most this. Left nominal, a mounting twist of up to
@@ -98,6 +106,7 @@ class QualityLimits(BaseModel):
     max_flagged_fraction: float = Field(0.05, ge=0, le=1)
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
+    max_turn: float = Field(np.deg2rad(30.0), gt=0)
     max_twist_sd: float = Field(np.deg2rad(1.0), gt=0)
     min_coil_clearance: float = Field(0.01, ge=0)
     max_pose_sd: float = Field(1e-3, gt=0)

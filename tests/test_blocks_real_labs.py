@@ -12,7 +12,7 @@ each block's regression, the 1/f noise at each coil's own frequency).
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
-clock 1.2x the specification off; a CTF151 block; a block's hostile faults. Module runtime: about 36 s of CPU on one
+clock 1.2x the specification off; a CTF151 block; a block's hostile faults and swapped cables. Module runtime: about 39 s of CPU on one
 core (``taskset -c 0``, one BLAS thread), nearly all of it the six
 calibrations: coil by coil about 12 s, each block session about 4 s.
 """
@@ -198,3 +198,20 @@ def test_a_vectorview_blocks_hostile_faults_are_flagged_alone():
     assert flags == {"MEG 0142": "flat", "MEG 0511": "noisy", "MEG 0943": "flux_jump", "MEG 0333": "reversed"}, flags
     assert len(next(c for c in doc.channels if c.name == "MEG 0333").flags) == 1  # reversed, not also poor_fit
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
+
+
+def test_swapped_cables_are_flagged_and_the_version_stands():
+    # two neighbouring magnetometers' cables swapped, and the two gradiometers of one site's: each
+    # channel fits its data well, as the other sensor, so the fit alone did not see it. The
+    # magnetometers fitted 33 and 39 mm from home failed the whole version at its largest
+    # displacement gate, naming no channel; the gradiometers fitted 90 degrees turned, trusted
+    world = make_world("neuromag", seed=7, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    names = [c.name for c in world.device.channels]
+    for a, b in (("MEG 0111", "MEG 0141"), ("MEG 0112", "MEG 0113")):
+        i, j = names.index(a), names.index(b)
+        world.amplitudes[[i, j]] = world.amplitudes[[j, i]]
+    doc = calibrate(world.device, world.calibrator, world.session, world.recordings(), imbalance_terms=0).document
+    flags = {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
+    assert flags == {"MEG 0111": "displaced", "MEG 0141": "displaced", "MEG 0112": "turned", "MEG 0113": "turned"}, flags
+    assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
+    assert set(flags) <= set(doc.bads)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..frames import kabsch
+from ..frames import angle_between, kabsch
 from ..model import Geometry, Pose
 from ..solvers.fit import Fit
 from .prepare import Prepared
@@ -53,7 +53,7 @@ class InHelmetFrame:
 
 
 def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
-    """Gauge-fix the gains, flag reversed, misfit and uncertain channels, and align to the nominal helmet."""
+    """Gauge-fix the gains, flag reversed, misfit, uncertain, displaced and turned channels, and align to the nominal helmet."""
     nominal, mask, limits = prepared.nominal, prepared.channel_mask, prepared.options.limits
     # the gain-intensity gauge: geometric mean of fitted intensities is 1
     g = fit.geometry
@@ -79,12 +79,13 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     # do not determine keeps its nominal geometry unflagged: far from the calibrator, that is no fault
     calibrated = mask & ~reversed_ & ~poor
     calibrated &= ~prepared.reference | (fit.position_sd <= limits.reference_position_sd)
-    # the frame is the helmet's: references never enter it
-    helmet = calibrated & ~prepared.reference
-    trusted = helmet & ~uncertain
-    if trusted.sum() < 3:
-        trusted = helmet if helmet.sum() >= 3 else prepared.helmet_mask
-    motion = Pose(*kabsch(fitted.sensors.positions[trusted], nominal.positions[trusted]))
+    motion = _helmet_motion(prepared, fitted, calibrated & ~uncertain, calibrated)
+    astray = _astray(prepared, fitted.transformed(motion), calibrated)
+    for i, reason in astray.items():
+        flags[i].append(reason)
+    if astray:  # the frame is fitted again without them
+        calibrated[list(astray)] = False
+        motion = _helmet_motion(prepared, fitted, calibrated & ~uncertain, calibrated)
     out = fitted.transformed(motion)
     out = replace(out, sensors=out.sensors.where(calibrated, nominal))
     return InHelmetFrame(
@@ -96,3 +97,39 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
         calibrated=calibrated,
         channel_flags=tuple(tuple(f) for f in flags),
     )
+
+
+def _helmet_motion(prepared: Prepared, fitted: Geometry, trusted, calibrated) -> Pose:
+    """The rigid motion of the fitted positions onto the nominal ones, from the ``trusted`` helmet
+    channels (never references: the frame is the helmet's), else every calibrated one."""
+    helmet = calibrated & ~prepared.reference
+    trusted = trusted & helmet
+    if trusted.sum() < 3:
+        trusted = helmet if helmet.sum() >= 3 else prepared.helmet_mask
+    return Pose(*kabsch(fitted.sensors.positions[trusted], prepared.nominal.positions[trusted]))
+
+
+def _astray(prepared: Prepared, framed: Geometry, calibrated) -> dict[int, str]:
+    """Helmet channels the fit puts farther from their nominal place than a cooldown moves a
+    sensor (``max_displacement``), or turned by more than ``max_turn``: their data are not the
+    sensor's that the device names there (two cables swapped, a wrong device file).
+
+    A swapped pair of neighbouring magnetometers fits 39 mm from home, the two gradiometers of one
+    Vectorview site 90 degrees turned; each fits its data well, so no other check sees it. The turn
+    of an axisymmetric rule is its normal's alone: its twist is the rule's.
+    """
+    limits, nominal, sensors = prepared.options.limits, prepared.nominal, framed.sensors
+    moved = np.linalg.norm(sensors.positions - nominal.positions, axis=1)
+    tilt = angle_between(sensors.normals, nominal.normals)
+    relative = np.einsum("nji,njk->nik", nominal.rotations, sensors.rotations)
+    whole = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    turned = np.where(nominal.axisymmetric, tilt, whole)
+    out = {}
+    for i in np.flatnonzero(calibrated & ~prepared.reference):
+        if moved[i] > limits.max_displacement:
+            out[int(i)] = (f"displaced: fitted {moved[i] * 1e3:.1f} mm from its nominal position, beyond "
+                           f"{limits.max_displacement * 1e3:.0f} mm; its data may be another sensor's (a swapped cable?)")
+        elif turned[i] > limits.max_turn:
+            out[int(i)] = (f"turned: fitted {np.degrees(turned[i]):.0f} degrees from its nominal orientation, beyond "
+                           f"{np.degrees(limits.max_turn):.0f}; its data may be another sensor's (a swapped cable?)")
+    return out
