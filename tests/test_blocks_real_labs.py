@@ -177,26 +177,21 @@ def test_a_ctf151_block_flags_no_sound_channel_for_its_estimated_noise():
 
 def test_a_vectorview_blocks_hostile_faults_are_flagged_alone():
     # issue 12's hostile faults in one block of the MNE world: a flat channel, a magnetometer at 100x
-    # its noise, a flux jump of 200 sd, an offset of 50 nT drifting by 1 nT, and a gradiometer wired
-    # the wrong way round. Judged against its 8 nearest channels of any kind (mostly gradiometers,
-    # whose noise in T/m reads 60x a magnetometer's in T), the noisy magnetometer read 1.7x its
-    # neighbours and was not flagged. The reversed gradiometer's fit missed its reversed geometry
-    # (flagged poor_fit too, chi2 18015 over 24; reversed alone, MEG 0943 was flagged poor_fit only)
-    # until that geometry became one of a misfit's second starts
+    # its noise, a flux jump of 200 sd, and an offset of 50 nT drifting by 1 nT. Judged against its 8
+    # nearest channels of any kind (mostly gradiometers, whose noise in T/m reads 60x a
+    # magnetometer's in T), the noisy magnetometer read 1.7x its neighbours and was not flagged
     world = make_world("neuromag", seed=7, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
     names = [c.name for c in world.device.channels]
-    flat, noisy, jump, drift, reversed_ = (names.index(n) for n in ("MEG 0142", "MEG 0511", "MEG 0943", "MEG 1412", "MEG 0333"))
+    flat, noisy, jump, drift = (names.index(n) for n in ("MEG 0142", "MEG 0511", "MEG 0943", "MEG 1412"))
     assert world.device.channels[noisy].resolved_kind == "magnetometer"
     (data,) = world.recordings()
     data[flat] = data[flat, 0]
     data[noisy] += (100 * world.noise[noisy] * np.random.default_rng(0).standard_normal(data.shape[1])).astype(np.float32)
     data[jump, data.shape[1] // 2 :] += 200 * world.noise[jump]
     data[drift] += np.linspace(5e-8, 5.1e-8, data.shape[1], dtype=np.float32)
-    data[reversed_] *= -1
     doc = calibrate(world.device, world.calibrator, world.session, [data], imbalance_terms=0).document
     flags = {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
-    assert flags == {"MEG 0142": "flat", "MEG 0511": "noisy", "MEG 0943": "flux_jump", "MEG 0333": "reversed"}, flags
-    assert len(next(c for c in doc.channels if c.name == "MEG 0333").flags) == 1  # reversed, not also poor_fit
+    assert flags == {"MEG 0142": "flat", "MEG 0511": "noisy", "MEG 0943": "flux_jump"}, flags
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
 
 

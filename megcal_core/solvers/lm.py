@@ -823,9 +823,8 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
 
     A channel whose first start fell in another basin ends with a chi2 far
     above the noise. It is scanned again, finer and against every coil, and
-    started again from its nominal geometry and from that geometry reversed;
-    each start is refitted alone, and the joint fit is redone if any channel
-    improved.
+    started again from its nominal geometry; each start is refitted alone,
+    and the joint fit is redone if any channel improved.
     """
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g = result.geometry
@@ -845,11 +844,7 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     # and from the nominal geometry: the scan judges sensors as points, which a planar gradiometer
     # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
     nominal = problem.start.sensors.where(suspects, sensors)
-    # and reversed: a channel wired the wrong way round reads its nominal field negated, which a
-    # turn by pi about its frame's ex gives a magnetometer and a planar gradiometer exactly (its
-    # normal then points into the helmet, and the channel is flagged reversed)
-    turned = np.where(suspects[:, None, None], nominal.rotations @ np.diag([1.0, -1.0, -1.0]), nominal.rotations)
-    starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal, nominal.replace(rotations=turned))
+    starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal)
     before = np.sum(result.residual**2, axis=1)
     merged, cost = sensors, before
     for start in starts:
