@@ -77,6 +77,14 @@ class QualityLimits(BaseModel):
         (measured on a 306-channel Vectorview session: freeing four
         magnetometer twists at sd 2-4 degrees held it at its 100-iteration
         limit, against 13 iterations without them).
+    max_misfit_twist_sd : float
+        A channel the fit cannot explain has its twist, held nominal by
+        ``max_twist_sd``, freed when the data determine it with an sd (rad)
+        at most this, and keeps it if that explains it: holding a twist
+        assumes the few degrees a mounting holds, and twice that (8 degrees)
+        left Vectorview magnetometers at chi2 83-218 over 25. A twist seen
+        worse adds at most (30 / 10)^2 = 9 for any twist a helmet holds, and
+        cannot be a misfit's cause.
     min_coil_clearance : float
         Gate: every coil of the posed calibrator keeps at least this distance
         (m) from every nominal sensor. A dewar wall keeps real coils 1.5-2 cm
@@ -108,6 +116,7 @@ class QualityLimits(BaseModel):
     max_displacement: float = Field(0.025, gt=0)
     max_turn: float = Field(np.deg2rad(30.0), gt=0)
     max_twist_sd: float = Field(np.deg2rad(1.0), gt=0)
+    max_misfit_twist_sd: float = Field(np.deg2rad(10.0), gt=0)
     min_coil_clearance: float = Field(0.01, ge=0)
     max_pose_sd: float = Field(1e-3, gt=0)
     max_pose_residual: float = Field(0.003, gt=0)

@@ -179,6 +179,8 @@ def make_world(
     n_coils: int = 31,
     imbalance: tuple[float, float] | None = None,
     blocks: Sequence[Block] | None = None,
+    displacement: float = 0.005,
+    angle: float = np.deg2rad(4.0),
 ) -> World:
     """One session of ``system`` (``neuromag``, ``ctf151``, ``ctf275`` or ``opm``: :func:`opm_info`) in the independent world.
 
@@ -190,6 +192,8 @@ def make_world(
     block's recording lasts its ``duration`` (else ``duration``), and a block
     without phases is driven at phases drawn uniformly, which the session then
     leaves to the lock-in. One ``seed`` is one helmet, however it is driven.
+    ``displacement`` (m, each axis) and ``angle`` (rad, about a random axis,
+    so twist included) bound each sensor's disorder.
     """
     rng = np.random.default_rng(seed)
     lab = lab or Lab()
@@ -200,7 +204,7 @@ def make_world(
         device = canonical_device(system, f"world-{system}")
         info = mne.channels.read_meg_canonical_info(system, verbose="error")
     picks = [info.ch_names.index(c.name) for c in device.channels]
-    true_info = _perturb(info, picks, rng, 0.005, np.deg2rad(4.0))
+    true_info = _perturb(info, picks, rng, displacement, angle)
     gains = 1 + rng.uniform(-0.03, 0.03, len(picks))
     calibrator = _calibrator(n_coils)
     pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN[system] + rng.uniform(-0.003, 0.003, 3))

@@ -72,9 +72,18 @@ def test_a_twisted_vectorview_magnetometer_gets_its_twist_fitted_with_an_honest_
 def test_the_same_twist_held_nominal_is_flagged(twisted_magnetometer):
     # the premise of the test above: a limit no twist can meet turns the fit back into the old rule
     device, calibrator, truth, top, M, S = twisted_magnetometer
-    doc = calibrate_amplitudes(device, calibrator, M, S, limits=QualityLimits(max_twist_sd=1e-9)).document
+    doc = calibrate_amplitudes(device, calibrator, M, S, limits=QualityLimits(max_twist_sd=1e-9, max_misfit_twist_sd=1e-9)).document
     assert any(f.startswith("poor_fit") for f in doc.channels[top].flags)
     assert not any("twist" in c.fitted for c in doc.channels)
+
+
+def test_a_held_twist_the_data_contradict_is_freed(twisted_magnetometer):
+    # no twist freed by its sd alone: the twisted magnetometer misfits held nominal, and is freed
+    # as a misfit whose data see its twist (to max_misfit_twist_sd), which explains it
+    device, calibrator, truth, top, M, S = twisted_magnetometer
+    doc = calibrate_amplitudes(device, calibrator, M, S, limits=QualityLimits(max_twist_sd=1e-9)).document
+    assert "twist" in doc.channels[top].fitted and doc.channels[top].twist_sd is not None
+    assert all(c.flags == [] for c in doc.channels), [(c.name, c.flags) for c in doc.channels if c.flags]
 
 
 def test_a_point_magnetometer_twist_is_reported_not_fitted():

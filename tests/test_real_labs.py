@@ -206,3 +206,15 @@ def test_the_worlds_truth_is_what_its_recordings_carry():
     err = sensor_errors(result.fitted, world.truth)
     z = err.gain / np.array([c.gain_sd for c in result.document.channels])
     assert np.sqrt(np.mean(z**2)) < 0.2, np.sqrt(np.mean(z**2))
+
+
+def test_twists_beyond_the_held_few_degrees_are_freed_where_the_data_contradict_them():
+    """Twice the disorder (10 mm, 8 degrees, twist included), one block. A magnetometer's twist
+    that its data see worse than a degree is held nominal, which an 8 degree twist contradicts:
+    MEG 0441 and MEG 1811 were flagged poor_fit (chi2 189 and 218 over 25) until a misfit
+    channel's held twist became free where its data see it to 10 degrees."""
+    world = make_world("neuromag", seed=50, displacement=0.01, angle=np.deg2rad(8.0), blocks=plan_drive(31, 1000.0, 10.0))
+    result = _calibrated(world)
+    assert not _problems(world, result), _problems(world, result)
+    freed = [c.name for c in result.document.channels if c.name in ("MEG 0441", "MEG 1811") and c.twist_sd is not None]
+    assert freed == ["MEG 0441", "MEG 1811"], freed

@@ -692,7 +692,11 @@ def fit_lm(problem: Problem) -> Fit:
        only near the solution keeps a weakly coupled angle from absorbing the
        start's tilt errors and wandering into another basin (a square
        magnetometer repeats every 90 degrees, MNE's rule of a circle every
-       60: those twists are freed here and not in step 1);
+       60: those twists are freed here and not in step 1). A channel the
+       fit then cannot explain, whose twist is held but seen to
+       ``problem.limits.max_misfit_twist_sd``, has it freed too, and the freed fit is
+       kept if fewer channels misfit: a held twist assumes the few degrees a
+       mounting holds, and a larger one contradicts it;
     4. channels still unexplained are left out of a last fit, unless they are
        so many that they accuse the model (then the chi2 gate says so).
     """
@@ -713,7 +717,7 @@ def fit_lm(problem: Problem) -> Fit:
         coil_mask[list(bad_coils)] = False
         result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
     result = _restart_misfits(problem, result, solve, coil_mask)
-    twist, _ = observable_twist(
+    twist, twist_sd = observable_twist(
         result.geometry, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
     )
     if np.any(twist != result.twist):
@@ -721,6 +725,19 @@ def fit_lm(problem: Problem) -> Fit:
         held = replace(result.geometry, sensors=_nominal_twist(result.geometry.sensors, nominal, ~twist))
         result = solve(held, sensor_mask=channel_mask, coil_mask=coil_mask)
     misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist, imbalance), limits, p.noise_dof)
+    # a held twist the data contradict: a mounting twist beyond the few degrees that holding it
+    # assumes (at 8 degrees, Vectorview magnetometers held nominal misfit at chi2 83-218 over 25)
+    contradicted = np.zeros_like(twist)
+    contradicted[list(misfit)] = True
+    contradicted &= ~twist & (twist_sd <= limits.max_misfit_twist_sd)
+    if contradicted.any():
+        freed = twist | contradicted
+        trial = solve_lm(M, S, cal, result.geometry, twist=freed, imbalance=imbalance, loss=p.loss,
+                         sensor_mask=channel_mask, coil_mask=coil_mask)
+        still = misfit_channels(trial.residual, channel_mask, coil_mask, sensor_parameters(freed, imbalance), limits, p.noise_dof)
+        if len(still) < len(misfit):
+            twist, result, misfit = freed, trial, still
+            solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
     # what the model cannot explain must not weigh on the rest: leave it out and fit again;
     # misfits at most channels accuse the model instead, and the chi2 gate says so
     in_fit = channel_mask.copy()
