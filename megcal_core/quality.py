@@ -216,9 +216,9 @@ def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: Quality
     variable, which the limit takes, ``nu`` the fewest of the coils'. A block's
     drives share most of their bands, so this is their case, and it is cautious
     for coils measured on separate bands (where the chi2 limit would flag 5x
-    too often at nu = 70, and F's 30% higher limit loses little: a real misfit
-    stands in the hundreds). Coil by coil the pooled nu is ~2000, where F and
-    chi2 agree to 1%.
+    too often at nu = 70, and F's higher limit, 106 against 74 over 25
+    degrees of freedom, loses little: a real misfit stands in the hundreds).
+    Coil by coil the pooled nu is ~2000, where F and chi2 agree to 1%.
     """
     dof = np.maximum(int(coil_mask.sum()) - np.asarray(n_params), 1)
     chi2 = np.sum(np.asarray(residual)[:, coil_mask] ** 2, axis=1)
