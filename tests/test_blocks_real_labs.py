@@ -12,7 +12,7 @@ each block's regression, the 1/f noise at each coil's own frequency).
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
-clock 1.2x the specification off; a CTF151 block; a block's hostile faults and swapped cables. Module runtime: about 39 s of CPU on one
+clock 1.2x the specification off; a CTF151 block; a block's hostile faults and swapped cables; a rail line far below a block. Module runtime: about 42 s of CPU on one
 core (``taskset -c 0``, one BLAS thread), nearly all of it the six
 calibrations: coil by coil about 12 s, each block session about 4 s.
 """
@@ -210,3 +210,15 @@ def test_swapped_cables_are_flagged_and_the_version_stands():
     assert flags == {"MEG 0111": "displaced", "MEG 0141": "displaced", "MEG 0112": "turned", "MEG 0113": "turned"}, flags
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
     assert set(flags) <= set(doc.bads)
+
+
+def test_a_rail_line_far_below_a_blocks_drives_is_found_and_removed():
+    # 10 pT of 16.7 Hz rail traction, 25 Hz below the block's lowest drive (42 Hz): a line leaks
+    # ~1 / (pi df T) of itself into a drive's amplitude, here 8 sd of a near magnetometer's. The
+    # search reached 8 Hz about the drives, so it stayed in the residual and the magnetometers'
+    # position RMS read 1.75x the bound
+    world = make_world("neuromag", seed=63, lab=Lab(lines=((16.7, 1e-11),)), blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    world, result, problems = _session(world)
+    assert not problems, problems
+    found = [ln for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
+    assert len(found) == 1 and abs(found[0].frequency - 16.7) < 0.01, found
