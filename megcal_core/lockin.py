@@ -74,9 +74,12 @@ NOISE_BAND = 2.0  # Hz: half-width of the band about a drive in which its noise 
 EXCLUDE_BINS = 3  # bins of 1/T about the drive and each line left out of the noise
 DETECT_Z = 12.0  # a line stands this many sd of the noise-only statistic above its mean
 MAX_LINES = 4  # narrowband lines sought about the drives of one recording
-# Hz about each drive where lines are sought: a line leaks into a drive's amplitude by ~1 / (pi df T)
-# of itself, and 10 pT of rail traction at 16.7 Hz, 25 Hz below a block's lowest drive, biased its
-# magnetometers by 8 sd (position RMS 1.75x the bound) when the search reached 8 Hz
+# Hz about each drive of a block where lines are sought: a line leaks into a drive's amplitude by
+# ~1 / (pi df T) of itself, and 10 pT of rail traction at 16.7 Hz, 25 Hz below a block's lowest
+# drive, biased its magnetometers by 8 sd (position RMS 1.75x the bound) when the search reached
+# 8 Hz. One drive's search stays at 8 Hz: wider, it cost a 31-recording session 10-15% (issue 11's
+# 300 M samples/s), and its series' fold (45 Hz for a 12.5 Hz drive) brings most lines up to 32 Hz
+# within 8 Hz of the drive or of its mirror; those at 21-24 Hz and below 4.5 Hz stay unseen
 LINE_SEARCH_BAND = 30.0
 MIN_LINE_CYCLES = 10  # a line is sought where the record holds at least this many of its cycles
 COMPILED_BLOCK_ROWS = 12  # the most rows _lockin_pass.c sums at once (its DEFINE_BLOCK(12, ...)): its scratch
@@ -970,13 +973,14 @@ def _images(design: _Design, f: float, min_gain: float) -> list[float]:
 
 def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndarray:
     """Which offsets ``nu`` (Hz) from the centre the line search looks at: within
-    ``LINE_SEARCH_BAND`` of some drive and inside the segment series' own band, clear of every
-    drive and of the ``known`` lines' sidelobes."""
+    ``LINE_SEARCH_BAND`` of some drive of a block (8 Hz of a lone drive) and inside the segment
+    series' own band, clear of every drive and of the ``known`` lines' sidelobes."""
     dur, fc, rate = design.duration, design.centre, design.sfreq / design.segment
+    band = LINE_SEARCH_BAND if len(design.drives) > 1 else SEGMENT_BAND * 0.8
     near, clear = np.zeros(nu.size, bool), np.ones(nu.size, bool)
     for fam in design.drives:
         off = np.abs(nu - (fam.frequency - fc))
-        near |= off <= min(LINE_SEARCH_BAND, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
+        near |= off <= min(band, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
         clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
     near &= np.abs(nu) <= 0.45 * rate  # beyond, the series folds
     for f in known:  # a line's own sidelobes are not lines, about either of its images
@@ -1248,7 +1252,7 @@ def _accumulate_recording(data, sfreq, drives, line_frequencies, chunk_samples) 
 # --------------------------------------------------------------------------
 # The statistics as a public object: accumulated as a recording streams in, stored, solved from
 
-STATISTICS_VERSION = 5  # of the statistics and their file; a file of another version is not read (5: the line search reaches 30 Hz about the drives)
+STATISTICS_VERSION = 5  # of the statistics and their file; a file of another version is not read (5: the line search reaches 30 Hz about a block's drives)
 
 
 def _drive_key(drives) -> tuple:
