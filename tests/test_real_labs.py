@@ -218,3 +218,15 @@ def test_twists_beyond_the_held_few_degrees_are_freed_where_the_data_contradict_
     assert not _problems(world, result), _problems(world, result)
     freed = [c.name for c in result.document.channels if c.name in ("MEG 0441", "MEG 1811") and c.twist_sd is not None]
     assert freed == ["MEG 0441", "MEG 1811"], freed
+
+
+def test_the_papers_simplex_turns_no_sound_magnetometer():
+    """The simplex builds its frames from the normals, so a square magnetometer's frame about its
+    normal is the solver's, not a turn: judged by its whole frame, 54 of 102 Vectorview
+    magnetometers were flagged turned and the version failed its flagged fraction (a review)."""
+    world = make_world("neuromag", seed=1, duration=5.0)
+    mags = [i for i, c in enumerate(world.device.channels) if c.resolved_kind == "magnetometer"]
+    device = world.device.model_copy(update={"channels": [world.device.channels[i] for i in mags]})
+    doc = calibrate(device, world.calibrator, world.session, [r[mags] for r in world.recordings()], method="simplex").document
+    assert not [c.name for c in doc.channels if any(f.startswith(("turned", "displaced")) for f in c.flags)]
+    assert {g.name: g.passed for g in doc.gates}["flagged_fraction"]

@@ -80,7 +80,7 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     calibrated = mask & ~reversed_ & ~poor
     calibrated &= ~prepared.reference | (fit.position_sd <= limits.reference_position_sd)
     motion = _helmet_motion(prepared, fitted, calibrated & ~uncertain, calibrated)
-    astray = _astray(prepared, fitted.transformed(motion), calibrated)
+    astray = _astray(prepared, fitted.transformed(motion), calibrated, fit.twist)
     for i, reason in astray.items():
         flags[i].append(reason)
     if astray:  # the frame is fitted again without them
@@ -109,21 +109,23 @@ def _helmet_motion(prepared: Prepared, fitted: Geometry, trusted, calibrated) ->
     return Pose(*kabsch(fitted.sensors.positions[trusted], prepared.nominal.positions[trusted]))
 
 
-def _astray(prepared: Prepared, framed: Geometry, calibrated) -> dict[int, str]:
+def _astray(prepared: Prepared, framed: Geometry, calibrated, twist) -> dict[int, str]:
     """Helmet channels the fit puts farther from their nominal place than a cooldown moves a
     sensor (``max_displacement``), or turned by more than ``max_turn``: their data are not the
     sensor's that the device names there (two cables swapped, a wrong device file).
 
     A swapped pair of neighbouring magnetometers fits 39 mm from home, the two gradiometers of one
     Vectorview site 90 degrees turned; each fits its data well, so no other check sees it. The turn
-    of an axisymmetric rule is its normal's alone: its twist is the rule's.
+    of an axisymmetric rule is its normal's alone: its twist is the rule's; so is that of a sensor
+    whose twist was not fitted (``twist`` false), whose frame about the normal is the solver's (the
+    simplex builds its frames from the normals).
     """
     limits, nominal, sensors = prepared.options.limits, prepared.nominal, framed.sensors
     moved = np.linalg.norm(sensors.positions - nominal.positions, axis=1)
     tilt = angle_between(sensors.normals, nominal.normals)
     relative = np.einsum("nji,njk->nik", nominal.rotations, sensors.rotations)
     whole = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
-    turned = np.where(nominal.axisymmetric, tilt, whole)
+    turned = np.where(nominal.axisymmetric | ~np.asarray(twist, bool), tilt, whole)
     out = {}
     for i in np.flatnonzero(calibrated & ~prepared.reference):
         if moved[i] > limits.max_displacement:
