@@ -225,7 +225,7 @@ def misfit_channels(residual, channel_mask, coil_mask, n_params, limits: Quality
     from scipy import stats  # here, not at the top: scipy.stats alone costs ~0.4 s of every start-up
 
     nu = np.inf if noise_dof is None else float(np.min(np.asarray(noise_dof, float)[coil_mask], initial=np.inf))
-    if np.isfinite(nu):
+    if np.isfinite(nu) and nu > 0:  # no noise bins (nu = 0) leaves the noise unknown: chi2's limit
         limit = dof * stats.f.isf(limits.misfit_probability, dof, nu)
         how = f", its noise measured on {nu:.0f}"
     else:

@@ -205,6 +205,8 @@ def test_a_channel_whitened_by_an_estimated_noise_is_flagged_as_often_as_the_lim
     assert abs(len(flagged) - 200) < 42, len(flagged)
     assert "its noise measured on 70" in next(iter(flagged.values()))
     assert len(misfit_channels(r, mask, coils, params, limits)) > 3 * 200  # as if the noise were known
+    # no noise bins (nu = 0, a lone recording's empty band) leaves the noise unknown: chi2's limit
+    assert misfit_channels(r, mask, coils, params, limits, noise_dof=np.zeros(31)) == misfit_channels(r, mask, coils, params, limits)
     # pooled over 31 coil-by-coil recordings (nu ~ 2000) the two limits agree to 1%
     r[:, :24] = rng.standard_normal((n, 24)) / np.sqrt(rng.chisquare(2170, (n, 1)) / 2170)
     assert abs(len(misfit_channels(r, mask, coils, params, limits, noise_dof=np.full(31, 2170))) - 200) < 42

@@ -112,6 +112,8 @@ def prepare(
     reference = np.array([c.is_reference for c in device.channels])
     if (mask & ~reference).sum() < 10:
         raise SessionError(f"only {int((mask & ~reference).sum())} usable helmet channels (not references); at least 10 are needed")
+    if lockins and len(lockins) != n_coils:
+        raise ValueError(f"lockins must hold one LockIn per coil ({n_coils}); got {len(lockins)}")
     known = np.broadcast_to(np.asarray(phase_known, bool), (n_coils,)).copy()  # one bool for all coils, or one per coil
     nominal = SensorArray.from_device(device, options.accuracy)
     return Prepared(
