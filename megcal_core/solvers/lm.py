@@ -724,7 +724,7 @@ def fit_lm(problem: Problem) -> Fit:
         solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
         held = replace(result.geometry, sensors=_nominal_twist(result.geometry.sensors, nominal, ~twist))
         result = solve(held, sensor_mask=channel_mask, coil_mask=coil_mask)
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, sensor_parameters(twist, imbalance), limits, p.noise_dof)
+    misfit = _misfits(p, result.residual, channel_mask, coil_mask, twist, imbalance)
     # a held twist the data contradict: a mounting twist beyond the few degrees that holding it
     # assumes (at 8 degrees, Vectorview magnetometers held nominal misfit at chi2 83-218 over 25)
     contradicted = np.zeros_like(twist)
@@ -732,12 +732,11 @@ def fit_lm(problem: Problem) -> Fit:
     contradicted &= ~twist & (twist_sd <= limits.max_misfit_twist_sd)
     if contradicted.any():
         freed = twist | contradicted
-        trial = solve_lm(M, S, cal, result.geometry, twist=freed, imbalance=imbalance, loss=p.loss,
-                         sensor_mask=channel_mask, coil_mask=coil_mask)
-        still = misfit_channels(trial.residual, channel_mask, coil_mask, sensor_parameters(freed, imbalance), limits, p.noise_dof)
+        solve_freed = partial(solve_lm, M, S, cal, twist=freed, imbalance=imbalance, loss=p.loss)
+        trial = solve_freed(result.geometry, sensor_mask=channel_mask, coil_mask=coil_mask)
+        still = _misfits(p, trial.residual, channel_mask, coil_mask, freed, imbalance)
         if len(still) < len(misfit):
-            twist, result, misfit = freed, trial, still
-            solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
+            twist, result, misfit, solve = freed, trial, still, solve_freed
     # what the model cannot explain must not weigh on the rest: leave it out and fit again;
     # misfits at most channels accuse the model instead, and the chi2 gate says so
     in_fit = channel_mask.copy()
@@ -780,7 +779,7 @@ def _refine_alone(problem: Problem, start: Geometry, coil_mask):
     if np.any(twist != alone.twist) or np.any(imbalance != alone.imbalance):
         sensors = alone.geometry.sensors
         alone = solve(replace(alone.geometry, sensors=sensors.replace(imbalance=np.where(imbalance, sensors.imbalance, 0.0))))
-    misfit = misfit_channels(alone.residual, mask, coil_mask, sensor_parameters(twist, imbalance), p.limits, p.noise_dof)
+    misfit = _misfits(p, alone.residual, mask, coil_mask, twist, imbalance)
     if len(misfit) > mask.sum() / 3:  # misfits at most channels accuse the start's pose and intensities
         return alone.geometry, twist, imbalance
     # a start in another basin (the scan judges extended coils as points) gets its second start here,
@@ -835,6 +834,12 @@ def _as_fit(result: LMResult, cal: CalibratorModel, in_fit, coil_mask, misfit, b
     )
 
 
+def _misfits(problem: Problem, residual, sensor_mask, coil_mask, twist, imbalance) -> dict[int, str]:
+    """:func:`~megcal_core.quality.misfit_channels` by ``problem``'s limits and noise, of a fit with
+    these twists and imbalance terms free."""
+    return misfit_channels(residual, sensor_mask, coil_mask, sensor_parameters(twist, imbalance), problem.limits, problem.noise_dof)
+
+
 def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LMResult:
     """Give the channels the joint fit cannot explain second starts, and keep one if it fits better.
 
@@ -846,8 +851,7 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g = result.geometry
     sensors = g.sensors
-    free = sensor_parameters(result.twist, result.imbalance)
-    misfit = misfit_channels(result.residual, channel_mask, coil_mask, free, problem.limits, problem.noise_dof)
+    misfit = _misfits(problem, result.residual, channel_mask, coil_mask, result.twist, result.imbalance)
     if not misfit:
         return result
     suspects = np.zeros(len(sensors), bool)
