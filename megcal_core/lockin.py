@@ -982,8 +982,8 @@ def _search_bins(design: _Design, nu: np.ndarray, known: list[float]) -> np.ndar
         off = np.abs(nu - (fam.frequency - fc))
         near |= off <= min(band, fam.frequency - max(EXCLUDE_BINS, MIN_LINE_CYCLES) / dur)
         clear &= off >= EXCLUDE_BINS / dur  # fitted, a drive leaves the residual empty about it
-        for mirror in _images(design, fam.frequency, 0.0)[1:]:  # and about its mirror, folded in by 30 Hz
-            clear &= np.abs(nu - mirror) >= EXCLUDE_BINS / dur
+        _, mirror = _images(design, fam.frequency, 0.0)  # and about its mirror, which a block's 30 Hz can reach
+        clear &= np.abs(nu - mirror) >= EXCLUDE_BINS / dur
     near &= np.abs(nu) <= 0.45 * rate  # beyond, the series folds
     for f in known:  # a line's own sidelobes are not lines, about either of its images
         for image in _images(design, f, 0.1):
