@@ -35,6 +35,11 @@ LAB = Lab(clock_offset=CLOCK_OFFSET)  # 60 Hz mains with two harmonics, 1/f corn
 N_BLOCKS = {"one_block": 1, "four_blocks": 4}
 
 
+def _flag_kinds(doc) -> dict[str, str]:
+    """Each flagged channel's first flag, by its kind (``flat``, ``noisy``, ``displaced``, ...)."""
+    return {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
+
+
 def _session(world):
     result = _calibrated(world)
     return world, result, _problems(world, result)
@@ -190,7 +195,7 @@ def test_a_vectorview_blocks_hostile_faults_are_flagged_alone():
     data[jump, data.shape[1] // 2 :] += 200 * world.noise[jump]
     data[drift] += np.linspace(5e-8, 5.1e-8, data.shape[1], dtype=np.float32)
     doc = calibrate(world.device, world.calibrator, world.session, [data], imbalance_terms=0).document
-    flags = {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
+    flags = _flag_kinds(doc)
     assert flags == {"MEG 0142": "flat", "MEG 0511": "noisy", "MEG 0943": "flux_jump"}, flags
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
 
@@ -206,7 +211,7 @@ def test_swapped_cables_are_flagged_and_the_version_stands():
         i, j = names.index(a), names.index(b)
         world.amplitudes[[i, j]] = world.amplitudes[[j, i]]
     doc = calibrate(world.device, world.calibrator, world.session, world.recordings(), imbalance_terms=0).document
-    flags = {c.name: c.flags[0].split(":")[0] for c in doc.channels if c.flags}
+    flags = _flag_kinds(doc)
     assert flags == {"MEG 0111": "displaced", "MEG 0141": "displaced", "MEG 0112": "turned", "MEG 0113": "turned"}, flags
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
     assert set(flags) <= set(doc.bads)
