@@ -28,6 +28,8 @@ from .frames import kabsch, rotation_between, rotvec_to_matrix
 from .model import CalibratorModel, Pose
 from .sensors import SensorArray
 
+SIGN_VOTE_SD = 5.0  # a channel seeing a coil this clearly (model and reading, in sd) casts a whole vote on its sign
+
 GRID_SPACING = 0.02  # m
 CANDIDATES_PER_CHUNK = 256  # sensor-candidate pairs scanned at once
 
@@ -157,14 +159,22 @@ def calibrator_pose(calibrator: CalibratorModel, dipoles: DipoleFit, coil_mask=N
     return Pose(R, t)
 
 
-def coil_signs(sensors: SensorArray, amplitudes, centers, moments) -> np.ndarray:
+def coil_signs(sensors: SensorArray, amplitudes, sigma, centers, moments) -> np.ndarray:
     """+1 or -1 per coil: the sign that makes its amplitudes agree with the model.
 
     An estimated drive phase is known only up to pi; the model at the nominal
-    geometry fixes which of the two it is.
+    geometry fixes which of the two it is. Each channel votes the sign of its
+    reading against the model's, weighted by how clearly both see the coil,
+    in sd of the reading, up to ``SIGN_VOTE_SD``: one vote a channel, whatever
+    its unit. Summed as ``model * reading``, the few channels nearest a coil
+    decided (the field falls as ``r**-3``, its gradient faster, and T/m reads
+    ~50x T), and two reversed gradiometers beside coil 4 of a block flipped it
+    and wrecked the fit of every channel.
     """
     model = coil_fields(sensors, centers, moments).value
-    agreement = np.sum(model * np.asarray(amplitudes), axis=0)
+    M, S = np.asarray(amplitudes, float), np.asarray(sigma, float)
+    clarity = np.minimum(np.abs(model), np.abs(M)) / np.where(S > 0, S, np.inf)
+    agreement = np.sum(np.minimum(clarity, SIGN_VOTE_SD) * np.sign(model * M), axis=0)
     return np.where(agreement >= 0, 1.0, -1.0)
 
 

@@ -227,3 +227,31 @@ def test_a_rail_line_far_below_a_blocks_drives_is_found_and_removed():
     assert not problems, problems
     found = [ln for ln in result.document.lockin.lines_removed if ln.kind == "narrowband"]
     assert len(found) == 1 and abs(found[0].frequency - 16.7) < 0.01, found
+
+
+def test_reversed_channels_in_a_block_of_estimated_phases_are_flagged_alone():
+    # a magnetometer and two planar gradiometers wired reversed, in one block whose phases the
+    # lock-in estimates: the two gradiometers beside coil 4 outweighed the helmet in its sign
+    # (summed as model * reading), which flipped it, and every channel of the version failed its fit
+    world = make_world("neuromag", seed=7, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    names = [c.name for c in world.device.channels]
+    reversed_ = ["MEG 0111", "MEG 0112", "MEG 1823"]
+    world.amplitudes[[names.index(n) for n in reversed_]] *= -1
+    result = _calibrated(world)
+    doc = result.document
+    # coil by coil (phases given) flags the same three the same way: reversed, turned, reversed
+    flags = _flag_kinds(doc)
+    assert set(flags) == set(reversed_) and set(flags.values()) <= {"reversed", "turned", "poor_fit"}, flags
+    assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
+    assert not any(c.flags for c in doc.coils)
+
+
+def test_estimated_phases_keep_their_signs_at_three_times_the_disorder():
+    # 15 mm and 12 degrees per sensor, four blocks: the nominal model's sign of a coil was wrong for
+    # coils 1, 2 and 4 when the channels nearest each coil decided it; one vote a channel, none is
+    world = make_world("neuromag", seed=4, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION, n_blocks=4),
+                       displacement=0.015, angle=np.deg2rad(12.0))
+    result = _calibrated(world)
+    agreement = np.sum(result.amplitudes * world.amplitudes, axis=0)
+    assert np.all(agreement > 0), np.flatnonzero(agreement <= 0)
+    assert all(g.passed for g in result.document.gates), [g.message for g in result.document.gates if not g.passed]

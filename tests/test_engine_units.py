@@ -20,6 +20,7 @@ from megcal_core.frames import (
     tangent_basis,
     unit_to_spherical,
 )
+from megcal_core.forward import coil_fields
 from megcal_core.initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
 from megcal_core.model import CalibratorModel
 from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils
@@ -133,8 +134,22 @@ def test_coil_signs_undo_a_flip(small):
     sim, cal, nominal = small
     flip = np.ones(31)
     flip[[2, 9]] = -1
-    signs = coil_signs(nominal, sim.amplitudes * flip, sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
+    signs = coil_signs(nominal, sim.amplitudes * flip, sim.amplitude_sigma(), sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
     np.testing.assert_array_equal(signs, flip)
+
+
+def test_a_coils_sign_is_not_decided_by_the_reversed_channels_nearest_it(small):
+    # each coil's four strongest channels reversed: summed as model * reading they outweigh the
+    # other 76 channels (asserted, so that the vote is what rescues the signs), one vote each they do not
+    sim, cal, nominal = small
+    centers, moments = sim.truth.coil_centers(cal), sim.truth.coil_moments(cal)
+    for k in (2, 9, 20):
+        M = sim.amplitudes.copy()
+        nearest = np.argsort(-np.abs(M[:, k]))[:4]
+        M[nearest, k] *= -1
+        model = coil_fields(nominal, centers, moments).value
+        assert np.sum(model[:, k] * M[:, k]) < 0
+        assert coil_signs(nominal, M, sim.amplitude_sigma(), centers, moments)[k] == 1.0
 
 
 def test_sensor_starts_are_closer_than_nominal(small):

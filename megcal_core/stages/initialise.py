@@ -45,7 +45,7 @@ def initialise(prepared: Prepared) -> Initialised:
     start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
     lockins = p.lockins
     if not p.phase_known.all():
-        signs = coil_signs(p.scan.subset(mask), M[mask], start.coil_centers(p.model), start.coil_moments(p.model))
+        signs = coil_signs(p.scan.subset(mask), M[mask], S[mask], start.coil_centers(p.model), start.coil_moments(p.model))
         signs = np.where(p.phase_known, 1.0, signs)  # a given phase fixes its coil's sign
         M = M * signs[None, :]
         lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(lockins, signs))
