@@ -12,9 +12,11 @@ each block's regression, the 1/f noise at each coil's own frequency).
 The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
-clock 1.2x the specification off; a CTF151 block; a block's hostile faults and swapped cables; a rail line far below a block. Module runtime: about 42 s of CPU on one
-core (``taskset -c 0``, one BLAS thread), nearly all of it the six
-calibrations: coil by coil about 12 s, each block session about 4 s.
+clock 1.2x the specification off; a CTF151 block; a block's hostile faults,
+swapped cables and reversed channels; a rail line far below a block; the
+signs of estimated phases at 3x the disorder. Module runtime: about 40 s of
+CPU on one core (``taskset -c 0``, one BLAS thread), nearly all of it the
+calibrations: coil by coil about 12 s, each block session about 3-4 s.
 """
 
 import numpy as np
