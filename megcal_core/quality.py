@@ -41,6 +41,13 @@ class QualityLimits(BaseModel):
         leaves more than this fraction of its field unexplained is nothing
         like a dipole and is left out. Nominal sensors are centimetres off,
         so this is loose; the fit's outlier test judges coils finely.
+    misplaced_coil : float
+        A coil whose first dipole lies farther than this (m), and than 3x the
+        median coil's, from its place on the posed calibrator, and nearer
+        another coil's place than half that, carries that coil's field (its
+        files or cables swapped) and is left out. Swapped coils' dipoles sit
+        33-63 mm from their places; sound ones' at most 13 mm in the MNE world
+        (5 mm, 4 degrees of disorder), 35 mm at three times that.
     position_sd : float
         A sensor whose position sd (m) exceeds this is flagged ``uncertain``.
     reference_position_sd : float
@@ -106,6 +113,7 @@ class QualityLimits(BaseModel):
     flat_factor: float = Field(1e-3, gt=0, lt=1)
     dead_coil_snr: float = Field(5.0, gt=0)
     dipole_residual: float = Field(0.9, gt=0)
+    misplaced_coil: float = Field(0.015, gt=0)
     position_sd: float = Field(5e-4, gt=0)
     reference_position_sd: float = Field(1e-3, gt=0)
     outlier_sigma: float = Field(5.0, gt=0)
@@ -186,6 +194,35 @@ def coil_flags(amplitudes, sigma, dipole_residual, channel_mask, limits: Quality
         elif dipole_residual[k] > limits.dipole_residual:
             flags[k].append(f"poor_dipole_fit: {100 * dipole_residual[k]:.0f}% of the field unexplained")
     return flags
+
+
+def misplaced_coils(places, dipoles, coil_mask, limits: QualityLimits) -> dict[int, str]:
+    """Coils whose recording carries another coil's field, with the reason.
+
+    ``places`` are the coils' positions on the posed calibrator and ``dipoles``
+    their first dipoles' (n_coils, 3), in m. Such a coil fits a good dipole,
+    at the other coil's place, so the residual test does not see it, and two
+    swapped coils wrecked the joint fit of every channel. The other coil of a
+    swapped pair is named too when its own dipole is ``misplaced_coil`` from
+    its place, short of 3x the median: first dipoles scatter by a centimetre or
+    more, and a pair's partner may sit between the two places.
+    """
+    places, dipoles, coil_mask = np.asarray(places), np.asarray(dipoles), np.asarray(coil_mask, bool)
+    own = np.linalg.norm(dipoles - places, axis=1)
+    apart = np.linalg.norm(dipoles[:, None] - places[None], axis=2)
+    np.fill_diagonal(apart, np.inf)
+    nearest = np.argmin(apart, axis=1)
+    far = coil_mask & (own > max(limits.misplaced_coil, 3 * float(np.median(own[coil_mask]))))
+    at_other = far & (apart[np.arange(len(own)), nearest] < own / 2)
+    out = {}
+    for k in np.flatnonzero(at_other):
+        j = int(nearest[k])
+        out[int(k)] = (f"misplaced: its field's dipole sits {own[k] * 1e3:.0f} mm from its place on the posed calibrator and "
+                       f"{apart[k, j] * 1e3:.0f} mm from coil {j}'s; its recording may be coil {j}'s (swapped files or cables?)")
+        if coil_mask[j] and own[j] > limits.misplaced_coil and j not in out and not at_other[j]:
+            out[j] = (f"misplaced: coil {k}'s field sits at its place on the posed calibrator, its own dipole {own[j] * 1e3:.0f} mm "
+                      "from it; the two may be swapped (files or cables)")
+    return out
 
 
 def misfit_coils(residual, channel_mask, coil_mask, limits: QualityLimits) -> dict[int, str]:

@@ -257,3 +257,16 @@ def test_estimated_phases_keep_their_signs_at_three_times_the_disorder():
     agreement = np.sum(result.amplitudes * world.amplitudes, axis=0)
     assert np.all(agreement > 0), np.flatnonzero(agreement <= 0)
     assert all(g.passed for g in result.document.gates), [g.message for g in result.document.gates if not g.passed]
+
+
+def test_swapped_coils_are_flagged_and_the_version_stands():
+    # the cables of coils 3 and 5 swapped at the driver: each coil's field sits at the other's
+    # frequency. Each fits a good dipole, at the other's place, which the residual test does not
+    # see; the joint fit then left every channel misfit and the version failed, naming no coil
+    world = make_world("neuromag", seed=3, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    world.amplitudes[:, [3, 5]] = world.amplitudes[:, [5, 3]]
+    doc = _calibrated(world).document
+    flagged = {c.index: c.flags[0].split(":")[0] for c in doc.coils if c.flags}
+    assert flagged == {3: "misplaced", 5: "misplaced"}, flagged
+    assert not any(c.flags for c in doc.channels), _flag_kinds(doc)
+    assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]

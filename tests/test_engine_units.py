@@ -23,9 +23,9 @@ from megcal_core.frames import (
 from megcal_core.forward import coil_fields
 from megcal_core.initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
 from megcal_core.model import CalibratorModel
-from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils
+from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils, misplaced_coils
 from megcal_core.sensors import SensorArray
-from megcal_core.simulate import simulate_session
+from megcal_core.simulate import calibrator_positions, simulate_session
 from megcal_core.solvers.fit import FitStatus
 
 # ---------------------------------------------------------------- frames
@@ -136,6 +136,25 @@ def test_coil_signs_undo_a_flip(small):
     flip[[2, 9]] = -1
     signs = coil_signs(nominal, sim.amplitudes * flip, sim.amplitude_sigma(), sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
     np.testing.assert_array_equal(signs, flip)
+
+
+def test_a_coil_carrying_another_coils_field_is_misplaced():
+    # 31 coils on a 5.5 cm sphere, ~35 mm apart; first dipoles scattered by 4 mm per axis about
+    # their places, as nominal sensors 5 mm off leave them (7 mm RMS, up to 13 mm in the MNE world)
+    places = calibrator_positions(0.055, 31)
+    dipoles = places + np.random.default_rng(0).normal(0, 0.004, places.shape)
+    everyone, limits = np.ones(31, bool), QualityLimits()
+    assert misplaced_coils(places, dipoles, everyone, limits) == {}
+    swapped = dipoles.copy()
+    swapped[[3, 20]] = swapped[[20, 3]]
+    flags = misplaced_coils(places, swapped, everyone, limits)
+    assert sorted(flags) == [3, 20] and "coil 20's" in flags[3] and "coil 3's" in flags[20], flags
+    # a partner whose dipole stands between the two places is named by the other's
+    swapped[20] = 0.5 * (places[3] + places[20])
+    flags = misplaced_coils(places, swapped, everyone, limits)
+    assert sorted(flags) == [3, 20] and "coil 3's field sits at its place" in flags[20], flags
+    # a coil already left out (dead) is not judged
+    assert 3 not in misplaced_coils(places, swapped, np.arange(31) != 3, limits)
 
 
 def test_a_coils_sign_is_not_decided_by_the_reversed_channels_nearest_it(small):

@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import SessionError
 from ..initial import calibrator_pose, coil_signs, fit_dipoles
 from ..model import Geometry
-from ..quality import coil_flags
+from ..quality import coil_flags, misplaced_coils
 from .prepare import Prepared
 
 
@@ -33,13 +33,20 @@ class Initialised:
 
 
 def initialise(prepared: Prepared) -> Initialised:
-    """Fit each coil's dipole on a grid, flag dead coils, pose the calibrator by Kabsch."""
+    """Fit each coil's dipole on a grid, flag dead and misplaced coils, pose the calibrator by Kabsch."""
     p = prepared
     M, S, mask = p.amplitudes, p.sigma, p.channel_mask
     # references sit 8-12 cm above the helmet: out of the helmet's sphere, where the grid is laid
     dipoles = fit_dipoles(p.scan, M, p.helmet_mask)
     flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits))
     coil_mask = np.array([not f for f in flags])
+    for _ in range(2):  # once more posed without them: two swapped coils pull the pose by ~2 mm
+        if coil_mask.sum() < 3:
+            break
+        pose = calibrator_pose(p.model, dipoles, coil_mask)
+        misplaced = misplaced_coils(pose.apply(p.model.positions), dipoles.positions, coil_mask, p.options.limits)
+        flags = tuple(f + ((misplaced[k],) if k in misplaced else ()) for k, f in enumerate(flags))
+        coil_mask[list(misplaced)] = False
     if coil_mask.sum() < 3:
         raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
     start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
