@@ -159,23 +159,25 @@ def calibrator_pose(calibrator: CalibratorModel, dipoles: DipoleFit, coil_mask=N
     return Pose(R, t)
 
 
-def coil_signs(sensors: SensorArray, amplitudes, sigma, centers, moments) -> np.ndarray:
-    """+1 or -1 per coil: the sign that makes its amplitudes agree with the model.
+def coil_sign_votes(sensors: SensorArray, amplitudes, sigma, centers, moments) -> np.ndarray:
+    """Per coil, its channels' vote on the sign of its amplitudes against the model, from -1
+    (every channel reads the model's field reversed) to +1 (every channel agrees).
 
     An estimated drive phase is known only up to pi; the model at the nominal
-    geometry fixes which of the two it is. Each channel votes the sign of its
-    reading against the model's, weighted by how clearly both see the coil,
-    in sd of the reading, up to ``SIGN_VOTE_SD``: one vote a channel, whatever
-    its unit. Summed as ``model * reading``, the few channels nearest a coil
-    decided (the field falls as ``r**-3``, its gradient faster, and T/m reads
-    ~50x T), and two reversed gradiometers beside coil 4 of a block flipped it
-    and wrecked the fit of every channel.
+    geometry fixes which of the two it is, and tells a given phase that is pi
+    off, or a coil wired reversed. Each channel votes the sign of its reading
+    against the model's, weighted by how clearly both see the coil, in sd of
+    the reading, up to ``SIGN_VOTE_SD``: one vote a channel, whatever its unit.
+    Summed as ``model * reading``, the few channels nearest a coil decided (the
+    field falls as ``r**-3``, its gradient faster, and T/m reads ~50x T), and
+    two reversed gradiometers beside coil 4 of a block flipped it and wrecked
+    the fit of every channel.
     """
     model = coil_fields(sensors, centers, moments).value
     M, S = np.asarray(amplitudes, float), np.asarray(sigma, float)
     clarity = np.minimum(np.abs(model), np.abs(M)) / np.where(S > 0, S, np.inf)
-    agreement = np.sum(np.minimum(clarity, SIGN_VOTE_SD) * np.sign(model * M), axis=0)
-    return np.where(agreement >= 0, 1.0, -1.0)
+    weight = np.minimum(clarity, SIGN_VOTE_SD)
+    return np.sum(weight * np.sign(model * M), axis=0) / np.maximum(np.sum(weight, axis=0), 1e-300)
 
 
 def sensor_starts(

@@ -41,6 +41,12 @@ class QualityLimits(BaseModel):
         leaves more than this fraction of its field unexplained is nothing
         like a dipole and is left out. Nominal sensors are centimetres off,
         so this is loose; the fit's outlier test judges coils finely.
+    reversed_coil_vote : float
+        A coil whose drive phase is given is ``reversed`` (wired so, or its
+        phase pi off) when its channels' vote on its sign
+        (:func:`megcal_core.initial.coil_sign_votes`) is below minus this:
+        at 0.5, three quarters of their weight read the model's field reversed.
+        A sound coil's vote is 0.68-0.99 in the MNE world (0.57 at three times its disorder).
     misplaced_coil : float
         A coil whose first dipole lies farther than this (m), and than 3x the
         median coil's, from its place on the posed calibrator, and nearer
@@ -113,6 +119,7 @@ class QualityLimits(BaseModel):
     flat_factor: float = Field(1e-3, gt=0, lt=1)
     dead_coil_snr: float = Field(5.0, gt=0)
     dipole_residual: float = Field(0.9, gt=0)
+    reversed_coil_vote: float = Field(0.5, gt=0, le=1)
     misplaced_coil: float = Field(0.015, gt=0)
     position_sd: float = Field(5e-4, gt=0)
     reference_position_sd: float = Field(1e-3, gt=0)

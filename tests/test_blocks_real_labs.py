@@ -13,8 +13,8 @@ The same helmet (one seed) is also recorded coil by coil, 10 s per coil, to
 compare, and the one block is driven off by up to twice the drivers' 1e-4
 clock specification; a 50 Hz lab's one block, planned for 50 Hz, with its
 clock 1.2x the specification off; a CTF151 block; a block's hostile faults,
-swapped cables and reversed channels; a rail line far below a block; the
-signs of estimated phases at 3x the disorder. Module runtime: about 40 s of
+swapped cables, reversed channels, swapped coils and a reversed coil; a rail
+line far below a block; the signs of estimated phases at 3x the disorder. Module runtime: about 40 s of
 CPU on one core (``taskset -c 0``, one BLAS thread), nearly all of it the
 calibrations: coil by coil about 12 s, each block session about 3-4 s.
 """
@@ -270,3 +270,25 @@ def test_swapped_coils_are_flagged_and_the_version_stands():
     assert flagged == {3: "misplaced", 5: "misplaced"}, flagged
     assert not any(c.flags for c in doc.channels), _flag_kinds(doc)
     assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
+
+
+def test_a_coil_wired_reversed_in_a_block_of_given_phases_is_flagged_alone():
+    # with its phase given, a reversed coil fitted nowhere (intensities are positive) and every
+    # channel misfit; with an estimated one its sign is the vote's anyway, and no fault
+    rng = np.random.default_rng(4)
+    design = [b.model_copy(update={"phases": rng.uniform(0, 2 * np.pi, len(b.coils)).tolist()}) for b in plan_drive(N_COILS, SFREQ, DURATION)]
+    world = make_world("neuromag", seed=9, lab=LAB, blocks=design)
+    world.amplitudes[:, 4] *= -1
+    result = _calibrated(world)
+    doc = result.document
+    flagged = {c.index: c.flags[0].split(":")[0] for c in doc.coils if c.flags}
+    assert flagged == {4: "reversed"}, flagged
+    assert not any(c.flags for c in doc.channels), _flag_kinds(doc)
+    assert all(g.passed for g in doc.gates), [g.message for g in doc.gates if not g.passed]
+    # the bound of the 30 coils left (1.02x and 0.84x it measured): 1.2x, the issue's bound
+    sigma = world.amplitude_sigma()
+    sigma[:, 4] = np.inf
+    crb = cramer_rao(world.truth, CalibratorModel.from_contract(world.calibrator), sigma)
+    err, kinds = sensor_errors(result.fitted, world.truth).position, world.kinds()
+    for kind in set(kinds):
+        assert np.sqrt(np.mean(err[kinds == kind] ** 2)) < 1.2 * crb.rms_position(kinds == kind), kind

@@ -21,7 +21,7 @@ from megcal_core.frames import (
     unit_to_spherical,
 )
 from megcal_core.forward import coil_fields
-from megcal_core.initial import calibrator_pose, coil_signs, fit_dipoles, fit_sphere, sensor_starts
+from megcal_core.initial import calibrator_pose, coil_sign_votes, fit_dipoles, fit_sphere, sensor_starts
 from megcal_core.model import CalibratorModel
 from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils, misplaced_coils
 from megcal_core.sensors import SensorArray
@@ -130,12 +130,14 @@ def test_dipole_fit_and_pose_land_near_the_truth(small):
     assert np.linalg.norm(pose.translation - sim.truth.pose.translation) < 0.01
 
 
-def test_coil_signs_undo_a_flip(small):
+def test_coil_sign_votes_undo_a_flip(small):
     sim, cal, nominal = small
     flip = np.ones(31)
     flip[[2, 9]] = -1
-    signs = coil_signs(nominal, sim.amplitudes * flip, sim.amplitude_sigma(), sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
-    np.testing.assert_array_equal(signs, flip)
+    votes = coil_sign_votes(nominal, sim.amplitudes * flip, sim.amplitude_sigma(), sim.truth.coil_centers(cal), sim.truth.coil_moments(cal))
+    np.testing.assert_array_equal(np.sign(votes), flip)
+    # nominal sensors up to 1.7 cm off: still most of every coil's channels' weight agrees
+    assert np.all(np.abs(votes) > 0.5), votes
 
 
 def test_a_coil_carrying_another_coils_field_is_misplaced():
@@ -168,7 +170,7 @@ def test_a_coils_sign_is_not_decided_by_the_reversed_channels_nearest_it(small):
         M[nearest, k] *= -1
         model = coil_fields(nominal, centers, moments).value
         assert np.sum(model[:, k] * M[:, k]) < 0
-        assert coil_signs(nominal, M, sim.amplitude_sigma(), centers, moments)[k] == 1.0
+        assert coil_sign_votes(nominal, M, sim.amplitude_sigma(), centers, moments)[k] > 0
 
 
 def test_sensor_starts_are_closer_than_nominal(small):

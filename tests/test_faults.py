@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from megcal_core.calibrate import calibrate, calibrate_amplitudes
+from megcal_core.errors import SessionError
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.simulate import Faults, simulate_session
@@ -102,6 +103,27 @@ def test_a_coil_with_crosstalk_is_flagged_and_cannot_drag_the_sensors(clean_fit)
     err = sensor_errors(result.fitted, sim.truth).position
     # one coil fewer of 31 costs ~2% of the information; 10% bounds that with room for noise
     assert np.sqrt(np.mean(err**2)) < 1.1 * np.sqrt(np.mean(clean**2))
+
+
+def test_a_coil_wired_reversed_is_flagged_and_left_out(clean_fit):
+    # its phase given: the fit's intensities are positive, so coil 4's field, reversed, fitted nowhere
+    # and every channel misfit; the channels' sign vote names it instead
+    sim, M, S, clean = clean_fit
+    bad = M.copy()
+    bad[:, 4] *= -1
+    result = calibrate_amplitudes(sim.device, sim.calibrator, bad, S)
+    flagged = {c.index: c.flags for c in result.document.coils if c.flags}
+    assert list(flagged) == [4] and flagged[4][0].startswith("reversed"), flagged
+    assert not any(c.flags for c in result.document.channels)
+    err = sensor_errors(result.fitted, sim.truth).position
+    # one coil fewer of 31, as with crosstalk above
+    assert np.sqrt(np.mean(err**2)) < 1.1 * np.sqrt(np.mean(clean**2))
+
+
+def test_phases_that_read_every_coil_reversed_are_refused_as_a_convention(clean_fit):
+    sim, M, S, _ = clean_fit
+    with pytest.raises(SessionError, match=r"read 31 of 31 coils' fields reversed .* sin\(2 pi f t \+ phase\)"):
+        calibrate_amplitudes(sim.device, sim.calibrator, -M, S)
 
 
 def test_a_miswired_channel_is_flagged_and_keeps_its_nominal_geometry(clean_fit):

@@ -1,4 +1,4 @@
-"""Stage 2, initialise: each coil's dipole, dead coils out, the calibrator pose, the signs of an estimated phase.
+"""Stage 2, initialise: each coil's dipole, dead, misplaced and reversed coils out, the calibrator pose, the signs of an estimated phase.
 
 Room of the house: the engine's first guess (the numerics live in :mod:`megcal_core.initial`).
 """
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SessionError
-from ..initial import calibrator_pose, coil_signs, fit_dipoles
+from ..initial import calibrator_pose, coil_sign_votes, fit_dipoles
 from ..model import Geometry
 from ..quality import coil_flags, misplaced_coils
 from .prepare import Prepared
@@ -33,7 +33,7 @@ class Initialised:
 
 
 def initialise(prepared: Prepared) -> Initialised:
-    """Fit each coil's dipole on a grid, flag dead and misplaced coils, pose the calibrator by Kabsch."""
+    """Fit each coil's dipole on a grid, flag dead, misplaced and reversed coils, pose the calibrator by Kabsch."""
     p = prepared
     M, S, mask = p.amplitudes, p.sigma, p.channel_mask
     # references sit 8-12 cm above the helmet: out of the helmet's sphere, where the grid is laid
@@ -50,10 +50,32 @@ def initialise(prepared: Prepared) -> Initialised:
     if coil_mask.sum() < 3:
         raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
     start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
-    lockins = p.lockins
-    if not p.phase_known.all():
-        signs = coil_signs(p.scan.subset(mask), M[mask], S[mask], start.coil_centers(p.model), start.coil_moments(p.model))
-        signs = np.where(p.phase_known, 1.0, signs)  # a given phase fixes its coil's sign
-        M = M * signs[None, :]
-        lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(lockins, signs))
+    votes = coil_sign_votes(p.scan.subset(mask), M[mask], S[mask], start.coil_centers(p.model), start.coil_moments(p.model))
+    flags, coil_mask = _reversed_coils(flags, coil_mask, votes, p.phase_known, p.options.limits)
+    signs = np.where(p.phase_known | (votes >= 0), 1.0, -1.0)  # a given phase fixes its coil's sign
+    M = M * signs[None, :]
+    lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(p.lockins, signs))
     return Initialised(M, start, coil_mask, flags, lockins)
+
+
+def _reversed_coils(flags, coil_mask, votes, phase_known, limits):
+    """Flag and leave out each coil of a given phase whose channels read the model's field reversed.
+
+    A coil wired reversed, or given a phase pi off, fits nowhere: one such coil
+    left every channel misfit. When most coils read reversed it is the
+    session's phase convention, or the calibrator's normals, not the coils.
+    """
+    reversed_ = coil_mask & phase_known & (votes < -limits.reversed_coil_vote)
+    judged = coil_mask & phase_known
+    if judged.sum() >= 3 and reversed_.sum() > judged.sum() / 2:
+        raise SessionError(
+            f"the given drive phases read {int(reversed_.sum())} of {int(judged.sum())} coils' fields reversed against the "
+            "calibrator's model: a coil's reference is sin(2 pi f t + phase), and the calibrator's coil normals point "
+            "along each coil's moment"
+        )
+    flags = tuple(
+        f + (f"reversed: {100 * (1 - votes[k]) / 2:.0f}% of the channels' weight read the model's field reversed; "
+             "the coil is wired reversed, or its given drive phase is pi off",) if reversed_[k] else f
+        for k, f in enumerate(flags)
+    )
+    return flags, coil_mask & ~reversed_
