@@ -238,12 +238,17 @@ def misfit_coils(residual, channel_mask, coil_mask, limits: QualityLimits) -> di
     A coil problem shows at many channels, a channel problem at many coils,
     so the two are told apart by where the outliers line up.
     """
-    outliers = (np.abs(residual) > limits.outlier_sigma)[channel_mask]
-    count = outliers.sum(axis=0)
+    r = np.abs(residual)[channel_mask]
+    count = (r > limits.outlier_sigma).sum(axis=0)
     least = max(3, int(np.ceil(limits.coil_outlier_fraction * channel_mask.sum())))
     bad = np.flatnonzero(coil_mask & (count >= least))
     if len(bad) > coil_mask.sum() / 3:
-        return {}  # outliers at most coils accuse the model, not the coils: the chi2 gate says so
+        # outliers at most coils: the model's fault, or one coil's, whose field dragged the sensors'
+        # fits and spread outliers over the others (a coil 5 mm from its place: its median channel
+        # 71 sigma, every other coil's 0.6-0.8); a coil whose median channel is an outlier is told apart
+        bad = np.flatnonzero(coil_mask & (np.median(r, axis=0) > limits.outlier_sigma))
+        if len(bad) > coil_mask.sum() / 3:
+            return {}  # outliers at most coils accuse the model, not the coils: the chi2 gate says so
     return {
         int(k): f"poor_fit: outliers beyond {limits.outlier_sigma:g} sigma at {count[k]} of {int(channel_mask.sum())} channels"
         for k in bad

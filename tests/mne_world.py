@@ -142,6 +142,16 @@ class World:
     def kinds(self) -> np.ndarray:
         return np.array(self.truth.sensors.kinds)
 
+    def move_coil(self, k: int, offset) -> None:
+        """Coil ``k`` ``offset`` (m, device frame) from where the calibrator's definition puts it:
+        its amplitudes become those of the moved coil, which megcal is not told of."""
+        coil = self.calibrator.coils[k]
+        centre = self.truth.pose.apply(np.array([coil.position]))
+        moment = self.truth.pose.rotation @ np.array(coil.normal) * coil.moment
+        gains = self.truth.sensors.gains / SensorArray.from_device(self.device).gains
+        chs = [self.true_info["chs"][self.true_info.ch_names.index(c.name)] for c in self.device.channels]
+        self.amplitudes[:, k] = _readings(chs, gains, centre + np.asarray(offset), moment[None])[:, 0]
+
 
 def _calibrator(n_coils: int = 31, radius: float = 0.055, moment: float = 1e-7) -> Calibrator:
     """The calibrator a lab would define: coils on polyhedron vertices, normals outward."""
@@ -210,9 +220,7 @@ def make_world(
     pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN[system] + rng.uniform(-0.003, 0.003, 3))
     centres = pose.apply(np.array([c.position for c in calibrator.coils]))
     moments = (pose.rotation @ np.array([c.normal for c in calibrator.coils]).T).T * np.array([c.moment for c in calibrator.coils])[:, None]
-    coils = _create_meg_coils([true_info["chs"][i] for i in picks], "accurate")
-    fields = _magnetic_dipole_field_vec(centres, coils).reshape(len(centres), 3, len(picks))
-    amplitudes = gains[:, None] * np.einsum("kdc,kd->ck", fields, moments)
+    amplitudes = _readings([true_info["chs"][i] for i in picks], gains, centres, moments)
     truth = _truth(device, true_info, picks, gains, pose, n_coils)
     if imbalance is not None:
         b = plant_imbalance(truth.sensors, np.random.default_rng([seed, 13]), imbalance)
@@ -230,6 +238,13 @@ def make_world(
         }) for b in blocks)
         session = Session(device=device.id, calibrator=calibrator.id, sfreq=sfreq, blocks=list(blocks))
     return World(system, info, true_info, device, calibrator, session, truth, amplitudes, noise_level, lab, duration, seed, design)
+
+
+def _readings(chs, gains, centres, moments) -> np.ndarray:
+    """(n_channels, n_coils): MNE's reading of each channel ``chs`` (at its ``gains``) of each coil
+    dipole at ``centres`` with ``moments`` (m, A m^2, device frame)."""
+    fields = _magnetic_dipole_field_vec(centres, _create_meg_coils(chs, "accurate")).reshape(len(centres), 3, len(chs))
+    return gains[:, None] * np.einsum("kdc,kd->ck", fields, moments)
 
 
 def opm_info(n_sites: int = 80, coil_type: int = 8002, radius: float = 0.095) -> mne.Info:

@@ -292,3 +292,18 @@ def test_a_coil_wired_reversed_in_a_block_of_given_phases_is_flagged_alone():
     err, kinds = sensor_errors(result.fitted, world.truth).position, world.kinds()
     for kind in set(kinds):
         assert np.sqrt(np.mean(err[kinds == kind] ** 2)) < 1.2 * crb.rms_position(kinds == kind), kind
+
+
+def test_a_coil_off_its_place_on_the_calibrator_is_flagged_alone():
+    # coil 4 2 mm from where the calibrator's definition puts it (a loose coil): no sensor geometry
+    # explains its field. At 5 mm the joint fit left all 306 channels misfit, naming no coil; at 2 mm
+    # the sensors' starts, dragged by it, spread outliers over five sound coils, left out with it
+    world = make_world("neuromag", seed=3, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    before = world.amplitudes[:, 4].copy()
+    world.move_coil(4, (0.0, 0.0, 0.0))
+    np.testing.assert_allclose(world.amplitudes[:, 4], before, rtol=1e-12)  # the world moves what it made
+    world.move_coil(4, (0.002, 0.0, 0.0))
+    world, result, problems = _session(world)
+    flagged = {c.index: c.flags[0].split(":")[0] for c in result.document.coils if c.flags}
+    assert flagged == {4: "poor_fit"}, flagged
+    assert not problems, problems  # against the bound of all 31 coils: 30 are left

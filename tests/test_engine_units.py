@@ -224,6 +224,14 @@ def test_misfit_channels_by_chi2_and_coils_by_spread_outliers():
     assert list(coils) == [4]
     r[:10, :] = 8.0  # every coil at the same channels: the channels are to blame, not the coils
     assert misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits) == {}
+    # one coil wrong at every channel, which dragged the sensors' fits into outliers at 6 of 100
+    # channels for every other coil: its median channel tells it apart
+    r = rng.normal(size=(100, 31))
+    r[rng.random(r.shape) < 0.06] = 8.0
+    r[:, 4] = 70.0
+    assert list(misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits)) == [4]
+    r[:, :20] = 70.0  # most coils wrong at every channel: the model is
+    assert misfit_coils(r, np.ones(100, bool), np.ones(31, bool), limits) == {}
 
 
 def test_a_channel_whitened_by_an_estimated_noise_is_flagged_as_often_as_the_limit_says():

@@ -136,6 +136,7 @@ def _robust_cost(e, loss, f_scale):
 LOSSES = ("linear", "huber", "cauchy")
 TWIST = 5  # the parameter of the rotation about the normal
 IMBALANCE = slice(7, 10)  # the imbalance terms, where any is fitted
+MAX_COIL_ROUNDS = 4  # coils left out one at a time, the worst first, each with fresh starts
 
 
 def _no_imbalance(n):
@@ -682,8 +683,9 @@ def fit_lm(problem: Problem) -> Fit:
        sensor's only in step 3), and channels still unexplained get second
        starts, their nominal geometry among them (:func:`_refine_alone`);
     2. a first joint fit with those twists free; coils whose outliers
-       spread over many channels are left out and the fit is done again,
-       once; channels the fit cannot explain get a second start
+       spread over many channels are left out one at a time, the worst first,
+       and steps 1-2 done again without it (up to ``MAX_COIL_ROUNDS``);
+       channels the fit cannot explain get a second start
        (:func:`_restart_misfits`);
     3. at the joint solution the Fisher information decides again which
        twists the data determine (:func:`observable_twist`, limit
@@ -704,18 +706,19 @@ def fit_lm(problem: Problem) -> Fit:
     M, S, cal, limits = p.amplitudes, p.sigma, p.calibrator, p.limits
     channel_mask, coil_mask = p.channel_mask, p.coil_mask.copy()
     nominal = p.start.sensors
-    starts = sensor_starts(p.scan, M, S, p.start.coil_centers(cal), p.start.coil_moments(cal), coil_mask=coil_mask)
-    starts = nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains)
-    # the scan's linearised start may turn a frame about its normal; a twist held stays nominal
-    starts = _nominal_twist(starts, nominal, ~nominal.twist)
-    first_guess = replace(p.start, sensors=starts.where(channel_mask, nominal))
-    first_guess, twist, imbalance = _refine_alone(problem, first_guess, coil_mask)
-    solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
-    result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
-    bad_coils = misfit_coils(result.residual, channel_mask, coil_mask, limits)
-    if bad_coils:  # leave them out and fit again, once
-        coil_mask[list(bad_coils)] = False
-        result = solve(first_guess, sensor_mask=channel_mask, coil_mask=coil_mask)
+    twist, imbalance, solve, result = _first_fit(problem, coil_mask)
+    bad_coils: dict[int, str] = {}
+    for _ in range(MAX_COIL_ROUNDS):
+        bad = misfit_coils(result.residual, channel_mask, coil_mask, limits)
+        if not bad:
+            break
+        # the worst alone, and every sensor started again without it: its field drags the
+        # sensors' starts and spreads outliers over the coils beside it (a coil 2 mm from its
+        # place took five sound ones out with it, and a sound channel came out turned 88 degrees)
+        worst = max(bad, key=lambda k: np.median(np.abs(result.residual[channel_mask, k])))
+        bad_coils[worst] = bad[worst]
+        coil_mask[worst] = False
+        twist, imbalance, solve, result = _first_fit(problem, coil_mask)
     result = _restart_misfits(problem, result, solve, coil_mask)
     twist, twist_sd = observable_twist(
         result.geometry, cal, S, sensor_mask=channel_mask, coil_mask=coil_mask, max_sd=limits.max_twist_sd
@@ -744,6 +747,21 @@ def fit_lm(problem: Problem) -> Fit:
         in_fit[list(misfit)] = False
         result = solve(result.geometry, sensor_mask=in_fit, coil_mask=coil_mask)
     return _as_fit(result, cal, in_fit, coil_mask, misfit, bad_coils)
+
+
+def _first_fit(problem: Problem, coil_mask):
+    """Steps 1 and 2's first joint fit with these coils: the twists and imbalance terms freed, the
+    solver that holds them, and its result."""
+    p = problem
+    M, S, cal, nominal = p.amplitudes, p.sigma, p.calibrator, p.start.sensors
+    starts = sensor_starts(p.scan, M, S, p.start.coil_centers(cal), p.start.coil_moments(cal), coil_mask=coil_mask)
+    starts = nominal.replace(positions=starts.positions, rotations=starts.rotations, gains=starts.gains)
+    # the scan's linearised start may turn a frame about its normal; a twist held stays nominal
+    starts = _nominal_twist(starts, nominal, ~nominal.twist)
+    first_guess = replace(p.start, sensors=starts.where(p.channel_mask, nominal))
+    first_guess, twist, imbalance = _refine_alone(problem, first_guess, coil_mask)
+    solve = partial(solve_lm, M, S, cal, twist=twist, imbalance=imbalance, loss=p.loss)
+    return twist, imbalance, solve, solve(first_guess, sensor_mask=p.channel_mask, coil_mask=coil_mask)
 
 
 def _refine_alone(problem: Problem, start: Geometry, coil_mask):
