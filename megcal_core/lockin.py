@@ -67,6 +67,7 @@ MIN_CYCLES = 2
 NOISE_FLOOR = 1e-9
 DRIVE_DEGREE = 3  # the drift's phase turn x to its least-squares cubic: residual ~ 9 j_4(x) ~ x^4 / 105
 MAX_CLOCK_OFFSET = 3e-4  # relative; drivers are specified to 1e-4
+OFFSET_EVIDENCE = 25.0  # chi2 (1 dof): an offset at the search's bound explains this much more than none only beyond it
 LINE_FREQUENCIES = (50.0, 60.0)
 N_HARMONICS = 5
 SEGMENT_BAND = 10.0  # Hz: the segment sums see +-10 Hz about each drive, clear of aliases
@@ -814,6 +815,16 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
         return -sum(_explained(design, G, Q, e) for design, G, _, Q in groups.values())
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
+    gained = loss(0.0) - loss(res.x)
+    if abs(res.x) > (1 - 1e-3) * MAX_CLOCK_OFFSET and gained > OFFSET_EVIDENCE:
+        # the drives still rise towards the bound, and each one's phase wanders off its family beyond
+        # it: at 1e-3 all of a block's channels misfit, and 69% of a coil-by-coil session's, naming nothing
+        raise SessionError(
+            f"the drives are not at the session's frequencies: the drive clock offset fits at the bound of its search, "
+            f"{res.x:+.1e} (drivers are specified to 1e-4), where the drives explain {gained:.3g} (chi2) more than at none; "
+            f"check the session's drive frequencies and its sampling frequency ({all_stats[0].design.sfreq:g} Hz) "
+            "against the recordings'"
+        )
     h = 1e-6
     curvature = (loss(res.x + h) - 2 * loss(res.x) + loss(res.x - h)) / h**2
     # loss is minus twice the log-likelihood up to a constant: var = 2 / curvature

@@ -25,6 +25,7 @@ from mne_world import Lab, make_world
 from test_real_labs import _assert_shields_as_well_as_the_truth, _calibrated, _only, _problems
 
 from megcal_core.calibrate import calibrate
+from megcal_core.errors import SessionError
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.plan import plan_drive
@@ -135,6 +136,15 @@ def test_one_block_holds_up_to_the_clock_specification(offset):
     s = result.document.lockin
     assert abs(s.drive_clock_offset - offset) < 4 * s.drive_clock_offset_sd, (s.drive_clock_offset, s.drive_clock_offset_sd)
     assert not problems, problems
+
+
+def test_a_clock_beyond_the_search_is_refused_by_name():
+    # 1e-3: a drive generator 10x its specification off, or recordings made at 1001 Hz labelled
+    # 1000. The offset fitted at the search's bound and every channel of the block misfit, naming
+    # nothing; the lab needs to hear which number to check
+    world = make_world("neuromag", seed=SEED, lab=Lab(clock_offset=1e-3), blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    with pytest.raises(SessionError, match=r"not at the session's frequencies: the drive clock offset fits at the bound .*sampling frequency \(1000 Hz\)"):
+        _calibrated(world)
 
 
 def _bound_units_rms(world, result):
