@@ -76,6 +76,13 @@ class QualityLimits(BaseModel):
         helmet channel fitted farther than ``max_displacement`` is flagged
         ``displaced`` (its data are not that sensor's: a swapped cable, a
         wrong device file), so the gate holds for the rest.
+    max_gain_scale : float
+        The ``gain_scale`` gate: the factor by which a sensor kind's median
+        gain may stand from its nominal gain. Cooling moves gains by percent;
+        a factor is the recordings' units (fT as T, T/cm as T/m) or the
+        calibrator's moments, which the gains would otherwise carry into
+        every pipeline, unflagged (a session's samples x1000 passed every
+        other gate with gains of 1000).
     max_turn : float
         A helmet channel whose fitted frame is turned from its nominal one by
         more than this (rad; its normal alone for an axisymmetric rule) is
@@ -130,6 +137,7 @@ class QualityLimits(BaseModel):
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
     max_turn: float = Field(np.deg2rad(30.0), gt=0)
+    max_gain_scale: float = Field(1.5, gt=1)
     max_twist_sd: float = Field(np.deg2rad(1.0), gt=0)
     max_misfit_twist_sd: float = Field(np.deg2rad(10.0), gt=0)
     min_coil_clearance: float = Field(0.01, ge=0)
@@ -318,6 +326,15 @@ def _gate(name, value, limit, unit, what, *, at_least=False):
     return Gate(name=name, value=float(value), limit=float(limit), passed=passed, message=f"{what} {value:.4g}{unit} {verdict} the limit {limit:.4g}{unit}")
 
 
+def gain_scale(gains, nominal_gains, kinds, calibrated) -> tuple[float, str]:
+    """The largest factor (>= 1) between a sensor kind's median gain over its ``calibrated``
+    channels and its nominal, and that kind's name."""
+    kinds, ratio = np.asarray(kinds), np.asarray(gains) / np.asarray(nominal_gains)
+    factors = {str(k): float(np.median(ratio[calibrated & (kinds == k)])) for k in np.unique(kinds[calibrated])}
+    worst = max(factors, key=lambda k: max(factors[k], 1 / factors[k]), default="")
+    return (max(factors[worst], 1 / factors[worst]) if worst else 1.0), worst
+
+
 def gates(
     *,
     flagged_fraction: float,
@@ -329,9 +346,11 @@ def gates(
     pose_residual: float,
     converged: bool,
     fit_message: str,
+    gain_factor: tuple[float, str],
     limits: QualityLimits,
 ) -> list[Gate]:
-    """The quality gates of one calibration version."""
+    """The quality gates of one calibration version; ``gain_factor`` is :func:`gain_scale`'s."""
+    factor, kind = gain_factor
     return [
         Gate(name="converged", value=float(converged), limit=1.0, passed=bool(converged), message=f"the solver stopped: {fit_message}"),
         _gate("flagged_fraction", flagged_fraction, limits.max_flagged_fraction, "", "fraction of channels flagged"),
@@ -341,4 +360,6 @@ def gates(
         _gate("calibrator_clearance", coil_clearance, limits.min_coil_clearance, " m", "smallest distance of a coil from a sensor", at_least=True),
         _gate("calibrator_pose_sd", pose_sd, limits.max_pose_sd, " m", "largest position sd of a coil of the posed calibrator"),
         _gate("calibrator_fit", pose_residual, limits.max_pose_residual, " m", "RMS distance of free coil dipoles from the posed calibrator"),
+        _gate("gain_scale", factor, limits.max_gain_scale, "x",
+              f"median gain of the {kind or 'sensor'} channels, as a factor from nominal (the recordings' units, or the calibrator's moments?),"),
     ]

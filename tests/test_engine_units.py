@@ -23,7 +23,9 @@ from megcal_core.frames import (
 from megcal_core.forward import coil_fields
 from megcal_core.initial import calibrator_pose, coil_sign_votes, fit_dipoles, fit_sphere, sensor_starts
 from megcal_core.model import CalibratorModel
-from megcal_core.quality import QualityLimits, channel_flags, coil_flags, gates, misfit_channels, misfit_coils, misplaced_coils
+from megcal_core.quality import (
+    QualityLimits, channel_flags, coil_flags, gain_scale, gates, misfit_channels, misfit_coils, misplaced_coils,
+)
 from megcal_core.sensors import SensorArray
 from megcal_core.simulate import calibrator_positions, simulate_session
 from megcal_core.solvers.fit import FitStatus
@@ -259,13 +261,25 @@ def test_a_channel_whitened_by_an_estimated_noise_is_flagged_as_often_as_the_lim
 def test_gates_pass_and_fail_at_their_limits():
     limits = QualityLimits()
     good = dict(flagged_fraction=0.0, chi2_per_dof=1.0, max_displacement=0.01, coils_outside=0,
-                coil_clearance=0.03, pose_sd=1e-6, pose_residual=1e-4, converged=True, fit_message="ok", limits=limits)
+                coil_clearance=0.03, pose_sd=1e-6, pose_residual=1e-4, converged=True, fit_message="ok",
+                gain_factor=(1.02, "magnetometer"), limits=limits)
     assert all(g.passed for g in gates(**good))
     for change, name in [({"converged": False}, "converged"), ({"coils_outside": 1}, "calibrator_inside"),
                          ({"coil_clearance": 0.005}, "calibrator_clearance"), ({"pose_sd": 0.01}, "calibrator_pose_sd"),
-                         ({"chi2_per_dof": 5.0}, "chi2_per_dof")]:
+                         ({"chi2_per_dof": 5.0}, "chi2_per_dof"), ({"gain_factor": (100.0, "planar_gradiometer")}, "gain_scale")]:
         failed = [g.name for g in gates(**{**good, **change}) if not g.passed]
         assert failed == [name]
+
+
+def test_gain_scale_is_the_worst_kinds_median_factor_from_nominal():
+    kinds = np.array(["magnetometer"] * 4 + ["planar_gradiometer"] * 4)
+    nominal = np.array([1.0] * 4 + [2.0] * 4)
+    gains = np.array([1.01, 0.99, 1.02, 5.0, 0.02, 0.02, 0.02, 2.0])  # one magnetometer far off; the gradiometers' units
+    calibrated = np.ones(8, bool)
+    factor, kind = gain_scale(gains, nominal, kinds, calibrated)
+    assert kind == "planar_gradiometer" and factor == pytest.approx(100.0)
+    calibrated[4:] = False  # a kind with no calibrated channel says nothing
+    assert gain_scale(gains, nominal, kinds, calibrated) == (pytest.approx(1.015), "magnetometer")
 
 
 # ---------------------------------------------------------------- checks and status

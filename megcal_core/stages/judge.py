@@ -13,7 +13,7 @@ from ..contract import Gate
 from ..frames import rotvec_to_matrix, skew
 from ..initial import refine_dipoles
 from ..model import CalibratorModel, Geometry, Pose, predict
-from ..quality import coil_clearance, coils_outside_helmet, gates
+from ..quality import coil_clearance, coils_outside_helmet, gain_scale, gates
 from ..solvers.fit import Fit
 from .helmet_frame import InHelmetFrame
 from .initialise import Initialised
@@ -68,6 +68,7 @@ def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelm
         converged=fit.success,
         fit_message=fit.message,
         limits=p.options.limits,
+        gain_factor=gain_scale(framed.fitted.sensors.gains, nominal.gains, nominal.kinds, framed.calibrated),
     )
     return Judgement(float(np.sqrt(np.mean(residual**2))), chi2_per_dof, pose_sd, tuple(doc_gates))
 

@@ -47,6 +47,7 @@ GATE_LABELS = {
     "calibrator_clearance": ("Smallest coil-to-sensor distance", "m"),
     "calibrator_pose_sd": ("Calibrator pose uncertainty (largest coil sd)", "m"),
     "calibrator_fit": ("Calibrator rigidity (RMS coil distance)", "m"),
+    "gain_scale": ("Largest factor of a sensor kind's median gain from nominal", ""),
     "calibrator_offset": ("Calibrator offset from the helmet centre", "m"),  # versions made before 0.2
 }
 WORST_ROWS = 10
