@@ -146,6 +146,14 @@ class LockIn:
         The drive frequency fitted (Hz).
     lines : list of RemovedLine
         Line-frequency harmonics and narrowband lines that stood above the noise.
+    envelope_change : float
+        How much the drive's amplitude changed over the recording, relative
+        to it: the square root of the chi2 its free cubic family explains
+        beyond a steady drive at the fitted clock offset, over the steady
+        drive's own, in the channels' weights; 0 where that chi2 does not
+        stand ``DETECT_Z`` sd above the noise's. A linear drift by a fraction
+        ``delta`` over the record reads about ``0.29 delta``; a drive that
+        stops halfway 0.93.
     """
 
     amplitude: np.ndarray
@@ -160,6 +168,7 @@ class LockIn:
     noise_dof: int
     frequency: float = 0.0
     lines: tuple = ()
+    envelope_change: float = 0.0
 
     def flipped(self) -> LockIn:
         """The same result referred to the drive phase plus pi."""
@@ -1514,6 +1523,7 @@ def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise: _No
     # the recording's lines, judged against the noise at its first drive: one verdict for every drive
     lines = tuple(_removed_lines(stats, fit, Ainv, levels[0]))
     amplitudes, unit_sds, deltas = _drive_amplitudes(Ainv, beta, np.stack(levels), [p is not None for p in phases])
+    changes = _envelope_changes(stats, offset, np.stack(levels))
     return [
         LockIn(
             amplitude=amplitude,
@@ -1528,9 +1538,38 @@ def _solve_recording(stats: _Stats, fit: _Fit, offset: float, phases, noise: _No
             noise_dof=int(dof),
             frequency=fam.frequency * (1 + offset),
             lines=lines,
+            envelope_change=float(change),
         )
-        for fam, phase, level, dof, amplitude, unit_sd, delta in zip(design.drives, phases, levels, noise.dof, amplitudes, unit_sds, deltas)
+        for fam, phase, level, dof, amplitude, unit_sd, delta, change in zip(
+            design.drives, phases, levels, noise.dof, amplitudes, unit_sds, deltas, changes)
     ]
+
+
+def _envelope_changes(stats: _Stats, offset: float, noise: np.ndarray) -> np.ndarray:
+    """Per drive, :attr:`LockIn.envelope_change`, from the free fit: each drive's 8 coefficients
+    against the steady drive at ``offset`` (its 2 columns of the drive transform), by generalised
+    least squares in their covariance; ``noise`` (n_drives, n_channels) per sample (T).
+
+    A drive that stops halfway through a block had its amplitude read as half, which its
+    coil's intensity absorbed, and left its residual in the noise and steps of the channels
+    near it: they were flagged noisy, the coil was not, and every gain moved 2% (43 sd)
+    through the intensities' gauge.
+    """
+    design, w = stats.design, DRIVE_DEGREE + 1
+    n_d = len(design.drives)
+    rows = (2 * w * np.arange(n_d)[:, None] + np.arange(2 * w))  # (n_drives, 8): each family's columns
+    C_inv = np.linalg.inv(_design_gram_inverse(design, stats.plain.dtype)[rows[:, :, None], rows[:, None, :]])
+    T = _drive_blocks(design, offset)  # (n_drives, 8, 2)
+    b = stats.free_fit.beta[rows]  # (n_drives, 8, n_channels)
+    TC = T.transpose(0, 2, 1) @ C_inv
+    steady = T @ np.linalg.solve(TC @ T, TC @ b)
+    weights = np.divide(1.0, noise**2, out=np.zeros_like(noise), where=noise > 0)  # a flat channel says nothing
+    beyond = np.einsum("dic,dij,djc,dc->d", b - steady, C_inv, b - steady, weights)
+    signal = np.einsum("dic,dij,djc,dc->d", steady, C_inv, steady, weights)
+    n = noise.shape[1]
+    dof = 2 * (w - 1) * n  # 6 a channel: the free family's 8 coefficients less the steady drive's 2
+    z = (beyond - dof) / np.sqrt(2 * dof)
+    return np.where(z > DETECT_Z, np.sqrt(beyond / np.maximum(signal, 1e-300)), 0.0)
 
 
 @functools.lru_cache(maxsize=8)

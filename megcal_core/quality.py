@@ -41,6 +41,12 @@ class QualityLimits(BaseModel):
         leaves more than this fraction of its field unexplained is nothing
         like a dipole and is left out. Nominal sensors are centimetres off,
         so this is loose; the fit's outlier test judges coils finely.
+    max_drive_change : float
+        A coil whose drive's amplitude changed over its recording by more than
+        this (:attr:`megcal_core.lockin.LockIn.envelope_change`, about 0.29x a
+        linear drift's fraction) is ``unsteady`` and left out. Steady drives
+        read 0.004 or less in a block of the MNE world, beside their neighbours'
+        leaks; a drive that stops halfway 0.93, at 90% of the record 0.17.
     reversed_coil_vote : float
         A coil whose drive phase is given is ``reversed`` (wired so, or its
         phase pi off) when its channels' vote on its sign
@@ -127,6 +133,7 @@ class QualityLimits(BaseModel):
     dead_coil_snr: float = Field(5.0, gt=0)
     dipole_residual: float = Field(0.9, gt=0)
     reversed_coil_vote: float = Field(0.5, gt=0, le=1)
+    max_drive_change: float = Field(0.05, gt=0)
     misplaced_coil: float = Field(0.015, gt=0)
     position_sd: float = Field(5e-4, gt=0)
     reference_position_sd: float = Field(1e-3, gt=0)
@@ -197,15 +204,20 @@ def channel_flags(lockins: list[LockIn], nominal_positions, kinds, limits: Quali
     return flags
 
 
-def coil_flags(amplitudes, sigma, dipole_residual, channel_mask, limits: QualityLimits) -> list[list[str]]:
-    """Flags on each coil from its amplitudes over the good channels."""
+def coil_flags(amplitudes, sigma, dipole_residual, channel_mask, limits: QualityLimits, envelope_change=None) -> list[list[str]]:
+    """Flags on each coil from its amplitudes over the good channels, and from how steady its
+    drive was (``envelope_change``, :attr:`LockIn.envelope_change` per coil, when known)."""
     M = np.asarray(amplitudes)[channel_mask]
     S = np.asarray(sigma)[channel_mask]
     snr = np.sqrt(np.mean((M / S) ** 2, axis=0))
+    change = np.zeros(M.shape[1]) if envelope_change is None else np.asarray(envelope_change, float)
     flags: list[list[str]] = [[] for _ in range(M.shape[1])]
     for k in range(M.shape[1]):
         if snr[k] < limits.dead_coil_snr:
             flags[k].append(f"dead: RMS signal-to-noise {snr[k]:.1f}, indistinguishable from noise")
+        elif change[k] > limits.max_drive_change:
+            flags[k].append(f"unsteady: its drive's amplitude changed by {100 * change[k]:.0f}% (RMS, relative) over the "
+                            "recording; a driver dropping out, or a loose contact?")
         elif dipole_residual[k] > limits.dipole_residual:
             flags[k].append(f"poor_dipole_fit: {100 * dipole_residual[k]:.0f}% of the field unexplained")
     return flags

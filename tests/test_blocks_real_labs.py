@@ -317,3 +317,25 @@ def test_a_coil_off_its_place_on_the_calibrator_is_flagged_alone():
     flagged = {c.index: c.flags[0].split(":")[0] for c in result.document.coils if c.flags}
     assert flagged == {4: "poor_fit"}, flagged
     assert not problems, problems  # against the bound of all 31 coils: 30 are left
+
+
+def test_a_drive_that_stops_before_the_end_of_its_block_is_flagged_unsteady():
+    # coil 4's driver drops out at 90% of the 10 s block: its amplitude read 0.9 of its field,
+    # which its intensity absorbed, and through the intensities' gauge every gain moved by 0.3%
+    world = make_world("neuromag", seed=2, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION))
+    (data,) = world.recordings()
+    block = world.design[0]
+    j, cut = block.coils.index(4), int(0.9 * data.shape[1])
+    t = np.arange(cut, data.shape[1]) / SFREQ
+    drive = np.sin(2 * np.pi * block.frequencies[j] * (1 + LAB.clock_offset) * t + block.phases[j])
+    data[:, cut:] -= (world.amplitudes[:, [4]] * drive).astype(np.float32)
+    result = calibrate(world.device, world.calibrator, world.session, [data], imbalance_terms=0)
+    flagged = {c.index: c.flags[0].split(":")[0] for c in result.document.coils if c.flags}
+    assert flagged == {4: "unsteady"}, flagged
+    changes = [li.envelope_change for li in result.lockins]
+    # 0.17 read by hand; steady drives 0.004 or less beside it (or 0, unseen above the noise)
+    assert changes[4] > 0.1 and max(changes[:4] + changes[5:]) < 0.01, changes
+    # the gains within the issue's honesty band (0.7-1.4), coil 4 out of their gauge
+    err = sensor_errors(result.fitted, world.truth)
+    z = err.gain / np.array([c.gain_sd or np.nan for c in result.document.channels])
+    assert np.sqrt(np.nanmean(z**2)) <= 1.4, np.sqrt(np.nanmean(z**2))

@@ -38,7 +38,8 @@ def initialise(prepared: Prepared) -> Initialised:
     M, S, mask = p.amplitudes, p.sigma, p.channel_mask
     # references sit 8-12 cm above the helmet: out of the helmet's sphere, where the grid is laid
     dipoles = fit_dipoles(p.scan, M, p.helmet_mask)
-    flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits))
+    changes = [li.envelope_change for li in p.lockins] if p.lockins else None
+    flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits, changes))
     coil_mask = np.array([not f for f in flags])
     for _ in range(2):  # once more posed without them: two swapped coils pull the pose by ~2 mm
         if coil_mask.sum() < 3:
