@@ -41,6 +41,11 @@ class QualityLimits(BaseModel):
         leaves more than this fraction of its field unexplained is nothing
         like a dipole and is left out. Nominal sensors are centimetres off,
         so this is loose; the fit's outlier test judges coils finely.
+    max_intensity_deviation : float
+        A fitted coil whose intensity stands more than this fraction from the
+        median coil's is flagged ``intensity`` and kept out of the gains'
+        gauge (the geometric mean of the others' is 1), though its field stays
+        in the fit: a coil at half its moment had moved every gain by 2.2%.
     max_drive_change : float
         A coil whose drive's amplitude changed over its recording by more than
         this (:attr:`megcal_core.lockin.LockIn.envelope_change`, about 0.29x a
@@ -134,6 +139,7 @@ class QualityLimits(BaseModel):
     dipole_residual: float = Field(0.9, gt=0)
     reversed_coil_vote: float = Field(0.5, gt=0, le=1)
     max_drive_change: float = Field(0.05, gt=0)
+    max_intensity_deviation: float = Field(0.1, gt=0)
     misplaced_coil: float = Field(0.015, gt=0)
     position_sd: float = Field(5e-4, gt=0)
     reference_position_sd: float = Field(1e-3, gt=0)

@@ -120,6 +120,21 @@ def test_a_coil_wired_reversed_is_flagged_and_left_out(clean_fit):
     assert np.sqrt(np.mean(err**2)) < 1.1 * np.sqrt(np.mean(clean**2))
 
 
+def test_a_coil_at_half_its_moment_is_flagged_and_leaves_the_gains_scale_alone(clean_fit):
+    # its field fits (the intensity is free); in the intensities' geometric mean it moved every
+    # gain by 2^(-1/31) - 1 = -2.2%, some 200 gain sd, with nothing flagged
+    sim, M, S, _ = clean_fit
+    clean = calibrate_amplitudes(sim.device, sim.calibrator, M, S).fitted.sensors.gains
+    weak = M.copy()
+    weak[:, 4] *= 0.5
+    result = calibrate_amplitudes(sim.device, sim.calibrator, weak, S)
+    flagged = {c.index: c.flags for c in result.document.coils if c.flags}
+    assert list(flagged) == [4] and flagged[4][0].startswith("intensity: 0.5 of the median coil's"), flagged
+    assert result.document.coils[4].intensity == pytest.approx(0.5, rel=0.01)
+    # the 30 typical coils fix the scale instead of 31: the gains move by the gauge's own noise, 1e-4
+    assert np.max(np.abs(result.fitted.sensors.gains / clean - 1)) < 1e-3
+
+
 def test_phases_that_read_every_coil_reversed_are_refused_as_a_convention(clean_fit):
     sim, M, S, _ = clean_fit
     with pytest.raises(SessionError, match=r"read 31 of 31 coils' fields reversed .* sin\(2 pi f t \+ phase\)"):

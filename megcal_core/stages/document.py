@@ -22,7 +22,7 @@ FRAME = (
     "positions of the unflagged sensors of the helmet (reference channels left out) onto their "
     "nominal positions is the identity. Gains are "
     "relative to the calibrator's nominal coil moments: the geometric mean of the fitted coil "
-    "intensities is 1. Normals point out of the helmet and gains are positive."
+    "intensities, but those flagged intensity, is 1. Normals point out of the helmet and gains are positive."
 )
 
 
@@ -30,7 +30,7 @@ def document(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InH
     """The geometry document of one calibration (without the lock-in section, which :func:`calibrate` adds)."""
     out, nominal = framed.geometry, prepared.nominal
     coil_flags = [list(f) for f in initialised.coil_flags]
-    for k, reason in fit.misfit_coils.items():
+    for k, reason in (fit.misfit_coils | framed.coil_flags).items():
         coil_flags[k].append(reason)
     return GeometryDocument(
         device=prepared.device.id,

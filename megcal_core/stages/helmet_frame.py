@@ -6,7 +6,7 @@ The output frame is the helmet frame realised by the nominal geometry: the
 rigid motion that best maps the calibrated positions of the trusted sensors
 (never reference channels) onto their nominal positions is the identity. Gains are relative to the
 calibrator's nominal coil moments: the geometric mean of the fitted coil
-intensities is 1. Both choices are needed because no data can see a rigid
+intensities, but those that stand out (flagged ``intensity``), is 1. Both choices are needed because no data can see a rigid
 motion of everything, or a trade of every gain against every coil moment.
 """
 
@@ -41,6 +41,8 @@ class InHelmetFrame:
         where its position sd is within ``limits.reference_position_sd``.
     channel_flags : tuple of tuple of str
         The data checks' flags plus the result's.
+    coil_flags : dict of int to str
+        Coils kept in the fit whose intensity stands out of the gain gauge.
     """
 
     fitted: Geometry
@@ -50,14 +52,16 @@ class InHelmetFrame:
     gain_sd: np.ndarray
     calibrated: np.ndarray
     channel_flags: tuple
+    coil_flags: dict
 
 
 def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     """Gauge-fix the gains, flag reversed, misfit, uncertain, displaced and turned channels, and align to the nominal helmet."""
     nominal, mask, limits = prepared.nominal, prepared.channel_mask, prepared.options.limits
-    # the gain-intensity gauge: geometric mean of fitted intensities is 1
+    # the gain-intensity gauge: geometric mean of the typical coils' fitted intensities is 1
     g = fit.geometry
-    scale = float(np.exp(np.mean(np.log(np.abs(g.intensities[fit.coil_mask])))))
+    typical, coil_flags = _gauge_coils(g.intensities, fit.coil_mask, limits)
+    scale = float(np.exp(np.mean(np.log(np.abs(g.intensities[typical])))))
     fitted = replace(g, sensors=g.sensors.replace(gains=g.sensors.gains * scale), intensities=g.intensities / scale)
 
     # inward normal, or (the simplex's closed-form gains are unconstrained) a negative gain
@@ -96,7 +100,28 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
         gain_sd=fit.gain_sd * scale,
         calibrated=calibrated,
         channel_flags=tuple(tuple(f) for f in flags),
+        coil_flags=coil_flags,
     )
+
+
+def _gauge_coils(intensities, coil_mask, limits) -> tuple[np.ndarray, dict[int, str]]:
+    """The coils whose intensity fixes the gains' scale (within ``limits.max_intensity_deviation``
+    of the median's), and a flag on each other coil of the fit.
+
+    A coil whose moment is not the calibrator's (a damaged winding, a driver's
+    current) still fits, its intensity free; in the geometric mean it moved
+    every gain: a coil at half its moment by 2.2%, 218 sd, unflagged.
+    """
+    log_i = np.log(np.abs(intensities))
+    median = float(np.median(log_i[coil_mask]))
+    typical = coil_mask & (np.abs(log_i - median) <= np.log1p(limits.max_intensity_deviation))
+    flags = {
+        int(k): f"intensity: {np.exp(log_i[k] - median):.3g} of the median coil's, beyond {limits.max_intensity_deviation:.0%}: "
+                "its moment is not the calibrator's (a damaged winding, its driver's current, or the acquisition filter "
+                "at its drive frequency?); its field is kept in the fit, its intensity out of the gains' scale"
+        for k in np.flatnonzero(coil_mask & ~typical)
+    }
+    return typical, flags
 
 
 def _helmet_motion(prepared: Prepared, fitted: Geometry, trusted, calibrated) -> Pose:
