@@ -136,7 +136,7 @@ def _robust_cost(e, loss, f_scale):
 LOSSES = ("linear", "huber", "cauchy")
 TWIST = 5  # the parameter of the rotation about the normal
 IMBALANCE = slice(7, 10)  # the imbalance terms, where any is fitted
-MAX_COIL_ROUNDS = 4  # coils left out one at a time, the worst first, each with fresh starts
+MAX_COIL_ROUNDS = 4  # rounds of leaving out coils, the worst alone each with fresh starts, all still accused in the last
 
 
 def _no_imbalance(n):
@@ -684,7 +684,8 @@ def fit_lm(problem: Problem) -> Fit:
        starts, their nominal geometry among them (:func:`_refine_alone`);
     2. a first joint fit with those twists free; coils whose outliers
        spread over many channels are left out one at a time, the worst first,
-       and steps 1-2 done again without it (up to ``MAX_COIL_ROUNDS``);
+       and steps 1-2 done again without it (``MAX_COIL_ROUNDS`` rounds, the
+       last leaving out every coil still accused);
        channels the fit cannot explain get a second start
        (:func:`_restart_misfits`);
     3. at the joint solution the Fisher information decides again which
@@ -708,16 +709,18 @@ def fit_lm(problem: Problem) -> Fit:
     nominal = p.start.sensors
     twist, imbalance, solve, result = _first_fit(problem, coil_mask)
     bad_coils: dict[int, str] = {}
-    for _ in range(MAX_COIL_ROUNDS):
+    for round_ in range(MAX_COIL_ROUNDS):
         bad = misfit_coils(result.residual, channel_mask, coil_mask, limits)
         if not bad:
             break
         # the worst alone, and every sensor started again without it: its field drags the
         # sensors' starts and spreads outliers over the coils beside it (a coil 2 mm from its
-        # place took five sound ones out with it, and a sound channel came out turned 88 degrees)
+        # place took five sound ones out with it, and a sound channel came out turned 88 degrees);
+        # in the last round every coil still accused
         worst = max(bad, key=lambda k: np.median(np.abs(result.residual[channel_mask, k])))
-        bad_coils[worst] = bad[worst]
-        coil_mask[worst] = False
+        out = list(bad) if round_ == MAX_COIL_ROUNDS - 1 else [worst]
+        bad_coils.update({k: bad[k] for k in out})
+        coil_mask[out] = False
         twist, imbalance, solve, result = _first_fit(problem, coil_mask)
     result = _restart_misfits(problem, result, solve, coil_mask)
     twist, twist_sd = observable_twist(
