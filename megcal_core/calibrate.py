@@ -155,6 +155,7 @@ def calibrate(
     prepared = prepare(
         device, calibrator, measured.amplitudes, measured.sigma, channel_flags=flags,
         phase_known=_phase_known(design, n_coils), lockins=measured.lockins, options=options,
+        blocks=[b.coils for b in design],
     )
     result = _stages(prepared, report)
     document = result.document.model_copy(update={"lockin": measured.summary})

@@ -339,3 +339,16 @@ def test_a_drive_that_stops_before_the_end_of_its_block_is_flagged_unsteady():
     err = sensor_errors(result.fitted, world.truth)
     z = err.gain / np.array([c.gain_sd or np.nan for c in result.document.channels])
     assert np.sqrt(np.nanmean(z**2)) <= 1.4, np.sqrt(np.nanmean(z**2))
+
+
+def test_two_block_recordings_in_each_others_slots_are_refused_by_name():
+    # four blocks share their drive frequencies, so block 1's recording in block 0's slot drives
+    # the right frequencies from the wrong coils: half the calibrator's dipoles sat at other coils'
+    # places, every channel misfit, and ten coils were flagged for their intensities
+    world = make_world("neuromag", seed=2, lab=LAB, blocks=plan_drive(N_COILS, SFREQ, DURATION, n_blocks=4))
+    recordings = world.recordings()
+    recordings[0], recordings[1] = recordings[1], recordings[0]
+    with pytest.raises(SessionError, match=r"^recordings 0 and 1 read as each other's blocks: .* mm \(RMS\) .* as recorded and .* mm with the two swapped"):
+        calibrate(world.device, world.calibrator, world.session, recordings, imbalance_terms=0)
+    # as recorded, the same session calibrates
+    assert _calibrated(world).document.passed

@@ -5,7 +5,8 @@ Room of the house: the engine's first guess (the numerics live in :mod:`megcal_c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -41,6 +42,7 @@ def initialise(prepared: Prepared) -> Initialised:
     changes = [li.envelope_change for li in p.lockins] if p.lockins else None
     flags = tuple(tuple(f) for f in coil_flags(M, S, dipoles.relative_residual, mask, p.options.limits, changes))
     coil_mask = np.array([not f for f in flags])
+    _check_block_order(p, dipoles, coil_mask)
     for _ in range(2):  # once more posed without them: two swapped coils pull the pose by ~2 mm
         if coil_mask.sum() < 3:
             break
@@ -57,6 +59,40 @@ def initialise(prepared: Prepared) -> Initialised:
     M = M * signs[None, :]
     lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(p.lockins, signs))
     return Initialised(M, start, coil_mask, flags, lockins)
+
+
+def _check_block_order(p: Prepared, dipoles, coil_mask) -> None:
+    """Refuse a session two of whose block recordings read as each other's.
+
+    Blocks often share their drive frequencies, so a block's recording in
+    another's slot drives the right frequencies from the wrong coils: half the
+    calibrator's dipoles then sit at other coils' places, too many for a coil
+    to be told ``misplaced``, and every channel misfit. Each pair of blocks of
+    several coils is tried swapped, coil for coil in drive order; a swap that
+    poses the calibrator at a third of the distance as recorded names them.
+    """
+    several = [i for i, b in enumerate(p.blocks) if len(b) > 1]
+    if len(several) < 2 or coil_mask.sum() < 3:
+        return
+
+    def spread(order):
+        moved = replace(dipoles, positions=dipoles.positions[order])
+        places = calibrator_pose(p.model, moved, coil_mask).apply(p.model.positions)
+        return float(np.sqrt(np.mean(np.sum((places - moved.positions) ** 2, axis=1)[coil_mask])))
+
+    recorded = spread(np.arange(len(coil_mask)))
+    if recorded <= p.options.limits.misplaced_coil:
+        return
+    for a, b in itertools.combinations(several, 2):
+        order = np.arange(len(coil_mask))
+        n = min(len(p.blocks[a]), len(p.blocks[b]))
+        order[list(p.blocks[a][:n])], order[list(p.blocks[b][:n])] = p.blocks[b][:n], p.blocks[a][:n]
+        swapped = spread(order)
+        if swapped < recorded / 3:
+            raise SessionError(
+                f"recordings {a} and {b} read as each other's blocks: the calibrator's coils sit {recorded * 1e3:.0f} mm (RMS) "
+                f"from their dipoles as recorded and {swapped * 1e3:.0f} mm with the two swapped; give each block its own recording"
+            )
 
 
 def _reversed_coils(flags, coil_mask, votes, phase_known, limits):

@@ -70,6 +70,7 @@ class Prepared:
     lockins: tuple
     options: Options
     started: float
+    blocks: tuple = ()  # the coils each recording drove, in drive order; () when unknown
 
     @property
     def helmet_mask(self) -> np.ndarray:
@@ -91,9 +92,10 @@ def check_options(device, calibrator, *, method, loss, accuracy, limits, session
 
 
 def prepare(
-    device: Device, calibrator: Calibrator, amplitudes, sigma, *, channel_flags, phase_known, lockins, options: Options
+    device: Device, calibrator: Calibrator, amplitudes, sigma, *, channel_flags, phase_known, lockins, options: Options, blocks=(),
 ) -> Prepared:
-    """Check the amplitudes against the device and calibrator and mask the flagged channels."""
+    """Check the amplitudes against the device and calibrator and mask the flagged channels; ``blocks``
+    are the coils each recording drove, in drive order (a session's design), when known."""
     started = time.perf_counter()
     M = np.array(amplitudes, float)
     S = np.asarray(sigma, float)
@@ -131,4 +133,5 @@ def prepare(
         lockins=tuple(lockins or ()),
         options=options,
         started=started,
+        blocks=tuple(tuple(int(k) for k in b) for b in blocks),
     )
