@@ -135,6 +135,16 @@ def test_a_coil_at_half_its_moment_is_flagged_and_leaves_the_gains_scale_alone(c
     assert np.max(np.abs(result.fitted.sensors.gains / clean - 1)) < 1e-3
 
 
+def test_a_session_with_no_drive_at_its_frequencies_says_what_to_check(clean_fit):
+    # a drive frequency or sampling frequency that is not the recordings': every coil reads noise,
+    # and the refusal said only "0 usable coils"
+    sim, _, S, _ = clean_fit
+    noise = S * np.random.default_rng(1).standard_normal(S.shape)
+    with pytest.raises(SessionError, match=r"only 0 usable coils; .* \(31 dead: no drive stood above the noise at its frequency; "
+                                           r"check the session's drive frequencies and sampling frequency\)"):
+        calibrate_amplitudes(sim.device, sim.calibrator, noise, S)
+
+
 def test_phases_that_read_every_coil_reversed_are_refused_as_a_convention(clean_fit):
     sim, M, S, _ = clean_fit
     with pytest.raises(SessionError, match=r"read 31 of 31 coils' fields reversed .* sin\(2 pi f t \+ phase\)"):

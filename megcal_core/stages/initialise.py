@@ -5,6 +5,7 @@ Room of the house: the engine's first guess (the numerics live in :mod:`megcal_c
 
 from __future__ import annotations
 
+import collections
 import itertools
 from dataclasses import dataclass, replace
 
@@ -51,7 +52,7 @@ def initialise(prepared: Prepared) -> Initialised:
         flags = tuple(f + ((misplaced[k],) if k in misplaced else ()) for k, f in enumerate(flags))
         coil_mask[list(misplaced)] = False
     if coil_mask.sum() < 3:
-        raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose")
+        raise SessionError(f"only {int(coil_mask.sum())} usable coils; at least 3 are needed to fix the calibrator pose{_why(flags)}")
     start = Geometry(p.nominal, calibrator_pose(p.model, dipoles, coil_mask), np.ones(len(coil_mask)))
     votes = coil_sign_votes(p.scan.subset(mask), M[mask], S[mask], start.coil_centers(p.model), start.coil_moments(p.model))
     flags, coil_mask = _reversed_coils(flags, coil_mask, votes, p.phase_known, p.options.limits)
@@ -59,6 +60,17 @@ def initialise(prepared: Prepared) -> Initialised:
     M = M * signs[None, :]
     lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(p.lockins, signs))
     return Initialised(M, start, coil_mask, flags, lockins)
+
+
+def _why(flags) -> str:
+    """What left the coils out, by kind, and where every coil is dead what to check."""
+    kinds = collections.Counter(f[0].split(":")[0] for f in flags if f)
+    if not kinds:
+        return ""
+    said = ", ".join(f"{n} {kind}" for kind, n in kinds.most_common())
+    if kinds.get("dead") == len(flags):
+        said += ": no drive stood above the noise at its frequency; check the session's drive frequencies and sampling frequency"
+    return f" ({said})"
 
 
 def _check_block_order(p: Prepared, dipoles, coil_mask) -> None:
