@@ -1,4 +1,4 @@
-"""Stage 2, initialise: each coil's dipole, dead, misplaced and reversed coils out (block recordings in each other's slots refused), the calibrator pose, the signs of an estimated phase.
+"""Stage 2, initialise: each coil's dipole, the coils left out, the calibrator pose, the signs of an estimated phase.
 
 Room of the house: the engine's first guess (the numerics live in :mod:`megcal_core.initial`).
 """
