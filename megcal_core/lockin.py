@@ -824,10 +824,10 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
         return -sum(_explained(design, G, Q, e) for design, G, _, Q in groups.values())
 
     res = scipy.optimize.minimize_scalar(loss, bounds=(-MAX_CLOCK_OFFSET, MAX_CLOCK_OFFSET), method="bounded", options={"xatol": 1e-10})
-    gained = loss(0.0) - loss(res.x)
-    if abs(res.x) > (1 - 1e-3) * MAX_CLOCK_OFFSET and gained > OFFSET_EVIDENCE:
-        # the drives still rise towards the bound, and each one's phase wanders off its family beyond
-        # it: at 1e-3 all of a block's channels misfit, and 69% of a coil-by-coil session's, naming nothing
+    # at the bound, the drives may still rise towards it, and each one's phase wanders off its family
+    # beyond it: at 1e-3 all of a block's channels misfit, and 69% of a coil-by-coil session's, naming nothing
+    gained = loss(0.0) - res.fun if abs(res.x) > (1 - 1e-3) * MAX_CLOCK_OFFSET else 0.0
+    if gained > OFFSET_EVIDENCE:
         raise SessionError(
             f"the drives are not at the session's frequencies: the drive clock offset fits at the bound of its search, "
             f"{res.x:+.1e} (drivers are specified to 1e-4), where the drives explain {gained:.3g} (chi2) more than at none; "
@@ -835,7 +835,7 @@ def _fit_offset(all_stats: Sequence[_Stats], weights: Sequence[np.ndarray]) -> t
             "against the recordings'"
         )
     h = 1e-6
-    curvature = (loss(res.x + h) - 2 * loss(res.x) + loss(res.x - h)) / h**2
+    curvature = (loss(res.x + h) - 2 * res.fun + loss(res.x - h)) / h**2
     # loss is minus twice the log-likelihood up to a constant: var = 2 / curvature
     return float(res.x), float(np.sqrt(2 / curvature)) if curvature > 0 else float("inf")
 
