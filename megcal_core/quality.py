@@ -246,7 +246,7 @@ def misplaced_coils(places, dipoles, coil_mask, limits: QualityLimits) -> dict[i
     np.fill_diagonal(apart, np.inf)
     nearest = np.argmin(apart, axis=1)
     far = coil_mask & (own > max(limits.misplaced_coil, 3 * float(np.median(own[coil_mask]))))
-    at_other = far & (apart[np.arange(len(own)), nearest] < own / 2)
+    at_other = far & (apart.min(axis=1) < own / 2)
     out = {}
     for k in np.flatnonzero(at_other):
         j = int(nearest[k])
@@ -348,9 +348,10 @@ def gain_scale(gains, nominal_gains, kinds, calibrated) -> tuple[float, str]:
     """The largest factor (>= 1) between a sensor kind's median gain over its ``calibrated``
     channels and its nominal, and that kind's name."""
     kinds, ratio = np.asarray(kinds), np.asarray(gains) / np.asarray(nominal_gains)
-    factors = {str(k): float(np.median(ratio[calibrated & (kinds == k)])) for k in np.unique(kinds[calibrated])}
-    worst = max(factors, key=lambda k: max(factors[k], 1 / factors[k]), default="")
-    return (max(factors[worst], 1 / factors[worst]) if worst else 1.0), worst
+    medians = {str(k): float(np.median(ratio[calibrated & (kinds == k)])) for k in np.unique(kinds[calibrated])}
+    factors = {k: max(m, 1 / m) for k, m in medians.items()}
+    worst = max(factors, key=factors.get, default="")
+    return factors.get(worst, 1.0), worst
 
 
 def gates(

@@ -60,8 +60,7 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     nominal, mask, limits = prepared.nominal, prepared.channel_mask, prepared.options.limits
     # the gain-intensity gauge: geometric mean of the typical coils' fitted intensities is 1
     g = fit.geometry
-    typical, coil_flags = _gauge_coils(g.intensities, fit.coil_mask, limits)
-    scale = float(np.exp(np.mean(np.log(np.abs(g.intensities[typical])))))
+    scale, coil_flags = _gain_gauge(g.intensities, fit.coil_mask, limits)
     fitted = replace(g, sensors=g.sensors.replace(gains=g.sensors.gains * scale), intensities=g.intensities / scale)
 
     # inward normal, or (the simplex's closed-form gains are unconstrained) a negative gain
@@ -104,9 +103,9 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     )
 
 
-def _gauge_coils(intensities, coil_mask, limits) -> tuple[np.ndarray, dict[int, str]]:
-    """The coils whose intensity fixes the gains' scale (within ``limits.max_intensity_deviation``
-    of the median's), and a flag on each other coil of the fit.
+def _gain_gauge(intensities, coil_mask, limits) -> tuple[float, dict[int, str]]:
+    """The gains' scale, the geometric mean of the intensities of the coils within
+    ``limits.max_intensity_deviation`` of the median's, and a flag on each other coil of the fit.
 
     A coil whose moment is not the calibrator's (a damaged winding, a driver's
     current) still fits, its intensity free; in the geometric mean it moved
@@ -121,7 +120,7 @@ def _gauge_coils(intensities, coil_mask, limits) -> tuple[np.ndarray, dict[int, 
                 "at its drive frequency?); its field is kept in the fit, its intensity out of the gains' scale"
         for k in np.flatnonzero(coil_mask & ~typical)
     }
-    return typical, flags
+    return float(np.exp(np.mean(log_i[typical]))), flags
 
 
 def _helmet_motion(prepared: Prepared, fitted: Geometry, trusted, calibrated) -> Pose:

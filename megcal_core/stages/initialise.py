@@ -47,8 +47,9 @@ def initialise(prepared: Prepared) -> Initialised:
     for _ in range(2):  # once more posed without them: two swapped coils pull the pose by ~2 mm
         if coil_mask.sum() < 3:
             break
-        pose = calibrator_pose(p.model, dipoles, coil_mask)
-        misplaced = misplaced_coils(pose.apply(p.model.positions), dipoles.positions, coil_mask, p.options.limits)
+        misplaced = misplaced_coils(_places(p, dipoles, coil_mask), dipoles.positions, coil_mask, p.options.limits)
+        if not misplaced:
+            break
         flags = tuple(f + ((misplaced[k],) if k in misplaced else ()) for k, f in enumerate(flags))
         coil_mask[list(misplaced)] = False
     if coil_mask.sum() < 3:
@@ -60,6 +61,11 @@ def initialise(prepared: Prepared) -> Initialised:
     M = M * signs[None, :]
     lockins = tuple(li.flipped() if sign < 0 else li for li, sign in zip(p.lockins, signs))
     return Initialised(M, start, coil_mask, flags, lockins)
+
+
+def _places(p: Prepared, dipoles, coil_mask) -> np.ndarray:
+    """The coils' places (m) on the calibrator posed by Kabsch onto these coils' ``dipoles``."""
+    return calibrator_pose(p.model, dipoles, coil_mask).apply(p.model.positions)
 
 
 def _why(flags) -> str:
@@ -89,8 +95,8 @@ def _check_block_order(p: Prepared, dipoles, coil_mask) -> None:
 
     def spread(order):
         moved = replace(dipoles, positions=dipoles.positions[order])
-        places = calibrator_pose(p.model, moved, coil_mask).apply(p.model.positions)
-        return float(np.sqrt(np.mean(np.sum((places - moved.positions) ** 2, axis=1)[coil_mask])))
+        gaps = _places(p, moved, coil_mask) - moved.positions
+        return float(np.sqrt(np.mean(np.sum(gaps**2, axis=1)[coil_mask])))
 
     recorded = spread(np.arange(len(coil_mask)))
     if recorded <= p.options.limits.misplaced_coil:
