@@ -1556,20 +1556,33 @@ def _envelope_changes(stats: _Stats, offset: float, noise: np.ndarray) -> np.nda
     through the intensities' gauge.
     """
     design, w = stats.design, DRIVE_DEGREE + 1
-    n_d = len(design.drives)
-    rows = (2 * w * np.arange(n_d)[:, None] + np.arange(2 * w))  # (n_drives, 8): each family's columns
-    C_inv = np.linalg.inv(_design_gram_inverse(design, stats.plain.dtype)[rows[:, :, None], rows[:, None, :]])
+    rows, C_inv = _family_information(design, stats.plain.dtype)
     T = _drive_blocks(design, offset)  # (n_drives, 8, 2)
     b = stats.free_fit.beta[rows]  # (n_drives, 8, n_channels)
     TC = T.transpose(0, 2, 1) @ C_inv
     steady = T @ np.linalg.solve(TC @ T, TC @ b)
     weights = np.divide(1.0, noise**2, out=np.zeros_like(noise), where=noise > 0)  # a flat channel says nothing
-    beyond = np.einsum("dic,dij,djc,dc->d", b - steady, C_inv, b - steady, weights)
-    signal = np.einsum("dic,dij,djc,dc->d", steady, C_inv, steady, weights)
+
+    def weighted_norm(x):  # per drive, sum over channels of w x' C_inv x: batched products, not a 4-operand einsum (5 ms)
+        return np.sum(np.sum((C_inv @ x) * x, axis=1) * weights, axis=1)
+
+    beyond, signal = weighted_norm(b - steady), weighted_norm(steady)
     n = noise.shape[1]
     dof = 2 * (w - 1) * n  # 6 a channel: the free family's 8 coefficients less the steady drive's 2
     z = (beyond - dof) / np.sqrt(2 * dof)
     return np.where(z > DETECT_Z, np.sqrt(beyond / np.maximum(signal, 1e-300)), 0.0)
+
+
+@functools.lru_cache(maxsize=8)
+def _family_information(design: _Design, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Each drive family's columns (n_drives, 8) and the inverse of its coefficients' covariance
+    per unit noise (n_drives, 8, 8), read-only: once per design, not per recording."""
+    w = DRIVE_DEGREE + 1
+    rows = 2 * w * np.arange(len(design.drives))[:, None] + np.arange(2 * w)
+    C_inv = np.linalg.inv(_design_gram_inverse(design, dtype)[rows[:, :, None], rows[:, None, :]])
+    for a in (rows, C_inv):
+        a.flags.writeable = False
+    return rows, C_inv
 
 
 @functools.lru_cache(maxsize=8)
