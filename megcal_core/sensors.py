@@ -111,22 +111,29 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     )
 
 
-def _axisymmetric(points: np.ndarray, directions: np.ndarray, weights: np.ndarray) -> bool:
-    """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps every
+def _symmetry_order(points: np.ndarray, directions: np.ndarray, weights: np.ndarray, orders) -> int:
+    """The first ``m`` of ``orders`` for which a turn about the local z axis by 2 pi / m maps every
     point onto one of the same weight and direction (positions to a thousandth of the rule's
-    radius); a square's rule (m = 4) is not, nor a planar gradiometer's. No point: True."""
+    radius), or 1 where none does; a rule of no point is the first ``m``'s."""
     used = weights != 0
     points, directions, weights = points[used], directions[used], weights[used]
     tolerance = 1e-3 * max(float(np.max(np.linalg.norm(points[:, :2], axis=1), initial=0.0)), 1e-6)
     same_weight = np.abs(weights[:, None] - weights[None]) <= 1e-3 * np.max(np.abs(weights), initial=1.0)
-    for m in range(5, 13):
+    for m in orders:
         c, s = np.cos(2 * np.pi / m), np.sin(2 * np.pi / m)
         turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         near = np.linalg.norm((points @ turn.T)[:, None] - points[None], axis=2) < tolerance
         aligned = np.linalg.norm((directions @ turn.T)[:, None] - directions[None], axis=2) < 1e-3
         if np.all(np.any(near & aligned & same_weight, axis=1)):
-            return True
-    return False
+            return m
+    return 1
+
+
+def _axisymmetric(points: np.ndarray, directions: np.ndarray, weights: np.ndarray) -> bool:
+    """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps the rule
+    onto itself (:func:`_symmetry_order`); a square's rule (m = 4) is not, nor a planar
+    gradiometer's. No point: True."""
+    return _symmetry_order(points, directions, weights, range(5, 13)) > 1
 
 
 @functools.lru_cache(maxsize=None)
@@ -205,6 +212,29 @@ class SensorArray:
             _coil_axisymmetric(t) if t is not None else _axisymmetric(p, d, w)
             for t, p, d, w in zip(self.coil_types, self.points, self.directions, self.weights)
         ], dtype=bool)
+
+    @functools.cached_property
+    def quarter_symmetric(self) -> np.ndarray:
+        """Whether each sensor's own integration rule is unchanged by a quarter turn about its
+        normal, (n_sensors,) bool: MNE's squares of Vectorview's magnetometers (coils 3022-3024),
+        at every accuracy. Such a sensor's readings repeat every 90 degrees of its twist, so a
+        fitted twist is known only up to whole quarter turns (see :meth:`twists_nearest`)."""
+        return np.array([_symmetry_order(p, d, w, (4,)) == 4 for p, d, w in zip(self.points, self.directions, self.weights)])
+
+    def twists_nearest(self, rotations) -> SensorArray:
+        """The array with each quarter-symmetric frame (:attr:`quarter_symmetric`) turned about
+        its own normal by the whole quarter turns that bring it nearest ``rotations`` (n_sensors,
+        3, 3, the same frame): the same readings, and the twist a cooldown gives instead of the
+        same one a quarter turn away (a fit that wandered there once flagged two sound
+        Vectorview magnetometers ``turned`` by 90 degrees)."""
+        relative = np.einsum("nji,njk->nik", np.asarray(rotations, float), self.rotations)  # each frame in its reference's
+        # the turn about the normal of the nearest pure twist, whatever the small tilt beside it
+        twist = np.arctan2(relative[:, 1, 0] - relative[:, 0, 1], relative[:, 0, 0] + relative[:, 1, 1])
+        back = -np.round(twist / (np.pi / 2)) * (np.pi / 2) * self.quarter_symmetric
+        c, s = np.cos(back), np.sin(back)
+        turn = np.zeros((len(self), 3, 3))
+        turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = c, -s, s, c, 1.0
+        return self.replace(rotations=self.rotations @ turn)
 
     def __len__(self) -> int:
         return len(self.names)

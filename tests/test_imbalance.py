@@ -88,6 +88,26 @@ def test_imbalances_are_recovered_at_the_cramer_rao_bound_with_honest_sd(session
     assert np.sqrt(np.mean(world.truth.sensors.imbalance[grads] ** 2)) > 5 * np.sqrt(np.mean(crb**2))
 
 
+def test_a_weak_coil_leaves_no_square_magnetometer_a_quarter_turn_off(session):
+    # coil 4 at half its moment in this helmet: the fit landed MEG 0431 and MEG 1831 91 degrees
+    # about their normals, the same readings as their own twist (a square repeats every quarter
+    # turn), and flagged both turned, as if their cables were swapped
+    world, sigma, _ = session
+    M = world.amplitudes + np.random.default_rng(5).normal(0.0, sigma)
+    M[:, 4] *= 0.5
+    result = calibrate_amplitudes(world.device, world.calibrator, M, sigma)
+    flagged = {c.name: c.flags for c in result.document.channels if c.flags}
+    assert not flagged, flagged
+    assert [c.index for c in result.document.coils if c.flags] == [4]
+    # and each magnetometer's calibrated frame, its twist included, within the 4 degrees of the
+    # world's disorder of its nominal one (the output frame is the nominal helmet's)
+    mags = np.array([k == "magnetometer" for k in world.truth.sensors.kinds])
+    nominal = SensorArray.from_device(world.device).rotations[mags]
+    relative = np.swapaxes(nominal, 1, 2) @ result.geometry.sensors.rotations[mags]
+    turns = np.degrees(np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert turns.max() < 6, np.array(world.truth.sensors.names)[mags][turns >= 6]
+
+
 def test_the_file_carries_three_terms_that_mne_reads_back(session, files):
     world, _, result = session
     lines = files["megcal"].read_text().splitlines()

@@ -7,6 +7,7 @@ import pytest
 
 from megcal_core.calibrate import calibrate_amplitudes
 from megcal_core.fif import canonical_device
+from megcal_core.forward import coil_fields
 from megcal_core.metrics import cramer_rao, sensor_errors
 from megcal_core.model import CalibratorModel
 from megcal_core.sensors import POINT_MAGNETOMETER, SensorArray, mne_shape
@@ -111,6 +112,44 @@ def test_circular_coils_are_axisymmetric_and_squares_are_not(coil_type, axisymme
     shape = mne_shape(coil_type)
     sensors = SensorArray.from_shapes(["a"], [[0.0, 0.0, 0.1]], [np.eye(3)], [1.0], [shape], [coil_type])
     assert sensors.axisymmetric.tolist() == [axisymmetric]
+
+
+@pytest.mark.parametrize("coil_type, quarter", [
+    (3022, True), (3024, True),  # Vectorview magnetometers: squares of 4 x 4 points
+    (3012, False),  # Vectorview planar gradiometer: a half turn reverses it
+    (5001, False),  # CTF axial gradiometer: MNE's accurate circle repeats every 60 degrees
+    (8101, False),  # FieldLine OPM: 24 points in a 2.5 x 1 x 1 mm box
+])
+def test_a_square_magnetometers_rule_repeats_every_quarter_turn(coil_type, quarter):
+    shape = mne_shape(coil_type)
+    sensors = SensorArray.from_shapes(["a"], [[0.0, 0.0, 0.1]], [np.eye(3)], [1.0], [shape], [coil_type])
+    assert sensors.quarter_symmetric.tolist() == [quarter]
+
+
+def test_a_twist_a_quarter_turn_off_is_turned_back_with_the_same_readings():
+    sensors = SensorArray.from_device(canonical_device("neuromag", "vectorview"))
+    mag, grad = sensors.kinds.index("magnetometer"), sensors.kinds.index("planar_gradiometer")
+
+    def about_normal(degrees):
+        c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    rotations = sensors.rotations.copy()
+    rotations[mag] = rotations[mag] @ about_normal(93.0)
+    rotations[grad] = rotations[grad] @ about_normal(90.0)
+    turned = sensors.replace(rotations=rotations)
+    back = turned.twists_nearest(sensors.rotations)
+    # the magnetometer 3 degrees from its nominal frame; the gradiometer, which no turn but a whole
+    # one repeats, left 90 degrees off, as every other sensor is left where it was
+    ex = back.rotations[:, :, 0] @ sensors.rotations[mag][:, 0]
+    assert np.degrees(np.arccos(np.clip(ex[mag], -1, 1))) == pytest.approx(3.0, abs=1e-9)
+    others = np.arange(len(sensors)) != mag
+    np.testing.assert_allclose(back.rotations[others], turned.rotations[others], atol=1e-15)
+    # the same readings of the calibrator's field: the square's rule maps onto itself (rounding alone)
+    sim = simulate_session(device=canonical_device("neuromag", "vectorview"), seed=0)
+    calibrator = CalibratorModel.from_contract(sim.calibrator)
+    centers, moments = sim.truth.coil_centers(calibrator), sim.truth.coil_moments(calibrator)
+    np.testing.assert_allclose(coil_fields(back, centers, moments).value[mag], coil_fields(turned, centers, moments).value[mag], rtol=1e-12)
 
 
 def test_a_circle_is_axisymmetric_at_every_accuracy():

@@ -693,9 +693,11 @@ def fit_lm(problem: Problem) -> Fit:
        ``problem.limits.max_twist_sd``); if that differs, the fit goes on from
        there with those twists free and the others nominal. Freeing a twist
        only near the solution keeps a weakly coupled angle from absorbing the
-       start's tilt errors and wandering into another basin (a square
-       magnetometer repeats every 90 degrees, MNE's rule of a circle every
-       60: those twists are freed here and not in step 1). A channel the
+       start's tilt errors and wandering into another basin (MNE's rule of
+       a circle repeats every 60 degrees: those twists are freed here and
+       not in step 1; a square magnetometer's, which repeats every 90, is
+       freed in step 1, and a quarter turn off is the same sensor, which the
+       helmet frame turns back: ``SensorArray.twists_nearest``). A channel the
        fit then cannot explain, whose twist is held but seen to
        ``problem.limits.max_misfit_twist_sd``, has it freed too, and the freed fit is
        kept if fewer channels misfit: a held twist assumes the few degrees a
