@@ -108,6 +108,11 @@ class QualityLimits(BaseModel):
         (measured on a 306-channel Vectorview session: freeing four
         magnetometer twists at sd 2-4 degrees held it at its 100-iteration
         limit, against 13 iterations without them).
+    held_twist_sd : float
+        The a-priori sd (rad) of a twist held nominal (``max_twist_sd``): a
+        mounting's twist of up to 4 degrees. Where the data see the twist at
+        all, its error moves the sensor's position, normal and gain, and their
+        sd carry it (:func:`~megcal_core.solvers.lm.fit_lm`).
     max_misfit_twist_sd : float
         A channel the fit cannot explain has its twist, held nominal by
         ``max_twist_sd``, freed when the data determine it with an sd (rad)
@@ -152,6 +157,7 @@ class QualityLimits(BaseModel):
     max_turn: float = Field(np.deg2rad(30.0), gt=0)
     max_gain_scale: float = Field(1.5, gt=1)
     max_twist_sd: float = Field(np.deg2rad(1.0), gt=0)
+    held_twist_sd: float = Field(np.deg2rad(2.0), gt=0)
     max_misfit_twist_sd: float = Field(np.deg2rad(10.0), gt=0)
     min_coil_clearance: float = Field(0.01, ge=0)
     max_pose_sd: float = Field(1e-3, gt=0)

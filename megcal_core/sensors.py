@@ -214,23 +214,26 @@ class SensorArray:
         ], dtype=bool)
 
     @functools.cached_property
-    def quarter_symmetric(self) -> np.ndarray:
-        """Whether each sensor's own integration rule is unchanged by a quarter turn about its
-        normal, (n_sensors,) bool: MNE's squares of Vectorview's magnetometers (coils 3022-3024),
-        at every accuracy. Such a sensor's readings repeat every 90 degrees of its twist, so a
-        fitted twist is known only up to whole quarter turns (see :meth:`twists_nearest`)."""
-        return np.array([_symmetry_order(p, d, w, (4,)) == 4 for p, d, w in zip(self.points, self.directions, self.weights)])
+    def twist_symmetry(self) -> np.ndarray:
+        """The most turns about its normal, of 12 down to 2, that map each sensor's own integration
+        rule onto itself, 1 where none does, (n_sensors,) int: 4 for MNE's squares of Vectorview's
+        magnetometers (coils 3022-3024), 2 for its boxes of QuSpin's and FieldLine's OPMs, 6 for
+        its accurate circles, 1 for a planar gradiometer (a half turn reverses it). Such a sensor's
+        readings repeat every ``2 pi / m`` of its twist, so a fitted twist is known only up to
+        whole such turns (see :meth:`twists_nearest`)."""
+        return np.array([_symmetry_order(p, d, w, range(12, 1, -1)) for p, d, w in zip(self.points, self.directions, self.weights)])
 
     def twists_nearest(self, rotations) -> SensorArray:
-        """The array with each quarter-symmetric frame (:attr:`quarter_symmetric`) turned about
-        its own normal by the whole quarter turns that bring it nearest ``rotations`` (n_sensors,
-        3, 3, the same frame): the same readings, and the twist a cooldown gives instead of the
-        same one a quarter turn away (a fit that wandered there once flagged two sound
-        Vectorview magnetometers ``turned`` by 90 degrees)."""
+        """The array with each frame turned about its own normal by the whole turns of its rule's
+        symmetry (:attr:`twist_symmetry`) that bring it nearest ``rotations`` (n_sensors, 3, 3,
+        the same frame): the same readings, and the twist a cooldown gives instead of the same
+        one a symmetry's turn away (a fit that wandered there once flagged two sound Vectorview
+        magnetometers ``turned`` by 90 degrees)."""
         relative = np.einsum("nji,njk->nik", np.asarray(rotations, float), self.rotations)  # each frame in its reference's
         # the turn about the normal of the nearest pure twist, whatever the small tilt beside it
         twist = np.arctan2(relative[:, 1, 0] - relative[:, 0, 1], relative[:, 0, 0] + relative[:, 1, 1])
-        back = -np.round(twist / (np.pi / 2)) * (np.pi / 2) * self.quarter_symmetric
+        step = 2 * np.pi / self.twist_symmetry
+        back = np.where(self.twist_symmetry > 1, -np.round(twist / step) * step, 0.0)
         c, s = np.cos(back), np.sin(back)
         turn = np.zeros((len(self), 3, 3))
         turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = c, -s, s, c, 1.0

@@ -114,16 +114,16 @@ def test_circular_coils_are_axisymmetric_and_squares_are_not(coil_type, axisymme
     assert sensors.axisymmetric.tolist() == [axisymmetric]
 
 
-@pytest.mark.parametrize("coil_type, quarter", [
-    (3022, True), (3024, True),  # Vectorview magnetometers: squares of 4 x 4 points
-    (3012, False),  # Vectorview planar gradiometer: a half turn reverses it
-    (5001, False),  # CTF axial gradiometer: MNE's accurate circle repeats every 60 degrees
-    (8101, False),  # FieldLine OPM: 24 points in a 2.5 x 1 x 1 mm box
+@pytest.mark.parametrize("coil_type, turns", [
+    (3022, 4), (3024, 4),  # Vectorview magnetometers: squares of 4 x 4 points
+    (3012, 1),  # Vectorview planar gradiometer: a half turn reverses it
+    (8002, 2), (8101, 2),  # QuSpin's and FieldLine's OPMs: boxes of 24 points, longer one way
+    (5001, 6),  # CTF axial gradiometer: MNE's accurate circle, six points 60 degrees apart
 ])
-def test_a_square_magnetometers_rule_repeats_every_quarter_turn(coil_type, quarter):
+def test_a_rule_repeats_with_its_own_symmetry_about_the_normal(coil_type, turns):
     shape = mne_shape(coil_type)
     sensors = SensorArray.from_shapes(["a"], [[0.0, 0.0, 0.1]], [np.eye(3)], [1.0], [shape], [coil_type])
-    assert sensors.quarter_symmetric.tolist() == [quarter]
+    assert sensors.twist_symmetry.tolist() == [turns]
 
 
 def test_a_twist_a_quarter_turn_off_is_turned_back_with_the_same_readings():

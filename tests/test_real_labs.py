@@ -164,6 +164,24 @@ def test_an_on_scalp_opm_array_reaches_the_bound():
     assert not problems, problems
 
 
+def test_an_opm_arrays_held_twists_are_carried_in_its_sd_at_ten_times_the_signal_to_noise():
+    # QuSpin's box repeats every half turn and sees its twist weakly: held nominal (its sd above
+    # max_twist_sd), its 4 degrees of disorder moved the positions, which came out 1.69 and 1.83
+    # times their sd with 10x the signal-to-noise (a calibrator 10x stronger); now the held
+    # twist's a-priori sd is carried into theirs. The amplitudes are the world's with Gaussian
+    # noise of known sd, so that only the fit is judged
+    world = make_world("opm", seed=1)
+    n = int(round(world.duration * world.session.sfreq))
+    sigma = np.broadcast_to((world.noise * np.sqrt(2 / n) / 10)[:, None], world.amplitudes.shape).copy()
+    M = world.amplitudes + np.random.default_rng(50).normal(0.0, sigma)
+    result = calibrate_amplitudes(world.device, world.calibrator, M, sigma, imbalance_terms=0)
+    err = sensor_errors(result.fitted, world.truth)
+    sd = np.array([c.position_sd for c in result.document.channels], float)
+    # 160 channels: an honest sd gives an RMS of about 1, scattering by ~10% (the band is 0.7-1.4)
+    assert 0.7 <= np.sqrt(np.mean((err.position / sd) ** 2)) <= 1.3
+    assert result.document.passed and not any(c.flags for c in result.document.channels)
+
+
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
     world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)

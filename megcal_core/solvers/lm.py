@@ -136,6 +136,7 @@ def _robust_cost(e, loss, f_scale):
 LOSSES = ("linear", "huber", "cauchy")
 TWIST = 5  # the parameter of the rotation about the normal
 IMBALANCE = slice(7, 10)  # the imbalance terms, where any is fitted
+F_SCALE = 3.0  # whitened residual (sd) where the robust losses leave the quadratic
 MAX_COIL_ROUNDS = 4  # rounds of leaving out coils, the worst alone each with fresh starts, all still accused in the last
 
 
@@ -258,7 +259,7 @@ def solve_lm(
     twist=None,
     imbalance=None,
     loss: str = "linear",
-    f_scale: float = 3.0,
+    f_scale: float = F_SCALE,
     max_iterations: int = 100,
     xtol: float = 1e-10,
     ftol: float = 1e-12,
@@ -751,7 +752,40 @@ def fit_lm(problem: Problem) -> Fit:
     if misfit and len(misfit) <= channel_mask.sum() / 3:
         in_fit[list(misfit)] = False
         result = solve(result.geometry, sensor_mask=in_fit, coil_mask=coil_mask)
+    result = _held_twists_considered(p, result, in_fit, coil_mask)
     return _as_fit(result, cal, in_fit, coil_mask, misfit, bad_coils)
+
+
+def _held_twists_considered(problem: Problem, result: LMResult, in_fit, coil_mask) -> LMResult:
+    """The result with each held twist's a-priori sd (``limits.held_twist_sd``) carried into its
+    sensor's covariance, the estimates as they are.
+
+    A twist the data see worse than ``limits.max_twist_sd`` is held nominal, but a mounting
+    still turns it by a degree or two, and where the data see it at all that error moves the
+    sensor's other parameters with it: OPM boxes at ten times the usual signal-to-noise came
+    out 1.7-1.8 times their position sd. With ``C`` a sensor's covariance with its twist free,
+    ``c`` its twist's column and ``tau`` the a-priori sd, the held fit's covariance plus the
+    error the held twist brings (Schmidt's consider covariance, ``K tau^2 K'``) is
+    ``C_pp - c c' / C_tt (1 - tau^2 / C_tt)``; the coupling through the intensities is left out.
+    An axisymmetric rule's twist is the rule's, not the coil's (:attr:`~.sensors.SensorArray.axisymmetric`).
+    """
+    p, g = problem, result.geometry
+    held = in_fit & ~result.twist & ~g.sensors.axisymmetric
+    if not held.any():
+        return result
+    free = result.twist | held
+    # the weights and the chi2 inflation of the result's own covariance (_lm_result)
+    weights = _robust_weights(result.residual, p.loss, F_SCALE)
+    C, _ = covariance(g, p.calibrator, p.sigma, sensor_mask=in_fit, coil_mask=coil_mask, weights=weights, twist=free,
+                      imbalance=result.imbalance)
+    C = C[held] * max(1.0, result.chi2 / max(result.dof, 1))
+    c, c_tt = C[:, :, TWIST], C[:, TWIST, TWIST]
+    considered = C - c[:, :, None] * c[:, None, :] / c_tt[:, None, None] * (1 - p.limits.held_twist_sd**2 / c_tt)[:, None, None]
+    considered[:, TWIST, :], considered[:, :, TWIST] = 0.0, 0.0  # the held twist's own entries, as the result has them
+    considered[:, TWIST, TWIST] = result.sensor_covariance[held, TWIST, TWIST]
+    blocks = result.sensor_covariance.copy()
+    blocks[held] = considered
+    return replace(result, sensor_covariance=blocks)
 
 
 def _first_fit(problem: Problem, coil_mask):

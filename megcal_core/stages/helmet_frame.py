@@ -56,8 +56,8 @@ class InHelmetFrame:
 
 
 def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
-    """Gauge-fix the gains, turn square magnetometers back by whole quarter turns, flag reversed,
-    misfit, uncertain, displaced and turned channels, and align to the nominal helmet."""
+    """Gauge-fix the gains, turn symmetric sensors' frames back by whole turns of their symmetry,
+    flag reversed, misfit, uncertain, displaced and turned channels, and align to the nominal helmet."""
     nominal, mask, limits = prepared.nominal, prepared.channel_mask, prepared.options.limits
     # the gain-intensity gauge: geometric mean of the typical coils' fitted intensities is 1
     g = fit.geometry
@@ -84,7 +84,8 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     calibrated = mask & ~reversed_ & ~poor
     calibrated &= ~prepared.reference | (fit.position_sd <= limits.reference_position_sd)
     motion = _helmet_motion(prepared, fitted, calibrated & ~uncertain, calibrated)
-    # a square magnetometer's twist is fitted up to quarter turns: the one nearest its nominal frame is the cooldown's
+    # a square magnetometer's twist is fitted up to quarter turns, an OPM box's up to half turns: the one
+    # nearest its nominal frame is the cooldown's
     fitted = replace(fitted, sensors=fitted.sensors.twists_nearest(motion.rotation.T @ nominal.rotations))
     astray = _astray(prepared, fitted.transformed(motion), calibrated, fit.twist)
     for i, reason in astray.items():
