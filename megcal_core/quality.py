@@ -20,6 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from .contract import Gate
 from .lockin import LockIn
 
+UNCERTAIN = "uncertain:"  # the flag of a channel calibrated but known worse than position_sd: the design's, no fault
+
 
 class QualityLimits(BaseModel):
     """Thresholds for flags and gates, with defaults for a SQUID helmet.
@@ -82,11 +84,20 @@ class QualityLimits(BaseModel):
         A channel whose chi2 over the coils would be exceeded with this
         probability under the noise model is flagged ``poor_fit``.
     max_flagged_fraction, max_chi2_per_dof, max_displacement : float
-        Gates: fraction of channels flagged, goodness of fit, largest
+        Gates: fraction of helmet channels flagged for a fault (every flag
+        but ``uncertain``), goodness of fit, largest
         distance (m) of a calibrated sensor from its nominal position. A
         helmet channel fitted farther than ``max_displacement`` is flagged
         ``displaced`` (its data are not that sensor's: a swapped cable, a
         wrong device file), so the gate holds for the rest.
+    max_uncertain_fraction : float
+        Gate: the fraction of helmet channels calibrated but flagged
+        ``uncertain`` (position sd above ``position_sd``). Such a channel is
+        no fault, and keeps its estimate and its sd: a calibrator of 16 coils
+        leaves a fifth of a Vectorview helmet's channels there (0.5-1 mm, still
+        a tenth of what cooling moves them), which failed every such version
+        when they counted as flagged. Beyond this fraction the session does not
+        determine the helmet: the calibrator too far from it, or too short.
     max_gain_scale : float
         The ``gain_scale`` gate: the factor by which a sensor kind's median
         gain may stand from its nominal gain. Cooling moves gains by percent;
@@ -152,6 +163,7 @@ class QualityLimits(BaseModel):
     coil_outlier_fraction: float = Field(0.05, gt=0, le=1)
     misfit_probability: float = Field(1e-6, gt=0, lt=1)
     max_flagged_fraction: float = Field(0.05, ge=0, le=1)
+    max_uncertain_fraction: float = Field(0.25, ge=0, le=1)
     max_chi2_per_dof: float = Field(3.0, gt=0)
     max_displacement: float = Field(0.025, gt=0)
     max_turn: float = Field(np.deg2rad(30.0), gt=0)
@@ -363,6 +375,7 @@ def gain_scale(gains, nominal_gains, kinds, calibrated) -> tuple[float, str]:
 def gates(
     *,
     flagged_fraction: float,
+    uncertain_fraction: float,
     chi2_per_dof: float,
     max_displacement: float,
     coils_outside: int,
@@ -378,7 +391,9 @@ def gates(
     factor, kind = gain_factor
     return [
         Gate(name="converged", value=float(converged), limit=1.0, passed=bool(converged), message=f"the solver stopped: {fit_message}"),
-        _gate("flagged_fraction", flagged_fraction, limits.max_flagged_fraction, "", "fraction of channels flagged"),
+        _gate("flagged_fraction", flagged_fraction, limits.max_flagged_fraction, "", "fraction of channels flagged for a fault"),
+        _gate("uncertain_fraction", uncertain_fraction, limits.max_uncertain_fraction, "",
+              f"fraction of channels calibrated with a position sd above {limits.position_sd * 1e3:.2g} mm"),
         _gate("chi2_per_dof", chi2_per_dof, limits.max_chi2_per_dof, "", "chi2 per degree of freedom"),
         _gate("max_displacement", max_displacement, limits.max_displacement, " m", "largest displacement from nominal"),
         _gate("calibrator_inside", coils_outside, 0, "", "coils of the posed calibrator outside the helmet:"),

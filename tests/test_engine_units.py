@@ -260,13 +260,14 @@ def test_a_channel_whitened_by_an_estimated_noise_is_flagged_as_often_as_the_lim
 
 def test_gates_pass_and_fail_at_their_limits():
     limits = QualityLimits()
-    good = dict(flagged_fraction=0.0, chi2_per_dof=1.0, max_displacement=0.01, coils_outside=0,
+    good = dict(flagged_fraction=0.0, uncertain_fraction=0.2, chi2_per_dof=1.0, max_displacement=0.01, coils_outside=0,
                 coil_clearance=0.03, pose_sd=1e-6, pose_residual=1e-4, converged=True, fit_message="ok",
                 gain_factor=(1.02, "magnetometer"), limits=limits)
     assert all(g.passed for g in gates(**good))
     for change, name in [({"converged": False}, "converged"), ({"coils_outside": 1}, "calibrator_inside"),
                          ({"coil_clearance": 0.005}, "calibrator_clearance"), ({"pose_sd": 0.01}, "calibrator_pose_sd"),
-                         ({"chi2_per_dof": 5.0}, "chi2_per_dof"), ({"gain_factor": (100.0, "planar_gradiometer")}, "gain_scale")]:
+                         ({"chi2_per_dof": 5.0}, "chi2_per_dof"), ({"gain_factor": (100.0, "planar_gradiometer")}, "gain_scale"),
+                         ({"flagged_fraction": 0.06}, "flagged_fraction"), ({"uncertain_fraction": 0.3}, "uncertain_fraction")]:
         failed = [g.name for g in gates(**{**good, **change}) if not g.passed]
         assert failed == [name]
 

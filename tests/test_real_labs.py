@@ -182,6 +182,21 @@ def test_an_opm_arrays_held_twists_are_carried_in_its_sd_at_ten_times_the_signal
     assert result.document.passed and not any(c.flags for c in result.document.channels)
 
 
+def test_a_calibrator_of_16_coils_passes_with_its_far_channels_uncertain():
+    # one 10 s block of 16 coils: about 60 Vectorview channels far from them come out with position
+    # sd of 0.5-1 mm, flagged uncertain; counted as flagged they failed the version (0.20 > 0.05),
+    # though each keeps an estimate ten times better than its nominal position
+    world = make_world("neuromag", seed=1, n_coils=16, blocks=plan_drive(16, 1000.0, 10.0, n_blocks=1))
+    result = _calibrated(world)
+    doc = result.document
+    assert doc.passed, [g.message for g in doc.gates if not g.passed]
+    gate = {g.name: g for g in doc.gates}
+    assert gate["flagged_fraction"].value == 0.0 and 0.1 < gate["uncertain_fraction"].value < 0.25
+    problems = _problems(world, result)
+    # nothing but the uncertain flags: positions at the 16-coil design's bound, sd honest
+    assert all(p.startswith("flagged") and "'uncertain: position sd" in p for p in problems), problems
+
+
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
     world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)

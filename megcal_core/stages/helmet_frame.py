@@ -18,6 +18,7 @@ import numpy as np
 
 from ..frames import angle_between, kabsch
 from ..model import Geometry, Pose
+from ..quality import UNCERTAIN
 from ..solvers.fit import Fit
 from .prepare import Prepared
 
@@ -77,7 +78,7 @@ def to_helmet_frame(prepared: Prepared, fit: Fit) -> InHelmetFrame:
     for i, reason in fit.misfit_channels.items():
         flags[i].append(reason)
     for i in np.flatnonzero(uncertain & ~reversed_ & ~poor):
-        flags[i].append(f"uncertain: position sd {fit.position_sd[i] * 1e3:.2f} mm above {limits.position_sd * 1e3:.2f} mm")
+        flags[i].append(f"{UNCERTAIN} position sd {fit.position_sd[i] * 1e3:.2f} mm above {limits.position_sd * 1e3:.2f} mm")
     # reversed and poorly fitted channels keep their nominal geometry, like bad data;
     # uncertain ones keep their estimate, which their sd qualifies; a reference the data
     # do not determine keeps its nominal geometry unflagged: far from the calibrator, that is no fault

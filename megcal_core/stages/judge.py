@@ -13,7 +13,7 @@ from ..contract import Gate
 from ..frames import rotvec_to_matrix, skew
 from ..initial import refine_dipoles
 from ..model import CalibratorModel, Geometry, Pose, predict
-from ..quality import coil_clearance, coils_outside_helmet, gain_scale, gates
+from ..quality import UNCERTAIN, coil_clearance, coils_outside_helmet, gain_scale, gates
 from ..solvers.fit import Fit
 from .helmet_frame import InHelmetFrame
 from .initialise import Initialised
@@ -36,7 +36,7 @@ def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelm
     """Chi2 of the final fit, free dipoles against the posed calibrator, the pose's physics, every gate.
 
     Reference channels count in the chi2 and the dipole check like any
-    channel, but not in the flagged fraction, nor in the helmet surface
+    channel, but not in the flagged and uncertain fractions, nor in the helmet surface
     that the calibrator must sit inside and keep clear of.
     """
     p, M, S = prepared, initialised.amplitudes, prepared.sigma
@@ -56,9 +56,12 @@ def judge(prepared: Prepared, initialised: Initialised, fit: Fit, framed: InHelm
     pose_sd = pose_uncertainty(out, cal, S, fit_mask)
     # the gates on the helmet and the calibrator inside it leave the reference channels out
     helmet = ~p.reference
-    flagged = np.array([bool(f) for f in framed.channel_flags])[helmet]
+    # a fault flag, or only the design's word that a calibrated channel is known worse than position_sd
+    faulty = np.array([any(not f.startswith(UNCERTAIN) for f in flags) for flags in framed.channel_flags])[helmet]
+    uncertain = np.array([bool(flags) for flags in framed.channel_flags])[helmet] & ~faulty
     doc_gates = gates(
-        flagged_fraction=float(flagged.mean()),
+        flagged_fraction=float(faulty.mean()),
+        uncertain_fraction=float(uncertain.mean()),
         chi2_per_dof=chi2_per_dof,
         max_displacement=float(np.max(displacement[framed.calibrated], initial=0.0)),
         coils_outside=int(coils_outside_helmet(centers, nominal.positions[helmet], nominal.normals[helmet]).sum()),

@@ -40,7 +40,8 @@ if TYPE_CHECKING:  # rows arrive from the calibrations and devices rooms; only t
 # Each gate of megcal_core.quality for people: its label and what its value is in.
 GATE_LABELS = {
     "converged": ("Solver converged", ""),
-    "flagged_fraction": ("Flagged channels", "fraction"),
+    "flagged_fraction": ("Channels flagged for a fault", "fraction"),
+    "uncertain_fraction": ("Channels calibrated but uncertain", "fraction"),
     "chi2_per_dof": ("\u03c7\u00b2 per degree of freedom", ""),
     "max_displacement": ("Largest displacement from nominal", "m"),
     "calibrator_inside": ("Calibrator coils outside the helmet", ""),  # a count: a plain number, no SI prefix
