@@ -34,7 +34,7 @@ import numpy as np
 
 from ._validate import _check_option
 from .contract import COIL_TYPES, FRAMED_KINDS, Device
-from .frames import frame_from_normal
+from .frames import angle_between, frame_from_normal
 
 ACCURACIES = {"point": 0, "normal": 1, "accurate": 2}
 
@@ -136,6 +136,13 @@ def _axisymmetric(points: np.ndarray, directions: np.ndarray, weights: np.ndarra
     return _symmetry_order(points, directions, weights, range(5, 13)) > 1
 
 
+def _twist_between(references, frames) -> np.ndarray:
+    """The turn (rad) about the normal of the pure twist nearest each of ``frames`` in its
+    ``references``' frame (n, 3, 3 each), whatever the small tilt beside it."""
+    relative = np.einsum("nji,njk->nik", np.asarray(references, float), frames)
+    return np.arctan2(relative[:, 1, 0] - relative[:, 0, 1], relative[:, 0, 0] + relative[:, 1, 1])
+
+
 @functools.lru_cache(maxsize=None)
 def _coil_axisymmetric(coil_type: int) -> bool:
     """Whether MNE's accurate rule of a coil type is axisymmetric: a property of the coil, the
@@ -223,21 +230,38 @@ class SensorArray:
         whole such turns (see :meth:`twists_nearest`)."""
         return np.array([_symmetry_order(p, d, w, range(12, 1, -1)) for p, d, w in zip(self.points, self.directions, self.weights)])
 
+    def twists_from(self, rotations) -> np.ndarray:
+        """Each frame's twist (rad) about its normal from ``rotations`` (n_sensors, 3, 3, the same
+        frame): the turn of the nearest pure twist, whatever the small tilt beside it, brought
+        within half a turn of its rule's symmetry (:attr:`twist_symmetry`) of none."""
+        return self._folded(_twist_between(rotations, self.rotations))
+
+    def _folded(self, twist) -> np.ndarray:
+        step = 2 * np.pi / self.twist_symmetry
+        return twist - np.round(twist / step) * step
+
     def twists_nearest(self, rotations) -> SensorArray:
         """The array with each frame turned about its own normal by the whole turns of its rule's
         symmetry (:attr:`twist_symmetry`) that bring it nearest ``rotations`` (n_sensors, 3, 3,
         the same frame): the same readings, and the twist a cooldown gives instead of the same
         one a symmetry's turn away (a fit that wandered there once flagged two sound Vectorview
         magnetometers ``turned`` by 90 degrees)."""
-        relative = np.einsum("nji,njk->nik", np.asarray(rotations, float), self.rotations)  # each frame in its reference's
-        # the turn about the normal of the nearest pure twist, whatever the small tilt beside it
-        twist = np.arctan2(relative[:, 1, 0] - relative[:, 0, 1], relative[:, 0, 0] + relative[:, 1, 1])
-        step = 2 * np.pi / self.twist_symmetry
-        back = np.where(self.twist_symmetry > 1, -np.round(twist / step) * step, 0.0)
+        twist = _twist_between(rotations, self.rotations)
+        back = self._folded(twist) - twist  # whole turns of the symmetry (none where it has none)
         c, s = np.cos(back), np.sin(back)
         turn = np.zeros((len(self), 3, 3))
         turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = c, -s, s, c, 1.0
         return self.replace(rotations=self.rotations @ turn)
+
+    def turns_from(self, rotations, twist) -> np.ndarray:
+        """Each frame's turn (rad) from ``rotations`` (n_sensors, 3, 3, the same frame): the whole
+        rotation's angle where ``twist`` (its twist was fitted) and the rule is not axisymmetric,
+        else its normal's tilt alone (the twist is then the rule's, or the solver's)."""
+        rotations = np.asarray(rotations, float)
+        tilt = angle_between(self.normals, rotations[..., 2])
+        relative = np.einsum("nji,njk->nik", rotations, self.rotations)
+        whole = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+        return np.where(self.axisymmetric | ~np.asarray(twist, bool), tilt, whole)
 
     def __len__(self) -> int:
         return len(self.names)

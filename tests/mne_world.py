@@ -187,6 +187,7 @@ def make_world(
     noise: float = 1.1e-13,
     gradiometer_noise: float = 6.6e-12,
     n_coils: int = 31,
+    calibrator_radius: float = 0.055,
     imbalance: tuple[float, float] | None = None,
     blocks: Sequence[Block] | None = None,
     displacement: float = 0.005,
@@ -202,6 +203,7 @@ def make_world(
     block's recording lasts its ``duration`` (else ``duration``), and a block
     without phases is driven at phases drawn uniformly, which the session then
     leaves to the lock-in. One ``seed`` is one helmet, however it is driven.
+    ``calibrator_radius`` (m): of the sphere the coils sit on, about the head origin.
     ``displacement`` (m, each axis) and ``angle`` (rad, about a random axis,
     so twist included) bound each sensor's disorder.
     """
@@ -216,7 +218,7 @@ def make_world(
     picks = [info.ch_names.index(c.name) for c in device.channels]
     true_info = _perturb(info, picks, rng, displacement, angle)
     gains = 1 + rng.uniform(-0.03, 0.03, len(picks))
-    calibrator = _calibrator(n_coils)
+    calibrator = _calibrator(n_coils, calibrator_radius)
     pose = Pose(Rotation.from_rotvec(rng.uniform(-0.1, 0.1, 3)).as_matrix(), HEAD_ORIGIN[system] + rng.uniform(-0.003, 0.003, 3))
     centres = pose.apply(np.array([c.position for c in calibrator.coils]))
     moments = (pose.rotation @ np.array([c.normal for c in calibrator.coils]).T).T * np.array([c.moment for c in calibrator.coils])[:, None]

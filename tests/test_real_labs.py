@@ -197,6 +197,21 @@ def test_a_calibrator_of_16_coils_passes_with_its_far_channels_uncertain():
     assert all(p.startswith("flagged") and "'uncertain: position sd" in p for p in problems), problems
 
 
+@pytest.mark.parametrize("system, seed, draw", [("neuromag", 2, 0), ("neuromag", 3, 0), ("neuromag", 3, 1), ("opm", 1, 0), ("opm", 1, 1)])
+def test_a_70_mm_calibrator_with_coils_beside_the_sensors_flags_no_sound_channel(system, seed, draw):
+    # coils 16-22 mm from the nearest sensors: MEG 0732 (a gradiometer) ended poor_fit at chi2
+    # 3e4-7e4 from both of its second starts, MEG 0713 at 3e6; OPM003Z fitted its twist 71-75 degrees
+    # off (a basin of chi2 24.7-25 where its nominal twist's is 11.5-25.3) and was flagged turned; MEG
+    # 0421 a square's quarter turn off. The amplitudes are the world's with Gaussian noise of known sd
+    world = make_world(system, seed=seed, calibrator_radius=0.07)
+    n = int(round(world.duration * world.session.sfreq))
+    sigma = np.broadcast_to((world.noise * np.sqrt(2 / n))[:, None], world.amplitudes.shape).copy()
+    M = world.amplitudes + np.random.default_rng(60 + draw).normal(0.0, sigma)
+    doc = calibrate_amplitudes(world.device, world.calibrator, M, sigma, imbalance_terms=0).document
+    assert not {c.name: c.flags for c in doc.channels if c.flags}
+    assert doc.passed, [g.message for g in doc.gates if not g.passed]
+
+
 def test_50_hz_lab_with_a_16_7_hz_line_beside_a_12_5_hz_drive(tmp_path):
     world = make_world("neuromag", seed=3, lab=Lab(line_frequency=50.0, lines=((16.7, 1e-11),)))
     result = _calibrated(world)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..frames import angle_between, kabsch
+from ..frames import kabsch
 from ..model import Geometry, Pose
 from ..quality import UNCERTAIN
 from ..solvers.fit import Fit
@@ -151,10 +151,7 @@ def _astray(prepared: Prepared, framed: Geometry, calibrated, twist) -> dict[int
     """
     limits, nominal, sensors = prepared.options.limits, prepared.nominal, framed.sensors
     moved = np.linalg.norm(sensors.positions - nominal.positions, axis=1)
-    tilt = angle_between(sensors.normals, nominal.normals)
-    relative = np.einsum("nji,njk->nik", nominal.rotations, sensors.rotations)
-    whole = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
-    turned = np.where(nominal.axisymmetric | ~np.asarray(twist, bool), tilt, whole)
+    turned = sensors.turns_from(nominal.rotations, twist)
     out = {}
     for i in np.flatnonzero(calibrated & ~prepared.reference):
         if moved[i] > limits.max_displacement:
