@@ -143,6 +143,14 @@ def _twist_between(references, frames) -> np.ndarray:
     return np.arctan2(relative[:, 1, 0] - relative[:, 0, 1], relative[:, 0, 0] + relative[:, 1, 1])
 
 
+@functools.lru_cache(maxsize=64)
+def _rule_symmetry(points: bytes, directions: bytes, weights: bytes) -> int:
+    """:func:`_symmetry_order` of 12 down to 2 of one rule, given as the bytes of its float arrays:
+    once per rule, not per sensor and per array (a fit makes dozens of arrays: 3.5 s of a block's 13)."""
+    w = np.frombuffer(weights)
+    return _symmetry_order(np.frombuffer(points).reshape(w.size, 3), np.frombuffer(directions).reshape(w.size, 3), w, range(12, 1, -1))
+
+
 @functools.lru_cache(maxsize=None)
 def _coil_axisymmetric(coil_type: int) -> bool:
     """Whether MNE's accurate rule of a coil type is axisymmetric: a property of the coil, the
@@ -228,7 +236,7 @@ class SensorArray:
         its accurate circles, 1 for a planar gradiometer (a half turn reverses it). Such a sensor's
         readings repeat every ``2 pi / m`` of its twist, so a fitted twist is known only up to
         whole such turns (see :meth:`twists_nearest`)."""
-        return np.array([_symmetry_order(p, d, w, range(12, 1, -1)) for p, d, w in zip(self.points, self.directions, self.weights)])
+        return np.array([_rule_symmetry(p.tobytes(), d.tobytes(), w.tobytes()) for p, d, w in zip(self.points, self.directions, self.weights)])
 
     def twists_from(self, rotations) -> np.ndarray:
         """Each frame's twist (rad) about its normal from ``rotations`` (n_sensors, 3, 3, the same

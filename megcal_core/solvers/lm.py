@@ -138,9 +138,6 @@ TWIST = 5  # the parameter of the rotation about the normal
 IMBALANCE = slice(7, 10)  # the imbalance terms, where any is fitted
 F_SCALE = 3.0  # whitened residual (sd) where the robust losses leave the quadratic
 RESTART_OFFSET = 0.003  # m: a second start's step from the nominal position, the scale of a cooldown's shifts
-# a frame turned further from nominal, after its rule's symmetry, is started again: a cooldown turns a sensor by
-# degrees, the solver's gauge the whole helmet by about one
-RESTART_TURN = np.deg2rad(10.0)
 MAX_COIL_ROUNDS = 4  # rounds of leaving out coils, the worst alone each with fresh starts, all still accused in the last
 
 
@@ -902,44 +899,41 @@ def _misfits(problem: Problem, residual, sensor_mask, coil_mask, twist, imbalanc
 
 
 def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LMResult:
-    """Give the channels the joint fit cannot explain, or leaves turned from nominal beyond what a
-    cooldown turns a sensor, second starts, and keep one if it fits better.
+    """Give the channels the joint fit cannot explain, or leaves turned as if their data were
+    another sensor's (``limits.max_turn``), second starts, and keep one if it fits better.
 
     A channel whose first start fell in another basin ends with a chi2 far
     above the noise, or, beside coils close to it, in a basin that explains
     its data nearly as well: an OPM 22 mm from two coils of a 70 mm calibrator
     fitted its twist 75 degrees off at chi2 25 (11.5 from its nominal twist),
-    and was flagged ``turned``. Each suspect is scanned again, finer and
-    against every coil, and started again from its nominal geometry, from it
-    moved ``RESTART_OFFSET`` along each axis (a Vectorview gradiometer 16 mm
-    from two coils reached chi2 25 from one of those six and from neither of
-    the other starts, which ended at 10^4-10^5), and from its own fit with
-    its nominal twist; each start is refitted alone, and the joint fit is
-    redone if any channel improved. Starts are judged by their chi2 and their
+    and was flagged ``turned``. A misfit is scanned again, finer and
+    against every coil, and started again from its nominal geometry; a
+    turned one from its nominal geometry and from its own fit at its
+    nominal twist; a misfit still
+    unexplained after those from its nominal geometry moved ``RESTART_OFFSET``
+    along each axis (a Vectorview gradiometer 16 mm from two coils reached
+    chi2 25 from one of those six, and 10^4-10^5 from the other starts). Each
+    start is refitted alone, and the joint fit is redone if any channel
+    improved. Starts are judged by their chi2 and their
     fitted twist against a mounting's: at another noise draw the OPM's twist
     75 degrees off fitted at chi2 24.7, its nominal twist's basin at 25.3.
     """
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g, nominal = result.geometry, problem.start.sensors
     sensors = g.sensors
-    suspects = np.zeros(len(sensors), bool)
-    suspects[list(_misfits(problem, result.residual, channel_mask, coil_mask, result.twist, result.imbalance))] = True
-    suspects |= channel_mask & (sensors.twists_nearest(nominal.rotations).turns_from(nominal.rotations, result.twist) > RESTART_TURN)
-    if not suspects.any():
+
+    def misfits(residual):
+        out = np.zeros(len(sensors), bool)
+        out[list(_misfits(problem, residual, channel_mask, coil_mask, result.twist, result.imbalance))] = True
+        return out
+
+    misfit = misfits(result.residual)
+    # what the turned flag would call another sensor's data (the helmet frame's turn, to the solver's gauge)
+    turns = sensors.twists_nearest(nominal.rotations).turns_from(nominal.rotations, result.twist)
+    turned = channel_mask & ~misfit & (turns > problem.limits.max_turn)
+    if not (misfit.any() or turned.any()):
         return result
-    rescan = sensor_starts(
-        problem.scan.subset(suspects), M[suspects], S[suspects], g.coil_centers(cal), g.coil_moments(cal),
-        coil_mask=coil_mask, n_per_axis=7, n_coils=M.shape[1],
-    )
-    positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
-    positions[suspects], rotations[suspects], gains[suspects] = rescan.positions, rescan.rotations, rescan.gains
-    # and from the nominal geometry: the scan judges sensors as points, which a planar gradiometer
-    # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
-    at_nominal = nominal.where(suspects, sensors)
-    moved = [at_nominal.replace(positions=at_nominal.positions + np.where(suspects[:, None], offset, 0.0))
-             for offset in np.concatenate([np.eye(3), -np.eye(3)]) * RESTART_OFFSET]
-    starts = (sensors.replace(positions=positions, rotations=rotations, gains=gains), at_nominal, *moved,
-              _nominal_twist(sensors, nominal, suspects))
+
     def cost(fitted, residual):
         # chi2, and a fitted twist against a mounting's (held_twist_sd): where two basins explain
         # the data alike, as a twist that repeats in a rod's half turn may, the mounting tells them apart
@@ -947,12 +941,33 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
         return np.sum(residual**2, axis=1) + twisted**2
 
     before = cost(sensors, result.residual)
-    merged, best = sensors, before
-    for start in starts:
-        alone = solve(replace(g, sensors=start), sensor_mask=suspects, coil_mask=coil_mask, fit_intensities=False)
-        trial = cost(alone.geometry.sensors, alone.residual)
-        better = suspects & (trial < best)
-        merged, best = alone.geometry.sensors.where(better, merged), np.where(better, trial, best)
+    merged, best, residual = sensors, before, result.residual.copy()
+
+    def try_starts(starts, mask):
+        nonlocal merged, best
+        for start in starts:
+            alone = solve(replace(g, sensors=start.where(mask, sensors)), sensor_mask=mask, coil_mask=coil_mask, fit_intensities=False)
+            trial = cost(alone.geometry.sensors, alone.residual)
+            better = mask & (trial < best)
+            merged, best = alone.geometry.sensors.where(better, merged), np.where(better, trial, best)
+            residual[better] = alone.residual[better]
+
+    # from the nominal geometry: the scan judges sensors as points, which a planar gradiometer
+    # within 2 cm of a coil is not (its 16.8 mm baseline), and its best point may lie in another basin
+    if misfit.any():
+        rescan = sensor_starts(
+            problem.scan.subset(misfit), M[misfit], S[misfit], g.coil_centers(cal), g.coil_moments(cal),
+            coil_mask=coil_mask, n_per_axis=7, n_coils=M.shape[1],
+        )
+        positions, rotations, gains = sensors.positions.copy(), sensors.rotations.copy(), sensors.gains.copy()
+        positions[misfit], rotations[misfit], gains[misfit] = rescan.positions, rescan.rotations, rescan.gains
+        try_starts([sensors.replace(positions=positions, rotations=rotations, gains=gains), nominal], misfit)
+    if turned.any():
+        try_starts([_nominal_twist(sensors, nominal, turned), nominal], turned)
+    # a channel still unexplained: from nominal moved along each axis (a few channels, close to coils)
+    hard = misfit & misfits(residual)
+    if hard.any():
+        try_starts([nominal.replace(positions=nominal.positions + offset) for offset in np.concatenate([np.eye(3), -np.eye(3)]) * RESTART_OFFSET], hard)
     if not np.any(best < before):
         return result
     return solve(replace(g, sensors=merged), sensor_mask=channel_mask, coil_mask=coil_mask)
