@@ -904,19 +904,22 @@ def _restart_misfits(problem: Problem, result: LMResult, solve, coil_mask) -> LM
 
     A channel whose first start fell in another basin ends with a chi2 far
     above the noise, or, beside coils close to it, in a basin that explains
-    its data nearly as well: an OPM 22 mm from two coils of a 70 mm calibrator
-    fitted its twist 75 degrees off at chi2 25 (11.5 from its nominal twist),
-    and was flagged ``turned``. A misfit is scanned again, finer and
-    against every coil, and started again from its nominal geometry; a
-    turned one from its nominal geometry and from its own fit at its
-    nominal twist; a misfit still
-    unexplained after those from its nominal geometry moved ``RESTART_OFFSET``
-    along each axis (a Vectorview gradiometer 16 mm from two coils reached
-    chi2 25 from one of those six, and 10^4-10^5 from the other starts). Each
-    start is refitted alone, and the joint fit is redone if any channel
-    improved. Starts are judged by their chi2 and their
-    fitted twist against a mounting's: at another noise draw the OPM's twist
-    75 degrees off fitted at chi2 24.7, its nominal twist's basin at 25.3.
+    its data about as well: an OPM 22 mm from two coils of a 70 mm calibrator
+    fitted its twist 75 degrees off at chi2 24.7-25 (its nominal twist's
+    basin: 11.5-25.3) and was flagged ``turned``. The starts:
+
+    - a misfit: scanned again, finer and against every coil, and its nominal
+      geometry; if still unexplained, its nominal geometry moved
+      ``RESTART_OFFSET`` along each axis (a Vectorview gradiometer 16 mm from
+      two coils reached chi2 25 from one of those six, 10^4-10^5 from the
+      other starts);
+    - a turned one: its nominal geometry, and its own fit at its nominal twist.
+
+    Each start is refitted alone, and judged by its chi2 plus its fitted
+    twist's against a mounting's (``limits.held_twist_sd``): the data decide
+    where they can, the mounting between basins they explain alike (a swapped
+    cable's 90 degrees fits its data by far more). The joint fit is redone
+    if any channel improved.
     """
     M, S, cal, channel_mask = problem.amplitudes, problem.sigma, problem.calibrator, problem.channel_mask
     g, nominal = result.geometry, problem.start.sensors
