@@ -4,7 +4,10 @@ Every session comes from :mod:`mne_world`: MNE's coil definitions and dipole
 field at a perturbed truth (5 mm, 4 degrees with twist, 3% gains), the
 calibrator at MNE's head origin, 60 Hz mains with harmonics, 1/f noise, a
 drive clock offset and no line frequency given. ``calibrate`` runs the whole
-engine on the raw recordings, lock-in included.
+engine on the raw recordings, lock-in included; where only the fit is judged
+(held twists at high signal-to-noise, a 70 mm calibrator's coils beside the
+sensors), ``calibrate_amplitudes`` takes the world's amplitudes with Gaussian
+noise of known sd.
 """
 
 import mne
