@@ -274,8 +274,10 @@ class Block(_Model):
     """One recording that drives a group of coils at once, each at its own frequency.
 
     Coil ``coils[i]`` is driven by ``sin(2 pi frequencies[i] t + phases[i])``
-    with ``t = 0`` at the block's first sample; a phase (rad) is estimated from
-    the data when ``phases`` is absent. ``duration`` (s) is the planned length
+    with ``t = 0`` at the block's first sample. The lock-in measures each phase
+    (rad) from the data; a given one fixes its sign (of the two pi apart, the
+    nearer), which the calibrator's model decides when ``phases`` is absent.
+    ``duration`` (s) is the planned length
     of the recording, checked against the frequencies when given.
     """
 
@@ -317,7 +319,8 @@ class Session(_Model):
 
     Coil by coil (the default): recording k drives coil k alone with
     ``sin(2 pi drive_frequency t + drive_phase)``, ``t = 0`` at its first
-    sample; ``drive_phase`` (rad) is estimated from the data when absent.
+    sample; the lock-in measures the phase, and ``drive_phase`` (rad), when
+    given, fixes its sign.
 
     Multiplexed: ``blocks`` lists the recordings, each driving a group of
     coils at once at distinct frequencies (:class:`Block`); such a session has

@@ -135,8 +135,12 @@ class LockIn:
     peak_to_peak : ndarray, shape (n_channels,)
         Range of the raw samples (T); zero for a flat channel.
     phase : float
-        The drive phase used (rad), given or estimated.
+        The drive phase (rad) ``amplitude`` is along, measured from the
+        recording: where the session gives one, the nearest to it of the two
+        pi apart (the given phase fixes the sign), else either of them
+        (:mod:`megcal_core.initial` resolves the sign).
     phase_estimated : bool
+        Whether the session gave no phase, so that the sign is the model's to resolve.
     n_times : int
     noise_dof : int
         Degrees of freedom of ``noise``: two per spectral bin it was measured
@@ -1130,24 +1134,31 @@ def _drive_amplitudes(Ainv, beta, noise, phase_given):
     (n_drives,) and its phase correction (rad, n_drives); ``Ainv`` is the inverse of the reduced
     normal matrix, ``noise`` (n_drives, n_channels), ``phase_given`` (n_drives,) bool. Every
     drive's 2 x 2 problems in one batched call: one drive at a time, a 31-drive block's took
-    4.1 ms, at once 0.9 (cProfile)."""
+    4.1 ms, at once 0.9 (cProfile).
+
+    Every drive's phase is measured, one for all channels: the generalised
+    eigenvector of the weighted scatter of its (sin, cos) components. A given
+    phase fixes its sign alone: of the two measured phases pi apart, the one
+    nearest it. Taken as true, a phase the recording does not have reads each
+    amplitude times the cosine of the difference: a recording that starts 1 ms
+    after its drive turns an 84 Hz drive by 0.53 rad, and a block's phases so
+    given moved every gain by 8% (794 sd) through the intensities' gauge, every
+    gate passed.
+    """
     n_d = noise.shape[0]
     pairs = 2 * np.arange(n_d)[:, None] + np.arange(2)
     Cinv = np.linalg.inv(Ainv[pairs[:, :, None], pairs[:, None, :]])  # (n_drives, 2, 2)
     ab = beta[: 2 * n_d].reshape(n_d, 2, -1).transpose(0, 2, 1)  # (n_drives, n_ch, 2): sin and cos components
-    delta = np.zeros(n_d)
-    estimated = ~np.asarray(phase_given, bool)
-    if estimated.any():
-        # one common phase: the generalised eigenvector of the weighted scatter of (sin, cos),
-        # through the Cholesky factor of Cinv as LAPACK's sygvd takes it
-        n = noise[estimated]
-        w = 1.0 / np.maximum(n, np.maximum(n.max(axis=1, keepdims=True) * 1e-6, 1e-300)) ** 2
-        Zw = ab[estimated] @ Cinv[estimated]
-        scatter = (Zw * w[:, :, None]).transpose(0, 2, 1) @ Zw
-        inv_factor = np.linalg.inv(np.linalg.cholesky(Cinv[estimated]))
-        _, vecs = np.linalg.eigh(inv_factor @ scatter @ inv_factor.transpose(0, 2, 1))
-        top = (inv_factor.transpose(0, 2, 1) @ vecs[:, :, -1:])[:, :, 0]
-        delta[estimated] = np.arctan2(top[:, 1], top[:, 0])
+    # through the Cholesky factor of Cinv, as LAPACK's sygvd takes it
+    w = 1.0 / np.maximum(noise, np.maximum(noise.max(axis=1, keepdims=True) * 1e-6, 1e-300)) ** 2
+    Zw = ab @ Cinv
+    scatter = (Zw * w[:, :, None]).transpose(0, 2, 1) @ Zw
+    inv_factor = np.linalg.inv(np.linalg.cholesky(Cinv))
+    _, vecs = np.linalg.eigh(inv_factor @ scatter @ inv_factor.transpose(0, 2, 1))
+    top = (inv_factor.transpose(0, 2, 1) @ vecs[:, :, -1:])[:, :, 0]
+    delta = np.arctan2(top[:, 1], top[:, 0])
+    given = np.asarray(phase_given, bool)
+    delta[given] -= np.pi * np.round(delta[given] / np.pi)
     u = np.stack([np.cos(delta), np.sin(delta)], axis=1)[:, :, None]  # (n_drives, 2, 1)
     info = (u.transpose(0, 2, 1) @ Cinv @ u)[:, 0, 0]
     return (ab @ Cinv @ u)[:, :, 0] / info[:, None], 1.0 / np.sqrt(info), delta
@@ -1648,8 +1659,9 @@ def lock_in(
     frequency : float
         Nominal drive frequency (Hz), below ``sfreq / 2``.
     phase : float | None
-        Drive phase (rad) of the reference ``sin(2 pi f t + phase)``; estimated
-        when None, up to a sign that :func:`megcal_core.initial` resolves.
+        Drive phase (rad) of the reference ``sin(2 pi f t + phase)``, which
+        fixes the sign of the phase measured from the data; when None, the
+        sign is left to :func:`megcal_core.initial`.
     line_frequencies : sequence of float
         Line frequencies (Hz) whose first harmonics are always in the
         regression; 50 and 60 Hz by default, both, since a lab may host an
@@ -1793,9 +1805,9 @@ def lock_in_session(
     """Demodulate every recording of a session, with one drive clock offset for all.
 
     Each recording is regressed on all of its block's drive frequencies at
-    once, with DC, drift and the lab's lines; a coil's phase is estimated
-    when its block gives none, up to a sign that :mod:`megcal_core.initial`
-    resolves. Each amplitude's sd comes from the noise at its own drive
+    once, with DC, drift and the lab's lines; each coil's phase is measured,
+    its sign fixed by the block's given phase or, when it gives none, left to
+    :mod:`megcal_core.initial`. Each amplitude's sd comes from the noise at its own drive
     frequency.
 
     Parameters

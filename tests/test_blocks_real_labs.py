@@ -19,6 +19,8 @@ CPU on one core (``taskset -c 0``, one BLAS thread), nearly all of it the
 calibrations: coil by coil about 12 s, each block session about 3-4 s.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from mne_world import Lab, make_world
@@ -339,6 +341,22 @@ def test_a_drive_that_stops_before_the_end_of_its_block_is_flagged_unsteady():
     err = sensor_errors(result.fitted, world.truth)
     z = err.gain / np.array([c.gain_sd or np.nan for c in result.document.channels])
     assert np.sqrt(np.nanmean(z**2)) <= 1.4, np.sqrt(np.nanmean(z**2))
+
+
+def test_a_block_recorded_a_millisecond_after_its_drive_keeps_its_gains():
+    # phases given, the recording 1 ms late: each drive's phase 2 pi f 1 ms off (0.26-0.53 rad at
+    # 42-84 Hz); read along the given phases, the amplitudes came out cos() of that, which the
+    # intensities absorbed, and every gain moved 8% (error / sd RMS 794) with every gate passed
+    rng = np.random.default_rng(5)
+    design = [b.model_copy(update={"phases": rng.uniform(0, 2 * np.pi, len(b.coils)).tolist()})
+              for b in plan_drive(N_COILS, SFREQ, DURATION)]
+    world = make_world("neuromag", seed=SEED, lab=LAB, blocks=design, duration=DURATION)
+    late = tuple(b.model_copy(update={"phases": [p + 2 * np.pi * f * 1e-3 for p, f in zip(b.phases, b.frequencies)]})
+                 for b in world.design)
+    world = replace(world, design=late)
+    world, result, problems = _session(world)
+    assert not problems, problems
+    assert not any(c.flags for c in result.document.coils)
 
 
 def test_two_block_recordings_in_each_others_slots_are_refused_by_name():

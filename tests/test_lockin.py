@@ -43,6 +43,19 @@ def test_noiseless_amplitudes_are_exact_despite_offset_drift_mains_and_partial_c
     assert r.phase_estimated is not known_phase
 
 
+def test_a_given_phase_fixes_the_sign_and_the_recording_gives_the_phase(amplitudes):
+    # the session says 0.5 rad; the recording, started 5 ms after its drive, carries 0.5 + 2 pi
+    # 12.5 Hz 5 ms = 0.89: taken as true, the given phase read every amplitude cos(0.39) = 0.92 of itself
+    x = _signal(amplitudes, 10030, phase=0.5 + 2 * np.pi * DRIVE * 5e-3)
+    r = lock_in(x, SFREQ, DRIVE, 0.5)
+    np.testing.assert_allclose(r.amplitude, amplitudes, rtol=1e-8, atol=1e-20)  # noiseless: exact, as above
+    # to the ~1e-8 relative that the 2 nT offsets leave of 10 pT signals
+    assert r.phase == pytest.approx(0.5 + 2 * np.pi * DRIVE * 5e-3, abs=1e-7) and not r.phase_estimated
+    # a given phase more than a quarter turn off reads the other sign: a coil wired reversed
+    r = lock_in(x, SFREQ, DRIVE, 0.5 + np.pi)
+    np.testing.assert_allclose(r.amplitude, -amplitudes, rtol=1e-8, atol=1e-20)
+
+
 def test_noise_and_amplitude_sigma_are_honest(amplitudes):
     noise, n = 1.1e-13, 10030
     errs, variances = [], []
