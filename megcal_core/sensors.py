@@ -111,15 +111,15 @@ def mne_shape(coil_type: int, accuracy: str = "accurate") -> SensorShape:
     )
 
 
-def _symmetry_order(points: np.ndarray, directions: np.ndarray, weights: np.ndarray, orders) -> int:
-    """The first ``m`` of ``orders`` for which a turn about the local z axis by 2 pi / m maps every
-    point onto one of the same weight and direction (positions to a thousandth of the rule's
-    radius), or 1 where none does; a rule of no point is the first ``m``'s."""
+def _symmetry_order(points: np.ndarray, directions: np.ndarray, weights: np.ndarray) -> int:
+    """The largest ``m``, of 12 down to 2, for which a turn about the local z axis by 2 pi / m maps
+    every point onto one of the same weight and direction (positions to a thousandth of the
+    rule's radius), or 1 where none does; a rule of no point is 12's."""
     used = weights != 0
     points, directions, weights = points[used], directions[used], weights[used]
     tolerance = 1e-3 * max(float(np.max(np.linalg.norm(points[:, :2], axis=1), initial=0.0)), 1e-6)
     same_weight = np.abs(weights[:, None] - weights[None]) <= 1e-3 * np.max(np.abs(weights), initial=1.0)
-    for m in orders:
+    for m in range(12, 1, -1):
         c, s = np.cos(2 * np.pi / m), np.sin(2 * np.pi / m)
         turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         near = np.linalg.norm((points @ turn.T)[:, None] - points[None], axis=2) < tolerance
@@ -133,7 +133,7 @@ def _axisymmetric(points: np.ndarray, directions: np.ndarray, weights: np.ndarra
     """Whether a turn about the local z axis by 2 pi / m, for some m from 5 to 12, maps the rule
     onto itself (:func:`_symmetry_order`); a square's rule (m = 4) is not, nor a planar
     gradiometer's. No point: True."""
-    return _symmetry_order(points, directions, weights, range(5, 13)) > 1
+    return _symmetry_order(points, directions, weights) >= 5
 
 
 def _twist_between(references, frames) -> np.ndarray:
@@ -145,10 +145,10 @@ def _twist_between(references, frames) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _rule_symmetry(points: bytes, directions: bytes, weights: bytes) -> int:
-    """:func:`_symmetry_order` of 12 down to 2 of one rule, given as the bytes of its float arrays:
-    once per rule, not per sensor and per array (a fit makes dozens of arrays: 3.5 s of a block's 13)."""
+    """:func:`_symmetry_order` of one rule, given as the bytes of its float arrays: once per rule,
+    not per sensor and per array (a fit makes dozens of arrays: 3.5 s of a block's 13)."""
     w = np.frombuffer(weights)
-    return _symmetry_order(np.frombuffer(points).reshape(w.size, 3), np.frombuffer(directions).reshape(w.size, 3), w, range(12, 1, -1))
+    return _symmetry_order(np.frombuffer(points).reshape(w.size, 3), np.frombuffer(directions).reshape(w.size, 3), w)
 
 
 @functools.lru_cache(maxsize=None)
